@@ -1,0 +1,114 @@
+"""rlpipe's environments, each chosen by an id string through one factory, ``make_env``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from torchrl.envs import EnvBase, RewardSum, StepCounter, TransformedEnv
+
+from envs.cartpole import DMC_TASKS, DiscreteActions, make_dmc_cartpole, make_gym_cartpole
+from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
+from envs.maze_gym import GYM_ID, MazeGymEnv, register
+
+_MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "start")
+_DMC_OPTIONS = ("discrete_actions",)
+
+
+def _maze(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
+    return MazeEnv(num_envs=num_envs, device=device, **options)
+
+
+def _dmc(task: str) -> Callable[..., EnvBase]:
+    def build(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
+        return make_dmc_cartpole(task, num_envs=num_envs, device=device, **options)
+
+    return build
+
+
+def _gym(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
+    return make_gym_cartpole(num_envs=num_envs, device=device)
+
+
+_REGISTRY: dict[str, tuple[Callable[..., EnvBase], tuple[str, ...]]] = {
+    "maze": (_maze, _MAZE_OPTIONS),
+    **{f"cartpole-{task}": (_dmc(task), _DMC_OPTIONS) for task in DMC_TASKS},
+    "CartPole-v1": (_gym, ()),
+}
+ENV_IDS: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def env_options(env_id: str) -> tuple[str, ...]:
+    """The keyword options ``make_env`` accepts for ``env_id`` besides the common ones."""
+    _check_id(env_id)
+    return _REGISTRY[env_id][1]
+
+
+def _check_id(env_id: str) -> None:
+    if env_id not in _REGISTRY:
+        raise ValueError(f"unknown env id {env_id!r}; known ids: {', '.join(ENV_IDS)}")
+
+
+def make_env(
+    env_id: str,
+    *,
+    num_envs: int = 1,
+    seed: int | None = None,
+    device: torch.device | str = "cpu",
+    max_steps: int | None = None,
+    **options: Any,
+) -> TransformedEnv:
+    """Build environment ``env_id`` as a TorchRL env with batch size ``[num_envs]``.
+
+    The batch dimension is always there, ``[1]`` for one env, so code never branches on it.
+    Every env carries ``observation`` (float32), ``action``, ``("next", "reward")`` (float32,
+    ``[1]``), ``done``/``terminated``/``truncated``, ``step_count`` and ``episode_reward``.
+
+    Args:
+        env_id: one of ``ENV_IDS``: ``"maze"``, ``"cartpole-<task>"`` for the dm-control tasks
+            balance, balance_sparse, swingup, swingup_sparse, and ``"CartPole-v1"``.
+        num_envs: how many independent copies are stepped together.
+        seed: seeds the env (copy ``i`` of a batched dm-control or gym env gets ``seed + i``).
+        device: where the env's tensors live.
+        max_steps: truncate episodes after this many steps (None: the env's own limit, if any).
+        **options: per-env options. maze: layout, slip, step_reward, goal_reward, pit_reward,
+            start (see ``envs.maze.MazeEnv``); cart-pole tasks: discrete_actions (K force levels
+            evenly spaced in [-1, 1]); CartPole-v1: none.
+    """
+    _check_id(env_id)
+    builder, accepted = _REGISTRY[env_id]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise ValueError(
+            f"unknown option(s) {', '.join(map(repr, unknown))} for env {env_id!r}; "
+            f"accepted: {', '.join(accepted) or 'none besides num_envs, seed, device, max_steps'}"
+        )
+    if not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+        raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+    env = builder(num_envs, device, **options)
+    if not isinstance(env, TransformedEnv):
+        env = TransformedEnv(env)
+    env.append_transform(StepCounter(max_steps=max_steps))
+    env.append_transform(RewardSum())
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+register()
+
+__all__ = [
+    "DEFAULT_LAYOUT",
+    "DMC_TASKS",
+    "ENV_IDS",
+    "GYM_ID",
+    "DiscreteActions",
+    "MazeEnv",
+    "MazeGymEnv",
+    "MazeModel",
+    "env_options",
+    "make_env",
+]

@@ -1,0 +1,106 @@
+"""Cart-pole environments: dm-control's MuJoCo cart-pole and gymnasium's CartPole-v1.
+
+dm-control's cart-pole episodes last 1000 control steps and end by truncation, never by
+termination; per-step reward is in [0, 1]. CartPole-v1 (the chapter's "balance bar") terminates
+when the pole falls and is truncated at 500 steps.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from torchrl.data import Bounded, Categorical, Composite
+from torchrl.envs import (
+    CatTensors,
+    Compose,
+    DMControlEnv,
+    DoubleToFloat,
+    EnvBase,
+    GymEnv,
+    SerialEnv,
+    Transform,
+    TransformedEnv,
+)
+
+DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
+
+
+class DiscreteActions(Transform):
+    """Turn a one-dimensional bounded continuous action into ``num_actions`` categorical choices.
+
+    Choice ``k`` applies force level ``low + k * (high - low) / (num_actions - 1)``: evenly spaced
+    levels including both bounds (for [-1, 1] and 3 choices: -1, 0, +1). The outside action is an
+    int64 index with a ``Categorical`` spec, which ``QValueActor`` accepts.
+
+    TorchRL's own ``ActionDiscretizer`` produces a ``MultiCategorical`` spec that ``QValueActor``
+    rejects (torchrl issue 2615; ``tests/test_envs.py`` shows it), and places levels at bin
+    midpoints, so it never applies the full force.
+    """
+
+    def __init__(self, num_actions: int) -> None:
+        if num_actions < 2:
+            raise ValueError(f"discrete_actions must be an int >= 2, got {num_actions}")
+        super().__init__(in_keys_inv=["action"], out_keys_inv=["action"])
+        self.num_actions = num_actions
+        self.register_buffer("levels", torch.zeros(num_actions))
+
+    def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
+        return self.levels[action.long()].unsqueeze(-1)
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        continuous = input_spec["full_action_spec", "action"]
+        if not isinstance(continuous, Bounded) or continuous.shape[-1] != 1:
+            raise ValueError(
+                f"DiscreteActions needs a bounded one-dimensional action, got {continuous}"
+            )
+        low = float(continuous.space.low.flatten()[0])
+        high = float(continuous.space.high.flatten()[0])
+        self.levels = torch.linspace(
+            low, high, self.num_actions, dtype=continuous.dtype, device=continuous.device
+        )
+        input_spec["full_action_spec", "action"] = Categorical(
+            self.num_actions,
+            shape=continuous.shape[:-1],
+            dtype=torch.int64,
+            device=continuous.device,
+        )
+        return input_spec
+
+
+def make_dmc_cartpole(
+    task: str,
+    *,
+    num_envs: int,
+    device: torch.device | str,
+    discrete_actions: int | None = None,
+) -> EnvBase:
+    """dm-control's cart-pole ``task`` through TorchRL's ``DMControlEnv``, batch ``[num_envs]``.
+
+    Keys: dm-control's ``position`` (3) and ``velocity`` (2) in float64 as they are, a float32
+    ``observation`` (the two concatenated), float32 ``action`` in [-1, 1] (or an int64 index with
+    ``discrete_actions=K``) and float32 ``reward``.
+    """
+    if task not in DMC_TASKS:
+        raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(DMC_TASKS)}")
+    base = SerialEnv(num_envs, functools.partial(DMControlEnv, "cartpole", task, device=device))
+    transforms: list[Transform] = [
+        CatTensors(["position", "velocity"], "observation", del_keys=False),
+        DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
+    ]
+    if discrete_actions is not None:
+        transforms.append(DiscreteActions(discrete_actions))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def make_gym_cartpole(*, num_envs: int, device: torch.device | str) -> EnvBase:
+    """Gymnasium's CartPole-v1 through TorchRL's ``GymEnv``, batch ``[num_envs]``.
+
+    ``action`` is an int64 index (0 push left, 1 push right); ``observation`` float32 ``[4]``.
+    """
+    return SerialEnv(
+        num_envs,
+        functools.partial(
+            GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device
+        ),
+    )

@@ -1,0 +1,451 @@
+"""The chapter's tabular grid maze, with its exact model.
+
+A layout is text, top row first: ``#`` wall, ``.`` free cell, ``S`` start cell, ``G`` goal and
+``P`` pit (both terminal). Cells are named by ``(x, y)`` counted from the bottom-left cell ``(1, 1)``
+and indexed ``0 .. S-1`` in reading order (top row first, left to right), walls skipped.
+
+Reward semantics (the classic gridworld's): every action taken in a non-terminal cell yields
+``step_reward``; in a terminal cell every action exits, yielding that cell's reward and ending the
+episode. So the exact model has ``R[s, a] = goal_reward`` (or ``pit_reward``) on terminal cells and
+all-zero rows ``P[s, a, :]`` there: after the exit there is no next state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
+DEFAULT_LAYOUT = "...G\n.#.P\n...."
+"""The chapter's 3x4 maze: wall at (2,2), pit at (4,2), goal at (4,3)."""
+
+ACTIONS: tuple[str, ...] = ("up", "down", "left", "right")
+ARROWS: tuple[str, ...] = ("↑", "↓", "←", "→")
+_DELTAS: tuple[tuple[int, int], ...] = ((0, 1), (0, -1), (-1, 0), (1, 0))
+_PERPENDICULAR: tuple[tuple[int, int], ...] = ((2, 3), (2, 3), (0, 1), (0, 1))
+_CELL_KINDS = {"#": "wall", ".": "free", "S": "start", "G": "goal", "P": "pit"}
+_START_CHOICES = ("layout", "uniform", "nonterminal")
+
+
+def _read_layout(layout: str | Path | None) -> str:
+    if layout is None:
+        return DEFAULT_LAYOUT
+    if isinstance(layout, Path):
+        if not layout.is_file():
+            raise ValueError(f"layout file {str(layout)!r} does not exist")
+        return layout.read_text()
+    if "\n" not in layout and Path(layout).is_file():
+        return Path(layout).read_text()
+    if "\n" not in layout and set(layout.strip()) - set(_CELL_KINDS):
+        raise ValueError(
+            f"layout {layout!r} is neither an existing file nor a one-row layout "
+            f"(allowed characters: {', '.join(f'{c!r} {k}' for c, k in _CELL_KINDS.items())})"
+        )
+    return layout
+
+
+def parse_layout(text: str) -> list[str]:
+    """Split layout text into rows (top first), checking every character and row length.
+
+    Whitespace around each row and blank lines around the layout are ignored. Errors name the
+    row and column counted from 1, top-left first.
+    """
+    rows = [line.strip() for line in text.strip().splitlines()]
+    if not rows or not rows[0]:
+        raise ValueError("layout is empty: give at least one row of '#', '.', 'S', 'G', 'P'")
+    width = len(rows[0])
+    for r, row in enumerate(rows, start=1):
+        for c, char in enumerate(row, start=1):
+            if char not in _CELL_KINDS:
+                allowed = ", ".join(f"{k!r} {v}" for k, v in _CELL_KINDS.items())
+                raise ValueError(
+                    f"layout row {r}, column {c}: unknown character {char!r}; allowed: {allowed}"
+                )
+        if len(row) != width:
+            raise ValueError(
+                f"layout row {r} has {len(row)} columns but row 1 has {width}: rows must be "
+                f"equally long (ragged row {r}, column {min(len(row), width) + 1})"
+            )
+    if not any(ch in ".S" for row in rows for ch in row):
+        raise ValueError("layout has no free cell ('.' or 'S') in any row or column")
+    if not any(ch in "GP" for row in rows for ch in row):
+        raise ValueError("layout has no terminal cell ('G' goal or 'P' pit) in any row or column")
+    return rows
+
+
+@dataclass(frozen=True)
+class MazeModel:
+    """A parsed maze and its exact model.
+
+    Attributes:
+        rows: the layout, top row first.
+        cells: ``cells[s]`` is the ``(x, y)`` of cell index ``s``, (1, 1) bottom-left.
+        kinds: ``kinds[s]`` is ``"free"``, ``"start"``, ``"goal"`` or ``"pit"``.
+        P: ``[S, A, S]`` float64, ``P[s, a, s']`` the probability of moving to ``s'``; zero rows
+            on terminal cells (the episode ends).
+        R: ``[S, A]`` float64 expected reward of taking ``a`` in ``s``.
+        terminal: ``[S]`` bool, goal and pit cells.
+        next_cell: ``[S, A]`` int64, where moving in direction ``a`` (without slip) leads.
+        slip: probability of moving in one of the two perpendicular directions instead.
+    """
+
+    rows: tuple[str, ...]
+    cells: tuple[tuple[int, int], ...]
+    kinds: tuple[str, ...]
+    P: torch.Tensor
+    R: torch.Tensor
+    terminal: torch.Tensor
+    next_cell: torch.Tensor
+    slip: float
+    step_reward: float
+    goal_reward: float
+    pit_reward: float
+
+    @classmethod
+    def from_layout(
+        cls,
+        layout: str | Path | None = None,
+        *,
+        slip: float = 0.0,
+        step_reward: float = -1.0,
+        goal_reward: float = 10.0,
+        pit_reward: float = -10.0,
+    ) -> MazeModel:
+        """Parse ``layout`` (text, a file path, or None for the chapter's maze) and build P, R."""
+        if not 0.0 <= slip <= 1.0:
+            raise ValueError(f"slip must be a probability in [0, 1], got {slip}")
+        rows = parse_layout(_read_layout(layout))
+        height = len(rows)
+        cells: list[tuple[int, int]] = []
+        kinds: list[str] = []
+        for r, row in enumerate(rows):
+            for c, char in enumerate(row):
+                if char != "#":
+                    cells.append((c + 1, height - r))
+                    kinds.append(_CELL_KINDS[char])
+        index = {xy: s for s, xy in enumerate(cells)}
+        n_states, n_actions = len(cells), len(ACTIONS)
+
+        next_cell = torch.empty(n_states, n_actions, dtype=torch.int64)
+        for s, (x, y) in enumerate(cells):
+            for a, (dx, dy) in enumerate(_DELTAS):
+                next_cell[s, a] = index.get((x + dx, y + dy), s)
+
+        terminal = torch.tensor([k in ("goal", "pit") for k in kinds])
+        P = torch.zeros(n_states, n_actions, n_states, dtype=torch.float64)
+        R = torch.full((n_states, n_actions), step_reward, dtype=torch.float64)
+        for s, kind in enumerate(kinds):
+            if kind == "goal":
+                R[s] = goal_reward
+            elif kind == "pit":
+                R[s] = pit_reward
+            else:
+                for a in range(n_actions):
+                    side1, side2 = _PERPENDICULAR[a]
+                    P[s, a, next_cell[s, a]] += 1.0 - slip
+                    P[s, a, next_cell[s, side1]] += slip / 2
+                    P[s, a, next_cell[s, side2]] += slip / 2
+        return cls(
+            rows=tuple(rows),
+            cells=tuple(cells),
+            kinds=tuple(kinds),
+            P=P,
+            R=R,
+            terminal=terminal,
+            next_cell=next_cell,
+            slip=slip,
+            step_reward=step_reward,
+            goal_reward=goal_reward,
+            pit_reward=pit_reward,
+        )
+
+    @property
+    def num_states(self) -> int:
+        return len(self.cells)
+
+    @property
+    def num_actions(self) -> int:
+        return len(ACTIONS)
+
+    @property
+    def width(self) -> int:
+        return len(self.rows[0])
+
+    @property
+    def height(self) -> int:
+        return len(self.rows)
+
+    def index(self, x: int, y: int) -> int:
+        """Cell index of ``(x, y)``; a ValueError for walls and cells outside the grid."""
+        try:
+            return self.cells.index((x, y))
+        except ValueError:
+            raise ValueError(
+                f"({x}, {y}) is not a cell of this maze: x must be in 1..{self.width}, "
+                f"y in 1..{self.height}, and the cell must not be a wall"
+            ) from None
+
+    def coords(self, s: int) -> tuple[int, int]:
+        """``(x, y)`` of cell index ``s``."""
+        return self.cells[s]
+
+    def start_cells(self, start: str | tuple[int, int] | None = None) -> list[int]:
+        """Cell indices an episode may start from.
+
+        ``None`` picks the layout's ``S`` cells if it has any, else every non-wall cell (the
+        chapter lets the agent start anywhere). ``"layout"``: the ``S`` cells; ``"uniform"``:
+        every non-wall cell; ``"nonterminal"``: every non-wall, non-terminal cell; ``(x, y)``:
+        that one cell.
+        """
+        if isinstance(start, tuple):
+            return [self.index(*start)]
+        has_s = "start" in self.kinds
+        if start is None:
+            start = "layout" if has_s else "uniform"
+        if start == "layout":
+            if not has_s:
+                raise ValueError("start='layout' but the layout has no 'S' cell")
+            return [s for s, k in enumerate(self.kinds) if k == "start"]
+        if start == "uniform":
+            return list(range(self.num_states))
+        if start == "nonterminal":
+            return [s for s in range(self.num_states) if not self.terminal[s]]
+        raise ValueError(
+            f"start must be None, one of {_START_CHOICES} or an (x, y) tuple, got {start!r}"
+        )
+
+    def to_grid(self, values: torch.Tensor | list[Any]) -> list[list[Any]]:
+        """Lay a per-cell sequence out as rows, top row first, with None for walls."""
+        flat = values.tolist() if isinstance(values, torch.Tensor) else list(values)
+        if len(flat) != self.num_states:
+            raise ValueError(f"expected {self.num_states} per-cell values, got {len(flat)}")
+        grid: list[list[Any]] = [[None] * self.width for _ in range(self.height)]
+        for s, (x, y) in enumerate(self.cells):
+            grid[self.height - y][x - 1] = flat[s]
+        return grid
+
+    def _greedy(self, policy: torch.Tensor) -> list[int]:
+        if policy.dim() == 2:
+            policy = policy.argmax(-1)
+        return [int(a) for a in policy.tolist()]
+
+    def render_text(
+        self,
+        values: torch.Tensor | None = None,
+        policy: torch.Tensor | None = None,
+        agent: int | None = None,
+    ) -> str:
+        """The maze as text.
+
+        With nothing given: the layout, with ``A`` at cell index ``agent`` if given. With ``values``
+        (``[S]``): a table of numbers, walls blank. With ``policy`` (``[S]`` actions or ``[S, A]``
+        probabilities): arrows on non-terminal cells, ``G``/``P`` on terminal ones.
+        """
+        if values is None and policy is None:
+            grid = [list(row) for row in self.rows]
+            if agent is not None:
+                x, y = self.cells[agent]
+                grid[self.height - y][x - 1] = "A"
+            return "\n".join("".join(row) for row in grid)
+        columns: list[list[str]] = [[] for _ in range(self.num_states)]
+        if values is not None:
+            for s, v in enumerate(values.tolist()):
+                columns[s].append(f"{v:.3f}")
+        if policy is not None:
+            for s, a in enumerate(self._greedy(policy)):
+                terminal_mark = "G" if self.kinds[s] == "goal" else "P"
+                columns[s].append(terminal_mark if self.terminal[s] else ARROWS[a])
+        labels = [" ".join(parts) for parts in columns]
+        width = max(len(label) for label in labels)
+        grid = self.to_grid([label.rjust(width) for label in labels])
+        return "\n".join(
+            "  ".join(" " * width if cell is None else cell for cell in row) for row in grid
+        )
+
+    def plot(
+        self,
+        values: torch.Tensor,
+        policy: torch.Tensor | None = None,
+        *,
+        ax: Axes | None = None,
+        title: str | None = None,
+        cmap: str = "RdYlGn",
+    ) -> Axes:
+        """Draw ``values`` (``[S]``) as a coloured grid, walls black, with greedy-policy arrows.
+
+        Returns the matplotlib Axes (a new figure's when ``ax`` is None).
+        """
+        import matplotlib.pyplot as plt
+        import numpy as np
+
+        if ax is None:
+            _, ax = plt.subplots(figsize=(1.3 * self.width + 1, 1.3 * self.height))
+        grid = np.array(
+            [[np.nan if v is None else v for v in row] for row in self.to_grid(values)],
+            dtype=float,
+        )
+        cmap_obj = plt.get_cmap(cmap).copy()
+        cmap_obj.set_bad("black")
+        image = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap_obj)
+        ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
+        arrows = self._greedy(policy) if policy is not None else None
+        for s, (x, y) in enumerate(self.cells):
+            row, col = self.height - y, x - 1
+            label = f"{float(values[s]):.2f}"
+            if self.terminal[s]:
+                label = f"{'G' if self.kinds[s] == 'goal' else 'P'}\n{label}"
+            elif arrows is not None:
+                label = f"{ARROWS[arrows[s]]}\n{label}"
+            ax.text(col, row, label, ha="center", va="center", fontsize=11)
+        ax.set_xticks(range(self.width), [str(x) for x in range(1, self.width + 1)])
+        ax.set_yticks(range(self.height), [str(y) for y in range(self.height, 0, -1)])
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        if title is not None:
+            ax.set_title(title)
+        return ax
+
+
+class MazeEnv(EnvBase):
+    """The grid maze as a batched TorchRL environment (batch size ``[num_envs]``).
+
+    Keys: ``action`` (int64 in 0..3: up, down, left, right), ``cell`` (int64 cell index),
+    ``observation`` (float32 one-hot of ``cell``, ``[S]``), ``("next", "reward")`` (float32,
+    ``[1]``), ``done``/``terminated``/``truncated``. The episode terminates on the exit action of
+    a goal or pit cell; it is never truncated here (``envs.make_env`` adds ``max_steps``).
+
+    Args:
+        layout: layout text, a path to a layout file, or None for the chapter's 3x4 maze.
+        num_envs: number of independent mazes stepped together.
+        slip: probability of moving in one of the two perpendicular directions instead (split
+            equally); 0 makes the maze deterministic.
+        step_reward: reward of every action taken in a non-terminal cell.
+        goal_reward: reward of the exit action in a goal cell.
+        pit_reward: reward of the exit action in a pit cell.
+        start: where episodes start; see ``MazeModel.start_cells``.
+        device: where tensors live.
+    """
+
+    def __init__(
+        self,
+        *,
+        layout: str | Path | None = None,
+        num_envs: int = 1,
+        slip: float = 0.0,
+        step_reward: float = -1.0,
+        goal_reward: float = 10.0,
+        pit_reward: float = -10.0,
+        start: str | tuple[int, int] | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.model = MazeModel.from_layout(
+            layout,
+            slip=slip,
+            step_reward=step_reward,
+            goal_reward=goal_reward,
+            pit_reward=pit_reward,
+        )
+        n_states = self.model.num_states
+        dev = self.device
+        self._start_cells = torch.tensor(self.model.start_cells(start), device=dev)
+        self._next_cell = self.model.next_cell.to(dev)
+        self._perpendicular = torch.tensor(_PERPENDICULAR, device=dev)
+        self._reward = self.model.R.to(device=dev, dtype=torch.float32)
+        self._terminal = self.model.terminal.to(dev)
+        self._slip = slip
+        self._cell = torch.zeros(num_envs, dtype=torch.int64, device=dev)
+        self._rng = torch.Generator(device=dev)
+        self._rng.manual_seed(int(torch.randint(0, 2**62, ()).item()))
+
+        shape = (num_envs,)
+        self.full_observation_spec = Composite(
+            observation=Bounded(0.0, 1.0, shape=(*shape, n_states), dtype=torch.float32),
+            cell=Categorical(n_states, shape=shape, dtype=torch.int64),
+            shape=shape,
+            device=dev,
+        )
+        self.full_action_spec = Composite(
+            action=Categorical(len(ACTIONS), shape=shape, dtype=torch.int64),
+            shape=shape,
+            device=dev,
+        )
+        self.full_reward_spec = Composite(
+            reward=Unbounded(shape=(*shape, 1), dtype=torch.float32), shape=shape, device=dev
+        )
+        self.full_done_spec = Composite(
+            done=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
+            terminated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
+            truncated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
+            shape=shape,
+            device=dev,
+        )
+
+    def _observation(self, cell: torch.Tensor) -> dict[str, torch.Tensor]:
+        one_hot = torch.nn.functional.one_hot(cell, self.model.num_states).to(torch.float32)
+        return {"cell": cell.clone(), "observation": one_hot}
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        n = self.batch_size[0]
+        pick = torch.randint(
+            len(self._start_cells), (n,), generator=self._rng, device=self.device
+        )
+        starts = self._start_cells[pick]
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(n)
+            self._cell = torch.where(mask, starts, self._cell)
+        else:
+            self._cell = starts
+        not_done = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {
+                **self._observation(self._cell),
+                "done": not_done,
+                "terminated": not_done.clone(),
+                "truncated": not_done.clone(),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        n = self.batch_size[0]
+        action = tensordict.get("action").reshape(n).long()
+        cell = self._cell
+        exits = self._terminal[cell]
+        u = torch.rand(n, generator=self._rng, device=self.device)
+        side = self._perpendicular[action]
+        direction = torch.where(
+            u < self._slip / 2, side[:, 0], torch.where(u < self._slip, side[:, 1], action)
+        )
+        moved = self._next_cell[cell, direction]
+        reward = self._reward[cell, action]
+        self._cell = torch.where(exits, cell, moved)
+        terminated = exits.reshape(n, 1)
+        return TensorDict(
+            {
+                **self._observation(self._cell),
+                "reward": reward.reshape(n, 1),
+                "done": terminated.clone(),
+                "terminated": terminated,
+                "truncated": torch.zeros_like(terminated),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._rng.manual_seed(seed)
+
+    def render_text(self, index: int = 0) -> str:
+        """The layout with ``A`` where environment ``index`` of the batch stands."""
+        return self.model.render_text(agent=int(self._cell[index]))
