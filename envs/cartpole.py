@@ -100,7 +100,5 @@ def make_gym_cartpole(*, num_envs: int, device: torch.device | str) -> EnvBase:
     """
     return SerialEnv(
         num_envs,
-        functools.partial(
-            GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device
-        ),
+        functools.partial(GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device),
     )

@@ -1,8 +1,8 @@
 """The chapter's tabular grid maze, with its exact model.
 
 A layout is text, top row first: ``#`` wall, ``.`` free cell, ``S`` start cell, ``G`` goal and
-``P`` pit (both terminal). Cells are named by ``(x, y)`` counted from the bottom-left cell ``(1, 1)``
-and indexed ``0 .. S-1`` in reading order (top row first, left to right), walls skipped.
+``P`` pit (both terminal). Cells are named by ``(x, y)`` counted from the bottom-left cell
+``(1, 1)`` and indexed ``0 .. S-1`` in reading order (top row first, left to right), walls skipped.
 
 Reward semantics (the classic gridworld's): every action taken in a non-terminal cell yields
 ``step_reward``; in a terminal cell every action exits, yielding that cell's reward and ending the
@@ -292,8 +292,7 @@ class MazeModel:
             [[np.nan if v is None else v for v in row] for row in self.to_grid(values)],
             dtype=float,
         )
-        cmap_obj = plt.get_cmap(cmap).copy()
-        cmap_obj.set_bad("black")
+        cmap_obj = plt.get_cmap(cmap).with_extremes(bad="black")
         image = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap_obj)
         ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
         arrows = self._greedy(policy) if policy is not None else None
@@ -395,15 +394,13 @@ class MazeEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         n = self.batch_size[0]
-        pick = torch.randint(
-            len(self._start_cells), (n,), generator=self._rng, device=self.device
-        )
+        pick = torch.randint(len(self._start_cells), (n,), generator=self._rng, device=self.device)
         starts = self._start_cells[pick]
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(n)
-            self._cell = torch.where(mask, starts, self._cell)
-        else:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
             self._cell = starts
+        else:
+            self._cell = torch.where(reset.reshape(n), starts, self._cell)
         not_done = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {

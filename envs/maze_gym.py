@@ -16,14 +16,14 @@ from envs.maze import MazeModel
 GYM_ID = "rlpipe/Maze-v0"
 
 
-class MazeGymEnv(gym.Env[int, int]):
-    """Observation: the cell index (``Discrete(S)``); action: ``Discrete(4)`` (up, down, left, right).
+class MazeGymEnv(gym.Env[Any, Any]):
+    """Observation: the cell index, ``Discrete(S)``; action: ``Discrete(4)``, up/down/left/right.
 
     Keyword arguments are those of ``envs.maze.MazeEnv``; ``render_mode="ansi"`` renders text.
     Truncation comes from Gymnasium's ``max_episode_steps``.
     """
 
-    metadata = {"render_modes": ["ansi"]}
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}  # noqa: RUF012 (gymnasium's API)
 
     def __init__(
         self,

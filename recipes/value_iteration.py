@@ -1,0 +1,103 @@
+"""Value iteration (or policy iteration) on the grid maze's exact model.
+
+Value iteration repeats the Bellman optimality backup until V stops changing:
+
+    V(s) <- max_a [ R(s, a) + gamma * sum_s' P(s, a, s') V(s') ]
+
+(Bellman 1957; Sutton & Barto, ch. 4.4). Terminal cells exit with their reward and bootstrap
+nothing. Prints V* as a grid (top row first, walls blank) and the greedy policy as arrows.
+
+    python recipes/value_iteration.py
+    python recipes/value_iteration.py --gamma 0.99 --slip 0.2 --json
+    python recipes/value_iteration.py --layout my_maze.txt --method policy-iteration
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from envs.maze import ACTIONS, ARROWS, MazeModel
+from rlpipe.options import OptionError, check_range, cli
+from rlpipe.tabular import bellman_optimality_residual, policy_iteration, value_iteration
+
+
+@dataclass
+class Options:
+    layout: Path | None = None
+    """Layout file, rows top first: '#' wall, '.' free, 'S' start, 'G' goal, 'P' pit.
+    Default: the chapter's 3x4 maze."""
+    gamma: float = 0.9
+    """Discount factor in [0, 1]."""
+    slip: float = 0.0
+    """Probability of moving to one of the two perpendicular cells instead, in [0, 1]."""
+    step_reward: float = -1.0
+    """Reward of every action in a non-terminal cell."""
+    goal_reward: float = 10.0
+    """Reward of exiting a goal cell."""
+    pit_reward: float = -10.0
+    """Reward of exiting a pit cell."""
+    method: Literal["value-iteration", "policy-iteration"] = "value-iteration"
+    """Which exact solver to run (both give V*)."""
+    tol: float = 1e-12
+    """Value iteration stops when no value changes by more than this (> 0)."""
+    json: bool = False
+    """Print {"V", "Q", "policy"} as JSON instead of text grids."""
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Solve the maze; return V and Q as grids (rows top first, None for walls) and the policy."""
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_range("slip", cfg.slip, low=0.0, high=1.0)
+    check_range("tol", cfg.tol, low=0.0, low_open=True)
+    for name in ("step_reward", "goal_reward", "pit_reward"):
+        check_range(name, getattr(cfg, name))
+    if cfg.layout is not None and not cfg.layout.is_file():
+        raise OptionError(f"--layout {str(cfg.layout)!r}: no such file")
+    try:
+        model = MazeModel.from_layout(
+            cfg.layout,
+            slip=cfg.slip,
+            step_reward=cfg.step_reward,
+            goal_reward=cfg.goal_reward,
+            pit_reward=cfg.pit_reward,
+        )
+    except ValueError as error:
+        raise OptionError(f"--layout {cfg.layout}: {error}") from None
+
+    if cfg.method == "value-iteration":
+        solution = value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma, tol=cfg.tol)
+    else:
+        solution = policy_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma)
+    residual = bellman_optimality_residual(
+        model.P, model.R, model.terminal, solution.V, gamma=cfg.gamma
+    )
+    policy_names = [
+        None if model.terminal[s] else ACTIONS[int(a)] for s, a in enumerate(solution.policy)
+    ]
+    result = {
+        "V": model.to_grid(solution.V),
+        "Q": {name: model.to_grid(solution.Q[:, a]) for a, name in enumerate(ACTIONS)},
+        "policy": model.to_grid(policy_names),
+        "method": cfg.method,
+        "iterations": solution.iterations,
+        "bellman_residual": residual,
+    }
+    if cfg.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"V* ({cfg.method}, gamma={cfg.gamma}, slip={cfg.slip}, "
+            f"{solution.iterations} iterations, Bellman residual {residual:.1e}):"
+        )
+        print(model.render_text(values=solution.V))
+        legend = " ".join(f"{arrow} {name}" for arrow, name in zip(ARROWS, ACTIONS, strict=True))
+        print(f"\ngreedy policy ({legend}):")
+        print(model.render_text(policy=solution.policy))
+    return result
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

@@ -1,0 +1,67 @@
+"""Checking recipe options before any work starts, and running a recipe from the command line.
+
+A recipe's options are a dataclass whose field docstrings become ``--help`` (through tyro). Its
+``main(cfg)`` first validates ``cfg`` with the checks below; each raises ``OptionError`` naming
+the option (as spelled on the command line), the bad value and what would be accepted.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import tyro
+
+T = TypeVar("T")
+
+
+class OptionError(ValueError):
+    """A recipe option holds a value the recipe cannot run with."""
+
+
+def flag(name: str) -> str:
+    """``step_reward`` -> ``--step-reward``, the spelling of the option on the command line."""
+    return "--" + name.replace("_", "-")
+
+
+def check_range(
+    name: str,
+    value: float,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> None:
+    """Fail unless ``value`` lies in the interval (closed unless ``*_open``) from low to high."""
+    ok = isinstance(value, int | float) and not math.isnan(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if not ok:
+        left = "-inf" if low is None else f"{low:g}"
+        right = "inf" if high is None else f"{high:g}"
+        interval = f"{'(' if low_open or low is None else '['}{left}, {right}"
+        interval += ")" if high_open or high is None else "]"
+        raise OptionError(f"{flag(name)} must be in {interval}, got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> None:
+    """Fail unless ``value`` is one of ``choices``."""
+    if value not in choices:
+        raise OptionError(
+            f"{flag(name)} must be one of {', '.join(map(str, choices))}, got {value!r}"
+        )
+
+
+def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:
+    """Parse the command line into ``options``, run ``main`` and exit 2 on a bad option."""
+    cfg = tyro.cli(options, description=description)
+    try:
+        main(cfg)
+    except OptionError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
