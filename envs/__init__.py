@@ -11,9 +11,10 @@ from torchrl.envs import EnvBase, RewardSum, StepCounter, TransformedEnv
 from envs.cartpole import DMC_TASKS, DiscreteActions, make_dmc_cartpole, make_gym_cartpole
 from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
 from envs.maze_gym import GYM_ID, MazeGymEnv, register
+from envs.mujoco_cartpole import MujocoCartpoleEnv
 
 _MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "start")
-_DMC_OPTIONS = ("discrete_actions",)
+_DMC_OPTIONS = ("backend", "threads", "discrete_actions")
 
 
 def _maze(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
@@ -73,8 +74,9 @@ def make_env(
         device: where the env's tensors live.
         max_steps: truncate episodes after this many steps (None: the env's own limit, if any).
         **options: per-env options. maze: layout, slip, step_reward, goal_reward, pit_reward,
-            start (see ``envs.maze.MazeEnv``); cart-pole tasks: discrete_actions (K force levels
-            evenly spaced in [-1, 1]); CartPole-v1: none.
+            start (see ``envs.maze.MazeEnv``); cart-pole tasks: backend ("mujoco", the default,
+            or "dm_control"), threads (mujoco backend), discrete_actions (K force levels evenly
+            spaced in [-1, 1]); CartPole-v1: none.
     """
     _check_id(env_id)
     builder, accepted = _REGISTRY[env_id]
@@ -109,6 +111,7 @@ __all__ = [
     "MazeEnv",
     "MazeGymEnv",
     "MazeModel",
+    "MujocoCartpoleEnv",
     "env_options",
     "make_env",
 ]

@@ -23,6 +23,8 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from envs.mujoco_cartpole import MujocoCartpoleEnv
+
 DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
 
 
@@ -73,21 +75,41 @@ def make_dmc_cartpole(
     *,
     num_envs: int,
     device: torch.device | str,
+    backend: str = "mujoco",
+    threads: int | None = None,
     discrete_actions: int | None = None,
 ) -> EnvBase:
-    """dm-control's cart-pole ``task`` through TorchRL's ``DMControlEnv``, batch ``[num_envs]``.
+    """dm-control's cart-pole ``task``, batch ``[num_envs]``.
 
     Keys: dm-control's ``position`` (3) and ``velocity`` (2) in float64 as they are, a float32
     ``observation`` (the two concatenated), float32 ``action`` in [-1, 1] (or an int64 index with
     ``discrete_actions=K``) and float32 ``reward``.
+
+    Args:
+        backend: ``"mujoco"`` steps all envs in one ``mujoco.batch.Batch`` (``MujocoCartpoleEnv``,
+            the same physics, much faster); ``"dm_control"`` runs TorchRL's ``DMControlEnv``
+            per env in a ``SerialEnv``.
+        threads: MuJoCo threads for the ``mujoco`` backend (default 1; 0: one per CPU).
     """
     if task not in DMC_TASKS:
         raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(DMC_TASKS)}")
-    base = SerialEnv(num_envs, functools.partial(DMControlEnv, "cartpole", task, device=device))
-    transforms: list[Transform] = [
-        CatTensors(["position", "velocity"], "observation", del_keys=False),
-        DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
-    ]
+    base: EnvBase
+    if backend == "mujoco":
+        base = MujocoCartpoleEnv(
+            task, num_envs=num_envs, threads=1 if threads is None else threads, device=device
+        )
+        transforms: list[Transform] = [DoubleToFloat(in_keys=["reward"], in_keys_inv=["action"])]
+    elif backend == "dm_control":
+        if threads is not None:
+            raise ValueError("threads applies to backend='mujoco' only, not 'dm_control'")
+        make_one = functools.partial(DMControlEnv, "cartpole", task, device=device)
+        base = SerialEnv(num_envs, make_one)
+        transforms = [
+            CatTensors(["position", "velocity"], "observation", del_keys=False),
+            DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
+        ]
+    else:
+        raise ValueError(f"backend must be 'mujoco' or 'dm_control', got {backend!r}")
     if discrete_actions is not None:
         transforms.append(DiscreteActions(discrete_actions))
     return TransformedEnv(base, Compose(*transforms))

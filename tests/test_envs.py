@@ -12,14 +12,26 @@ import envs
 
 
 def _physics(env):
-    """The dm-control Physics of copy 0 of a make_env cart-pole."""
+    """The dm-control Physics of copy 0 of a make_env cart-pole on the dm_control backend."""
     return env.base_env._envs[0]._env.physics
 
 
-@pytest.mark.parametrize("env_id", envs.ENV_IDS)
+def _applied_force(env):
+    """The control MuJoCo applies to copy 0 of a make_env cart-pole, on either backend."""
+    if isinstance(env.base_env, envs.MujocoCartpoleEnv):
+        return env.base_env._ctrl[0, 0]
+    return _physics(env).data.ctrl[0]
+
+
+CASES = [(env_id, {}) for env_id in envs.ENV_IDS] + [
+    (f"cartpole-{task}", {"backend": "dm_control"}) for task in envs.DMC_TASKS
+]
+
+
+@pytest.mark.parametrize(("env_id", "options"), CASES)
 @pytest.mark.parametrize("num_envs", [1, 2])
-def test_every_env_passes_check_env_specs(env_id, num_envs):
-    env = envs.make_env(env_id, num_envs=num_envs, seed=0)
+def test_every_env_passes_check_env_specs(env_id, options, num_envs):
+    env = envs.make_env(env_id, num_envs=num_envs, seed=0, **options)
     check_env_specs(env)
     assert env.batch_size == torch.Size([num_envs])
     td = env.rollout(3, break_when_any_done=False)
@@ -42,7 +54,13 @@ def test_unknown_id_lists_the_known_ones():
             {"env_id": "CartPole-v1", "slip": 0.1},
             r"unknown option\(s\) 'slip' for env 'CartPole-v1'",
         ),
-        ({"env_id": "cartpole-balance", "layout": "x"}, r"accepted: discrete_actions"),
+        ({"env_id": "cartpole-balance", "layout": "x"}, r"accepted: backend, threads, disc"),
+        ({"env_id": "cartpole-balance", "backend": "gpu"}, r"backend must be 'mujoco' or 'dm_"),
+        (
+            {"env_id": "cartpole-balance", "backend": "dm_control", "threads": 2},
+            r"threads applies to backend='mujoco' only",
+        ),
+        ({"env_id": "cartpole-balance", "threads": -1}, r"threads must be an int >= 0"),
         ({"env_id": "maze", "num_envs": 0}, r"num_envs must be an int >= 1, got 0"),
         ({"env_id": "maze", "max_steps": -3}, r"max_steps must be None or an int >= 1, got -3"),
         (
@@ -59,7 +77,7 @@ def test_bad_arguments_are_named(kwargs, message):
 @pytest.mark.parametrize("task", envs.DMC_TASKS)
 def test_cartpole_matches_dm_control_suite(task):
     """Same physics state and actions: same observations and rewards as dm_control.suite."""
-    ours = envs.make_env(f"cartpole-{task}", seed=7)
+    ours = envs.make_env(f"cartpole-{task}", seed=7, backend="dm_control")
     reference = suite.load("cartpole", task)
     td = ours.reset()
     reference.reset()
@@ -85,8 +103,9 @@ def test_cartpole_matches_dm_control_suite(task):
         td = td["next"]
 
 
-def test_cartpole_episode_ends_by_truncation_at_1000():
-    env = envs.make_env("cartpole-balance", seed=0)
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_cartpole_episode_ends_by_truncation_at_1000(backend):
+    env = envs.make_env("cartpole-balance", seed=0, backend=backend)
     rollout = env.rollout(1000, break_when_any_done=False)
     assert not rollout["next", "terminated"].any()
     truncated = rollout["next", "truncated"].squeeze(-1)[0]
@@ -94,21 +113,25 @@ def test_cartpole_episode_ends_by_truncation_at_1000():
     assert 0 <= rollout["next", "episode_reward"][0, -1].item() <= 1000
 
 
-def test_cartpole_seeding_is_reproducible():
-    a = envs.make_env("cartpole-swingup", num_envs=2, seed=3).reset()["observation"]
-    b = envs.make_env("cartpole-swingup", num_envs=2, seed=3).reset()["observation"]
-    c = envs.make_env("cartpole-swingup", num_envs=2, seed=4).reset()["observation"]
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_cartpole_seeding_is_reproducible(backend):
+    def first(seed):
+        env = envs.make_env("cartpole-swingup", num_envs=2, seed=seed, backend=backend)
+        return env.reset()["observation"]
+
+    a, b, c = first(3), first(3), first(4)
     assert torch.equal(a, b) and not torch.equal(a, c)
     assert not torch.equal(a[0], a[1])
 
 
-def test_discrete_actions_apply_evenly_spaced_forces():
-    env = envs.make_env("cartpole-balance", discrete_actions=5, seed=0)
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_discrete_actions_apply_evenly_spaced_forces(backend):
+    env = envs.make_env("cartpole-balance", discrete_actions=5, seed=0, backend=backend)
     assert env.action_spec.n == 5 and env.action_spec.dtype == torch.int64
     td = env.reset()
     for k, force in enumerate([-1.0, -0.5, 0.0, 0.5, 1.0]):
         td = env.step(td.set("action", torch.tensor([k])))["next"]
-        assert _physics(env).data.ctrl[0] == pytest.approx(force)
+        assert _applied_force(env) == pytest.approx(force)
 
 
 def test_torchrl_action_discretizer_is_rejected_by_qvalue_actor():

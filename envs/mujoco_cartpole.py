@@ -1,0 +1,211 @@
+"""dm-control's cart-pole stepped in batches directly with MuJoCo: same physics, ~60x faster.
+
+TorchRL's ``DMControlEnv`` spends nearly all of its time outside the physics. This env steps N
+copies of dm-control's own cart-pole model (``dm_control.suite.cartpole.get_model_and_assets``)
+with ``mujoco.batch.Batch``, which runs a thread pool over one state row per simulation and is
+bit-identical to a loop over one ``MjData`` each. Everything else is dm-control's, vectorised:
+
+- reset: ``mj_resetData``, the task's initial-state distribution, then ``mj_forward``
+  (``Physics.reset_context``);
+- step: ``ctrl = action``, then ``mj_step`` followed by the position/velocity stages (what
+  dm-control's legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``, leaves current);
+- observations: ``position`` = (cart position, pole angle cosine, sine) from ``xmat``,
+  ``velocity`` = ``qvel``; rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
+- episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps.
+
+``tests/test_mujoco_cartpole.py`` checks observations and rewards against ``dm_control.suite``
+for 1000 steps of every task.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+import torch
+from dm_control.suite import cartpole
+from dm_control.utils import rewards
+from mujoco import batch as mujoco_batch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+_TASKS: dict[str, tuple[bool, bool]] = {
+    "balance": (False, False),
+    "balance_sparse": (False, True),
+    "swingup": (True, False),
+    "swingup_sparse": (True, True),
+}
+_XMAT_ZZ, _XMAT_XZ = 8, 2
+
+
+class MujocoCartpoleEnv(EnvBase):
+    """``num_envs`` dm-control cart-poles stepped together by MuJoCo; batch size ``[num_envs]``.
+
+    Keys as on TorchRL's ``DMControlEnv``: float64 ``position`` (3), ``velocity`` (2), ``action``
+    in [-1, 1] (``[1]``) and ``reward`` (``[1]``), plus the float32 ``observation`` (position
+    and velocity concatenated) that ``envs.make_env`` adds there with a transform. Environments
+    whose episode ended reset on their own through TorchRL's ``_reset`` mask.
+
+    Args:
+        task: balance, balance_sparse, swingup or swingup_sparse.
+        num_envs: number of cart-poles stepped together.
+        threads: MuJoCo threads stepping the batch (0: one per CPU). Results do not depend on it.
+        device: where the returned tensors live (the physics runs on the CPU).
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        num_envs: int = 1,
+        threads: int = 1,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if task not in _TASKS:
+            raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(_TASKS)}")
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if not isinstance(threads, int) or threads < 0:
+            raise ValueError(f"threads must be an int >= 0 (0: one per CPU), got {threads!r}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.task = task
+        self._swing_up, self._sparse = _TASKS[task]
+        xml, assets = cartpole.get_model_and_assets()
+        self.mj_model = mujoco.MjModel.from_xml_string(xml, assets)
+        self.time_limit_steps = round(cartpole._DEFAULT_TIME_LIMIT / self.mj_model.opt.timestep)
+        self._pole = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole_1")
+        self._batch = mujoco_batch.Batch(self.mj_model, nsim=num_envs, nthread=threads)
+        self._qpos = self._batch.bind("qpos")
+        self._qvel = self._batch.bind("qvel")
+        self._ctrl = self._batch.bind("ctrl")
+        self._xmat = self._batch.bind("xmat")
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+
+        shape = (num_envs,)
+        low, high = self.mj_model.actuator_ctrlrange[0]
+        self.full_observation_spec = Composite(
+            position=Unbounded(shape=(*shape, 3), dtype=torch.float64),
+            velocity=Unbounded(shape=(*shape, 2), dtype=torch.float64),
+            observation=Unbounded(shape=(*shape, 5), dtype=torch.float32),
+            shape=shape,
+            device=self.device,
+        )
+        self.full_action_spec = Composite(
+            action=Bounded(float(low), float(high), shape=(*shape, 1), dtype=torch.float64),
+            shape=shape,
+            device=self.device,
+        )
+        self.full_reward_spec = Composite(
+            reward=Unbounded(shape=(*shape, 1), dtype=torch.float64),
+            shape=shape,
+            device=self.device,
+        )
+        self.full_done_spec = Composite(
+            done=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
+            terminated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
+            truncated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
+            shape=shape,
+            device=self.device,
+        )
+
+    def _initial_state(self, count: int) -> tuple[np.ndarray, np.ndarray]:
+        """``Balance.initialize_episode`` for ``count`` envs: qpos ``[count, 2]``, qvel."""
+        rng, nv = self._rng, self.mj_model.nv
+        qpos = np.empty((count, self.mj_model.nq))
+        if self._swing_up:
+            qpos[:, 0] = 0.01 * rng.standard_normal(count)
+            qpos[:, 1] = np.pi + 0.01 * rng.standard_normal(count)
+        else:
+            qpos[:, 0] = rng.uniform(-0.1, 0.1, count)
+            qpos[:, 1] = rng.uniform(-0.034, 0.034, count)
+        qvel = 0.01 * rng.standard_normal((count, nv))
+        return qpos, qvel
+
+    def _reward(self) -> np.ndarray:
+        """``Balance._get_reward`` for every env at once, ``[N]`` float64."""
+        cart = self._qpos[:, 0]
+        cosine = self._xmat[:, self._pole, _XMAT_ZZ]
+        if self._sparse:
+            cart_in_bounds = rewards.tolerance(cart, cartpole.Balance._CART_RANGE)
+            angle_in_bounds = rewards.tolerance(cosine, cartpole.Balance._ANGLE_COSINE_RANGE)
+            return np.asarray(cart_in_bounds * angle_in_bounds)
+        upright = (cosine + 1) / 2
+        centered = (1 + rewards.tolerance(cart, margin=2)) / 2
+        control = rewards.tolerance(
+            self._ctrl[:, 0], margin=1, value_at_margin=0, sigmoid="quadratic"
+        )
+        small_control = (4 + control) / 5
+        small_velocity = (1 + rewards.tolerance(self._qvel[:, 1], margin=5)) / 2
+        return np.asarray(upright * small_control * small_velocity * centered)
+
+    def _observation(self) -> dict[str, torch.Tensor]:
+        pole = self._xmat[:, self._pole]
+        position = np.stack([self._qpos[:, 0], pole[:, _XMAT_ZZ], pole[:, _XMAT_XZ]], axis=-1)
+        velocity = self._qvel.copy()
+        observation = np.concatenate([position, velocity], axis=-1).astype(np.float32)
+        return {
+            "position": torch.from_numpy(position).to(self.device),
+            "velocity": torch.from_numpy(velocity).to(self.device),
+            "observation": torch.from_numpy(observation).to(self.device),
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            ids = np.arange(self.batch_size[0])
+        else:
+            ids = np.flatnonzero(reset.reshape(-1).cpu().numpy())
+        if len(ids):
+            self._batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
+            self._qpos[ids], self._qvel[ids] = self._initial_state(len(ids))
+            self._batch.forward(ids)
+            self._steps[ids] = 0
+        not_done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(
+            {
+                **self._observation(),
+                "done": not_done,
+                "terminated": not_done.clone(),
+                "truncated": not_done.clone(),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().reshape(self.batch_size[0], 1)
+        self._ctrl[:] = action.cpu().numpy()
+        self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
+        self._steps += 1
+        truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)
+        truncated = truncated.unsqueeze(-1)
+        reward = torch.from_numpy(self._reward()).to(self.device)
+        return TensorDict(
+            {
+                **self._observation(),
+                "reward": reward.unsqueeze(-1),
+                "done": truncated.clone(),
+                "terminated": torch.zeros_like(truncated),
+                "truncated": truncated,
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+
+    def physics_state(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(qpos, qvel)`` copies of environment ``index``."""
+        return self._qpos[index].copy(), self._qvel[index].copy()
+
+    def set_physics_state(self, index: int, qpos: np.ndarray, qvel: np.ndarray) -> None:
+        """Put environment ``index`` in state ``(qpos, qvel)``, as after a reset to it."""
+        self._batch.reset([index], stage=mujoco.mjtStage.mjSTAGE_NONE)
+        self._qpos[index], self._qvel[index] = qpos, qvel
+        self._batch.forward([index])
+        self._steps[index] = 0

@@ -1,0 +1,137 @@
+"""The batched MuJoCo cart-pole backend against dm-control itself."""
+
+import numpy as np
+import pytest
+import torch
+from dm_control import suite
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.envs.utils import check_env_specs
+
+import envs
+from envs.mujoco_cartpole import MujocoCartpoleEnv
+
+
+def _suite_envs(task, n):
+    return [suite.load("cartpole", task, task_kwargs={"random": i}) for i in range(n)]
+
+
+@pytest.mark.parametrize("task", envs.DMC_TASKS)
+def test_thousand_steps_equal_dm_control(task):
+    n = 3
+    ours = MujocoCartpoleEnv(task, num_envs=n)
+    ours.reset()
+    references = _suite_envs(task, n)
+    for i, reference in enumerate(references):
+        reference.reset()
+        ours.set_physics_state(i, reference.physics.data.qpos, reference.physics.data.qvel)
+    actions = np.random.default_rng(1).uniform(-1.2, 1.2, size=(1000, n, 1))
+    worst = 0.0
+    for t, action in enumerate(actions):
+        out = ours.step(TensorDict(action=torch.from_numpy(action), batch_size=[n]))["next"]
+        for i, reference in enumerate(references):
+            step = reference.step(action[i])
+            worst = max(
+                worst,
+                np.abs(out["position"][i].numpy() - step.observation["position"]).max(),
+                np.abs(out["velocity"][i].numpy() - step.observation["velocity"]).max(),
+                abs(out["reward"][i].item() - step.reward),
+            )
+            assert out["truncated"][i].item() == step.last(), t
+        assert not out["terminated"].any()
+        if t == 0:
+            np.testing.assert_array_equal(
+                out["observation"].numpy(),
+                torch.cat([out["position"], out["velocity"]], -1).float().numpy(),
+            )
+    assert worst <= 1e-9, worst
+    assert out["truncated"].all()
+
+
+@pytest.mark.parametrize("task", ["balance", "swingup"])
+def test_initial_state_distribution_matches_dm_control(task):
+    n = 4000
+    ours = MujocoCartpoleEnv(task, num_envs=n)
+    ours.set_seed(0)
+    ours.reset()
+    qpos, qvel = ours._qpos.copy(), ours._qvel.copy()
+    reference = suite.load("cartpole", task, task_kwargs={"random": 0})
+    ref_qpos, ref_qvel = [], []
+    for _ in range(n):
+        reference.reset()
+        ref_qpos.append(reference.physics.data.qpos.copy())
+        ref_qvel.append(reference.physics.data.qvel.copy())
+    for ours_x, ref_x in ((qpos, np.array(ref_qpos)), (qvel, np.array(ref_qvel))):
+        stderr = ref_x.std(0) / np.sqrt(n)
+        assert np.all(np.abs(ours_x.mean(0) - ref_x.mean(0)) < 5 * np.sqrt(2) * stderr)
+        assert np.allclose(ours_x.std(0), ref_x.std(0), rtol=0.1)
+        for q in (0.05, 0.25, 0.5, 0.75, 0.95):
+            gap = np.abs(np.quantile(ours_x, q, axis=0) - np.quantile(ref_x, q, axis=0))
+            assert np.all(gap < 0.1 * ref_x.std(0)), (q, gap)
+    if task == "balance":
+        assert np.abs(qpos[:, 0]).max() <= 0.1 and np.abs(qpos[:, 1]).max() <= 0.034
+
+
+def test_partial_reset_leaves_other_envs_untouched():
+    env = MujocoCartpoleEnv("swingup", num_envs=4)
+    env.set_seed(0)
+    td = env.reset()
+    for _ in range(10):
+        td = env.step(td.set("action", torch.full((4, 1), 0.5, dtype=torch.float64)))["next"]
+    before = [env.physics_state(i) for i in range(4)]
+    mask = torch.tensor([[True], [False], [True], [False]])
+    after_td = env.reset(td.clone().set("_reset", mask))
+    for i in range(4):
+        qpos, qvel = env.physics_state(i)
+        same = np.array_equal(qpos, before[i][0]) and np.array_equal(qvel, before[i][1])
+        assert same != bool(mask[i]), i
+    assert torch.equal(after_td["position"][1], td["position"][1])
+    assert env._steps.tolist() == [0, 10, 0, 10]
+
+
+def test_truncation_resets_through_torchrl_rollout():
+    env = MujocoCartpoleEnv("balance", num_envs=2)
+    env.time_limit_steps = 3
+    rollout = env.rollout(7, break_when_any_done=False)
+    truncated = rollout["next", "truncated"].squeeze(-1)
+    assert truncated.nonzero()[:, 1].tolist() == [2, 5, 2, 5]
+    # the step after each truncation starts from a fresh initial state
+    assert (rollout["position"][:, 3, 0].abs() <= 0.1).all()
+
+
+def test_threads_do_not_change_results():
+    def run(threads):
+        env = envs.make_env("cartpole-swingup", num_envs=8, threads=threads, seed=5)
+        torch.manual_seed(0)
+        return env.rollout(50)["next", "position"]
+
+    assert torch.equal(run(1), run(2))
+
+
+def test_make_env_default_backend_is_mujoco_and_passes_specs():
+    env = envs.make_env("cartpole-balance", num_envs=4, seed=0)
+    assert isinstance(env.base_env, MujocoCartpoleEnv)
+    check_env_specs(env)
+    check_env_specs(envs.make_env("cartpole-swingup", num_envs=3, discrete_actions=3, seed=0))
+
+
+def test_runs_in_a_torchrl_collector():
+    env = envs.make_env("cartpole-balance", num_envs=16, seed=0)
+    collector = Collector(env, policy=None, frames_per_batch=16 * 20, total_frames=16 * 40)
+    batches = [batch for batch in collector]
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0].shape == (16, 20)
+    assert batches[1]["next", "step_count"][:, -1].squeeze(-1).tolist() == [40] * 16
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"task": "balance", "num_envs": 0}, r"num_envs must be an int >= 1, got 0"),
+        ({"task": "upright"}, r"unknown cart-pole task 'upright'; known: balance, "),
+        ({"task": "balance", "threads": -2}, r"threads must be an int >= 0"),
+    ],
+)
+def test_bad_options_are_named(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MujocoCartpoleEnv(**kwargs)
