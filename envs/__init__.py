@@ -6,9 +6,15 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
-from torchrl.envs import EnvBase, RewardSum, StepCounter, TransformedEnv
+from torchrl.envs import TransformedEnv
 
-from envs.cartpole import DMC_TASKS, DiscreteActions, make_dmc_cartpole, make_gym_cartpole
+from envs.cartpole import (
+    DMC_TASKS,
+    DiscreteActions,
+    add_episode_counters,
+    make_dmc_cartpole,
+    make_gym_cartpole,
+)
 from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
 from envs.maze_gym import GYM_ID, MazeGymEnv, register
 from envs.mujoco_cartpole import MujocoCartpoleEnv
@@ -17,22 +23,32 @@ _MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "
 _DMC_OPTIONS = ("backend", "threads", "discrete_actions")
 
 
-def _maze(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
-    return MazeEnv(num_envs=num_envs, device=device, **options)
+Builder = Callable[..., TransformedEnv]
 
 
-def _dmc(task: str) -> Callable[..., EnvBase]:
-    def build(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
-        return make_dmc_cartpole(task, num_envs=num_envs, device=device, **options)
+def _maze(
+    num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
+) -> TransformedEnv:
+    env = TransformedEnv(MazeEnv(num_envs=num_envs, device=device, **options))
+    return add_episode_counters(env, max_steps)
+
+
+def _dmc(task: str) -> Builder:
+    def build(
+        num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
+    ) -> TransformedEnv:
+        return make_dmc_cartpole(
+            task, num_envs=num_envs, device=device, max_steps=max_steps, **options
+        )
 
     return build
 
 
-def _gym(num_envs: int, device: torch.device | str, **options: Any) -> EnvBase:
-    return make_gym_cartpole(num_envs=num_envs, device=device)
+def _gym(num_envs: int, device: torch.device | str, max_steps: int | None) -> TransformedEnv:
+    return make_gym_cartpole(num_envs=num_envs, device=device, max_steps=max_steps)
 
 
-_REGISTRY: dict[str, tuple[Callable[..., EnvBase], tuple[str, ...]]] = {
+_REGISTRY: dict[str, tuple[Builder, tuple[str, ...]]] = {
     "maze": (_maze, _MAZE_OPTIONS),
     **{f"cartpole-{task}": (_dmc(task), _DMC_OPTIONS) for task in DMC_TASKS},
     "CartPole-v1": (_gym, ()),
@@ -90,11 +106,7 @@ def make_env(
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
-    env = builder(num_envs, device, **options)
-    if not isinstance(env, TransformedEnv):
-        env = TransformedEnv(env)
-    env.append_transform(StepCounter(max_steps=max_steps))
-    env.append_transform(RewardSum())
+    env = builder(num_envs, device, max_steps, **options)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -16,9 +16,10 @@ from torchrl.envs import (
     Compose,
     DMControlEnv,
     DoubleToFloat,
-    EnvBase,
     GymEnv,
+    RewardSum,
     SerialEnv,
+    StepCounter,
     Transform,
     TransformedEnv,
 )
@@ -75,10 +76,11 @@ def make_dmc_cartpole(
     *,
     num_envs: int,
     device: torch.device | str,
+    max_steps: int | None = None,
     backend: str = "mujoco",
     threads: int | None = None,
     discrete_actions: int | None = None,
-) -> EnvBase:
+) -> TransformedEnv:
     """dm-control's cart-pole ``task``, batch ``[num_envs]``.
 
     Keys: dm-control's ``position`` (3) and ``velocity`` (2) in float64 as they are, a float32
@@ -93,34 +95,50 @@ def make_dmc_cartpole(
     """
     if task not in DMC_TASKS:
         raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(DMC_TASKS)}")
-    base: EnvBase
     if backend == "mujoco":
-        base = MujocoCartpoleEnv(
-            task, num_envs=num_envs, threads=1 if threads is None else threads, device=device
+        env = TransformedEnv(
+            MujocoCartpoleEnv(
+                task,
+                num_envs=num_envs,
+                threads=1 if threads is None else threads,
+                max_steps=max_steps,
+                device=device,
+            )
         )
-        transforms: list[Transform] = [DoubleToFloat(in_keys=["reward"], in_keys_inv=["action"])]
     elif backend == "dm_control":
         if threads is not None:
             raise ValueError("threads applies to backend='mujoco' only, not 'dm_control'")
         make_one = functools.partial(DMControlEnv, "cartpole", task, device=device)
-        base = SerialEnv(num_envs, make_one)
-        transforms = [
-            CatTensors(["position", "velocity"], "observation", del_keys=False),
-            DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
-        ]
+        env = TransformedEnv(
+            SerialEnv(num_envs, make_one),
+            Compose(
+                CatTensors(["position", "velocity"], "observation", del_keys=False),
+                DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
+            ),
+        )
+        add_episode_counters(env, max_steps)
     else:
         raise ValueError(f"backend must be 'mujoco' or 'dm_control', got {backend!r}")
     if discrete_actions is not None:
-        transforms.append(DiscreteActions(discrete_actions))
-    return TransformedEnv(base, Compose(*transforms))
+        env.append_transform(DiscreteActions(discrete_actions))
+    return env
 
 
-def make_gym_cartpole(*, num_envs: int, device: torch.device | str) -> EnvBase:
+def add_episode_counters(env: TransformedEnv, max_steps: int | None) -> TransformedEnv:
+    """Append TorchRL's ``StepCounter`` (truncating at ``max_steps``) and ``RewardSum``."""
+    env.append_transform(StepCounter(max_steps=max_steps))
+    env.append_transform(RewardSum())
+    return env
+
+
+def make_gym_cartpole(
+    *, num_envs: int, device: torch.device | str, max_steps: int | None = None
+) -> TransformedEnv:
     """Gymnasium's CartPole-v1 through TorchRL's ``GymEnv``, batch ``[num_envs]``.
 
     ``action`` is an int64 index (0 push left, 1 push right); ``observation`` float32 ``[4]``.
     """
-    return SerialEnv(
-        num_envs,
-        functools.partial(GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device),
+    make_one = functools.partial(
+        GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device
     )
+    return add_episode_counters(TransformedEnv(SerialEnv(num_envs, make_one)), max_steps)

@@ -13,6 +13,9 @@ bit-identical to a loop over one ``MjData`` each. Everything else is dm-control'
   ``velocity`` = ``qvel``; rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
 - episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps.
 
+It also counts steps and sums the episode's reward itself (``step_count``, ``episode_reward``),
+so ``envs.make_env`` adds no transform to it: TorchRL transforms cost 70-200 us a step each.
+
 ``tests/test_mujoco_cartpole.py`` checks observations and rewards against ``dm_control.suite``
 for 1000 steps of every task.
 """
@@ -43,15 +46,17 @@ _XMAT_ZZ, _XMAT_XZ = 8, 2
 class MujocoCartpoleEnv(EnvBase):
     """``num_envs`` dm-control cart-poles stepped together by MuJoCo; batch size ``[num_envs]``.
 
-    Keys as on TorchRL's ``DMControlEnv``: float64 ``position`` (3), ``velocity`` (2), ``action``
-    in [-1, 1] (``[1]``) and ``reward`` (``[1]``), plus the float32 ``observation`` (position
-    and velocity concatenated) that ``envs.make_env`` adds there with a transform. Environments
-    whose episode ended reset on their own through TorchRL's ``_reset`` mask.
+    Keys as ``envs.make_env`` gives on the ``dm_control`` backend: dm-control's float64
+    ``position`` (3) and ``velocity`` (2), float32 ``observation`` (the two concatenated),
+    float32 ``action`` in [-1, 1] (``[1]``), float32 ``reward`` (``[1]``), int64 ``step_count``
+    and float32 ``episode_reward`` (``[1]`` each). Environments whose episode ended reset on
+    their own through TorchRL's ``_reset`` mask.
 
     Args:
         task: balance, balance_sparse, swingup or swingup_sparse.
         num_envs: number of cart-poles stepped together.
         threads: MuJoCo threads stepping the batch (0: one per CPU). Results do not depend on it.
+        max_steps: truncate episodes earlier than dm-control's 1000 steps (None: 1000).
         device: where the returned tensors live (the physics runs on the CPU).
     """
 
@@ -61,6 +66,7 @@ class MujocoCartpoleEnv(EnvBase):
         *,
         num_envs: int = 1,
         threads: int = 1,
+        max_steps: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
         if task not in _TASKS:
@@ -69,12 +75,16 @@ class MujocoCartpoleEnv(EnvBase):
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         if not isinstance(threads, int) or threads < 0:
             raise ValueError(f"threads must be an int >= 0 (0: one per CPU), got {threads!r}")
+        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
         self._swing_up, self._sparse = _TASKS[task]
         xml, assets = cartpole.get_model_and_assets()
         self.mj_model = mujoco.MjModel.from_xml_string(xml, assets)
         self.time_limit_steps = round(cartpole._DEFAULT_TIME_LIMIT / self.mj_model.opt.timestep)
+        if max_steps is not None:
+            self.time_limit_steps = min(self.time_limit_steps, max_steps)
         self._pole = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole_1")
         self._batch = mujoco_batch.Batch(self.mj_model, nsim=num_envs, nthread=threads)
         self._qpos = self._batch.bind("qpos")
@@ -82,6 +92,7 @@ class MujocoCartpoleEnv(EnvBase):
         self._ctrl = self._batch.bind("ctrl")
         self._xmat = self._batch.bind("xmat")
         self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._returns = np.zeros(num_envs, dtype=np.float64)
         self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
 
         shape = (num_envs,)
@@ -90,16 +101,18 @@ class MujocoCartpoleEnv(EnvBase):
             position=Unbounded(shape=(*shape, 3), dtype=torch.float64),
             velocity=Unbounded(shape=(*shape, 2), dtype=torch.float64),
             observation=Unbounded(shape=(*shape, 5), dtype=torch.float32),
+            step_count=Bounded(0, self.time_limit_steps, shape=(*shape, 1), dtype=torch.int64),
+            episode_reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
             shape=shape,
             device=self.device,
         )
         self.full_action_spec = Composite(
-            action=Bounded(float(low), float(high), shape=(*shape, 1), dtype=torch.float64),
+            action=Bounded(float(low), float(high), shape=(*shape, 1), dtype=torch.float32),
             shape=shape,
             device=self.device,
         )
         self.full_reward_spec = Composite(
-            reward=Unbounded(shape=(*shape, 1), dtype=torch.float64),
+            reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
             shape=shape,
             device=self.device,
         )
@@ -146,11 +159,14 @@ class MujocoCartpoleEnv(EnvBase):
         position = np.stack([self._qpos[:, 0], pole[:, _XMAT_ZZ], pole[:, _XMAT_XZ]], axis=-1)
         velocity = self._qvel.copy()
         observation = np.concatenate([position, velocity], axis=-1).astype(np.float32)
-        return {
-            "position": torch.from_numpy(position).to(self.device),
-            "velocity": torch.from_numpy(velocity).to(self.device),
-            "observation": torch.from_numpy(observation).to(self.device),
+        arrays = {
+            "position": position,
+            "velocity": velocity,
+            "observation": observation,
+            "step_count": self._steps[:, None].copy(),
+            "episode_reward": self._returns[:, None].astype(np.float32),
         }
+        return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         reset = None if tensordict is None else tensordict.get("_reset", None)
@@ -163,6 +179,7 @@ class MujocoCartpoleEnv(EnvBase):
             self._qpos[ids], self._qvel[ids] = self._initial_state(len(ids))
             self._batch.forward(ids)
             self._steps[ids] = 0
+            self._returns[ids] = 0.0
         not_done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         return TensorDict(
             {
@@ -179,14 +196,16 @@ class MujocoCartpoleEnv(EnvBase):
         action = tensordict.get("action").detach().reshape(self.batch_size[0], 1)
         self._ctrl[:] = action.cpu().numpy()
         self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
+        reward = self._reward()
         self._steps += 1
+        self._returns += reward
         truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)
         truncated = truncated.unsqueeze(-1)
-        reward = torch.from_numpy(self._reward()).to(self.device)
+        reward_tensor = torch.from_numpy(reward.astype(np.float32)).to(self.device)
         return TensorDict(
             {
                 **self._observation(),
-                "reward": reward.unsqueeze(-1),
+                "reward": reward_tensor.unsqueeze(-1),
                 "done": truncated.clone(),
                 "terminated": torch.zeros_like(truncated),
                 "truncated": truncated,
@@ -209,3 +228,4 @@ class MujocoCartpoleEnv(EnvBase):
         self._qpos[index], self._qvel[index] = qpos, qvel
         self._batch.forward([index])
         self._steps[index] = 0
+        self._returns[index] = 0.0

@@ -25,18 +25,20 @@ def test_thousand_steps_equal_dm_control(task):
     for i, reference in enumerate(references):
         reference.reset()
         ours.set_physics_state(i, reference.physics.data.qpos, reference.physics.data.qvel)
-    actions = np.random.default_rng(1).uniform(-1.2, 1.2, size=(1000, n, 1))
+    actions = np.random.default_rng(1).uniform(-1.2, 1.2, size=(1000, n, 1)).astype(np.float32)
     worst = 0.0
     for t, action in enumerate(actions):
         out = ours.step(TensorDict(action=torch.from_numpy(action), batch_size=[n]))["next"]
+        reward64 = ours._reward()
         for i, reference in enumerate(references):
             step = reference.step(action[i])
             worst = max(
                 worst,
                 np.abs(out["position"][i].numpy() - step.observation["position"]).max(),
                 np.abs(out["velocity"][i].numpy() - step.observation["velocity"]).max(),
-                abs(out["reward"][i].item() - step.reward),
+                abs(reward64[i] - step.reward),
             )
+            assert out["reward"][i].item() == np.float32(step.reward)
             assert out["truncated"][i].item() == step.last(), t
         assert not out["terminated"].any()
         if t == 0:
@@ -135,3 +137,19 @@ def test_runs_in_a_torchrl_collector():
 def test_bad_options_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
         MujocoCartpoleEnv(**kwargs)
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_step_count_episode_reward_and_max_steps_agree_across_backends(backend):
+    env = envs.make_env("cartpole-swingup", num_envs=2, max_steps=5, backend=backend, seed=0)
+    rollout = env.rollout(12, break_when_any_done=False)
+    assert rollout["next", "truncated"].squeeze(-1).nonzero()[:, 1].tolist() == [4, 9, 4, 9]
+    assert not rollout["next", "terminated"].any()
+    assert rollout["next", "step_count"][0, :6].squeeze(-1).tolist() == [1, 2, 3, 4, 5, 1]
+    assert rollout["step_count"][0, :6].squeeze(-1).tolist() == [0, 1, 2, 3, 4, 0]
+    rewards = rollout["next", "reward"][0, :5].squeeze(-1)
+    returns = rollout["next", "episode_reward"][0, :5].squeeze(-1)
+    assert torch.allclose(returns, rewards.cumsum(0), atol=1e-5)
+    assert rollout["episode_reward"][0, 5].item() == 0.0
+    assert rollout["next", "episode_reward"].dtype == torch.float32
+    assert rollout["next", "step_count"].dtype == torch.int64
