@@ -1,0 +1,131 @@
+"""Value estimators: they read a batch ``[..., T]`` (time last, as collectors deliver it) and write
+``"value_target"`` and ``"advantage"`` (``[..., T, 1]``).
+
+Termination and truncation are kept apart: at a termination nothing is bootstrapped; at a
+truncation (time limit) or at the end of the batch the return is cut and, where a critic is
+given, completed with the value of the next state.
+
+TD(0) and GAE are TorchRL's (``td0``, ``gae``); Monte Carlo returns-to-go and the n-step form of
+A3C are written here, since TorchRL has neither in this form.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.objectives.value import GAE, TD0Estimator
+
+
+def returns_to_go(
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    *,
+    gamma: float,
+    bootstrap: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """``G_t = r_t + gamma * G_{t+1}`` along the time dimension (``-2`` of ``[..., T, 1]``).
+
+    The sum stops after a step with ``done_t`` and after the last step of the batch; there
+    ``G_t = r_t + gamma * bootstrap_t`` (``bootstrap`` is 0 when None). Pass
+    ``bootstrap = (1 - terminated) * V(s_{t+1})`` for the n-step form that keeps termination and
+    truncation apart.
+    """
+    if reward.shape != done.shape:
+        raise ValueError(f"reward {list(reward.shape)} and done {list(done.shape)} must match")
+    horizon = reward.shape[-2]
+    cut = done.bool().clone()
+    cut[..., -1, :] = True
+    tail = torch.zeros_like(reward) if bootstrap is None else bootstrap.to(reward.dtype)
+    returns = torch.empty_like(reward)
+    running = torch.zeros_like(reward[..., 0, :])
+    for t in reversed(range(horizon)):
+        running = reward[..., t, :] + gamma * torch.where(cut[..., t, :], tail[..., t, :], running)
+        returns[..., t, :] = running
+    return returns
+
+
+def _check_gamma(gamma: float) -> None:
+    if not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+
+
+class MonteCarloEstimator(TensorDictModuleBase):
+    """REINFORCE's causal returns-to-go, minus an optional baseline.
+
+    ``value_target = G_t`` (no bootstrap: the return of what follows within the batch) and
+    ``advantage = G_t - b``, with ``b`` = 0 (``baseline="none"``), the batch mean of ``G``
+    (``"mean"``) or a critic's ``V(s_t)`` (pass the critic module).
+    """
+
+    def __init__(self, *, gamma: float, baseline: str | TensorDictModuleBase = "none") -> None:
+        super().__init__()
+        _check_gamma(gamma)
+        if isinstance(baseline, str) and baseline not in ("none", "mean"):
+            raise ValueError(f"baseline must be 'none', 'mean' or a critic, got {baseline!r}")
+        self.gamma = gamma
+        self.baseline = baseline
+        self.in_keys = [("next", "reward"), ("next", "done"), "observation"]
+        self.out_keys = ["value_target", "advantage"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        G = returns_to_go(
+            tensordict.get(("next", "reward")), tensordict.get(("next", "done")), gamma=self.gamma
+        )
+        if isinstance(self.baseline, TensorDictModuleBase):
+            with torch.no_grad():
+                b = self.baseline(tensordict.select(*self.baseline.in_keys).copy())["state_value"]
+        elif self.baseline == "mean":
+            b = G.mean()
+        else:
+            b = torch.zeros_like(G)
+        tensordict.set("value_target", G)
+        tensordict.set("advantage", G - b)
+        return tensordict
+
+
+class NStepEstimator(TensorDictModuleBase):
+    """A3C's n-step returns (Mnih et al. 2016, Algorithm S3), bootstrapped from the critic.
+
+    ``R_t = r_t + gamma * R_{t+1}`` inside the segment; where it is cut (end of the segment, or
+    an episode's end) ``R_t = r_t + gamma * (1 - terminated_t) * V(s_{t+1})``: truncation
+    bootstraps, termination does not. ``advantage = R_t - V(s_t)``, with V detached.
+    """
+
+    def __init__(self, *, gamma: float, critic: TensorDictModuleBase) -> None:
+        super().__init__()
+        _check_gamma(gamma)
+        self.gamma = gamma
+        self.critic = critic
+        self.in_keys = [("next", "reward"), ("next", "done"), ("next", "terminated")]
+        self.out_keys = ["value_target", "advantage"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = list(self.critic.in_keys)
+        with torch.no_grad():
+            value = self.critic(tensordict.select(*keys).copy())["state_value"]
+            next_value = self.critic(tensordict.get("next").select(*keys).copy())["state_value"]
+        terminated = tensordict.get(("next", "terminated")).to(next_value.dtype)
+        R = returns_to_go(
+            tensordict.get(("next", "reward")),
+            tensordict.get(("next", "done")),
+            gamma=self.gamma,
+            bootstrap=(1 - terminated) * next_value,
+        )
+        tensordict.set("value_target", R)
+        tensordict.set("advantage", R - value)
+        return tensordict
+
+
+def td0(*, gamma: float, critic: TensorDictModuleBase) -> TD0Estimator:
+    """TorchRL's TD(0): ``target = r + gamma (1 - terminated) V(s')``, advantage target - V."""
+    _check_gamma(gamma)
+    return TD0Estimator(gamma=gamma, value_network=critic)
+
+
+def gae(*, gamma: float, lmbda: float, critic: TensorDictModuleBase) -> GAE:
+    """TorchRL's GAE (Schulman et al. 2016): ``A_t = sum_l (gamma lmbda)^l delta_{t+l}``."""
+    _check_gamma(gamma)
+    if not 0.0 <= lmbda <= 1.0:
+        raise ValueError(f"lmbda must be in [0, 1], got {lmbda}")
+    return GAE(gamma=gamma, lmbda=lmbda, value_network=critic, average_gae=False)

@@ -1,0 +1,469 @@
+"""Loss terms that compose: every objective of the chapter as a weighted sum of small modules.
+
+A term reads a batch TensorDict and returns a TensorDict with one ``loss_<name>`` scalar and,
+where useful, detached diagnostics (``entropy``, ``kl``, ``clip_fraction``, ``td_error``...).
+Terms combine with ``+``, ``-`` and scalar ``*`` into a ``LossSum``, whose output holds every
+weighted ``loss_*`` entry and every diagnostic; ``total(out)``, the sum of the ``loss_*``
+entries, is what the optimizer minimises:
+
+    a2c = PolicyGradient(actor) + 0.5 * ValueLoss(critic) - 0.01 * Entropy(actor)
+    out = a2c(batch)            # loss_policy, loss_value, loss_entropy, entropy
+    total(out).backward()
+
+Keys read (TorchRL's): ``action``, ``action_log_prob`` (the behaviour policy's, for ratios),
+``advantage`` and ``value_target`` (from ``rlpipe.estimators``), ``("next", ...)`` for TD terms,
+and the distribution parameters the actor stored while collecting (``logits`` or ``loc``/``scale``)
+for the KL penalty.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterator
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBase
+from torch import nn
+from torchrl.modules import QValueActor
+
+
+def total(out: TensorDictBase) -> torch.Tensor:
+    """The sum of every ``loss_*`` entry of a loss output: what the optimizer minimises."""
+    losses = [value for key, value in out.items() if str(key).startswith("loss_")]
+    if not losses:
+        raise ValueError(f"no loss_* entry in {list(out.keys())}")
+    return torch.stack(losses).sum()
+
+
+def _distribution(
+    actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
+) -> torch.distributions.Distribution:
+    """pi(.|s) under the actor's current parameters, without writing into ``batch``."""
+    return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+
+
+def _entropy(dist: torch.distributions.Distribution) -> torch.Tensor:
+    try:
+        return dist.entropy()
+    except NotImplementedError:
+        sample = dist.rsample()
+        return -dist.log_prob(sample)
+
+
+def _advantage(batch: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
+    return batch.get("advantage").detach().reshape(like.shape)
+
+
+class LossTerm(nn.Module):
+    """One term of a loss. Subclasses set ``name`` and implement ``forward``."""
+
+    name: str = "term"
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        raise NotImplementedError
+
+    def _out(self, loss: torch.Tensor, **diagnostics: torch.Tensor) -> TensorDict:
+        entries = {f"loss_{self.name}": loss}
+        entries.update({key: value.detach() for key, value in diagnostics.items()})
+        return TensorDict(entries, batch_size=[])
+
+    def __add__(self, other: LossTerm | LossSum) -> LossSum:
+        return LossSum([(1.0, self)]) + other
+
+    def __sub__(self, other: LossTerm | LossSum) -> LossSum:
+        return LossSum([(1.0, self)]) - other
+
+    def __mul__(self, weight: float) -> LossSum:
+        return LossSum([(float(weight), self)])
+
+    __rmul__ = __mul__
+
+    def __neg__(self) -> LossSum:
+        return LossSum([(-1.0, self)])
+
+
+class LossSum(nn.Module):
+    """A weighted sum of terms, behaving like a TorchRL ``LossModule``.
+
+    ``forward(batch)`` returns a TensorDict of each term's weighted ``loss_*`` entry plus all
+    diagnostics; ``total(out)`` sums the losses. Two terms with the same ``name`` are an error
+    (the second would hide the first in the log).
+    """
+
+    def __init__(self, terms: list[tuple[float, LossTerm]]) -> None:
+        super().__init__()
+        names = [term.name for _, term in terms]
+        duplicated = sorted({n for n in names if names.count(n) > 1})
+        if duplicated:
+            raise ValueError(
+                f"terms named {duplicated} appear twice; give one a different name= "
+                f"(each term writes loss_<name>)"
+            )
+        self.weights = [weight for weight, _ in terms]
+        self.terms = nn.ModuleList([term for _, term in terms])
+
+    def __iter__(self) -> Iterator[tuple[float, LossTerm]]:
+        return iter(zip(self.weights, self.terms, strict=True))  # type: ignore[arg-type]
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        out = TensorDict({}, batch_size=[])
+        for weight, term in self:
+            for key, value in term(batch).items():
+                out.set(key, weight * value if str(key).startswith("loss_") else value)
+        return out
+
+    def __add__(self, other: LossTerm | LossSum) -> LossSum:
+        other_terms = list(other) if isinstance(other, LossSum) else [(1.0, other)]
+        return LossSum([*self, *other_terms])
+
+    def __sub__(self, other: LossTerm | LossSum) -> LossSum:
+        return self + (-1.0) * other
+
+    def __mul__(self, weight: float) -> LossSum:
+        return LossSum([(float(weight) * w, term) for w, term in self])
+
+    __rmul__ = __mul__
+
+    def __neg__(self) -> LossSum:
+        return (-1.0) * self
+
+    def __repr__(self) -> str:
+        return " + ".join(f"{w:g} * {type(t).__name__}(name={t.name!r})" for w, t in self)
+
+
+class PolicyGradient(LossTerm):
+    """REINFORCE / A2C policy term: ``-E[log pi(a|s) A]`` (Williams 1992; Sutton & Barto 13.3).
+
+    ``A`` is the batch's ``advantage`` (a return, or a return minus a baseline), held constant.
+    """
+
+    def __init__(self, actor: ProbabilisticTensorDictSequential, *, name: str = "policy") -> None:
+        super().__init__()
+        self.actor, self.name = actor, name
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        log_prob = _distribution(self.actor, batch).log_prob(batch.get("action"))
+        return self._out(-(log_prob * _advantage(batch, log_prob)).mean())
+
+
+def _ratio(actor: ProbabilisticTensorDictSequential, batch: TensorDictBase) -> torch.Tensor:
+    """``pi(a|s) / pi_old(a|s)`` from the stored behaviour ``action_log_prob``, ``[B]``."""
+    log_prob = _distribution(actor, batch).log_prob(batch.get("action"))
+    old = batch.get("action_log_prob").detach().reshape(log_prob.shape)
+    return (log_prob - old).exp()
+
+
+class Surrogate(LossTerm):
+    """Importance-sampled surrogate: ``-E[ratio A]``, ``ratio = pi(a|s) / pi_old(a|s)`` (TRPO's)."""
+
+    def __init__(self, actor: ProbabilisticTensorDictSequential, *, name: str = "policy") -> None:
+        super().__init__()
+        self.actor, self.name = actor, name
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        ratio = _ratio(self.actor, batch)
+        return self._out(-(ratio * _advantage(batch, ratio)).mean(), ratio=ratio.mean())
+
+
+class ClippedSurrogate(LossTerm):
+    """PPO2's clipped surrogate (Schulman et al. 2017, eq. 7):
+
+        -E[min(ratio A, clip(ratio, 1 - epsilon, 1 + epsilon) A)]
+
+    ``epsilon``: roughly how far the new policy may move from the old one per update.
+    """
+
+    def __init__(
+        self,
+        actor: ProbabilisticTensorDictSequential,
+        *,
+        epsilon: float = 0.2,
+        name: str = "policy",
+    ) -> None:
+        super().__init__()
+        if not 0.0 < epsilon < 1.0:
+            raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
+        self.actor, self.epsilon, self.name = actor, epsilon, name
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        ratio = _ratio(self.actor, batch)
+        advantage = _advantage(batch, ratio)
+        clipped = ratio.clamp(1.0 - self.epsilon, 1.0 + self.epsilon)
+        objective = torch.minimum(ratio * advantage, clipped * advantage)
+        clip_fraction = ((ratio - 1.0).abs() > self.epsilon).float().mean()
+        return self._out(-objective.mean(), clip_fraction=clip_fraction)
+
+
+class KLPenalty(LossTerm):
+    """PPO's adaptive KL penalty (Schulman et al. 2017, section 4): ``beta * E[KL(pi_old || pi)]``.
+
+    ``pi_old`` is rebuilt from the distribution parameters stored in the batch. With
+    ``adaptive=True``, after each forward in training mode: ``beta *= increase`` when the mean KL
+    exceeds ``1.5 * target_kl``, ``beta *= decrease`` when it is below ``target_kl / 1.5``.
+    """
+
+    beta: torch.Tensor
+
+    def __init__(
+        self,
+        actor: ProbabilisticTensorDictSequential,
+        *,
+        beta: float = 1.0,
+        target_kl: float = 0.01,
+        adaptive: bool = True,
+        increase: float = 2.0,
+        decrease: float = 0.5,
+        name: str = "kl",
+    ) -> None:
+        super().__init__()
+        if beta < 0 or target_kl <= 0 or increase < 1 or not 0 < decrease <= 1:
+            raise ValueError(
+                f"need beta >= 0, target_kl > 0, increase >= 1, 0 < decrease <= 1; got "
+                f"beta={beta}, target_kl={target_kl}, increase={increase}, decrease={decrease}"
+            )
+        self.actor, self.name = actor, name
+        self.target_kl, self.adaptive = target_kl, adaptive
+        self.increase, self.decrease = increase, decrease
+        self.register_buffer("beta", torch.tensor(float(beta)))
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        old = self.actor.build_dist_from_params(batch.detach())
+        kl = torch.distributions.kl_divergence(old, _distribution(self.actor, batch)).mean()
+        beta = self.beta.clone()
+        if self.adaptive and self.training:
+            if kl > 1.5 * self.target_kl:
+                self.beta.mul_(self.increase)
+            elif kl < self.target_kl / 1.5:
+                self.beta.mul_(self.decrease)
+        return self._out(beta * kl, kl=kl, beta=beta)
+
+
+class Entropy(LossTerm):
+    """The policy's mean entropy ``E[H(pi(.|s))]``; weight it negatively for a bonus (``- c * H``).
+
+    Closed form where the distribution has one, else ``-log pi(a~|s)`` of one reparameterised
+    sample.
+    """
+
+    def __init__(self, actor: ProbabilisticTensorDictSequential, *, name: str = "entropy") -> None:
+        super().__init__()
+        self.actor, self.name = actor, name
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        entropy = _entropy(_distribution(self.actor, batch)).mean()
+        return self._out(entropy, entropy=entropy)
+
+
+class ValueLoss(LossTerm):
+    """Critic regression: ``E[(V(s) - value_target)^2]`` (``"mse"``), or Huber (``"huber"``)."""
+
+    def __init__(
+        self, critic: TensorDictModuleBase, *, loss: str = "mse", name: str = "value"
+    ) -> None:
+        super().__init__()
+        if loss not in ("mse", "huber"):
+            raise ValueError(f"loss must be 'mse' or 'huber', got {loss!r}")
+        self.critic, self.loss, self.name = critic, loss, name
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        keys = list(self.critic.in_keys)
+        value = self.critic(batch.select(*keys).copy())["state_value"]
+        target = batch.get("value_target").detach().reshape(value.shape)
+        distance = F.mse_loss if self.loss == "mse" else F.smooth_l1_loss
+        return self._out(distance(value, target), value=value.mean())
+
+
+class TargetNetwork(nn.Module):
+    """A frozen copy of a network (DQN's target): no gradients, updated only by ``update()``.
+
+    ``update()`` copies the online weights every ``period`` calls (hard, Mnih et al. 2015), or,
+    with ``tau``, moves softly: ``theta' <- tau theta + (1 - tau) theta'`` every call (Polyak).
+    """
+
+    def __init__(self, online: nn.Module, *, period: int = 1, tau: float | None = None) -> None:
+        super().__init__()
+        if period < 1:
+            raise ValueError(f"period must be >= 1, got {period}")
+        if tau is not None and not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {tau}")
+        self.online = [online]  # in a list, so that it is not registered as a submodule twice
+        self.network = copy.deepcopy(online).requires_grad_(False)
+        self.period, self.tau, self.calls = period, tau, 0
+
+    def forward(self, batch: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():
+            return self.network(batch)
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.calls += 1
+        online = self.online[0].state_dict()
+        if self.tau is not None:
+            for key, value in self.network.state_dict().items():
+                if value.dtype.is_floating_point:
+                    value.lerp_(online[key], self.tau)
+        elif self.calls % self.period == 0:
+            self.network.load_state_dict(online)
+
+
+_TD_TARGETS = ("q_learning", "double", "sarsa")
+
+
+class TDLoss(LossTerm):
+    """Temporal-difference loss for Q: ``E[loss(Q(s, a), y)]`` with ``y`` held constant.
+
+    Targets (``target=``):
+    - ``"q_learning"`` (DQN): ``y = r + gamma (1 - terminated) max_a' Q'(s', a')``;
+    - ``"double"`` (Double DQN, van Hasselt et al. 2016): ``a* = argmax_a' Q(s', a')`` by the
+      online network, ``y = r + gamma (1 - terminated) Q'(s', a*)``;
+    - ``"sarsa"``: ``y = r + gamma (1 - terminated) Q'(s', a')`` with the next action actually
+      taken, read from ``("next", "action")``.
+    ``Q'`` is ``target_network`` (frozen) when given, else the online network without gradient
+    (tabular Q-learning and SARSA). ``loss="huber"`` (smooth L1, DQN's) or ``"mse"``; with
+    ``"half_mse"``, ``0.5 (Q - y)^2``, one SGD step of size alpha is the tabular update.
+    """
+
+    def __init__(
+        self,
+        qnet: QValueActor,
+        *,
+        gamma: float,
+        target: str = "q_learning",
+        target_network: TargetNetwork | None = None,
+        loss: str = "huber",
+        name: str = "td",
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if target not in _TD_TARGETS:
+            raise ValueError(f"target must be one of {_TD_TARGETS}, got {target!r}")
+        if loss not in ("huber", "mse", "half_mse"):
+            raise ValueError(f"loss must be 'huber', 'mse' or 'half_mse', got {loss!r}")
+        self.qnet, self.gamma, self.target, self.loss, self.name = qnet, gamma, target, loss, name
+        self.target_network = target_network
+
+    def _q_values(self, batch: TensorDictBase, frozen: bool) -> torch.Tensor:
+        keys = list(self.qnet.in_keys)
+        if frozen and self.target_network is not None:
+            return self.target_network(batch.select(*keys).copy())["action_value"]
+        with torch.set_grad_enabled(not frozen):
+            return self.qnet(batch.select(*keys).copy())["action_value"]
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        q = self._q_values(batch, frozen=False)
+        action = batch.get("action").long().reshape(q.shape[:-1])
+        q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        nxt = batch.get("next")
+        with torch.no_grad():
+            q_next = self._q_values(nxt, frozen=True)
+            if self.target == "q_learning":
+                bootstrap = q_next.max(-1).values
+            else:
+                if self.target == "double":
+                    next_action = self.qnet(nxt.select(*self.qnet.in_keys).copy())["action_value"]
+                    next_action = next_action.argmax(-1)
+                else:
+                    next_action = nxt.get("action").long().reshape(q_next.shape[:-1])
+                bootstrap = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
+            reward = nxt.get("reward").reshape(q_sa.shape)
+            not_terminated = 1.0 - nxt.get("terminated").reshape(q_sa.shape).to(q_sa.dtype)
+            y = reward + self.gamma * not_terminated * bootstrap
+        if self.loss == "huber":
+            value = F.smooth_l1_loss(q_sa, y)
+        elif self.loss == "mse":
+            value = F.mse_loss(q_sa, y)
+        else:
+            value = 0.5 * F.mse_loss(q_sa, y, reduction="sum")
+        return self._out(value, td_error=(y - q_sa).abs().mean(), q_value=q_sa.mean())
+
+
+# Named compositions: the chapter's objectives, written as the sums they are.
+
+
+def reinforce(actor: ProbabilisticTensorDictSequential) -> LossSum:
+    """REINFORCE: the policy gradient alone; the baseline lives in the estimator's advantage."""
+    return 1.0 * PolicyGradient(actor)
+
+
+def reinforce_with_critic(
+    actor: ProbabilisticTensorDictSequential,
+    critic: TensorDictModuleBase,
+    *,
+    value_coef: float = 0.5,
+) -> LossSum:
+    """REINFORCE with a learned baseline: the policy gradient plus the critic's regression."""
+    return PolicyGradient(actor) + value_coef * ValueLoss(critic)
+
+
+def a2c(
+    actor: ProbabilisticTensorDictSequential,
+    critic: TensorDictModuleBase,
+    *,
+    value_coef: float = 0.5,
+    entropy_coef: float = 0.01,
+) -> LossSum:
+    """A2C / A3C (Mnih et al. 2016): ``PolicyGradient + c_v ValueLoss - c_H Entropy``."""
+    return PolicyGradient(actor) + value_coef * ValueLoss(critic) - entropy_coef * Entropy(actor)
+
+
+def ppo_clip(
+    actor: ProbabilisticTensorDictSequential,
+    critic: TensorDictModuleBase,
+    *,
+    epsilon: float = 0.2,
+    value_coef: float = 0.5,
+    entropy_coef: float = 0.01,
+) -> LossSum:
+    """PPO-clip: ``ClippedSurrogate + c_v ValueLoss - c_H Entropy`` (Schulman et al. 2017, eq 9)."""
+    return (
+        ClippedSurrogate(actor, epsilon=epsilon)
+        + value_coef * ValueLoss(critic)
+        - entropy_coef * Entropy(actor)
+    )
+
+
+def ppo_kl(
+    actor: ProbabilisticTensorDictSequential,
+    critic: TensorDictModuleBase,
+    *,
+    beta: float = 1.0,
+    target_kl: float = 0.01,
+    value_coef: float = 0.5,
+    entropy_coef: float = 0.01,
+) -> LossSum:
+    """PPO with the adaptive KL penalty: ``Surrogate + KLPenalty + c_v ValueLoss - c_H Entropy``."""
+    return (
+        Surrogate(actor)
+        + KLPenalty(actor, beta=beta, target_kl=target_kl)
+        + value_coef * ValueLoss(critic)
+        - entropy_coef * Entropy(actor)
+    )
+
+
+def dqn(
+    qnet: QValueActor,
+    target_network: TargetNetwork,
+    *,
+    gamma: float,
+    double: bool = False,
+    loss: str = "huber",
+) -> LossSum:
+    """DQN (Mnih et al. 2015) with a frozen target network; ``double=True`` for Double DQN.
+
+    Dueling is a model choice (``rlpipe.models.make_q_network(dueling=True)``), not a loss.
+    """
+    target = "double" if double else "q_learning"
+    return 1.0 * TDLoss(qnet, gamma=gamma, target=target, target_network=target_network, loss=loss)
+
+
+def q_learning(qnet: QValueActor, *, gamma: float) -> LossSum:
+    """Tabular Q-learning: ``0.5 (Q(s,a) - (r + gamma max_a' Q(s',a')))^2``, batch-summed."""
+    return 1.0 * TDLoss(qnet, gamma=gamma, target="q_learning", loss="half_mse")
+
+
+def sarsa(qnet: QValueActor, *, gamma: float) -> LossSum:
+    """Tabular SARSA: as Q-learning, with the next action actually taken."""
+    return 1.0 * TDLoss(qnet, gamma=gamma, target="sarsa", loss="half_mse")

@@ -1,0 +1,175 @@
+"""Networks built from an environment's specs.
+
+Every builder reads the observation size from ``observation_spec["observation"]`` and the action
+space from ``action_spec_unbatched``, so one call serves the maze, the cart-poles and CartPole-v1.
+Keys follow TorchRL: policies write ``action``, ``action_log_prob`` and their distribution's
+parameters (``logits``, or ``loc`` and ``scale``); critics ``state_value``; Q-networks
+``action_value`` and the greedy ``action``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Categorical
+from torchrl.envs import EnvBase
+from torchrl.modules import (
+    MLP,
+    ActorValueOperator,
+    IndependentNormal,
+    ProbabilisticActor,
+    QValueActor,
+    TanhNormal,
+    ValueOperator,
+)
+
+Hidden = Sequence[int]
+
+
+def observation_size(env: EnvBase) -> int:
+    """Length of the env's float ``observation`` vector."""
+    return int(env.observation_spec["observation"].shape[-1])
+
+
+def is_discrete(env: EnvBase) -> bool:
+    """Whether the env's action is a categorical index (maze, CartPole-v1, discrete cart-pole)."""
+    return isinstance(env.action_spec_unbatched, Categorical)
+
+
+def num_actions(env: EnvBase) -> int:
+    """Number of discrete actions; a ValueError naming the action spec if it is continuous."""
+    spec = env.action_spec_unbatched
+    if not isinstance(spec, Categorical):
+        raise ValueError(
+            f"this model needs discrete actions, but the env's action is {type(spec).__name__} "
+            f"{tuple(spec.shape)}; for the cart-pole tasks pass discrete_actions=K to make_env"
+        )
+    return int(spec.n)
+
+
+def _mlp(in_features: int, out_features: int, hidden: Hidden) -> MLP:
+    return MLP(
+        in_features=in_features,
+        out_features=out_features,
+        num_cells=list(hidden),
+        activation_class=nn.Tanh,
+    )
+
+
+def _policy_head(
+    env: EnvBase, module: nn.Module, in_key: str, continuous: str
+) -> ProbabilisticActor:
+    spec = env.action_spec_unbatched
+    if isinstance(spec, Categorical):
+        return ProbabilisticActor(
+            TensorDictModule(module, in_keys=[in_key], out_keys=["logits"]),
+            in_keys=["logits"],
+            distribution_class=torch.distributions.Categorical,
+            spec=spec,
+            return_log_prob=True,
+        )
+    if not isinstance(spec, Bounded):
+        raise ValueError(
+            f"unsupported action spec {type(spec).__name__}; expected Categorical or Bounded"
+        )
+    params = TensorDictModule(
+        nn.Sequential(module, NormalParamExtractor()), in_keys=[in_key], out_keys=["loc", "scale"]
+    )
+    if continuous == "tanh_normal":
+        return ProbabilisticActor(
+            params,
+            in_keys=["loc", "scale"],
+            distribution_class=TanhNormal,
+            distribution_kwargs={"low": spec.space.low, "high": spec.space.high},
+            spec=spec,
+            return_log_prob=True,
+        )
+    if continuous == "normal":
+        return ProbabilisticActor(
+            params,
+            in_keys=["loc", "scale"],
+            distribution_class=IndependentNormal,
+            spec=spec,
+            return_log_prob=True,
+        )
+    raise ValueError(f"continuous must be 'tanh_normal' or 'normal', got {continuous!r}")
+
+
+def make_policy(
+    env: EnvBase, *, hidden: Hidden = (64, 64), continuous: str = "tanh_normal"
+) -> ProbabilisticActor:
+    """A stochastic policy pi(a|s): categorical over discrete actions, else a (tanh-)normal.
+
+    ``continuous="tanh_normal"`` squashes a normal into the action bounds; ``"normal"`` leaves it
+    unsquashed (closed-form entropy and KL, as the PPO/A2C equivalence tests use).
+    """
+    spec = env.action_spec_unbatched
+    out = int(spec.n) if isinstance(spec, Categorical) else 2 * int(spec.shape[-1])
+    return _policy_head(env, _mlp(observation_size(env), out, hidden), "observation", continuous)
+
+
+def make_critic(env: EnvBase, *, hidden: Hidden = (64, 64)) -> ValueOperator:
+    """A state-value critic V(s), writing ``state_value`` (``[..., 1]``)."""
+    return ValueOperator(_mlp(observation_size(env), 1, hidden), in_keys=["observation"])
+
+
+def make_actor_critic(
+    env: EnvBase, *, hidden: Hidden = (64, 64), continuous: str = "tanh_normal"
+) -> ActorValueOperator:
+    """Policy and critic heads on one shared trunk (``hidden``), as in the A3C paper.
+
+    ``.get_policy_operator()`` and ``.get_value_operator()`` give the two halves.
+    """
+    if not hidden:
+        raise ValueError("a shared trunk needs at least one hidden layer")
+    width = hidden[-1]
+    trunk = TensorDictModule(
+        nn.Sequential(_mlp(observation_size(env), width, hidden[:-1]), nn.Tanh()),
+        in_keys=["observation"],
+        out_keys=["hidden"],
+    )
+    spec = env.action_spec_unbatched
+    out = int(spec.n) if isinstance(spec, Categorical) else 2 * int(spec.shape[-1])
+    policy = _policy_head(env, nn.Linear(width, out), "hidden", continuous)
+    value = ValueOperator(nn.Linear(width, 1), in_keys=["hidden"])
+    return ActorValueOperator(trunk, policy, value)
+
+
+class DuelingHead(nn.Module):
+    """Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a') (Wang et al. 2016, eq. 9) on a shared MLP."""
+
+    def __init__(self, in_features: int, n_actions: int, hidden: Hidden) -> None:
+        super().__init__()
+        if not hidden:
+            raise ValueError("a dueling network needs at least one hidden layer")
+        self.trunk = nn.Sequential(_mlp(in_features, hidden[-1], hidden[:-1]), nn.Tanh())
+        self.value = nn.Linear(hidden[-1], 1)
+        self.advantage = nn.Linear(hidden[-1], n_actions)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        features = self.trunk(observation)
+        advantage = self.advantage(features)
+        return self.value(features) + advantage - advantage.mean(-1, keepdim=True)
+
+
+def make_q_network(
+    env: EnvBase, *, hidden: Hidden = (64, 64), dueling: bool = False
+) -> QValueActor:
+    """Q(s, .) over the env's discrete actions, greedy ``action``; ``dueling`` splits V and A."""
+    n, size = num_actions(env), observation_size(env)
+    net = DuelingHead(size, n, hidden) if dueling else _mlp(size, n, hidden)
+    return QValueActor(net, in_keys=["observation"], spec=env.action_spec_unbatched)
+
+
+def make_q_table(env: EnvBase) -> QValueActor:
+    """A tabular Q(s, a): a bias-free linear map of the one-hot observation, initialised to 0.
+
+    With one-hot inputs, ``weight[a, s]`` *is* Q(s, a), and an SGD step of size alpha on
+    ``0.5 (Q(s, a) - target)^2`` is exactly the tabular update ``Q(s,a) += alpha (target - Q)``.
+    """
+    table = nn.Linear(observation_size(env), num_actions(env), bias=False)
+    nn.init.zeros_(table.weight)
+    return QValueActor(table, in_keys=["observation"], spec=env.action_spec_unbatched)

@@ -1,0 +1,357 @@
+"""Loss terms, estimators and compositions on 3-4 element batches, checked by hand.
+
+Discounts are readable (gamma = 0.5); the policy has fixed probabilities p = (0.25, 0.75) so
+log-probabilities are ln 0.25 and ln 0.75.
+"""
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import ProbabilisticActor, QValueActor
+
+import envs
+from rlpipe import losses
+from rlpipe.estimators import MonteCarloEstimator, NStepEstimator, gae, returns_to_go, td0
+from rlpipe.models import make_critic, make_policy, make_q_table
+
+LN_P = (math.log(0.25), math.log(0.75))
+
+
+def fixed_actor():
+    """pi(0|s) = 0.25, pi(1|s) = 0.75 for every s (a linear layer with zero weights)."""
+    layer = nn.Linear(1, 2)
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.copy_(torch.tensor([0.0, math.log(3.0)]))
+    return ProbabilisticActor(
+        TensorDictModule(layer, ["observation"], ["logits"]),
+        in_keys=["logits"],
+        distribution_class=torch.distributions.Categorical,
+        return_log_prob=True,
+    )
+
+
+class FirstFeature(nn.Module):
+    """V(s) = s[0]: a critic whose values can be read off the observations."""
+
+    def forward(self, observation):
+        return observation[..., :1]
+
+
+def value_of_first_feature():
+    return TensorDictModule(FirstFeature(), ["observation"], ["state_value"])
+
+
+def batch(**entries):
+    n = len(next(iter(entries.values())))
+    return TensorDict(entries, batch_size=[n])
+
+
+# ---- estimators -------------------------------------------------------------------------------
+
+
+def test_returns_to_go_by_hand():
+    reward = torch.tensor([1.0, 2.0, 3.0, 4.0]).reshape(4, 1)
+    done = torch.tensor([False, True, False, False]).reshape(4, 1)
+    G = returns_to_go(reward, done, gamma=0.5).flatten().tolist()
+    # episode 1: G0 = 1 + 0.5 * 2 = 2, G1 = 2; episode 2 (cut by the batch): G2 = 3 + 0.5 * 4 = 5
+    assert G == [2.0, 2.0, 5.0, 4.0]
+    boot = torch.full((4, 1), 8.0)
+    G = returns_to_go(reward, done, gamma=0.5, bootstrap=boot).flatten().tolist()
+    # cuts after t = 1 and t = 3 take 0.5 * 8 = 4: G1 = 6, G0 = 1 + 3 = 4, G3 = 8, G2 = 7
+    assert G == [4.0, 6.0, 7.0, 8.0]
+
+
+def test_returns_to_go_batched_envs_are_independent():
+    reward = torch.tensor([[1.0, 1.0], [2.0, 0.0]]).unsqueeze(-1)
+    done = torch.zeros(2, 2, 1, dtype=torch.bool)
+    assert returns_to_go(reward, done, gamma=0.5).squeeze(-1).tolist() == [[1.5, 1.0], [2.0, 0.0]]
+
+
+def _episode(terminated_last: bool):
+    """Three steps, observations s0..s2 with V = 1, 2, 3; next states V = 2, 3, 10."""
+    obs = torch.tensor([[1.0], [2.0], [3.0]])
+    nxt = torch.tensor([[2.0], [3.0], [10.0]])
+    last = torch.tensor([[False], [False], [terminated_last]])
+    return batch(
+        observation=obs,
+        next=TensorDict(
+            {
+                "observation": nxt,
+                "reward": torch.tensor([[1.0], [0.0], [2.0]]),
+                "done": last.clone(),
+                "terminated": last.clone(),
+                "truncated": torch.zeros(3, 1, dtype=torch.bool),
+            },
+            batch_size=[3],
+        ),
+    )
+
+
+def test_monte_carlo_baselines_by_hand():
+    td = _episode(terminated_last=True)
+    # G2 = 2, G1 = 0 + 0.5 * 2 = 1, G0 = 1 + 0.5 * 1 = 1.5
+    MonteCarloEstimator(gamma=0.5)(td)
+    assert td["value_target"].flatten().tolist() == [1.5, 1.0, 2.0]
+    assert td["advantage"].flatten().tolist() == [1.5, 1.0, 2.0]
+    MonteCarloEstimator(gamma=0.5, baseline="mean")(td)
+    assert td["advantage"].flatten().tolist() == pytest.approx([0.0, -0.5, 0.5])
+    MonteCarloEstimator(gamma=0.5, baseline=value_of_first_feature())(td)
+    assert td["advantage"].flatten().tolist() == [0.5, -1.0, -1.0]
+
+
+@pytest.mark.parametrize("terminated", [True, False])
+def test_n_step_bootstraps_on_truncation_not_termination(terminated):
+    td = _episode(terminated_last=terminated)
+    if not terminated:  # the batch ends mid-episode: a cut, bootstrapped from V(s3) = 10
+        td["next", "done"][-1] = False
+    NStepEstimator(gamma=0.5, critic=value_of_first_feature())(td)
+    tail = 0.0 if terminated else 10.0
+    R2 = 2.0 + 0.5 * tail
+    R1 = 0.0 + 0.5 * R2
+    R0 = 1.0 + 0.5 * R1
+    assert td["value_target"].flatten().tolist() == [R0, R1, R2]
+    assert td["advantage"].flatten().tolist() == [R0 - 1.0, R1 - 2.0, R2 - 3.0]
+
+
+def test_n_step_truncation_inside_the_segment_bootstraps():
+    td = _episode(terminated_last=False)
+    td["next", "done"][0] = True  # step 0 was truncated by a time limit; V(s1') = 2
+    td["next", "truncated"][0] = True
+    NStepEstimator(gamma=0.5, critic=value_of_first_feature())(td)
+    # R0 = 1 + 0.5 * V(next of step 0) = 1 + 1 = 2 (not 1 + 0.5 * R1)
+    assert td["value_target"][0].item() == 2.0
+
+
+def test_td0_and_gae_by_hand():
+    td = _episode(terminated_last=True)
+    td0(gamma=0.5, critic=value_of_first_feature())(td)
+    # targets r + 0.5 V(s') (V(s') = 0 at termination): 1 + 1 = 2, 0 + 1.5, 2 + 0
+    assert td["value_target"].flatten().tolist() == [2.0, 1.5, 2.0]
+    assert td["advantage"].flatten().tolist() == [1.0, -0.5, -1.0]
+    # deltas 1.0, -0.5, -1.0; A2 = -1, A1 = -0.5 + 0.25 * -1 = -0.75, A0 = 1 + 0.25 * -0.75
+    td = _episode(terminated_last=True).unsqueeze(0)
+    gae(gamma=0.5, lmbda=0.5, critic=value_of_first_feature())(td)
+    assert td["advantage"].flatten().tolist() == pytest.approx([0.8125, -0.75, -1.0])
+
+
+def test_bad_estimator_options():
+    with pytest.raises(ValueError, match="gamma must be in"):
+        MonteCarloEstimator(gamma=1.1)
+    with pytest.raises(ValueError, match="baseline must be"):
+        MonteCarloEstimator(gamma=0.5, baseline="median")
+    with pytest.raises(ValueError, match="lmbda must be in"):
+        gae(gamma=0.5, lmbda=2.0, critic=value_of_first_feature())
+
+
+# ---- policy terms -----------------------------------------------------------------------------
+
+
+def _policy_batch(**extra):
+    return batch(
+        observation=torch.zeros(3, 1),
+        action=torch.tensor([1, 0, 1]),
+        advantage=torch.tensor([[2.0], [-1.0], [1.0]]),
+        **extra,
+    )
+
+
+def test_policy_gradient_by_hand():
+    out = losses.PolicyGradient(fixed_actor())(_policy_batch())
+    expected = -(LN_P[1] * 2 + LN_P[0] * -1 + LN_P[1] * 1) / 3
+    assert out["loss_policy"].item() == pytest.approx(expected)
+
+
+def test_surrogates_by_hand():
+    # old log-probs chosen so that ratio = 1.5, 0.5, 1.0
+    old = torch.tensor([LN_P[1] - math.log(1.5), LN_P[0] - math.log(0.5), LN_P[1]])
+    td = _policy_batch(action_log_prob=old)
+    td["advantage"] = torch.tensor([[1.0], [1.0], [-1.0]])
+    plain = losses.Surrogate(fixed_actor())(td)
+    assert plain["loss_policy"].item() == pytest.approx(-(1.5 + 0.5 - 1.0) / 3)
+    clipped = losses.ClippedSurrogate(fixed_actor(), epsilon=0.2)(td)
+    # min(1.5, 1.2) = 1.2; min(0.5, 0.8) = 0.5; min(-1, -1) = -1
+    assert clipped["loss_policy"].item() == pytest.approx(-(1.2 + 0.5 - 1.0) / 3)
+    assert clipped["clip_fraction"].item() == pytest.approx(2 / 3)
+
+
+def test_entropy_and_kl_by_hand():
+    entropy = -(0.25 * LN_P[0] + 0.75 * LN_P[1])
+    out = losses.Entropy(fixed_actor())(_policy_batch())
+    assert out["loss_entropy"].item() == pytest.approx(entropy)
+    # stored old logits (0, 0): uniform; KL(u || p) = 0.5 ln(0.5 / 0.25) + 0.5 ln(0.5 / 0.75)
+    td = _policy_batch(logits=torch.zeros(3, 2))
+    kl = 0.5 * math.log(2.0) + 0.5 * math.log(0.5 / 0.75)
+    out = losses.KLPenalty(fixed_actor(), beta=3.0, adaptive=False)(td)
+    assert out["kl"].item() == pytest.approx(kl)
+    assert out["loss_kl"].item() == pytest.approx(3.0 * kl)
+
+
+def test_adaptive_beta_rises_above_target_and_falls_below():
+    actor = fixed_actor()
+    far = _policy_batch(logits=torch.zeros(3, 2))  # KL = 0.1438 > 1.5 * 0.01
+    term = losses.KLPenalty(actor, beta=1.0, target_kl=0.01)
+    out = term(far)
+    assert out["beta"].item() == 1.0 and term.beta.item() == 2.0
+    near = _policy_batch(logits=torch.tensor([[0.0, math.log(3.0)]]).expand(3, 2))  # KL = 0
+    term(near)
+    assert term.beta.item() == 1.0
+    within = losses.KLPenalty(actor, beta=1.0, target_kl=0.1)  # 0.1/1.5 < 0.1438 < 0.15
+    within(far)
+    assert within.beta.item() == 1.0
+    frozen = losses.KLPenalty(actor, beta=1.0, target_kl=0.01).eval()
+    frozen(far)
+    assert frozen.beta.item() == 1.0
+
+
+def test_value_loss_by_hand():
+    td = batch(
+        observation=torch.tensor([[1.0], [2.0], [3.0]]),
+        value_target=torch.tensor([[2.0], [2.0], [5.0]]),
+    )
+    assert losses.ValueLoss(value_of_first_feature())(td)["loss_value"].item() == pytest.approx(
+        5 / 3
+    )
+    huber = losses.ValueLoss(value_of_first_feature(), loss="huber")(td)["loss_value"].item()
+    assert huber == pytest.approx((0.5 + 0.0 + 1.5) / 3)  # 0.5 x^2 if |x| < 1 else |x| - 0.5
+
+
+# ---- composition ------------------------------------------------------------------------------
+
+
+def test_composition_weights_and_signs():
+    actor = fixed_actor()
+    td = _policy_batch(value_target=torch.zeros(3, 1))
+    loss = (
+        losses.PolicyGradient(actor)
+        + 0.5 * losses.ValueLoss(value_of_first_feature())
+        - 0.01 * losses.Entropy(actor)
+    )
+    out = loss(td)
+    entropy = -(0.25 * LN_P[0] + 0.75 * LN_P[1])
+    assert out["loss_entropy"].item() == pytest.approx(-0.01 * entropy)
+    assert out["entropy"].item() == pytest.approx(entropy)
+    assert out["loss_value"].item() == 0.0
+    assert losses.total(out).item() == pytest.approx(out["loss_policy"].item() - 0.01 * entropy)
+    assert losses.total((2.0 * loss)(td)).item() == pytest.approx(2 * losses.total(out).item())
+    with pytest.raises(ValueError, match=r"terms named \['entropy'\] appear twice"):
+        losses.Entropy(actor) + losses.Entropy(actor)
+    renamed = losses.Entropy(actor) + losses.Entropy(actor, name="entropy_2")
+    assert set(renamed(td).keys()) >= {"loss_entropy", "loss_entropy_2"}
+
+
+def test_gradients_go_only_where_they_should():
+    torch.manual_seed(0)
+    env = envs.make_env("CartPole-v1")
+    actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
+    td = env.rollout(6, actor)
+    td["advantage"] = torch.randn(1, 6, 1)
+    td["value_target"] = torch.randn(1, 6, 1)
+    out = losses.a2c(actor, critic)(td)
+    policy_only = torch.autograd.grad(
+        out["loss_policy"], list(critic.parameters()), allow_unused=True
+    )
+    assert all(g is None for g in policy_only)
+    entropy_only = torch.autograd.grad(
+        out["loss_entropy"], list(critic.parameters()), allow_unused=True
+    )
+    assert all(g is None for g in entropy_only)
+    value_only = torch.autograd.grad(out["loss_value"], list(actor.parameters()), allow_unused=True)
+    assert all(g is None for g in value_only)
+    assert all(
+        g is not None for g in torch.autograd.grad(out["loss_value"], list(critic.parameters()))
+    )
+
+
+def test_target_network_is_frozen_and_updates():
+    torch.manual_seed(0)
+    online = nn.Linear(3, 2)
+    hard = losses.TargetNetwork(online, period=2)
+    soft = losses.TargetNetwork(online, tau=0.25)
+    start = online.weight.detach().clone()
+    with torch.no_grad():
+        online.weight.add_(1.0)
+    hard.update()
+    assert torch.equal(hard.network.weight, start)
+    hard.update()
+    assert torch.equal(hard.network.weight, online.weight)
+    soft.update()
+    assert torch.allclose(soft.network.weight, start + 0.25)
+    assert not any(p.requires_grad for p in hard.parameters())
+    with pytest.raises(ValueError, match="tau must be in"):
+        losses.TargetNetwork(online, tau=0.0)
+
+
+# ---- tabular TD through the modules -----------------------------------------------------------
+
+
+def _transition(s, a, r, s2, a2, terminated=False):
+    n = 11
+    return TensorDict(
+        {
+            "observation": nn.functional.one_hot(torch.tensor([s]), n).float(),
+            "action": torch.tensor([a]),
+            "next": {
+                "observation": nn.functional.one_hot(torch.tensor([s2]), n).float(),
+                "action": torch.tensor([a2]),
+                "reward": torch.tensor([[r]]),
+                "terminated": torch.tensor([[terminated]]),
+                "done": torch.tensor([[terminated]]),
+            },
+        },
+        batch_size=[1],
+    )
+
+
+@pytest.mark.parametrize("method", ["q_learning", "sarsa"])
+def test_tabular_update_is_exact(method):
+    torch.manual_seed(0)
+    env = envs.make_env("maze")
+    table: QValueActor = make_q_table(env)
+    weight = table.module[0].module.weight  # [A, S]: weight[a, s] = Q(s, a)
+    with torch.no_grad():
+        weight.copy_(torch.randn_like(weight))
+    Q = weight.detach().T.clone()
+    alpha, gamma, s, a, r, s2, a2 = 0.1, 0.5, 3, 2, -1.0, 4, 1
+    loss = (
+        losses.q_learning(table, gamma=gamma)
+        if method == "q_learning"
+        else losses.sarsa(table, gamma=gamma)
+    )
+    optimizer = torch.optim.SGD(table.parameters(), lr=alpha)
+    optimizer.zero_grad()
+    losses.total(loss(_transition(s, a, r, s2, a2))).backward()
+    optimizer.step()
+    bootstrap = Q[s2].max() if method == "q_learning" else Q[s2, a2]
+    expected = Q.clone()
+    expected[s, a] += alpha * (r + gamma * bootstrap - Q[s, a])
+    torch.testing.assert_close(weight.detach().T, expected, atol=1e-7, rtol=0)
+
+
+def test_td_target_on_termination_does_not_bootstrap():
+    env = envs.make_env("maze")
+    table = make_q_table(env)
+    with torch.no_grad():
+        table.module[0].module.weight.fill_(5.0)
+    out = losses.TDLoss(table, gamma=0.5, loss="mse")(
+        _transition(0, 0, 10.0, 1, 0, terminated=True)
+    )
+    assert out["loss_td"].item() == pytest.approx((10.0 - 5.0) ** 2)
+    out = losses.TDLoss(table, gamma=0.5, loss="mse")(_transition(0, 0, 10.0, 1, 0))
+    assert out["loss_td"].item() == pytest.approx((10.0 + 2.5 - 5.0) ** 2)
+
+
+def test_bad_term_options():
+    actor = fixed_actor()
+    with pytest.raises(ValueError, match="epsilon must be in"):
+        losses.ClippedSurrogate(actor, epsilon=1.5)
+    with pytest.raises(ValueError, match="loss must be 'mse' or 'huber'"):
+        losses.ValueLoss(value_of_first_feature(), loss="l3")
+    with pytest.raises(ValueError, match="target must be one of"):
+        losses.TDLoss(make_q_table(envs.make_env("maze")), gamma=0.5, target="expected")
+    with pytest.raises(ValueError, match="needs discrete actions"):
+        make_q_table(envs.make_env("cartpole-balance"))
