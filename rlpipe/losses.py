@@ -144,13 +144,13 @@ class PolicyGradient(LossTerm):
         self.actor, self.name = actor, name
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
-        log_prob = _distribution(self.actor, batch).log_prob(batch.get("action"))
+        log_prob = _distribution(self.actor, batch).log_prob(batch.get("action").detach())
         return self._out(-(log_prob * _advantage(batch, log_prob)).mean())
 
 
 def _ratio(actor: ProbabilisticTensorDictSequential, batch: TensorDictBase) -> torch.Tensor:
     """``pi(a|s) / pi_old(a|s)`` from the stored behaviour ``action_log_prob``, ``[B]``."""
-    log_prob = _distribution(actor, batch).log_prob(batch.get("action"))
+    log_prob = _distribution(actor, batch).log_prob(batch.get("action").detach())
     old = batch.get("action_log_prob").detach().reshape(log_prob.shape)
     return (log_prob - old).exp()
 

@@ -1,6 +1,5 @@
-import importlib.util
+import importlib
 import os
-import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -13,14 +12,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def load_recipe(name: str) -> ModuleType:
-    """Import ``recipes/<name>.py`` as a module (recipes are scripts, not a package)."""
-    path = ROOT / "recipes" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"recipes_{name}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    """Import ``recipes/<name>.py`` as ``recipes.<name>``: worker processes started with the
+    spawn method can then unpickle the recipe's functions."""
+    return importlib.import_module(f"recipes.{name}")
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,639 @@
+"""A3C: asynchronous advantage actor-critic (Mnih et al. 2016, Algorithm S3).
+
+Each worker collects t_max steps, forms n-step returns bootstrapped from the critic,
+
+    R_t = r_t + gamma r_{t+1} + ... + gamma^(k-1) r_{t+k-1} + gamma^k (1 - terminated) V(s_{t+k}),
+
+and the global actor-critic minimises the A2C composition
+``PolicyGradient + value_coef * ValueLoss - entropy_coef * Entropy`` with A_t = R_t - V(s_t).
+
+Two modes share the model, estimator and loss:
+- ``collector`` (default): TorchRL's ``MultiAsyncCollector`` runs the workers; the learner
+  consumes each batch as soon as any worker delivers it, steps, and pushes the new weights.
+  Every batch carries the policy version it was collected with (``train/staleness``).
+- ``hogwild``: the chapter's algorithm as written. Workers pull the global weights, collect with
+  a TorchRL ``Collector``, compute gradients locally and step a shared optimizer (statistics and
+  step count in shared memory) on the shared global network, without a lock.
+
+    python recipes/a3c.py
+    python recipes/a3c.py --mode hogwild --workers 2 --optimizer rmsprop
+    python recipes/a3c.py --env CartPole-v1 --total-frames 300000
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing.connection
+import os
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import torch
+import torch.multiprocessing as mp
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.collectors import Collector, MultiAsyncCollector
+
+import envs
+from rlpipe import losses
+from rlpipe.estimators import NStepEstimator
+from rlpipe.models import make_critic, make_policy
+from rlpipe.options import OptionError, check_range, cli
+from rlpipe.run import (
+    CommonOptions,
+    Run,
+    check_common,
+    evaluate,
+    load_checkpoint,
+    parameter_shapes,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+)
+
+RECIPE = "a3c"
+
+
+@dataclass
+class Options(CommonOptions):
+    total_frames: int = 600_000
+    """Environment steps to train for, all workers together."""
+    eval_every: int = 50_000
+    """Evaluate the global network's deterministic policy every this many frames."""
+    mode: Literal["collector", "hogwild"] = "collector"
+    """collector: TorchRL MultiAsyncCollector workers, one learner; hogwild: workers that each
+    compute gradients and step a shared optimizer on shared weights."""
+    workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
+    """Worker processes (default: one per CPU core, at least 2)."""
+    envs_per_worker: int = 16
+    """Environments each worker steps as one batch."""
+    t_max: int = 8
+    """Steps per worker batch: the n of the n-step returns."""
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    lr: float = 1e-3
+    """Learning rate of the shared optimizer."""
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
+    value_coef: float = 0.5
+    """Weight of the critic's squared error."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Clip each update's gradient to this global norm."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the actor and of the critic."""
+    max_restarts: int = 3
+    """How many times dead hogwild workers are restarted before the run stops."""
+    discrete_actions: int | None = None
+    """Cart-pole tasks: act with K evenly spaced force levels in [-1, 1] (default: 3, which
+    learns balance here far faster than a continuous force); 0: the continuous force."""
+
+
+def check(cfg: Options) -> None:
+    check_common(cfg)
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    for name in ("lr", "max_grad_norm"):
+        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
+    for name in ("value_coef", "entropy_coef"):
+        check_range(name, getattr(cfg, name), low=0.0)
+    for name in ("workers", "envs_per_worker", "t_max"):
+        if getattr(cfg, name) < 1:
+            raise OptionError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.max_restarts < 0:
+        raise OptionError(f"--max-restarts must be >= 0, got {cfg.max_restarts}")
+    if cfg.discrete_actions is not None and not cfg.env.startswith("cartpole-"):
+        raise OptionError(
+            f"--discrete-actions applies to the cartpole-* envs only, not {cfg.env!r}"
+        )
+    if cfg.discrete_actions is not None and (cfg.discrete_actions == 1 or cfg.discrete_actions < 0):
+        raise OptionError(f"--discrete-actions must be 0 or >= 2, got {cfg.discrete_actions}")
+    if not cfg.hidden or min(cfg.hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+
+
+# ---- environment and model ---------------------------------------------------------------------
+
+
+def env_kwargs(cfg: Options) -> dict[str, Any]:
+    """Per-env options: the maze is truncated (a bad policy could wander forever)."""
+    if cfg.env == "maze":
+        return {"max_steps": 100}
+    if cfg.env.startswith("cartpole-"):
+        levels = 3 if cfg.discrete_actions is None else cfg.discrete_actions
+        return {"discrete_actions": levels} if levels else {}
+    return {}
+
+
+def worker_seed(cfg: Options, rank: int) -> int:
+    return cfg.seed + 1000 * (rank + 1)
+
+
+def make_worker_env(cfg: Options, rank: int) -> Any:
+    return envs.make_env(
+        cfg.env, num_envs=cfg.envs_per_worker, seed=worker_seed(cfg, rank), **env_kwargs(cfg)
+    )
+
+
+class ActorCritic(nn.Module):
+    """The global network: an actor, a critic, and the update count their weights come from."""
+
+    version: torch.Tensor
+
+    def __init__(self, env: Any, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.actor = make_policy(env, hidden=hidden)
+        self.critic = make_critic(env, hidden=hidden)
+        self.register_buffer("version", torch.zeros((), dtype=torch.int64))
+
+
+class VersionedPolicy(TensorDictModuleBase):
+    """The actor, writing the version of its weights into every step as ``policy_version``."""
+
+    def __init__(self, model: ActorCritic) -> None:
+        super().__init__()
+        self.model = model
+        self.in_keys = list(model.actor.in_keys)
+        self.out_keys = [*model.actor.out_keys, "policy_version"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self.model.actor(tensordict)
+        version = self.model.version.expand(tensordict.batch_size).clone()
+        tensordict.set("policy_version", version)
+        return tensordict
+
+
+def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
+    return losses.a2c(
+        model.actor, model.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
+    )
+
+
+def make_optimizer(
+    params: list[nn.Parameter], cfg: Options, shared: list[dict[str, torch.Tensor]] | None = None
+) -> torch.optim.Optimizer:
+    """RMSProp (alpha 0.99, eps 1e-5, as in the paper) or Adam; ``shared`` state if given.
+
+    With ``shared`` (from ``shared_optimizer_state``), every process that builds the optimizer
+    on the shared parameters updates the same statistics and step count, in shared memory.
+    """
+    optimizer: torch.optim.Optimizer
+    if cfg.optimizer == "rmsprop":
+        optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.99, eps=1e-5, foreach=False)
+    else:
+        optimizer = torch.optim.Adam(params, lr=cfg.lr, foreach=False)
+    if shared is not None:
+        for param, state in zip(params, shared, strict=True):
+            optimizer.state[param] = state
+    return optimizer
+
+
+def shared_optimizer_state(params: list[nn.Parameter], kind: str) -> list[dict[str, torch.Tensor]]:
+    """Optimizer statistics in shared memory: one step count and moment tensors per parameter."""
+    names = ("square_avg",) if kind == "rmsprop" else ("exp_avg", "exp_avg_sq")
+    states = []
+    for p in params:
+        state = {"step": torch.zeros(())}
+        state.update({name: torch.zeros_like(p.data) for name in names})
+        states.append({key: value.share_memory_() for key, value in state.items()})
+    return states
+
+
+def update(
+    model: ActorCritic,
+    batch: TensorDictBase,
+    cfg: Options,
+    estimator: NStepEstimator,
+    loss: losses.LossSum,
+) -> tuple[TensorDictBase, torch.Tensor]:
+    """n-step targets and the A2C loss on one batch; fills the model's gradients."""
+    estimator(batch)
+    out = loss(batch)
+    model.zero_grad(set_to_none=True)
+    losses.total(out).backward()
+    grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+    return out, grad_norm
+
+
+def finished_returns(batch: TensorDictBase) -> list[float]:
+    done = batch["next", "done"].squeeze(-1)
+    return batch["next", "episode_reward"].squeeze(-1)[done].tolist()
+
+
+# ---- hogwild workers ---------------------------------------------------------------------------
+
+
+def hogwild_worker(
+    rank: int,
+    cfg: Options,
+    global_model: ActorCritic,
+    shared_state: list[dict[str, torch.Tensor]],
+    frames: Any,
+    updates: Any,
+    stop: Any,
+    reports: Any,
+) -> None:
+    """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    reports.cancel_join_thread()
+    torch.set_num_threads(1)
+    seed_everything(worker_seed(cfg, rank))
+    env = make_worker_env(cfg, rank)
+    local = ActorCritic(env, cfg.hidden)
+    global_params = list(global_model.parameters())
+    optimizer = make_optimizer(global_params, cfg, shared_state)
+    estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
+    loss = make_loss(local, cfg)
+    collector = Collector(
+        env, local.actor, frames_per_batch=env.batch_size[0] * cfg.t_max, total_frames=-1
+    )
+    batches = iter(collector)
+    while not stop.is_set():
+        local.load_state_dict(global_model.state_dict())
+        batch = next(batches)
+        out, _ = update(local, batch, cfg, estimator, loss)
+        for global_param, local_param in zip(global_params, local.parameters(), strict=True):
+            global_param.grad = local_param.grad
+        optimizer.step()
+        with updates.get_lock():
+            updates.value += 1
+        with frames.get_lock():
+            frames.value += batch.numel()
+        reports.put((rank, finished_returns(batch), float(losses.total(out))))
+    collector.shutdown()
+
+
+# ---- the run -----------------------------------------------------------------------------------
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train A3C; return the summary (also written to summary.json in the run directory)."""
+    check(cfg)
+    seed_everything(cfg.seed)
+    eval_env = envs.make_env(
+        cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
+    )
+    model = ActorCritic(eval_env, cfg.hidden)
+    shapes = parameter_shapes(model)
+    start = {"frames": 0, "updates": 0, "optimizer": None, "shared": None}
+    if cfg.resume is not None:
+        payload = load_checkpoint(cfg.resume, recipe=RECIPE, shapes=shapes)
+        if payload["mode"] != cfg.mode:
+            raise OptionError(f"--resume {cfg.resume}: a {payload['mode']} run, not {cfg.mode}")
+        model.load_state_dict(payload["model"])
+        set_rng_state(payload["rng"])
+        start.update({k: payload[k] for k in ("frames", "updates", "optimizer", "shared")})
+    run = Run(RECIPE, cfg, total=cfg.total_frames, start_frames=start["frames"])
+    max_eval_steps = (
+        1000 if cfg.env.startswith("cartpole-") else 500 if cfg.env == "CartPole-v1" else 100
+    )
+    state: dict[str, Any] = {
+        "frames": start["frames"],
+        "updates": start["updates"],
+        "eval": (float("nan"), float("nan")),
+        "next_eval": 0,
+        "next_checkpoint": start["frames"] + cfg.checkpoint_every,
+        "last_return": float("nan"),
+    }
+    state["next_eval"] = (start["frames"] // cfg.eval_every + 1) * cfg.eval_every
+    interrupted = False
+    error: str | None = None
+
+    def do_eval() -> None:
+        mean, std = evaluate(model.actor, eval_env, max_steps=max_eval_steps)
+        state["eval"], state["eval_frames"] = (mean, std), state["frames"]
+        run.log(
+            state["frames"],
+            {"eval/return_mean": mean, "eval/return_std": std, "time/wall_s": run.elapsed()},
+        )
+        if "time_to_950" not in state and mean >= 950:
+            state["time_to_950"] = run.elapsed()
+
+    def maybe_eval_and_checkpoint(save: Any) -> None:
+        if state["frames"] >= state["next_eval"]:
+            do_eval()
+            state["next_eval"] += cfg.eval_every * max(
+                1, (state["frames"] - state["next_eval"]) // cfg.eval_every + 1
+            )
+        if state["frames"] >= state["next_checkpoint"]:
+            save()
+            state["next_checkpoint"] += cfg.checkpoint_every
+
+    signal_previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        if cfg.mode == "collector":
+            saver = _run_collector(cfg, model, run, state, start, maybe_eval_and_checkpoint)
+        else:
+            saver = _run_hogwild(cfg, model, run, state, start, maybe_eval_and_checkpoint)
+    except KeyboardInterrupt:
+        interrupted = True
+        saver = state.get("saver")
+    except WorkerDied as died:
+        error = str(died)
+        saver = state.get("saver")
+    finally:
+        signal.signal(signal.SIGTERM, signal_previous)
+    if saver is not None:
+        saver()
+    if not interrupted and error is None and state.get("eval_frames") != state["frames"]:
+        do_eval()
+    summary = {
+        "env": cfg.env,
+        "mode": cfg.mode,
+        "workers": cfg.workers,
+        "frames": state["frames"],
+        "updates": state["updates"],
+        "wall_time_s": run.elapsed(),
+        "fps": state["frames"] / max(run.elapsed(), 1e-9),
+        "eval_return_mean": state["eval"][0],
+        "eval_return_std": state["eval"][1],
+        "time_to_eval_950_s": state.get("time_to_950"),
+        "interrupted": interrupted,
+        "error": error,
+        "restarts": state.get("restarts", 0),
+    }
+    summary = run.finish(summary)
+    print(_format_summary(summary))
+    if error is not None:
+        raise SystemExit(f"error: {error}")
+    return summary
+
+
+class WorkerDied(RuntimeError):
+    """A worker process ended unexpectedly and the run cannot go on."""
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _format_summary(summary: dict[str, Any]) -> str:
+    keys = (
+        "algorithm",
+        "mode",
+        "env",
+        "workers",
+        "frames",
+        "updates",
+        "wall_time_s",
+        "fps",
+        "eval_return_mean",
+        "eval_return_std",
+        "time_to_eval_950_s",
+        "log_dir",
+    )
+    lines = [
+        f"  {k}: {summary[k]:.4g}" if isinstance(summary[k], float) else f"  {k}: {summary[k]}"
+        for k in keys
+    ]
+    return "summary:\n" + "\n".join(lines)
+
+
+def _run_collector(
+    cfg: Options,
+    model: ActorCritic,
+    run: Run,
+    state: dict[str, Any],
+    start: dict[str, Any],
+    periodic: Any,
+) -> Any:
+    optimizer = make_optimizer(list(model.parameters()), cfg)
+    if start["optimizer"] is not None:
+        optimizer.load_state_dict(start["optimizer"])
+    estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
+    loss = make_loss(model, cfg)
+    policy = VersionedPolicy(model)
+    collector = MultiAsyncCollector(
+        [functools.partial(make_worker_env, cfg, rank) for rank in range(cfg.workers)],
+        policy,
+        frames_per_batch=cfg.envs_per_worker * cfg.t_max,
+        total_frames=cfg.total_frames - state["frames"],
+    )
+
+    def save() -> None:
+        save_checkpoint(
+            run.checkpoint_path,
+            {
+                "recipe": RECIPE,
+                "mode": cfg.mode,
+                "shapes": parameter_shapes(model),
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "shared": None,
+                "frames": state["frames"],
+                "updates": state["updates"],
+                "rng": rng_state(),
+            },
+        )
+
+    state["saver"] = save
+    timer = {"update": 0.0, "wait": 0.0}
+    watchdog = _Watchdog(collector.procs)
+    tick = time.perf_counter()
+    try:
+        for batch in collector:
+            timer["wait"] += time.perf_counter() - tick
+            tick = time.perf_counter()
+            staleness = (state["updates"] - batch["policy_version"].double()).mean().item()
+            out, grad_norm = update(model, batch, cfg, estimator, loss)
+            optimizer.step()
+            state["updates"] += 1
+            model.version.fill_(state["updates"])
+            collector.update_policy_weights_()
+            state["frames"] += batch.numel()
+            timer["update"] += time.perf_counter() - tick
+            returns = finished_returns(batch)
+            if returns:
+                state["last_return"] = sum(returns) / len(returns)
+            if state["updates"] % 10 == 0:
+                run.log(
+                    state["frames"],
+                    {
+                        "train/episode_return": state["last_return"],
+                        "train/staleness": staleness,
+                        "train/batch_policy_version": batch["policy_version"]
+                        .double()
+                        .mean()
+                        .item(),
+                        "loss/policy": out["loss_policy"].item(),
+                        "loss/value": out["loss_value"].item(),
+                        "loss/entropy": out["loss_entropy"].item(),
+                        "train/entropy": out["entropy"].item(),
+                        "train/grad_norm": float(grad_norm),
+                        "time/update_s": timer["update"],
+                        "time/wait_s": timer["wait"],
+                        "time/fps": state["frames"] / run.elapsed(),
+                    },
+                )
+            run.progress(
+                state["frames"],
+                ret=state["last_return"],
+                eval=state["eval"][0],
+                updates=state["updates"],
+                stale=staleness,
+            )
+            periodic(save)
+            tick = time.perf_counter()
+    except RuntimeError as error:
+        if "worker" in str(error) or "exit code" in str(error):
+            raise WorkerDied(f"a collector worker died: {error}") from error
+        raise
+    finally:
+        watchdog.stop()
+        if watchdog.dead:
+            for process in collector.procs:
+                if _alive(process):
+                    process.kill()
+        collector.shutdown(timeout=10, raise_on_error=False)
+    return save
+
+
+def _alive(process: Any) -> bool:
+    """``process.is_alive()``, False for a process object TorchRL has already closed."""
+    try:
+        return bool(process.is_alive())
+    except ValueError:
+        return False
+
+
+class _Watchdog:
+    """Interrupts the main thread with ``WorkerDied`` when a collector worker process ends.
+
+    TorchRL 0.14.1's weight push waits for every worker's acknowledgement without a timeout,
+    so a dead worker would hang the learner; a signal to the main thread breaks that wait.
+    """
+
+    def __init__(self, processes: list[Any]) -> None:
+        self.processes, self.dead = processes, ""
+        self._stopping = threading.Event()
+        self._main = threading.main_thread().ident
+        self._previous = signal.signal(signal.SIGUSR1, self._raise)
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+
+    def _raise(self, signum: int, frame: object) -> None:
+        raise WorkerDied(self.dead or "a collector worker died")
+
+    def _watch(self) -> None:
+        while not self._stopping.wait(0.5):
+            for index, process in enumerate(self.processes):
+                if not _alive(process):
+                    self.dead = f"collector worker {index} died (exit code {process.exitcode})"
+                    assert self._main is not None
+                    signal.pthread_kill(self._main, signal.SIGUSR1)
+                    return
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._thread.join()
+        signal.signal(signal.SIGUSR1, self._previous)
+
+
+def _run_hogwild(
+    cfg: Options,
+    model: ActorCritic,
+    run: Run,
+    state: dict[str, Any],
+    start: dict[str, Any],
+    periodic: Any,
+) -> Any:
+    model.share_memory()
+    params = list(model.parameters())
+    shared = shared_optimizer_state(params, cfg.optimizer)
+    if start["shared"] is not None:
+        for target, saved in zip(shared, start["shared"], strict=True):
+            for key, value in saved.items():
+                target[key].copy_(value)
+    ctx = mp.get_context("spawn")
+    frames = ctx.Value("q", state["frames"])
+    updates = ctx.Value("q", state["updates"])
+    stop = ctx.Event()
+    reports = ctx.Queue()
+
+    def spawn(rank: int) -> Any:
+        process = ctx.Process(
+            target=hogwild_worker,
+            args=(rank, cfg, model, shared, frames, updates, stop, reports),
+            daemon=True,
+        )
+        process.start()
+        return process
+
+    def save() -> None:
+        save_checkpoint(
+            run.checkpoint_path,
+            {
+                "recipe": RECIPE,
+                "mode": cfg.mode,
+                "shapes": parameter_shapes(model),
+                "model": model.state_dict(),
+                "optimizer": None,
+                "shared": [{k: v.clone() for k, v in s.items()} for s in shared],
+                "frames": state["frames"],
+                "updates": state["updates"],
+                "rng": rng_state(),
+            },
+        )
+
+    state["saver"] = save
+    state["restarts"] = 0
+    workers = [spawn(rank) for rank in range(cfg.workers)]
+    try:
+        while state["frames"] < cfg.total_frames:
+            multiprocessing.connection.wait([w.sentinel for w in workers], timeout=0.2)
+            for rank, worker in enumerate(workers):
+                if worker.exitcode is None:
+                    continue
+                state["restarts"] += 1
+                run.log(state["frames"], {"train/worker_restarts": state["restarts"]})
+                if state["restarts"] > cfg.max_restarts:
+                    raise WorkerDied(
+                        f"hogwild worker {rank} died (exit code {worker.exitcode}); "
+                        f"{cfg.max_restarts} restarts used up"
+                    )
+                print(
+                    f"worker {rank} died (exit code {worker.exitcode}); restarting it", flush=True
+                )
+                workers[rank] = spawn(rank)
+            while True:
+                try:
+                    _, returns, _ = reports.get_nowait()
+                except queue.Empty:
+                    break
+                if returns:
+                    state["last_return"] = sum(returns) / len(returns)
+            state["frames"], state["updates"] = frames.value, updates.value
+            model.version.fill_(state["updates"])
+            run.log(
+                state["frames"],
+                {
+                    "train/episode_return": state["last_return"],
+                    "train/updates": state["updates"],
+                    "time/fps": state["frames"] / run.elapsed(),
+                },
+            )
+            run.progress(
+                state["frames"],
+                ret=state["last_return"],
+                eval=state["eval"][0],
+                updates=state["updates"],
+            )
+            periodic(save)
+    finally:
+        stop.set()
+        for worker in workers:
+            worker.join(timeout=10)
+            if worker.is_alive():
+                worker.kill()
+        state["frames"], state["updates"] = frames.value, updates.value
+    return save
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

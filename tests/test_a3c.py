@@ -1,0 +1,222 @@
+"""recipes/a3c.py: both modes on a tiny budget, shared optimizer, versions, faults and resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from rlpipe import losses
+from rlpipe.options import OptionError
+from tests.conftest import load_recipe
+
+a3c = load_recipe("a3c")
+
+TINY = dict(
+    total_frames=1024,
+    workers=2,
+    envs_per_worker=4,
+    t_max=8,
+    eval_every=512,
+    eval_episodes=2,
+    no_progress=True,
+    hidden=(16,),
+)
+
+
+def _metrics(log_dir):
+    rows = (log_dir / "metrics.csv").read_text().splitlines()[1:]
+    out: dict[str, list[float]] = {}
+    for row in rows:
+        _, _, key, value = row.split(",")
+        out.setdefault(key, []).append(float(value))
+    return out
+
+
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_both_modes_train_and_summarise(mode, tmp_path):
+    summary = a3c.main(a3c.Options(mode=mode, log_dir=tmp_path, **TINY))
+    assert summary["frames"] >= 1024 and summary["updates"] > 0
+    for key in ("algorithm", "env", "frames", "wall_time_s", "eval_return_mean", "eval_return_std"):
+        assert key in summary
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    assert 0.0 <= summary["eval_return_mean"] <= 1000.0
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert checkpoint["frames"] == summary["frames"]
+    metrics = _metrics(tmp_path)
+    assert "eval/return_mean" in metrics and "time/fps" in metrics
+
+
+def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
+    summary = a3c.main(a3c.Options(mode="hogwild", log_dir=tmp_path, **TINY))
+    checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    steps = {float(state["step"]) for state in checkpoint["shared"]}
+    assert steps == {float(summary["updates"])}  # one step count, summed over both workers
+    assert summary["updates"] >= 2
+    torch.manual_seed(0)
+    fresh = a3c.ActorCritic(a3c.make_worker_env(a3c.Options(**TINY), 0), (16,)).state_dict()
+    changed = [
+        not torch.equal(fresh[k], v) for k, v in checkpoint["model"].items() if k != "version"
+    ]
+    assert all(changed)
+
+
+def test_collector_workers_receive_new_weights(tmp_path):
+    a3c.main(a3c.Options(mode="collector", log_dir=tmp_path, **{**TINY, "total_frames": 4096}))
+    versions = _metrics(tmp_path)["train/batch_policy_version"]
+    assert versions[-1] > versions[0] >= 0 and versions[-1] >= 5
+
+
+def test_update_is_the_a2c_composition_and_does_not_accumulate():
+    cfg = a3c.Options(**TINY)
+    env = a3c.make_worker_env(cfg, 0)
+    torch.manual_seed(0)
+    model = a3c.ActorCritic(env, (16,))
+    with torch.no_grad():
+        batch = env.rollout(8, model.actor, break_when_any_done=False)
+    estimator = a3c.NStepEstimator(gamma=cfg.gamma, critic=model.critic)
+    loss = a3c.make_loss(model, cfg)
+    out, _ = a3c.update(model, batch.clone(), cfg, estimator, loss)
+    first = [p.grad.clone() for p in model.parameters()]
+    reference = losses.a2c(
+        model.actor, model.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
+    )(estimator(batch.clone()))
+    assert losses.total(out).item() == pytest.approx(losses.total(reference).item())
+    a3c.update(model, batch.clone(), cfg, estimator, loss)
+    for g1, p in zip(first, model.parameters(), strict=True):
+        torch.testing.assert_close(g1, p.grad)
+
+
+def test_workers_get_distinct_seeds():
+    cfg = a3c.Options(**TINY)
+    seeds = {a3c.worker_seed(cfg, rank) for rank in range(4)}
+    assert len(seeds) == 4
+    first = [a3c.make_worker_env(cfg, rank).reset()["observation"] for rank in range(2)]
+    assert not torch.equal(first[0], first[1])
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"workers": 0}, r"--workers must be >= 1, got 0"),
+        ({"gamma": 2.0}, r"--gamma must be in \[0, 1\], got 2.0"),
+        ({"lr": -1e-3}, r"--lr must be in \(0, inf\)"),
+        ({"env": "maze", "discrete_actions": 3}, r"--discrete-actions applies to the cartpole"),
+        ({"env": "pendulum"}, r"--env must be one of maze, cartpole-balance"),
+        ({"total_frames": 0}, r"--total-frames must be an int >= 1"),
+    ],
+)
+def test_bad_options_are_named(options, message):
+    with pytest.raises(OptionError, match=message):
+        a3c.main(a3c.Options(**{**TINY, **options}))
+
+
+def test_foreign_and_corrupt_checkpoints_are_refused(tmp_path):
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"recipe": "ppo", "shapes": {}}, foreign)
+    with pytest.raises(OptionError, match="written by recipe 'ppo', not 'a3c'"):
+        a3c.main(a3c.Options(resume=foreign, **TINY))
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    with pytest.raises(OptionError, match="not a readable checkpoint"):
+        a3c.main(a3c.Options(resume=corrupt, **TINY))
+
+
+def test_resume_continues_frames_and_log(tmp_path):
+    first = a3c.main(a3c.Options(log_dir=tmp_path, **TINY))
+    rows_before = len((tmp_path / "metrics.csv").read_text().splitlines())
+    second = a3c.main(
+        a3c.Options(resume=tmp_path / "checkpoint.pt", **{**TINY, "total_frames": 2048})
+    )
+    assert second["frames"] >= 2048 > first["frames"]
+    assert second["updates"] > first["updates"]
+    assert len((tmp_path / "metrics.csv").read_text().splitlines()) > rows_before
+
+
+def _children(pid):
+    path = f"/proc/{pid}/task/{pid}/children"
+    found = []
+    for child in Path(path).read_text().split():
+        cmdline = Path(f"/proc/{child}/cmdline").read_text()
+        if "spawn_main" in cmdline and "resource_tracker" not in cmdline:
+            found.append(int(child))
+    return found
+
+
+def _start(tmp_path, *args):
+    command = [
+        sys.executable,
+        str(a3c.__file__),
+        "--total-frames",
+        "100000000",
+        "--workers",
+        "2",
+        "--envs-per-worker",
+        "4",
+        "--hidden",
+        "16",
+        "--log-dir",
+        str(tmp_path),
+        "--no-progress",
+        *args,
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        metrics = tmp_path / "metrics.csv"
+        started = metrics.exists() and len(metrics.read_text().splitlines()) > 2
+        if started and len(_children(process.pid)) >= 2:
+            return process
+        time.sleep(0.2)
+    process.kill()
+    raise AssertionError("the run did not start training within 60 s")
+
+
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_killed_worker_is_reported_and_does_not_hang(mode, tmp_path):
+    process = _start(tmp_path, "--mode", mode, "--max-restarts", "0")
+    os.kill(_children(process.pid)[0], signal.SIGKILL)
+    try:
+        _, stderr = process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError("the run hung after a worker was killed") from None
+    assert process.returncode != 0
+    assert "died" in stderr and "worker" in stderr
+    assert (tmp_path / "checkpoint.pt").exists()
+
+
+def test_hogwild_restarts_a_killed_worker(tmp_path):
+    process = _start(tmp_path, "--mode", "hogwild", "--max-restarts", "2")
+    os.kill(_children(process.pid)[0], signal.SIGKILL)
+    deadline = time.time() + 60
+    while (
+        time.time() < deadline
+        and "train/worker_restarts" not in (tmp_path / "metrics.csv").read_text()
+    ):
+        time.sleep(0.2)
+    assert len(_children(process.pid)) == 2
+    process.send_signal(signal.SIGINT)
+    stdout, _ = process.communicate(timeout=60)
+    assert process.returncode == 0 and "summary:" in stdout
+
+
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
+def test_stop_signal_checkpoints_summarises_and_leaves_no_child(mode, stop, tmp_path):
+    process = _start(tmp_path, "--mode", mode)
+    children = _children(process.pid)
+    process.send_signal(stop)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 0, stderr
+    assert "summary:" in stdout and "interrupted" in (tmp_path / "summary.json").read_text()
+    assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] is True
+    assert (tmp_path / "checkpoint.pt").exists()
+    time.sleep(0.5)
+    stat = [Path(f"/proc/{c}/stat") for c in children]
+    assert not [s for s in stat if s.exists() and s.read_text().split()[2] != "Z"]
