@@ -15,8 +15,6 @@ import os
 import random
 import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -29,7 +27,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 import envs
-from rlpipe.options import OptionError, check_range
+from rlpipe.options import OptionError
 
 
 @dataclass
@@ -82,14 +80,6 @@ def check_common(cfg: CommonOptions) -> None:
             raise OptionError(
                 "--logger tensorboard needs the tensorboard package: pip install tensorboard"
             ) from None
-
-
-def check_gamma(gamma: float) -> None:
-    check_range("gamma", gamma, low=0.0, high=1.0)
-
-
-def check_positive(name: str, value: float) -> None:
-    check_range(name, value, low=0.0, low_open=True)
 
 
 def seed_everything(seed: int) -> None:
@@ -232,18 +222,3 @@ class Run:
         if self._writer is not None:
             self._writer.close()
         return summary
-
-
-@contextmanager
-def stop_signals() -> Iterator[Callable[[], bool]]:
-    """Turn SIGTERM into KeyboardInterrupt for the duration, so both stop a run the same way."""
-    import signal
-
-    def interrupt(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield lambda: False
-    finally:
-        signal.signal(signal.SIGTERM, previous)

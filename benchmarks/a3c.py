@@ -1,0 +1,180 @@
+"""A3C wall time, throughput and memory on this machine.
+
+Runs ``recipes/a3c.py`` with its defaults (cartpole-balance) for each mode and worker count, as a
+subprocess, sampling the resident (RSS) and proportional (PSS) memory of the main process and of
+each worker every 0.5 s. Prints a table and writes ``results/a3c.md`` and ``results/a3c.json``.
+
+    python benchmarks/a3c.py
+    python benchmarks/a3c.py --workers 2 --modes hogwild --total-frames 200000
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+@dataclass
+class Options:
+    modes: list[str] = field(default_factory=lambda: ["collector", "hogwild"])
+    """A3C modes to run."""
+    workers: list[int] = field(default_factory=lambda: [1, 2])
+    """Worker counts to run."""
+    total_frames: int | None = None
+    """Frames per run (default: the recipe's default)."""
+    out_dir: Path = RESULTS
+    """Where a3c.md and a3c.json are written."""
+
+
+def _kib(path: Path, field_name: str) -> int:
+    try:
+        for line in path.read_text().splitlines():
+            if line.startswith(field_name + ":"):
+                return int(line.split()[1])
+    except (FileNotFoundError, ProcessLookupError, PermissionError):
+        pass
+    return 0
+
+
+def _tree(pid: int) -> list[int]:
+    try:
+        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+    except FileNotFoundError:
+        return []
+    workers = []
+    for child in children:
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_text()
+        except FileNotFoundError:
+            continue
+        if "spawn_main" in cmdline and "resource_tracker" not in cmdline:
+            workers.append(int(child))
+    return workers
+
+
+def _sample(pid: int, peaks: dict[str, Any], done: threading.Event) -> None:
+    while not done.wait(0.5):
+        main_rss = _kib(Path(f"/proc/{pid}/status"), "VmRSS")
+        main_pss = _kib(Path(f"/proc/{pid}/smaps_rollup"), "Pss")
+        workers = _tree(pid)
+        rss = [_kib(Path(f"/proc/{w}/status"), "VmRSS") for w in workers]
+        pss = [_kib(Path(f"/proc/{w}/smaps_rollup"), "Pss") for w in workers]
+        peaks["main_rss"] = max(peaks["main_rss"], main_rss)
+        peaks["main_pss"] = max(peaks["main_pss"], main_pss)
+        peaks["worker_rss"] = max([peaks["worker_rss"], *rss])
+        peaks["worker_pss"] = max([peaks["worker_pss"], *pss])
+        peaks["total_rss"] = max(peaks["total_rss"], main_rss + sum(rss))
+        peaks["total_pss"] = max(peaks["total_pss"], main_pss + sum(pss))
+
+
+def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]:
+    log_dir = Path(tempfile.mkdtemp(prefix=f"a3c-{mode}-{workers}-"))
+    command = [
+        sys.executable,
+        str(ROOT / "recipes" / "a3c.py"),
+        "--mode",
+        mode,
+        "--workers",
+        str(workers),
+        "--log-dir",
+        str(log_dir),
+        "--no-progress",
+    ]
+    if total_frames is not None:
+        command += ["--total-frames", str(total_frames)]
+    peaks = dict.fromkeys(
+        ("main_rss", "main_pss", "worker_rss", "worker_pss", "total_rss", "total_pss"), 0
+    )
+    done = threading.Event()
+    start = time.perf_counter()
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sampler = threading.Thread(target=_sample, args=(process.pid, peaks, done), daemon=True)
+    sampler.start()
+    _, stderr = process.communicate()
+    done.set()
+    sampler.join()
+    if process.returncode != 0:
+        raise RuntimeError(f"{mode} with {workers} workers failed:\n{stderr[-2000:]}")
+    summary = json.loads((log_dir / "summary.json").read_text())
+    evals = [
+        line.split(",")
+        for line in (log_dir / "metrics.csv").read_text().splitlines()
+        if ",eval/return_mean," in line
+    ]
+    return {
+        "mode": mode,
+        "workers": workers,
+        "frames": summary["frames"],
+        "updates": summary["updates"],
+        "wall_time_s": summary["wall_time_s"],
+        "process_time_s": time.perf_counter() - start,
+        "fps": summary["fps"],
+        "updates_per_s": summary["updates"] / summary["wall_time_s"],
+        "time_to_eval_950_s": summary["time_to_eval_950_s"],
+        "final_eval_return": summary["eval_return_mean"],
+        "eval_curve": [(int(f), float(t), float(v)) for f, t, _, v in evals],
+        **{f"peak_{k}_mb": v / 1024 for k, v in peaks.items()},
+    }
+
+
+def table(records: list[dict[str, Any]]) -> str:
+    head = (
+        "| mode | workers | frames | wall s | frames/s | updates/s | time to eval >= 950 (s) | "
+        "final eval | peak RSS main / worker / total (MB) | peak PSS total (MB) |"
+    )
+    lines = [head, "| --- " * 10 + "|"]
+    for r in records:
+        t950 = f"{r['time_to_eval_950_s']:.1f}" if r["time_to_eval_950_s"] else "not reached"
+        lines.append(
+            f"| {r['mode']} | {r['workers']} | {r['frames']:,} | {r['wall_time_s']:.1f} | "
+            f"{r['fps']:,.0f} | {r['updates_per_s']:.0f} | {t950} | "
+            f"{r['final_eval_return']:.1f} | {r['peak_main_rss_mb']:.0f} / "
+            f"{r['peak_worker_rss_mb']:.0f} / {r['peak_total_rss_mb']:.0f} | "
+            f"{r['peak_total_pss_mb']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(cfg: Options) -> list[dict[str, Any]]:
+    bad = [m for m in cfg.modes if m not in ("collector", "hogwild")]
+    if bad or any(w < 1 for w in cfg.workers):
+        raise SystemExit(
+            f"error: --modes must be collector/hogwild and --workers >= 1, got "
+            f"{cfg.modes} {cfg.workers}"
+        )
+    records = []
+    for mode in cfg.modes:
+        for workers in cfg.workers:
+            record = run_one(mode, workers, cfg.total_frames)
+            records.append(record)
+            print(
+                f"{mode} x{workers}: {record['fps']:,.0f} frames/s, eval "
+                f"{record['final_eval_return']:.1f}, 950 at {record['time_to_eval_950_s']}",
+                flush=True,
+            )
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    (cfg.out_dir / "a3c.json").write_text(json.dumps(records, indent=2))
+    text = table(records)
+    (cfg.out_dir / "a3c.md").write_text(
+        "# A3C on cartpole-balance (recipe defaults), this 2-core machine\n\n"
+        "`python benchmarks/a3c.py`. Wall time counts from the recipe's start (workers' start-up "
+        "included); memory is sampled every 0.5 s.\n\n" + text + "\n"
+    )
+    print(text)
+    return records
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Options, description=__doc__))
