@@ -17,9 +17,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from envs._batched import done_spec, transition
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -380,13 +382,7 @@ class MazeEnv(EnvBase):
         self.full_reward_spec = Composite(
             reward=Unbounded(shape=(*shape, 1), dtype=torch.float32), shape=shape, device=dev
         )
-        self.full_done_spec = Composite(
-            done=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
-            terminated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
-            truncated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
-            shape=shape,
-            device=dev,
-        )
+        self.full_done_spec = done_spec(num_envs, dev)
 
     def _observation(self, cell: torch.Tensor) -> dict[str, torch.Tensor]:
         one_hot = torch.nn.functional.one_hot(cell, self.model.num_states).to(torch.float32)
@@ -402,14 +398,10 @@ class MazeEnv(EnvBase):
         else:
             self._cell = torch.where(reset.reshape(n), starts, self._cell)
         not_done = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(
-            {
-                **self._observation(self._cell),
-                "done": not_done,
-                "terminated": not_done.clone(),
-                "truncated": not_done.clone(),
-            },
-            batch_size=self.batch_size,
+        return transition(
+            self._observation(self._cell),
+            terminated=not_done,
+            truncated=not_done.clone(),
             device=self.device,
         )
 
@@ -427,15 +419,10 @@ class MazeEnv(EnvBase):
         reward = self._reward[cell, action]
         self._cell = torch.where(exits, cell, moved)
         terminated = exits.reshape(n, 1)
-        return TensorDict(
-            {
-                **self._observation(self._cell),
-                "reward": reward.reshape(n, 1),
-                "done": terminated.clone(),
-                "terminated": terminated,
-                "truncated": torch.zeros_like(terminated),
-            },
-            batch_size=self.batch_size,
+        return transition(
+            {**self._observation(self._cell), "reward": reward.reshape(n, 1)},
+            terminated=terminated,
+            truncated=torch.zeros_like(terminated),
             device=self.device,
         )
 

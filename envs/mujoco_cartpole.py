@@ -30,9 +30,11 @@ import torch
 from dm_control.suite import cartpole
 from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from envs._batched import done_spec, transition
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -116,13 +118,7 @@ class MujocoCartpoleEnv(EnvBase):
             shape=shape,
             device=self.device,
         )
-        self.full_done_spec = Composite(
-            done=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
-            terminated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
-            truncated=Categorical(2, shape=(*shape, 1), dtype=torch.bool),
-            shape=shape,
-            device=self.device,
-        )
+        self.full_done_spec = done_spec(num_envs, self.device)
 
     def _initial_state(self, count: int) -> tuple[np.ndarray, np.ndarray]:
         """``Balance.initialize_episode`` for ``count`` envs: qpos ``[count, 2]``, qvel."""
@@ -181,15 +177,8 @@ class MujocoCartpoleEnv(EnvBase):
             self._steps[ids] = 0
             self._returns[ids] = 0.0
         not_done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(
-            {
-                **self._observation(),
-                "done": not_done,
-                "terminated": not_done.clone(),
-                "truncated": not_done.clone(),
-            },
-            batch_size=self.batch_size,
-            device=self.device,
+        return transition(
+            self._observation(), terminated=not_done, truncated=not_done.clone(), device=self.device
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -202,15 +191,10 @@ class MujocoCartpoleEnv(EnvBase):
         truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)
         truncated = truncated.unsqueeze(-1)
         reward_tensor = torch.from_numpy(reward.astype(np.float32)).to(self.device)
-        return TensorDict(
-            {
-                **self._observation(),
-                "reward": reward_tensor.unsqueeze(-1),
-                "done": truncated.clone(),
-                "terminated": torch.zeros_like(truncated),
-                "truncated": truncated,
-            },
-            batch_size=self.batch_size,
+        return transition(
+            {**self._observation(), "reward": reward_tensor.unsqueeze(-1)},
+            terminated=torch.zeros_like(truncated),
+            truncated=truncated,
             device=self.device,
         )
 

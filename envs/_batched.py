@@ -1,0 +1,40 @@
+"""Pieces shared by rlpipe's own batched environments (the maze and the MuJoCo cart-pole)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import Categorical, Composite
+
+
+def done_spec(num_envs: int, device: torch.device) -> Composite:
+    """``done``, ``terminated`` and ``truncated`` flags, ``[num_envs, 1]`` bool each."""
+    flag = Categorical(2, shape=(num_envs, 1), dtype=torch.bool)
+    return Composite(
+        done=flag,
+        terminated=flag.clone(),
+        truncated=flag.clone(),
+        shape=(num_envs,),
+        device=device,
+    )
+
+
+def transition(
+    entries: dict[str, torch.Tensor],
+    *,
+    terminated: torch.Tensor,
+    truncated: torch.Tensor,
+    device: torch.device,
+) -> TensorDict:
+    """A step's (or reset's) TensorDict: ``entries`` plus the three flags (``[N, 1]`` each),
+    with ``done = terminated | truncated``."""
+    return TensorDict(
+        {
+            **entries,
+            "done": terminated | truncated,
+            "terminated": terminated,
+            "truncated": truncated,
+        },
+        batch_size=[terminated.shape[0]],
+        device=device,
+    )
