@@ -1,0 +1,72 @@
+"""Models built from specs run on every env whose action space they support."""
+
+import pytest
+import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+import envs
+from rlpipe.models import (
+    DuelingHead,
+    make_actor_critic,
+    make_critic,
+    make_policy,
+    make_q_network,
+    make_q_table,
+)
+
+
+@pytest.mark.parametrize("env_id", ["maze", "cartpole-swingup", "CartPole-v1"])
+def test_policy_and_critic_from_specs(env_id):
+    env = envs.make_env(env_id, num_envs=3, seed=0)
+    policy, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
+    rollout = env.rollout(4, policy, break_when_any_done=False)
+    assert env.action_spec.is_in(rollout["action"][:, 0])
+    assert rollout["action_log_prob"].shape == (3, 4)
+    assert critic(rollout)["state_value"].shape == (3, 4, 1)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        a = policy(rollout[:, :1].clone())["action"]
+        b = policy(rollout[:, :1].clone())["action"]
+    assert torch.equal(a, b)
+
+
+def test_shared_trunk_actor_critic():
+    env = envs.make_env("cartpole-balance", num_envs=2, seed=0)
+    model = make_actor_critic(env, hidden=(16, 8))
+    policy, value = model.get_policy_operator(), model.get_value_operator()
+    td = env.rollout(3, policy)
+    assert value(td)["state_value"].shape == (2, 3, 1)
+    shared = {id(p) for p in model.module[0].parameters()}
+    assert shared <= {id(p) for p in policy.parameters()}
+    assert shared <= {id(p) for p in value.parameters()}
+
+
+def test_dueling_head_subtracts_the_mean_advantage():
+    head = DuelingHead(4, 3, hidden=(8,))
+    x = torch.randn(5, 4)
+    q = head(x)
+    features = head.trunk(x)
+    advantage = head.advantage(features)
+    expected = head.value(features) + advantage - advantage.mean(-1, keepdim=True)
+    torch.testing.assert_close(q, expected)
+    torch.testing.assert_close(q.mean(-1, keepdim=True), head.value(features))
+
+
+@pytest.mark.parametrize("dueling", [False, True])
+def test_q_network_on_discrete_envs(dueling):
+    env = envs.make_env("cartpole-balance", num_envs=2, discrete_actions=5, seed=0)
+    qnet = make_q_network(env, hidden=(8,), dueling=dueling)
+    td = env.rollout(3, qnet)
+    assert td["action_value"].shape == (2, 3, 5)
+    assert torch.equal(td["action"], td["action_value"].argmax(-1))
+
+
+def test_q_table_starts_at_zero_and_reads_q_of_the_cell():
+    env = envs.make_env("maze", num_envs=1, seed=0)
+    table = make_q_table(env)
+    weight = table.module[0].module.weight
+    assert weight.shape == (4, 11) and torch.all(weight == 0)
+    with torch.no_grad():
+        weight[2, 7] = 3.0
+    td = env.reset()
+    td["observation"] = torch.nn.functional.one_hot(torch.tensor([7]), 11).float()
+    assert table(td)["action_value"][0].tolist() == [0.0, 0.0, 3.0, 0.0]
