@@ -91,6 +91,9 @@ class Options(CommonOptions):
     """Hidden layer sizes of the actor and of the critic."""
     max_restarts: int = 3
     """How many times dead hogwild workers are restarted before the run stops."""
+    backend: Literal["mujoco", "dm_control"] = "mujoco"
+    """Cart-pole tasks: step the envs with rlpipe's batched MuJoCo backend or TorchRL's
+    DMControlEnv (the same physics, about 20-30x slower in a collector)."""
     discrete_actions: int | None = None
     """Cart-pole tasks: act with K evenly spaced force levels in [-1, 1] (default: 3, which
     learns balance here far faster than a continuous force); 0: the continuous force."""
@@ -108,6 +111,8 @@ def check(cfg: Options) -> None:
             raise OptionError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     if cfg.max_restarts < 0:
         raise OptionError(f"--max-restarts must be >= 0, got {cfg.max_restarts}")
+    if cfg.backend != "mujoco" and not cfg.env.startswith("cartpole-"):
+        raise OptionError(f"--backend applies to the cartpole-* envs only, not {cfg.env!r}")
     if cfg.discrete_actions is not None and not cfg.env.startswith("cartpole-"):
         raise OptionError(
             f"--discrete-actions applies to the cartpole-* envs only, not {cfg.env!r}"
@@ -127,7 +132,8 @@ def env_kwargs(cfg: Options) -> dict[str, Any]:
         return {"max_steps": 100}
     if cfg.env.startswith("cartpole-"):
         levels = 3 if cfg.discrete_actions is None else cfg.discrete_actions
-        return {"discrete_actions": levels} if levels else {}
+        backend = {"backend": cfg.backend}
+        return {**backend, "discrete_actions": levels} if levels else backend
     return {}
 
 

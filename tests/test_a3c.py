@@ -107,6 +107,7 @@ def test_workers_get_distinct_seeds():
         ({"gamma": 2.0}, r"--gamma must be in \[0, 1\], got 2.0"),
         ({"lr": -1e-3}, r"--lr must be in \(0, inf\)"),
         ({"env": "maze", "discrete_actions": 3}, r"--discrete-actions applies to the cartpole"),
+        ({"env": "CartPole-v1", "backend": "dm_control"}, r"--backend applies to the cartpole"),
         ({"env": "pendulum"}, r"--env must be one of maze, cartpole-balance"),
         ({"total_frames": 0}, r"--total-frames must be an int >= 1"),
     ],
