@@ -303,11 +303,10 @@ def main(cfg: Options) -> dict[str, Any]:
         "frames": start["frames"],
         "updates": start["updates"],
         "eval": (float("nan"), float("nan")),
-        "next_eval": 0,
+        "next_eval": (start["frames"] // cfg.eval_every + 1) * cfg.eval_every,
         "next_checkpoint": start["frames"] + cfg.checkpoint_every,
         "last_return": float("nan"),
     }
-    state["next_eval"] = (start["frames"] // cfg.eval_every + 1) * cfg.eval_every
     interrupted = False
     error: str | None = None
 
@@ -333,20 +332,16 @@ def main(cfg: Options) -> dict[str, Any]:
 
     signal_previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        if cfg.mode == "collector":
-            saver = _run_collector(cfg, model, run, state, start, maybe_eval_and_checkpoint)
-        else:
-            saver = _run_hogwild(cfg, model, run, state, start, maybe_eval_and_checkpoint)
+        train = _run_collector if cfg.mode == "collector" else _run_hogwild
+        train(cfg, model, run, state, start, maybe_eval_and_checkpoint)
     except KeyboardInterrupt:
         interrupted = True
-        saver = state.get("saver")
     except WorkerDied as died:
         error = str(died)
-        saver = state.get("saver")
     finally:
         signal.signal(signal.SIGTERM, signal_previous)
-    if saver is not None:
-        saver()
+    if "saver" in state:
+        state["saver"]()
     if not interrupted and error is None and state.get("eval_frames") != state["frames"]:
         do_eval()
     summary = {
@@ -408,7 +403,7 @@ def _run_collector(
     state: dict[str, Any],
     start: dict[str, Any],
     periodic: Any,
-) -> Any:
+) -> None:
     optimizer = make_optimizer(list(model.parameters()), cfg)
     if start["optimizer"] is not None:
         optimizer.load_state_dict(start["optimizer"])
@@ -497,7 +492,6 @@ def _run_collector(
                 if _alive(process):
                     process.kill()
         collector.shutdown(timeout=10, raise_on_error=False)
-    return save
 
 
 def _alive(process: Any) -> bool:
@@ -548,7 +542,7 @@ def _run_hogwild(
     state: dict[str, Any],
     start: dict[str, Any],
     periodic: Any,
-) -> Any:
+) -> None:
     model.share_memory()
     params = list(model.parameters())
     shared = shared_optimizer_state(params, cfg.optimizer)
@@ -638,7 +632,6 @@ def _run_hogwild(
             if worker.is_alive():
                 worker.kill()
         state["frames"], state["updates"] = frames.value, updates.value
-    return save
 
 
 if __name__ == "__main__":
