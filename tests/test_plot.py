@@ -1,0 +1,35 @@
+"""python -m rlpipe.plot draws learning curves from run directories."""
+
+import pytest
+
+from rlpipe.plot import main, plot, read_metrics
+
+
+def _run(tmp_path, name, rows):
+    run = tmp_path / name
+    run.mkdir()
+    lines = ["frames,wall_time_s,key,value"] + [",".join(map(str, r)) for r in rows]
+    (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+    return run
+
+
+def test_plot_two_runs(tmp_path):
+    a = _run(
+        tmp_path, "a", [(100, 1.0, "eval/return_mean", 10.0), (200, 2.0, "eval/return_mean", 20.0)]
+    )
+    b = _run(tmp_path, "b", [(100, 1.5, "eval/return_mean", 5.0)])
+    assert read_metrics(a)["eval/return_mean"] == [(100.0, 1.0, 10.0), (200.0, 2.0, 20.0)]
+    out = plot([a, b], keys=("eval/return_mean",), out=tmp_path / "c.png")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_inputs_are_named(tmp_path, capsys):
+    a = _run(tmp_path, "a", [(100, 1.0, "eval/return_mean", 10.0)])
+    with pytest.raises(
+        ValueError, match=r"no run has metric\(s\) \['loss/x'\]; known: eval/return_mean"
+    ):
+        plot([a], keys=("loss/x",), out=tmp_path / "c.png")
+    with pytest.raises(ValueError, match=r"no metrics\.csv"):
+        plot([tmp_path], out=tmp_path / "c.png")
+    assert main([str(tmp_path / "missing"), "--out", str(tmp_path / "c.png")]) == 2
+    assert "no metrics.csv" in capsys.readouterr().err
