@@ -110,6 +110,12 @@ def test_workers_get_distinct_seeds():
         ({"env": "CartPole-v1", "backend": "dm_control"}, r"--backend applies to the cartpole"),
         ({"env": "pendulum"}, r"--env must be one of maze, cartpole-balance"),
         ({"total_frames": 0}, r"--total-frames must be an int >= 1"),
+        ({"t_max": 0}, r"--t-max must be >= 1, got 0"),
+        ({"max_restarts": -1}, r"--max-restarts must be >= 0"),
+        ({"hidden": (0,)}, r"--hidden must be positive layer sizes"),
+        ({"device": "gpu"}, r"--device must be cpu, cuda or cuda:N, got 'gpu'"),
+        ({"resume": Path("/nonexistent/c.pt")}, r"--resume .*/nonexistent/c.pt.: no such file"),
+        ({"discrete_actions": 1}, r"--discrete-actions must be 0 or >= 2, got 1"),
     ],
 )
 def test_bad_options_are_named(options, message):
@@ -221,3 +227,9 @@ def test_stop_signal_checkpoints_summarises_and_leaves_no_child(mode, stop, tmp_
     time.sleep(0.5)
     stat = [Path(f"/proc/{c}/stat") for c in children]
     assert not [s for s in stat if s.exists() and s.read_text().split()[2] != "Z"]
+
+
+def test_tensorboard_logger_without_the_package_is_named(monkeypatch):
+    monkeypatch.setitem(sys.modules, "tensorboard", None)
+    with pytest.raises(OptionError, match="pip install tensorboard"):
+        a3c.main(a3c.Options(logger="tensorboard", **TINY))
