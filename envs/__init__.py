@@ -56,12 +56,6 @@ _REGISTRY: dict[str, tuple[Builder, tuple[str, ...]]] = {
 ENV_IDS: tuple[str, ...] = tuple(_REGISTRY)
 
 
-def env_options(env_id: str) -> tuple[str, ...]:
-    """The keyword options ``make_env`` accepts for ``env_id`` besides the common ones."""
-    _check_id(env_id)
-    return _REGISTRY[env_id][1]
-
-
 def _check_id(env_id: str) -> None:
     if env_id not in _REGISTRY:
         raise ValueError(f"unknown env id {env_id!r}; known ids: {', '.join(ENV_IDS)}")
@@ -124,6 +118,5 @@ __all__ = [
     "MazeGymEnv",
     "MazeModel",
     "MujocoCartpoleEnv",
-    "env_options",
     "make_env",
 ]

@@ -263,7 +263,7 @@ def hogwild_worker(
     while not stop.is_set():
         local.load_state_dict(global_model.state_dict())
         batch = next(batches)
-        out, _ = update(local, batch, cfg, estimator, loss)
+        update(local, batch, cfg, estimator, loss)
         for global_param, local_param in zip(global_params, local.parameters(), strict=True):
             global_param.grad = local_param.grad
         optimizer.step()
@@ -271,7 +271,7 @@ def hogwild_worker(
             updates.value += 1
         with frames.get_lock():
             frames.value += batch.numel()
-        reports.put((rank, finished_returns(batch), float(losses.total(out))))
+        reports.put(finished_returns(batch))
     collector.shutdown()
 
 
@@ -603,7 +603,7 @@ def _run_hogwild(
                 workers[rank] = spawn(rank)
             while True:
                 try:
-                    _, returns, _ = reports.get_nowait()
+                    returns = reports.get_nowait()
                 except queue.Empty:
                     break
                 if returns:

@@ -173,7 +173,6 @@ class Run:
         config = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
         (self.dir / "config.json").write_text(json.dumps({"recipe": recipe, **config}, indent=2))
         self.start = time.perf_counter()
-        self.kind = cfg.logger
         self._csv_file = None
         self._writer: Any = None
         if cfg.logger == "csv":

@@ -41,6 +41,14 @@ def _grads(loss, modules):
     return torch.autograd.grad(loss, params, allow_unused=False)
 
 
+ACTOR_CRITIC_PAIRS = [
+    ("loss_policy", "loss_objective"),
+    ("loss_value", "loss_critic"),
+    ("loss_entropy", "loss_entropy"),
+]
+"""Our loss entries and the TorchRL entries they must equal."""
+
+
 def _compare(ours, theirs, pairs, modules):
     for our_key, their_key in pairs:
         assert ours[our_key].item() == pytest.approx(theirs[their_key].item(), abs=1e-6), our_key
@@ -66,12 +74,7 @@ def test_a2c_matches_torchrl(actor_critic_batch):
         functional=False,
     )
     theirs = reference(batch.clone())
-    pairs = [
-        ("loss_policy", "loss_objective"),
-        ("loss_value", "loss_critic"),
-        ("loss_entropy", "loss_entropy"),
-    ]
-    _compare(ours, theirs, pairs, [actor, critic])
+    _compare(ours, theirs, ACTOR_CRITIC_PAIRS, [actor, critic])
 
 
 def test_ppo_clip_matches_torchrl(actor_critic_batch):
@@ -91,12 +94,7 @@ def test_ppo_clip_matches_torchrl(actor_critic_batch):
         functional=False,
     )
     theirs = reference(batch.clone())
-    pairs = [
-        ("loss_policy", "loss_objective"),
-        ("loss_value", "loss_critic"),
-        ("loss_entropy", "loss_entropy"),
-    ]
-    _compare(ours, theirs, pairs, [actor, critic])
+    _compare(ours, theirs, ACTOR_CRITIC_PAIRS, [actor, critic])
     assert 0.0 < ours["clip_fraction"].item() < 1.0
 
 
@@ -129,19 +127,12 @@ def _merge_penalty(out):
     return merged
 
 
-PPO_PAIRS = [
-    ("loss_policy", "loss_objective"),
-    ("loss_value", "loss_critic"),
-    ("loss_entropy", "loss_entropy"),
-]
-
-
 def test_ppo_kl_matches_torchrl(actor_critic_batch):
     actor, critic, batch = actor_critic_batch
     ours_loss, reference = _kl_losses(actor, critic, adaptive=False)
     ours = ours_loss(batch.clone())
     theirs = reference(batch.clone())
-    _compare(_merge_penalty(ours), theirs, PPO_PAIRS, [actor, critic])
+    _compare(_merge_penalty(ours), theirs, ACTOR_CRITIC_PAIRS, [actor, critic])
     assert ours["kl"].item() == pytest.approx(theirs["kl"].mean().item(), abs=1e-6)
 
 
@@ -154,7 +145,7 @@ def test_ppo_kl_adapts_beta_as_torchrl_but_keeps_its_gradient_consistent(actor_c
     theirs = reference(batch.clone())
     kl_term = next(term for _, term in ours_loss if isinstance(term, losses.KLPenalty))
     assert kl_term.beta.item() == reference.beta.item() != 1.0
-    for our_key, their_key in PPO_PAIRS:
+    for our_key, their_key in ACTOR_CRITIC_PAIRS:
         assert ours[our_key].item() == pytest.approx(theirs[their_key].item(), abs=1e-6)
     their_grads = _grads(theirs["loss_objective"], [actor])
     same_value = _grads(ours["loss_policy"], [actor])
