@@ -15,6 +15,7 @@ from envs.cartpole import (
     make_dmc_cartpole,
     make_gym_cartpole,
 )
+from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
 from envs.maze_gym import GYM_ID, MazeGymEnv, register
 from envs.mujoco_cartpole import MujocoCartpoleEnv
@@ -44,14 +45,16 @@ def _dmc(task: str) -> Builder:
     return build
 
 
-def _gym(num_envs: int, device: torch.device | str, max_steps: int | None) -> TransformedEnv:
-    return make_gym_cartpole(num_envs=num_envs, device=device, max_steps=max_steps)
+def _gym(
+    num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
+) -> TransformedEnv:
+    return make_gym_cartpole(num_envs=num_envs, device=device, max_steps=max_steps, **options)
 
 
 _REGISTRY: dict[str, tuple[Builder, tuple[str, ...]]] = {
     "maze": (_maze, _MAZE_OPTIONS),
     **{f"cartpole-{task}": (_dmc(task), _DMC_OPTIONS) for task in DMC_TASKS},
-    "CartPole-v1": (_gym, ()),
+    "CartPole-v1": (_gym, ("backend",)),
 }
 ENV_IDS: tuple[str, ...] = tuple(_REGISTRY)
 
@@ -86,7 +89,8 @@ def make_env(
         **options: per-env options. maze: layout, slip, step_reward, goal_reward, pit_reward,
             start (see ``envs.maze.MazeEnv``); cart-pole tasks: backend ("mujoco", the default,
             or "dm_control"), threads (mujoco backend), discrete_actions (K force levels evenly
-            spaced in [-1, 1]); CartPole-v1: none.
+            spaced in [-1, 1]); CartPole-v1: backend ("numpy", the default: gymnasium's equations
+            batched, or "gymnasium": TorchRL's GymEnv, one gymnasium env per copy).
     """
     _check_id(env_id)
     builder, accepted = _REGISTRY[env_id]
@@ -113,6 +117,7 @@ __all__ = [
     "DMC_TASKS",
     "ENV_IDS",
     "GYM_ID",
+    "BatchedCartPoleEnv",
     "DiscreteActions",
     "MazeEnv",
     "MazeGymEnv",

@@ -24,6 +24,7 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.mujoco_cartpole import MujocoCartpoleEnv
 
 DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
@@ -132,12 +133,25 @@ def add_episode_counters(env: TransformedEnv, max_steps: int | None) -> Transfor
 
 
 def make_gym_cartpole(
-    *, num_envs: int, device: torch.device | str, max_steps: int | None = None
+    *,
+    num_envs: int,
+    device: torch.device | str,
+    max_steps: int | None = None,
+    backend: str = "numpy",
 ) -> TransformedEnv:
-    """Gymnasium's CartPole-v1 through TorchRL's ``GymEnv``, batch ``[num_envs]``.
+    """Gymnasium's CartPole-v1, batch ``[num_envs]``.
 
-    ``action`` is an int64 index (0 push left, 1 push right); ``observation`` float32 ``[4]``.
+    ``backend="numpy"`` (default): ``envs.gym_cartpole.BatchedCartPoleEnv``, gymnasium's
+    equations on all states at once; ``"gymnasium"``: one gymnasium env per row through TorchRL's
+    ``GymEnv`` in a ``SerialEnv`` (about 30x slower at 16 envs). ``action`` is an int64 index
+    (0 push left, 1 push right); ``observation`` float32 ``[4]``.
     """
+    if backend == "numpy":
+        return TransformedEnv(
+            BatchedCartPoleEnv(num_envs=num_envs, max_steps=max_steps, device=device)
+        )
+    if backend != "gymnasium":
+        raise ValueError(f"backend must be 'numpy' or 'gymnasium', got {backend!r}")
     make_one = functools.partial(
         GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device
     )

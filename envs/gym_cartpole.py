@@ -1,0 +1,159 @@
+"""Gymnasium's CartPole-v1 stepped in batches: the same equations on N states at once.
+
+Through TorchRL's ``GymEnv`` (one gymnasium env per batch row, in a ``SerialEnv``) CartPole-v1
+delivers about 3,600 steps/s here; the physics is a few float operations, so nearly all of that
+is per-step wrapper overhead. This env keeps ``[N, 4]`` float64 states in NumPy and applies
+gymnasium's ``CartPoleEnv.step`` to all of them at once: the constants are read from a gymnasium
+``CartPoleEnv`` instance, the integrator is its Euler step, reset draws each state from
+U(-0.05, 0.05), reward is 1 on every step (the terminating one included), termination at
+|x| > 2.4 or |theta| > 12 degrees, truncation after 500 steps (``CartPole-v1``'s
+``max_episode_steps``).
+
+``tests/test_gym_cartpole.py`` checks trajectories against gymnasium's own env, step for step.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from envs._batched import done_spec, transition
+
+
+class BatchedCartPoleEnv(EnvBase):
+    """``num_envs`` CartPole-v1 instances; batch size ``[num_envs]``.
+
+    Keys as ``envs.make_env("CartPole-v1", backend="gymnasium")`` gives: float32
+    ``observation`` ``[4]`` (x, x_dot, theta, theta_dot), int64 ``action`` (0 push left, 1 push
+    right), float32 ``reward`` ``[1]``, int64 ``step_count`` and float32 ``episode_reward``.
+    """
+
+    def __init__(
+        self,
+        *,
+        num_envs: int = 1,
+        max_steps: int | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        reference = CartPoleEnv()
+        if reference.kinematics_integrator != "euler":
+            raise RuntimeError(f"unexpected integrator {reference.kinematics_integrator!r}")
+        self.physics = {
+            name: float(getattr(reference, name))
+            for name in (
+                "gravity",
+                "masspole",
+                "total_mass",
+                "length",
+                "polemass_length",
+                "force_mag",
+                "tau",
+                "x_threshold",
+                "theta_threshold_radians",
+            )
+        }
+        spec = gym.spec("CartPole-v1")
+        limit = int(spec.max_episode_steps or 500)
+        self.time_limit_steps = limit if max_steps is None else min(limit, max_steps)
+        self._state = np.zeros((num_envs, 4))
+        self._steps = np.zeros(num_envs, dtype=np.int64)
+        self._returns = np.zeros(num_envs, dtype=np.float64)
+        self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+
+        shape = (num_envs,)
+        self.full_observation_spec = Composite(
+            observation=Unbounded(shape=(*shape, 4), dtype=torch.float32),
+            step_count=Bounded(0, self.time_limit_steps, shape=(*shape, 1), dtype=torch.int64),
+            episode_reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
+            shape=shape,
+            device=self.device,
+        )
+        self.full_action_spec = Composite(
+            action=Categorical(2, shape=shape, dtype=torch.int64),
+            shape=shape,
+            device=self.device,
+        )
+        self.full_reward_spec = Composite(
+            reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
+            shape=shape,
+            device=self.device,
+        )
+        self.full_done_spec = done_spec(num_envs, self.device)
+
+    def _observation(self) -> dict[str, torch.Tensor]:
+        arrays = {
+            "observation": self._state.astype(np.float32),
+            "step_count": self._steps[:, None].copy(),
+            "episode_reward": self._returns[:, None].astype(np.float32),
+        }
+        return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            ids = np.arange(self.batch_size[0])
+        else:
+            ids = np.flatnonzero(reset.reshape(-1).cpu().numpy())
+        self._state[ids] = self._rng.uniform(-0.05, 0.05, size=(len(ids), 4))
+        self._steps[ids] = 0
+        self._returns[ids] = 0.0
+        not_done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        return transition(
+            self._observation(), terminated=not_done, truncated=not_done.clone(), device=self.device
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        p = self.physics
+        action = tensordict.get("action").reshape(-1).cpu().numpy()
+        x, x_dot, theta, theta_dot = self._state.T
+        force = np.where(action == 1, p["force_mag"], -p["force_mag"])
+        costheta, sintheta = np.cos(theta), np.sin(theta)
+        temp = (force + p["polemass_length"] * np.square(theta_dot) * sintheta) / p["total_mass"]
+        thetaacc = (p["gravity"] * sintheta - costheta * temp) / (
+            p["length"] * (4.0 / 3.0 - p["masspole"] * np.square(costheta) / p["total_mass"])
+        )
+        xacc = temp - p["polemass_length"] * thetaacc * costheta / p["total_mass"]
+        tau = p["tau"]
+        self._state = np.stack(
+            (
+                x + tau * x_dot,
+                x_dot + tau * xacc,
+                theta + tau * theta_dot,
+                theta_dot + tau * thetaacc,
+            ),
+            axis=-1,
+        )
+        x, theta = self._state[:, 0], self._state[:, 2]
+        terminated = (np.abs(x) > p["x_threshold"]) | (np.abs(theta) > p["theta_threshold_radians"])
+        self._steps += 1
+        self._returns += 1.0
+        truncated = self._steps >= self.time_limit_steps
+        reward = torch.ones(*self.batch_size, 1, dtype=torch.float32, device=self.device)
+        return transition(
+            {**self._observation(), "reward": reward},
+            terminated=torch.from_numpy(terminated).to(self.device).unsqueeze(-1),
+            truncated=torch.from_numpy(truncated).to(self.device).unsqueeze(-1),
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+
+    def set_state(self, index: int, state: np.ndarray) -> None:
+        """Put environment ``index`` in ``state`` (x, x_dot, theta, theta_dot), as after a reset."""
+        self._state[index] = state
+        self._steps[index] = 0
+        self._returns[index] = 0.0
