@@ -51,6 +51,7 @@ from rlpipe.run import (
     evaluate,
     load_checkpoint,
     parameter_shapes,
+    prepare,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -281,7 +282,7 @@ def hogwild_worker(
 def main(cfg: Options) -> dict[str, Any]:
     """Train A3C; return the summary (also written to summary.json in the run directory)."""
     check(cfg)
-    seed_everything(cfg.seed)
+    prepare(cfg)
     eval_env = envs.make_env(
         cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
     )

@@ -55,16 +55,25 @@ class MonteCarloEstimator(TensorDictModuleBase):
 
     ``value_target = G_t`` (no bootstrap: the return of what follows within the batch) and
     ``advantage = G_t - b``, with ``b`` = 0 (``baseline="none"``), the batch mean of ``G``
-    (``"mean"``) or a critic's ``V(s_t)`` (pass the critic module).
+    (``"mean"``) or a critic's ``V(s_t)`` (pass the critic module). With ``mask_key``, only
+    the steps where that boolean entry (``[..., T, 1]``) is true count in the mean: a batch of
+    whole episodes padded with steps that belong to none.
     """
 
-    def __init__(self, *, gamma: float, baseline: str | TensorDictModuleBase = "none") -> None:
+    def __init__(
+        self,
+        *,
+        gamma: float,
+        baseline: str | TensorDictModuleBase = "none",
+        mask_key: str | None = None,
+    ) -> None:
         super().__init__()
         _check_gamma(gamma)
         if isinstance(baseline, str) and baseline not in ("none", "mean"):
             raise ValueError(f"baseline must be 'none', 'mean' or a critic, got {baseline!r}")
         self.gamma = gamma
         self.baseline = baseline
+        self.mask_key = mask_key
         self.in_keys = [("next", "reward"), ("next", "done"), "observation"]
         self.out_keys = ["value_target", "advantage"]
 
@@ -76,7 +85,7 @@ class MonteCarloEstimator(TensorDictModuleBase):
             with torch.no_grad():
                 b = self.baseline(tensordict.select(*self.baseline.in_keys).copy())["state_value"]
         elif self.baseline == "mean":
-            b = G.mean()
+            b = G.mean() if self.mask_key is None else G[tensordict.get(self.mask_key)].mean()
         else:
             b = torch.zeros_like(G)
         tensordict.set("value_target", G)

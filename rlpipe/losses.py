@@ -37,6 +37,19 @@ def total(out: TensorDictBase) -> torch.Tensor:
     return torch.stack(losses).sum()
 
 
+def metrics(out: TensorDictBase) -> dict[str, float]:
+    """A loss output as log entries: ``loss_<name>`` as ``loss/<name>``, diagnostics as
+    ``train/<name>``."""
+    entries = {}
+    for key, value in out.items():
+        name = str(key)
+        if name.startswith("loss_"):
+            entries[f"loss/{name[5:]}"] = value.item()
+        else:
+            entries[f"train/{name}"] = value.item()
+    return entries
+
+
 def _distribution(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
 ) -> torch.distributions.Distribution:
@@ -257,22 +270,34 @@ class Entropy(LossTerm):
 
 
 class ValueLoss(LossTerm):
-    """Critic regression: ``E[(V(s) - value_target)^2]`` (``"mse"``), or Huber (``"huber"``)."""
+    """Critic regression: ``E[(V(s) - value_target)^2]`` (``"mse"``), or Huber (``"huber"``).
+
+    ``"half_mse"``, ``0.5 sum (V(s) - target)^2``, makes one SGD step of size alpha on a table
+    of values the tabular update ``V(s) += alpha (target - V(s))``. Each sample's term is
+    weighted by the batch's ``_weight`` entry when it has one.
+    """
 
     def __init__(
         self, critic: TensorDictModuleBase, *, loss: str = "mse", name: str = "value"
     ) -> None:
         super().__init__()
-        if loss not in ("mse", "huber"):
-            raise ValueError(f"loss must be 'mse' or 'huber', got {loss!r}")
+        if loss not in ("mse", "huber", "half_mse"):
+            raise ValueError(f"loss must be 'mse', 'huber' or 'half_mse', got {loss!r}")
         self.critic, self.loss, self.name = critic, loss, name
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         keys = list(self.critic.in_keys)
         value = self.critic(batch.select(*keys).copy())["state_value"]
         target = batch.get("value_target").detach().reshape(value.shape)
-        distance = F.mse_loss if self.loss == "mse" else F.smooth_l1_loss
-        return self._out(distance(value, target), value=value.mean())
+        if self.loss == "huber":
+            elementwise = F.smooth_l1_loss(value, target, reduction="none")
+        else:
+            elementwise = F.mse_loss(value, target, reduction="none")
+        weight = batch.get("_weight", None)
+        if weight is not None:
+            elementwise = elementwise * weight.detach().reshape(elementwise.shape)
+        loss = 0.5 * elementwise.sum() if self.loss == "half_mse" else elementwise.mean()
+        return self._out(loss, value=value.mean())
 
 
 class TargetNetwork(nn.Module):
@@ -323,6 +348,11 @@ class TDLoss(LossTerm):
     ``Q'`` is ``target_network`` (frozen) when given, else the online network without gradient
     (tabular Q-learning and SARSA). ``loss="huber"`` (smooth L1, DQN's) or ``"mse"``; with
     ``"half_mse"``, ``0.5 (Q - y)^2``, one SGD step of size alpha is the tabular update.
+
+    For prioritized replay, each sample's loss is weighted by the batch's ``_weight`` entry
+    when it has one (TorchRL's ``PrioritizedSampler`` writes it), and each sample's ``|y - Q|``
+    is written back into the batch as ``td_error``, the key TorchRL's
+    ``update_tensordict_priority`` reads.
     """
 
     def __init__(
@@ -372,12 +402,16 @@ class TDLoss(LossTerm):
             not_terminated = 1.0 - nxt.get("terminated").reshape(q_sa.shape).to(q_sa.dtype)
             y = reward + self.gamma * not_terminated * bootstrap
         if self.loss == "huber":
-            value = F.smooth_l1_loss(q_sa, y)
-        elif self.loss == "mse":
-            value = F.mse_loss(q_sa, y)
+            elementwise = F.smooth_l1_loss(q_sa, y, reduction="none")
         else:
-            value = 0.5 * F.mse_loss(q_sa, y, reduction="sum")
-        return self._out(value, td_error=(y - q_sa).abs().mean(), q_value=q_sa.mean())
+            elementwise = F.mse_loss(q_sa, y, reduction="none")
+        weight = batch.get("_weight", None)
+        if weight is not None:
+            elementwise = elementwise * weight.detach().reshape(elementwise.shape)
+        value = 0.5 * elementwise.sum() if self.loss == "half_mse" else elementwise.mean()
+        td_error = (y - q_sa).abs().detach()
+        batch.set("td_error", td_error)
+        return self._out(value, td_error=td_error.mean(), q_value=q_sa.mean())
 
 
 # Named compositions: the chapter's objectives, written as the sums they are.

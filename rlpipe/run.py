@@ -13,21 +13,41 @@ import json
 import math
 import os
 import random
+import signal
 import sys
 import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal
+from types import TracebackType
+from typing import Any, Literal, Protocol, TypeVar
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 import envs
-from rlpipe.options import OptionError
+from rlpipe.options import OptionError, flag
+
+T = TypeVar("T")
+
+MAZE_MAX_STEPS = 100
+"""Recipes truncate maze episodes here: a poor policy could otherwise wander for ever."""
+
+GOALS: dict[str, float] = {
+    "cartpole-balance": 950.0,
+    "cartpole-balance_sparse": 950.0,
+    "cartpole-swingup": 850.0,
+    "cartpole-swingup_sparse": 850.0,
+    "CartPole-v1": 475.0,
+}
+"""Evaluation return a run counts as having reached its goal at (``time_to_goal_s``)."""
 
 
 @dataclass
@@ -55,13 +75,19 @@ class CommonOptions:
     """Continue from this checkpoint (.pt), in its run directory unless --log-dir is given."""
     checkpoint_every: int = 200_000
     """Write a checkpoint every this many frames (also at the end and on Ctrl-C)."""
+    log_every: int = 5_000
+    """Log training metrics (train/, loss/, time/) every this many frames."""
+    threads: int = 1
+    """Torch CPU threads (1 is fastest for these small networks, and leaves the other cores to
+    the envs and other processes)."""
 
 
 def check_common(cfg: CommonOptions) -> None:
     """Validate the common options before any work; each error names its option."""
     if cfg.env not in envs.ENV_IDS:
         raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {cfg.env!r}")
-    for name in ("total_frames", "eval_every", "eval_episodes", "checkpoint_every"):
+    names = ("total_frames", "eval_every", "eval_episodes", "checkpoint_every", "log_every")
+    for name in (*names, "threads"):
         value = getattr(cfg, name)
         if not isinstance(value, int) or value < 1:
             raise OptionError(f"--{name.replace('_', '-')} must be an int >= 1, got {value!r}")
@@ -80,6 +106,134 @@ def check_common(cfg: CommonOptions) -> None:
             raise OptionError(
                 "--logger tensorboard needs the tensorboard package: pip install tensorboard"
             ) from None
+
+
+@dataclass
+class EnvOptions(CommonOptions):
+    backend: Literal["mujoco", "dm_control", "numpy", "gymnasium"] | None = None
+    """How the env is stepped. cartpole-*: mujoco (default: rlpipe's batched MuJoCo) or
+    dm_control (TorchRL's DMControlEnv, same physics, 20-30x slower); CartPole-v1: numpy
+    (default: gymnasium's equations batched) or gymnasium (TorchRL's GymEnv, ~5x slower)."""
+    discrete_actions: int | None = None
+    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (default 3, which
+    learns far faster here than a continuous force); 0: the continuous force."""
+
+
+_BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
+
+
+def _family(env_id: str) -> str:
+    return "cartpole" if env_id.startswith("cartpole-") else env_id
+
+
+def check_env_options(cfg: EnvOptions) -> None:
+    """``check_common`` plus ``--backend`` and ``--discrete-actions`` against the chosen env."""
+    check_common(cfg)
+    family = _family(cfg.env)
+    if cfg.backend is not None:
+        accepted = _BACKENDS.get(family)
+        if accepted is None:
+            raise OptionError(
+                f"--backend applies to the cartpole-* envs and CartPole-v1, not {cfg.env!r}"
+            )
+        if cfg.backend not in accepted:
+            raise OptionError(
+                f"--backend for {cfg.env} must be one of {', '.join(accepted)}, got {cfg.backend!r}"
+            )
+    if cfg.discrete_actions is not None:
+        if family != "cartpole":
+            raise OptionError(
+                f"--discrete-actions applies to the cartpole-* envs only, not {cfg.env!r}"
+            )
+        if cfg.discrete_actions == 1 or cfg.discrete_actions < 0:
+            raise OptionError(f"--discrete-actions must be 0 or >= 2, got {cfg.discrete_actions}")
+
+
+def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
+    """The ``envs.make_env`` options these recipe options ask for."""
+    if cfg.env == "maze":
+        return {"max_steps": MAZE_MAX_STEPS}
+    kwargs: dict[str, Any] = {} if cfg.backend is None else {"backend": cfg.backend}
+    if _family(cfg.env) == "cartpole":
+        levels = 3 if cfg.discrete_actions is None else cfg.discrete_actions
+        if levels:
+            kwargs["discrete_actions"] = levels
+    return kwargs
+
+
+def episode_limit(env_id: str) -> int:
+    """The most steps an episode of ``env_id`` lasts in a recipe (1000, 500, or the maze's)."""
+    if env_id.startswith("cartpole-"):
+        return 1000
+    return 500 if env_id == "CartPole-v1" else MAZE_MAX_STEPS
+
+
+def whole_batches(frames: int, batch: int) -> int:
+    """``frames`` rounded up to whole batches (what a collector delivers)."""
+    return -(-frames // batch) * batch
+
+
+@dataclass
+class MazeOptions(CommonOptions):
+    env: str = "maze"
+    """Environment id: only maze (tabular methods need a finite state space)."""
+    slip: float = 0.0
+    """Probability of slipping to a perpendicular cell, in [0, 1]."""
+    start: str = "nonterminal"
+    """Where episodes start: nonterminal (any non-terminal cell, so every cell gets visited),
+    uniform (any cell) or layout (the S cells)."""
+    gamma: float = 0.9
+    """Discount factor in [0, 1] (the exact solution uses the same)."""
+
+
+def check_maze_options(cfg: MazeOptions, recipe: str) -> None:
+    check_common(cfg)
+    if cfg.env != "maze":
+        raise OptionError(
+            f"--env {cfg.env}: tabular {recipe} needs the maze's finite state space; use "
+            f"--env maze"
+        )
+    if cfg.start not in ("nonterminal", "uniform", "layout"):
+        raise OptionError(
+            f"--start must be one of nonterminal, uniform, layout, got {cfg.start!r}"
+        )
+    for name in ("slip", "gamma"):
+        value = getattr(cfg, name)
+        if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
+            raise OptionError(f"{flag(name)} must be in [0, 1], got {value!r}")
+
+
+def make_maze(
+    cfg: MazeOptions, num_envs: int, seed: int, max_steps: int = MAZE_MAX_STEPS
+) -> EnvBase:
+    """Mazes as the options describe them, truncated at ``max_steps``."""
+    return envs.make_env(
+        "maze",
+        num_envs=num_envs,
+        seed=seed,
+        max_steps=max_steps,
+        slip=cfg.slip,
+        start=cfg.start,
+    )
+
+
+def linear(start: float, end: float, fraction: float) -> float:
+    """``start`` moved linearly to ``end`` as ``fraction`` goes from 0 to 1 (clamped)."""
+    return start + (end - start) * min(max(fraction, 0.0), 1.0)
+
+
+def check_positive(cfg: Any, *names: str) -> None:
+    """Fail unless each named int option of ``cfg`` is >= 1."""
+    for name in names:
+        value = getattr(cfg, name)
+        if not isinstance(value, int) or value < 1:
+            raise OptionError(f"{flag(name)} must be an int >= 1, got {value!r}")
+
+
+def prepare(cfg: CommonOptions) -> None:
+    """Set torch's thread count and seed every RNG, before anything is built."""
+    torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
 
 
 def seed_everything(seed: int) -> None:
@@ -112,7 +266,7 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, list[int]]) -> dict[str, Any]:
+def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[str, Any]:
     """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``."""
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
@@ -143,7 +297,9 @@ def evaluate(policy: TensorDictModuleBase, env: EnvBase, *, max_steps: int) -> t
     Episodes still running after ``max_steps`` count with their return so far.
     """
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(max_steps, policy, break_when_any_done=False)
+        rollout = env.rollout(
+            max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
+        )
     done = rollout["next", "done"].squeeze(-1)
     returns = rollout["next", "episode_reward"].squeeze(-1)
     first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
@@ -159,7 +315,15 @@ class Run:
     ``time/``); ``finish(summary)`` writes ``summary.json`` and returns it.
     """
 
-    def __init__(self, recipe: str, cfg: CommonOptions, *, total: int, start_frames: int = 0):
+    def __init__(
+        self,
+        recipe: str,
+        cfg: CommonOptions,
+        *,
+        total: int,
+        start_frames: int = 0,
+        start_wall_s: float = 0.0,
+    ):
         if cfg.log_dir is not None:
             self.dir = cfg.log_dir
         elif cfg.resume is not None:
@@ -172,7 +336,7 @@ class Run:
         self.checkpoint_path = self.dir / "checkpoint.pt"
         config = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
         (self.dir / "config.json").write_text(json.dumps({"recipe": recipe, **config}, indent=2))
-        self.start = time.perf_counter()
+        self.start = time.perf_counter() - start_wall_s
         self._csv_file = None
         self._writer: Any = None
         if cfg.logger == "csv":
@@ -221,3 +385,231 @@ class Run:
         if self._writer is not None:
             self._writer.close()
         return summary
+
+
+def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
+    """The training envs (``num_envs``, seeded by ``--seed``) and the evaluation envs (one per
+    ``--eval-episodes``, seeded apart)."""
+    train = envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed, **env_kwargs(cfg))
+    held_out = envs.make_env(
+        cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
+    )
+    return train, held_out
+
+
+class Stateful(Protocol):
+    def state_dict(self) -> Any: ...
+
+    def load_state_dict(self, state: Any, /) -> Any: ...
+
+
+class Trainer:
+    """Everything around a recipe's training loop but the algorithm itself.
+
+    It restores ``--resume`` (every object in ``state``, the counters, the RNG), evaluates the
+    deterministic policy every ``--eval-every`` frames on its own envs, checkpoints every
+    ``--checkpoint-every`` frames, logs, drives the progress bar, turns Ctrl-C and SIGTERM into
+    a clean stop (inside ``with trainer:``), and ``finish()`` writes the last checkpoint, the
+    final evaluation and ``summary.json``::
+
+        trainer = Trainer("ppo", cfg, state={"model": model, "optimizer": optimizer}, ...)
+        with trainer:
+            for batch in trainer.timed(collector, "collect"):
+                ...  # the algorithm
+                trainer.step(batch, {"loss/policy": ...}, updates=1)
+        return trainer.finish()
+    """
+
+    def __init__(
+        self,
+        recipe: str,
+        cfg: CommonOptions,
+        *,
+        state: dict[str, Stateful],
+        eval_policy: TensorDictModuleBase,
+        eval_env: EnvBase | None,
+        counters: dict[str, float] | None = None,
+        extra_eval: Callable[[], dict[str, float]] | None = None,
+    ) -> None:
+        self.recipe, self.cfg, self.state = recipe, cfg, state
+        self.extra_eval = extra_eval
+        self.eval_policy, self.eval_env = eval_policy, eval_env
+        self.frames, self.updates = 0, 0
+        self.counters: dict[str, float] = dict(counters or {})
+        modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
+        self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
+        wall = 0.0
+        if cfg.resume is not None:
+            payload = load_checkpoint(cfg.resume, recipe=recipe, shapes=self.shapes)
+            for name, obj in state.items():
+                obj.load_state_dict(payload["state"][name])
+            self.frames, self.updates = payload["frames"], payload["updates"]
+            self.counters.update(payload["counters"])
+            wall = payload["wall_time_s"]
+            set_rng_state(payload["rng"])
+        self.run = Run(
+            recipe, cfg, total=cfg.total_frames, start_frames=self.frames, start_wall_s=wall
+        )
+        self.goal = GOALS.get(cfg.env)
+        self.eval: tuple[float, float] = (math.nan, math.nan)
+        self.eval_frames = -1
+        self.time_to_goal: float | None = None
+        self.last_return = math.nan
+        self.timers: dict[str, float] = defaultdict(float)
+        self.interrupted = False
+        self._next_eval = (self.frames // cfg.eval_every + 1) * cfg.eval_every
+        self._next_log = 0
+        self._next_checkpoint = (self.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self._previous_sigterm: Any = None
+
+    @property
+    def remaining(self) -> int:
+        """Frames still to collect."""
+        return max(0, self.cfg.total_frames - self.frames)
+
+    def __enter__(self) -> Trainer:
+        self._previous_sigterm = signal.signal(signal.SIGTERM, _raise_interrupt)
+        return self
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        error: BaseException | None,
+        trace: TracebackType | None,
+    ) -> bool:
+        signal.signal(signal.SIGTERM, self._previous_sigterm)
+        if kind is not None and issubclass(kind, KeyboardInterrupt):
+            self.interrupted = True
+            return True
+        return False
+
+    @contextmanager
+    def time(self, name: str) -> Iterator[None]:
+        """Add the block's wall time to ``time/<name>_s``."""
+        tick = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timers[name] += time.perf_counter() - tick
+
+    def timed(self, items: Iterable[T], name: str) -> Iterator[T]:
+        """``items``, with the time spent producing each one added to ``time/<name>_s``."""
+        iterator = iter(items)
+        while True:
+            with self.time(name):
+                try:
+                    item = next(iterator)
+                except StopIteration:
+                    return
+            yield item
+
+    def step(
+        self,
+        batch: TensorDictBase | None,
+        metrics: dict[str, float] | None = None,
+        *,
+        frames: int | None = None,
+        updates: int = 0,
+    ) -> None:
+        """Count a batch's frames (``batch.numel()`` unless ``frames``) and ``updates``, note
+        the returns of the episodes it finished, and, when due, log ``metrics`` (every
+        ``--log-every`` frames), evaluate and checkpoint."""
+        if frames is None:
+            if batch is None:
+                raise ValueError("step() needs a batch or frames=")
+            frames = batch.numel()
+        self.frames += frames
+        self.updates += updates
+        if batch is not None and ("next", "episode_reward") in batch.keys(True):
+            done = batch.get(("next", "done")).squeeze(-1)
+            if done.any():
+                returns = batch.get(("next", "episode_reward")).squeeze(-1)[done]
+                self.last_return = returns.double().mean().item()
+        if metrics is not None and self.frames >= self._next_log:
+            self._next_log = (self.frames // self.cfg.log_every + 1) * self.cfg.log_every
+            logged = {"train/episode_return": self.last_return, **metrics}
+            logged.update({f"time/{k}_s": v for k, v in self.timers.items()})
+            logged["time/fps"] = self.frames / max(self.run.elapsed(), 1e-9)
+            self.run.log(self.frames, logged)
+        self.run.progress(self.frames, ret=self.last_return, eval=self.eval[0])
+        if self.frames >= self._next_eval:
+            self.evaluate()
+            self._next_eval = (self.frames // self.cfg.eval_every + 1) * self.cfg.eval_every
+        if self.frames >= self._next_checkpoint:
+            self.save()
+            step = self.cfg.checkpoint_every
+            self._next_checkpoint = (self.frames // step + 1) * step
+
+    def evaluate(self) -> tuple[float, float]:
+        """Mean and std of the deterministic policy's return over ``--eval-episodes``; also
+        logs what ``extra_eval()`` reports, under ``eval/``."""
+        logged: dict[str, float] = {}
+        with self.time("eval"):
+            if self.eval_env is not None:
+                mean, std = evaluate(
+                    self.eval_policy, self.eval_env, max_steps=episode_limit(self.cfg.env)
+                )
+                self.eval = (mean, std)
+                logged = {"eval/return_mean": mean, "eval/return_std": std}
+            if self.extra_eval is not None:
+                logged.update({f"eval/{k}": v for k, v in self.extra_eval().items()})
+        self.eval_frames = self.frames
+        wall = self.run.elapsed()
+        goal_met = self.goal is not None and self.eval[0] >= self.goal
+        if self.time_to_goal is None and goal_met:
+            self.time_to_goal = wall
+        self.run.log(self.frames, {**logged, "time/wall_s": wall})
+        return self.eval
+
+    def save(self) -> None:
+        """Write ``checkpoint.pt`` in the run directory (atomically)."""
+        save_checkpoint(
+            self.run.checkpoint_path,
+            {
+                "recipe": self.recipe,
+                "shapes": self.shapes,
+                "state": {name: obj.state_dict() for name, obj in self.state.items()},
+                "frames": self.frames,
+                "updates": self.updates,
+                "counters": self.counters,
+                "wall_time_s": self.run.elapsed(),
+                "rng": rng_state(),
+            },
+        )
+
+    def finish(self, **extra: Any) -> dict[str, Any]:
+        """Checkpoint, evaluate once more unless stopped or just done, write and print the
+        summary; return it."""
+        self.save()
+        if not self.interrupted and self.eval_frames != self.frames:
+            self.evaluate()
+        wall = self.run.elapsed()
+        summary = {
+            "env": self.cfg.env,
+            "frames": self.frames,
+            "updates": self.updates,
+            "wall_time_s": wall,
+            "fps": self.frames / max(wall, 1e-9),
+            "eval_return_mean": None if math.isnan(self.eval[0]) else self.eval[0],
+            "eval_return_std": None if math.isnan(self.eval[1]) else self.eval[1],
+            "goal": self.goal,
+            "time_to_goal_s": self.time_to_goal,
+            "interrupted": self.interrupted,
+            **{f"time_{k}_s": v for k, v in self.timers.items()},
+            **extra,
+        }
+        summary = self.run.finish(summary)
+        print(format_summary(summary))
+        return summary
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The summary as indented ``key: value`` lines, floats to 4 significant digits."""
+    lines = [
+        f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}" for k, v in summary.items()
+    ]
+    return "summary:\n" + "\n".join(lines)

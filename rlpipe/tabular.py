@@ -171,3 +171,41 @@ def policy_iteration(
 def greedy_policy(Q: torch.Tensor) -> torch.Tensor:
     """``argmax_a Q(s, a)`` per state (``[S]`` int64); ties go to the lowest action index."""
     return Q.argmax(-1)
+
+
+def pair_weights(keys: torch.Tensor) -> torch.Tensor:
+    """``1 / count`` of each row's key among the batch's rows (``keys``: ``[B]`` or ``[B, k]``).
+
+    As ``_weight`` of a ``half_mse`` loss on a table, it turns one SGD step on a batch into
+    ``x(key) += alpha * (mean of the key's targets - x(key))`` for every key present: the
+    tabular update applied once per key, however many envs hit it in the same step.
+    """
+    rows = keys.reshape(keys.shape[0], -1)
+    _, inverse, counts = torch.unique(rows, dim=0, return_inverse=True, return_counts=True)
+    return 1.0 / counts[inverse].double()
+
+
+def optimal_actions(Q: torch.Tensor, *, atol: float = 1e-9) -> torch.Tensor:
+    """``[S, A]`` bool: the actions whose value is within ``atol`` of the best in each state."""
+    return Q.max(-1, keepdim=True).values - atol <= Q
+
+
+def is_optimal(policy: torch.Tensor, Q_star: torch.Tensor, terminal: torch.Tensor) -> bool:
+    """Whether the ``[S]`` greedy actions are optimal under ``Q_star`` in every non-terminal cell
+    (in terminal cells every action exits alike)."""
+    good = optimal_actions(Q_star).gather(-1, policy.long().unsqueeze(-1)).squeeze(-1)
+    return bool(good[~terminal.bool()].all())
+
+
+def q_table(qnet: torch.nn.Module) -> torch.Tensor:
+    """The ``[S, A]`` table (float64) of a ``rlpipe.models.make_q_table`` network."""
+    weight = next(qnet.parameters())
+    return weight.detach().T.double().cpu()
+
+
+def compare_q(Q: torch.Tensor, star: TabularSolution, terminal: torch.Tensor) -> dict[str, float]:
+    """max |Q - Q*| over every cell and action, and whether Q's greedy policy is optimal."""
+    return {
+        "max_abs_q_error": float((Q - star.Q).abs().max()),
+        "greedy_optimal": float(is_optimal(Q.argmax(-1), star.Q, terminal)),
+    }

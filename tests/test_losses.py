@@ -349,7 +349,7 @@ def test_bad_term_options():
     actor = fixed_actor()
     with pytest.raises(ValueError, match="epsilon must be in"):
         losses.ClippedSurrogate(actor, epsilon=1.5)
-    with pytest.raises(ValueError, match="loss must be 'mse' or 'huber'"):
+    with pytest.raises(ValueError, match="loss must be 'mse', 'huber' or 'half_mse', got 'l3'"):
         losses.ValueLoss(value_of_first_feature(), loss="l3")
     with pytest.raises(ValueError, match="target must be one of"):
         losses.TDLoss(make_q_table(envs.make_env("maze")), gamma=0.5, target="expected")

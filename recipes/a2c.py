@@ -1,0 +1,142 @@
+"""A2C: synchronous advantage actor-critic, the one-process counterpart of A3C.
+
+``--num-envs`` environments step together for ``--t-max`` steps; the batch gets n-step targets
+(``--targets nstep``, A3C's, bootstrapped from V(s_T) unless terminated) or GAE, and one
+gradient step of the A2C composition
+
+    PolicyGradient + value_coef * ValueLoss - entropy_coef * Entropy
+
+updates actor and critic. The collector holds the same policy object, so the next batch is
+collected with the new weights.
+
+    python recipes/a2c.py
+    python recipes/a2c.py --env CartPole-v1
+    python recipes/a2c.py --env cartpole-swingup --targets gae --total-frames 2000000
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import nn
+from torchrl.collectors import Collector
+
+from rlpipe import losses
+from rlpipe.estimators import NStepEstimator, gae
+from rlpipe.models import make_critic, make_policy
+from rlpipe.options import OptionError, check_range, cli
+from rlpipe.run import (
+    EnvOptions,
+    Trainer,
+    check_env_options,
+    check_positive,
+    make_envs,
+    prepare,
+    whole_batches,
+)
+
+RECIPE = "a2c"
+
+
+@dataclass
+class Options(EnvOptions):
+    total_frames: int = 400_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the deterministic policy every this many frames."""
+    num_envs: int = 32
+    """Environments stepped together; a batch is num_envs * t_max frames."""
+    t_max: int = 8
+    """Steps per env per update: the n of the n-step targets."""
+    targets: Literal["nstep", "gae"] = "nstep"
+    """nstep: A3C's n-step returns; gae: generalised advantage estimation (--lmbda)."""
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    lmbda: float = 0.95
+    """GAE's lambda in [0, 1] (--targets gae only)."""
+    lr: float = 1e-3
+    """Learning rate."""
+    optimizer: Literal["rmsprop", "adam"] = "rmsprop"
+    """rmsprop (alpha 0.99, eps 1e-5, as A3C) or adam."""
+    value_coef: float = 0.5
+    """Weight of the critic's squared error."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Clip each update's gradient to this global norm."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the actor and of the critic."""
+
+
+def check(cfg: Options) -> None:
+    check_env_options(cfg)
+    check_positive(cfg, "num_envs", "t_max")
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
+    for name in ("lr", "max_grad_norm"):
+        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
+    for name in ("value_coef", "entropy_coef"):
+        check_range(name, getattr(cfg, name), low=0.0)
+    if not cfg.hidden or min(cfg.hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+
+
+def make_optimizer(params: Any, kind: str, lr: float) -> torch.optim.Optimizer:
+    """RMSProp with A3C's settings (alpha 0.99, eps 1e-5), or Adam."""
+    if kind == "rmsprop":
+        return torch.optim.RMSprop(params, lr=lr, alpha=0.99, eps=1e-5)
+    return torch.optim.Adam(params, lr=lr)
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train A2C; return the summary (also written to summary.json in the run directory)."""
+    check(cfg)
+    prepare(cfg)
+    env, eval_env = make_envs(cfg, cfg.num_envs)
+    actor = make_policy(env, hidden=cfg.hidden)
+    critic = make_critic(env, hidden=cfg.hidden)
+    model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
+    optimizer = make_optimizer(model.parameters(), cfg.optimizer, cfg.lr)
+    estimator = (
+        NStepEstimator(gamma=cfg.gamma, critic=critic)
+        if cfg.targets == "nstep"
+        else gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)
+    )
+    loss = losses.a2c(actor, critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"model": model, "optimizer": optimizer},
+        eval_policy=actor,
+        eval_env=eval_env,
+    )
+    if trainer.remaining:
+        collector = Collector(
+            env,
+            actor,
+            frames_per_batch=cfg.num_envs * cfg.t_max,
+            total_frames=whole_batches(trainer.remaining, cfg.num_envs * cfg.t_max),
+            env_device="cpu",
+            policy_device=cfg.device,
+            storing_device=cfg.device,
+            auto_register_policy_transforms=False,
+        )
+        with trainer:
+            for batch in trainer.timed(collector, "collect"):
+                with trainer.time("update"):
+                    estimator(batch)
+                    out = loss(batch)
+                    optimizer.zero_grad(set_to_none=True)
+                    losses.total(out).backward()
+                    grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+                    optimizer.step()
+                stats = {**losses.metrics(out), "train/grad_norm": float(grad_norm)}
+                trainer.step(batch, stats, updates=1)
+        collector.shutdown()
+    return trainer.finish()
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

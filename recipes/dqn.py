@@ -1,0 +1,265 @@
+"""DQN (Mnih et al. 2015): replay buffer, frozen target network, Huber loss, epsilon-greedy.
+
+``--num-envs`` environments each take one step per collection under an epsilon-greedy policy
+(TorchRL's ``EGreedyModule``, epsilon decaying linearly from ``--eps-start`` to ``--eps-end``
+over ``--eps-frames``). The transitions go into a TorchRL replay buffer (TensorDict storage in
+memory, or memory-mapped on disk with ``--buffer-storage memmap``; uniform or, with
+``--prioritized``, proportional prioritized sampling), and after ``--learning-starts`` frames
+every collection is followed by ``--updates-per-batch`` gradient steps on
+
+    TDLoss: huber(Q(s, a), r + gamma (1 - terminated) max_a' Q'(s', a'))
+
+with Q' the frozen target network, copied every ``--target-period`` updates (or moved softly
+with ``--tau``). ``--double`` takes a* = argmax Q(s', .) from the online network (Double DQN);
+``--dueling`` splits the network into V(s) and A(s, a) heads.
+
+A buffer entry holds what the loss reads, nothing else: observation, action, next observation,
+reward and terminated (53 bytes for a cart-pole transition). The buffer is not checkpointed
+(it can be large); a resumed run refills it for ``--learning-starts`` frames before learning.
+
+    python recipes/dqn.py
+    python recipes/dqn.py --env CartPole-v1 --double --dueling
+    python recipes/dqn.py --prioritized --buffer-storage memmap
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    PrioritizedSampler,
+    TensorDictReplayBuffer,
+)
+from torchrl.modules import EGreedyModule
+
+from rlpipe import losses
+from rlpipe.models import is_discrete, make_q_network
+from rlpipe.options import OptionError, check_range, cli
+from rlpipe.run import (
+    EnvOptions,
+    Trainer,
+    check_env_options,
+    check_positive,
+    make_envs,
+    prepare,
+    whole_batches,
+)
+
+RECIPE = "dqn"
+
+STORED_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "terminated"),
+)
+"""What a replay-buffer entry holds: exactly what ``TDLoss`` reads."""
+
+
+@dataclass
+class Options(EnvOptions):
+    total_frames: int = 300_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the greedy policy every this many frames."""
+    num_envs: int = 8
+    """Environments stepped together; each collection is one step of each."""
+    updates_per_batch: int = 1
+    """Gradient steps after each collection of num_envs frames."""
+    batch_size: int = 128
+    """Transitions per gradient step."""
+    buffer_size: int = 100_000
+    """Replay buffer capacity in transitions (the oldest are overwritten)."""
+    buffer_storage: Literal["memory", "memmap"] = "memory"
+    """memory: tensors in RAM; memmap: memory-mapped files under the run directory, so a
+    buffer larger than RAM lives on disk."""
+    prioritized: bool = False
+    """Proportional prioritized replay (Schaul et al. 2016) with importance weights."""
+    priority_alpha: float = 0.6
+    """How strongly priorities skew sampling (0: uniform)."""
+    priority_beta: float = 0.4
+    """Importance-weight exponent (1: full correction)."""
+    learning_starts: int = 5_000
+    """Frames collected before the first gradient step."""
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    lr: float = 1e-3
+    """Adam's learning rate."""
+    target_period: int = 500
+    """Copy the online network into the target every this many updates."""
+    tau: float | None = None
+    """Instead of periodic copies, move the target by this fraction every update (Polyak)."""
+    double: bool = False
+    """Double DQN targets."""
+    dueling: bool = False
+    """Dueling network: Q = V + A - mean(A)."""
+    loss: Literal["huber", "mse"] = "huber"
+    """TD loss: huber (smooth L1, DQN's) or mse."""
+    eps_start: float = 1.0
+    """Initial exploration rate."""
+    eps_end: float = 0.05
+    """Final exploration rate."""
+    eps_frames: int = 50_000
+    """Frames over which epsilon decays linearly."""
+    max_grad_norm: float = 10.0
+    """Clip each gradient step to this global norm."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the Q-network."""
+
+
+def check(cfg: Options) -> None:
+    check_env_options(cfg)
+    if cfg.env.startswith("cartpole-") and cfg.discrete_actions == 0:
+        raise OptionError(
+            "DQN needs discrete actions: --discrete-actions must be >= 2 for the cart-pole "
+            "tasks, got 0 (the continuous force)"
+        )
+    check_positive(
+        cfg,
+        "num_envs",
+        "updates_per_batch",
+        "batch_size",
+        "buffer_size",
+        "target_period",
+        "eps_frames",
+    )
+    if cfg.learning_starts < 0:
+        raise OptionError(f"--learning-starts must be >= 0, got {cfg.learning_starts}")
+    if cfg.batch_size > cfg.buffer_size:
+        raise OptionError(
+            f"--batch-size {cfg.batch_size} cannot exceed --buffer-size {cfg.buffer_size}"
+        )
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    for name in ("lr", "max_grad_norm"):
+        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
+    for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+    if cfg.tau is not None:
+        check_range("tau", cfg.tau, low=0.0, high=1.0, low_open=True)
+    if not cfg.hidden or min(cfg.hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+
+
+def make_buffer(cfg: Options, run_dir: Path) -> TensorDictReplayBuffer:
+    """The replay buffer the options ask for (memory or memmap storage, uniform or prioritized)."""
+    storage: LazyTensorStorage | LazyMemmapStorage
+    if cfg.buffer_storage == "memmap":
+        storage = LazyMemmapStorage(cfg.buffer_size, scratch_dir=run_dir / "replay")
+    else:
+        storage = LazyTensorStorage(cfg.buffer_size, device=cfg.device)
+    sampler = (
+        PrioritizedSampler(cfg.buffer_size, alpha=cfg.priority_alpha, beta=cfg.priority_beta)
+        if cfg.prioritized
+        else None
+    )
+    kwargs = {"sampler": sampler} if sampler is not None else {}
+    return TensorDictReplayBuffer(storage=storage, batch_size=cfg.batch_size, **kwargs)
+
+
+def transitions(batch: TensorDictBase) -> TensorDictBase:
+    """A collected ``[envs, time]`` batch as flat buffer entries holding ``STORED_KEYS`` only."""
+    return batch.reshape(-1).select(*STORED_KEYS)
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train DQN; return the summary (also written to summary.json in the run directory)."""
+    check(cfg)
+    prepare(cfg)
+    env, eval_env = make_envs(cfg, cfg.num_envs)
+    if not is_discrete(env):
+        raise OptionError(f"DQN needs discrete actions; {cfg.env} has a continuous action space")
+    qnet = make_q_network(env, hidden=cfg.hidden, dueling=cfg.dueling).to(cfg.device)
+    target = losses.TargetNetwork(qnet, period=cfg.target_period, tau=cfg.tau)
+    exploration = EGreedyModule(
+        env.action_spec,
+        eps_init=cfg.eps_start,
+        eps_end=cfg.eps_end,
+        annealing_num_steps=cfg.eps_frames,
+    ).to(cfg.device)
+    policy = TensorDictSequential(qnet, exploration)
+    loss = losses.dqn(qnet, target, gamma=cfg.gamma, double=cfg.double, loss=cfg.loss)
+    optimizer = torch.optim.Adam(qnet.parameters(), lr=cfg.lr)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"qnet": qnet, "target": target, "exploration": exploration, "optimizer": optimizer},
+        eval_policy=qnet,
+        eval_env=eval_env,
+    )
+    target.calls = trainer.updates
+    buffer = make_buffer(cfg, trainer.run.dir)
+    learning_starts = trainer.frames + cfg.learning_starts if cfg.resume else cfg.learning_starts
+    out: TensorDictBase | None = None
+    if trainer.remaining:
+        collector = Collector(
+            env,
+            policy,
+            frames_per_batch=cfg.num_envs,
+            total_frames=whole_batches(trainer.remaining, cfg.num_envs),
+            env_device="cpu",
+            policy_device=cfg.device,
+            storing_device=cfg.device,
+            auto_register_policy_transforms=False,
+        )
+        with trainer:
+            for batch in trainer.timed(collector, "collect"):
+                with trainer.time("buffer"):
+                    buffer.extend(transitions(batch))
+                exploration.step(batch.numel())
+                updates = 0
+                if trainer.frames + batch.numel() >= learning_starts:
+                    with trainer.time("update"):
+                        for _ in range(cfg.updates_per_batch):
+                            out = gradient_step(buffer, loss, qnet, optimizer, cfg)
+                            target.update()
+                            updates += 1
+                stats = {"train/epsilon": exploration.eps.item(), "train/buffer": len(buffer)}
+                if out is not None:
+                    stats.update(losses.metrics(out))
+                trainer.step(batch, stats, updates=updates)
+        collector.shutdown()
+    return trainer.finish(
+        buffer_bytes_per_transition=bytes_per_transition(buffer),
+    )
+
+
+def gradient_step(
+    buffer: TensorDictReplayBuffer,
+    loss: losses.LossSum,
+    qnet: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    cfg: Options,
+) -> TensorDictBase:
+    """One sampled minibatch, one optimizer step; priorities updated when prioritized."""
+    sample = buffer.sample().to(cfg.device)
+    out = loss(sample)
+    optimizer.zero_grad(set_to_none=True)
+    losses.total(out).backward()
+    torch.nn.utils.clip_grad_norm_(qnet.parameters(), cfg.max_grad_norm)
+    optimizer.step()
+    if cfg.prioritized:
+        buffer.update_tensordict_priority(sample)
+    return out
+
+
+def bytes_per_transition(buffer: TensorDictReplayBuffer) -> float | None:
+    """Bytes the storage holds per transition slot (None before anything was stored)."""
+    storage = buffer.storage
+    if len(storage) == 0:
+        return None
+    data = storage._storage
+    nbytes = sum(t.numel() * t.element_size() for t in data.values(True, True))
+    return nbytes / storage.max_size
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

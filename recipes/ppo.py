@@ -1,0 +1,183 @@
+"""PPO: proximal policy optimisation (Schulman et al. 2017), clipped or with an adaptive KL penalty.
+
+Each iteration collects ``--num-envs * --steps-per-env`` frames with the current policy, computes
+GAE advantages and value targets once, then runs ``--epochs`` passes of shuffled minibatches
+over the batch, minimising
+
+    --variant clip:  ClippedSurrogate(epsilon) + value_coef * ValueLoss - entropy_coef * Entropy
+    --variant kl:    Surrogate + KLPenalty(beta, adapted towards target_kl)
+                     + value_coef * ValueLoss - entropy_coef * Entropy
+
+(``rlpipe.losses.ppo_clip`` / ``ppo_kl``). The ratio's denominator is the behaviour policy's
+``action_log_prob`` and the KL's old distribution is rebuilt from the parameters the collector
+stored, so the batch is never re-evaluated under the old weights.
+
+    python recipes/ppo.py
+    python recipes/ppo.py --env CartPole-v1
+    python recipes/ppo.py --env cartpole-swingup --variant kl
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torch import nn
+from torchrl.collectors import Collector
+
+from rlpipe import losses
+from rlpipe.estimators import gae
+from rlpipe.models import make_critic, make_policy
+from rlpipe.options import OptionError, check_range, cli
+from rlpipe.run import (
+    EnvOptions,
+    Trainer,
+    check_env_options,
+    check_positive,
+    make_envs,
+    prepare,
+    whole_batches,
+)
+
+RECIPE = "ppo"
+
+
+@dataclass
+class Options(EnvOptions):
+    total_frames: int = 400_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the deterministic policy every this many frames."""
+    variant: Literal["clip", "kl"] = "clip"
+    """clip: the clipped surrogate; kl: the surrogate with an adaptive KL penalty."""
+    num_envs: int = 16
+    """Environments stepped together."""
+    steps_per_env: int = 64
+    """Steps each env takes per iteration; a batch is num_envs * steps_per_env frames."""
+    epochs: int = 4
+    """Passes over each batch."""
+    minibatch_size: int = 256
+    """Frames per gradient step; must divide the batch."""
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    lmbda: float = 0.95
+    """GAE's lambda in [0, 1]."""
+    lr: float = 1e-3
+    """Adam's learning rate."""
+    epsilon: float = 0.2
+    """Clip range of the probability ratio (--variant clip), in (0, 1)."""
+    beta: float = 1.0
+    """Initial KL penalty weight (--variant kl)."""
+    target_kl: float = 0.01
+    """KL the penalty's weight is adapted towards (--variant kl)."""
+    value_coef: float = 0.5
+    """Weight of the critic's squared error."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Clip each gradient step to this global norm."""
+    normalize_advantage: bool = True
+    """Standardise the advantages of each batch (mean 0, std 1)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the actor and of the critic."""
+
+
+def check(cfg: Options) -> None:
+    check_env_options(cfg)
+    check_positive(cfg, "num_envs", "steps_per_env", "epochs", "minibatch_size")
+    batch = cfg.num_envs * cfg.steps_per_env
+    if batch % cfg.minibatch_size:
+        raise OptionError(
+            f"--minibatch-size {cfg.minibatch_size} must divide the batch of --num-envs * "
+            f"--steps-per-env = {batch} frames"
+        )
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
+    check_range("epsilon", cfg.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
+    for name in ("lr", "max_grad_norm", "target_kl"):
+        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
+    for name in ("beta", "value_coef", "entropy_coef"):
+        check_range(name, getattr(cfg, name), low=0.0)
+    if not cfg.hidden or min(cfg.hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+
+
+def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:
+    common = {"value_coef": cfg.value_coef, "entropy_coef": cfg.entropy_coef}
+    if cfg.variant == "clip":
+        return losses.ppo_clip(actor, critic, epsilon=cfg.epsilon, **common)
+    return losses.ppo_kl(actor, critic, beta=cfg.beta, target_kl=cfg.target_kl, **common)
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train PPO; return the summary (also written to summary.json in the run directory)."""
+    check(cfg)
+    prepare(cfg)
+    env, eval_env = make_envs(cfg, cfg.num_envs)
+    actor = make_policy(env, hidden=cfg.hidden)
+    critic = make_critic(env, hidden=cfg.hidden)
+    model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    advantage = gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)
+    loss = make_loss(actor, critic, cfg)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"model": model, "optimizer": optimizer, "loss": loss},
+        eval_policy=actor,
+        eval_env=eval_env,
+    )
+    frames_per_batch = cfg.num_envs * cfg.steps_per_env
+    if trainer.remaining:
+        collector = Collector(
+            env,
+            actor,
+            frames_per_batch=frames_per_batch,
+            total_frames=whole_batches(trainer.remaining, frames_per_batch),
+            env_device="cpu",
+            policy_device=cfg.device,
+            storing_device=cfg.device,
+            auto_register_policy_transforms=False,
+        )
+        with trainer:
+            for batch in trainer.timed(collector, "collect"):
+                with trainer.time("update"):
+                    stats = update(batch, advantage, loss, model, optimizer, cfg)
+                trainer.step(batch, stats, updates=steps(cfg))
+        collector.shutdown()
+    return trainer.finish()
+
+
+def steps(cfg: Options) -> int:
+    """Gradient steps per iteration."""
+    return cfg.epochs * (cfg.num_envs * cfg.steps_per_env // cfg.minibatch_size)
+
+
+def update(
+    batch: Any,
+    advantage: Any,
+    loss: losses.LossSum,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    cfg: Options,
+) -> dict[str, float]:
+    """GAE on the batch, then ``epochs`` passes of minibatch steps; the last step's metrics."""
+    with torch.no_grad():
+        advantage(batch)
+    flat = batch.reshape(-1)
+    if cfg.normalize_advantage:
+        adv = flat.get("advantage")
+        flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+    for _ in range(cfg.epochs):
+        for index in torch.randperm(flat.numel(), device=flat.device).split(cfg.minibatch_size):
+            out = loss(flat[index])
+            optimizer.zero_grad(set_to_none=True)
+            losses.total(out).backward()
+            grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+    return {**losses.metrics(out), "train/grad_norm": float(grad_norm)}
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

@@ -1,0 +1,133 @@
+"""Tabular Q-learning (Watkins 1989) on the grid maze, checked against the exact Q*.
+
+The Q-table is ``rlpipe.models.make_q_table``: a bias-free linear map of the one-hot cell, so
+one SGD step of size alpha on the ``half_mse`` TD loss is the tabular update
+
+    Q(s, a) += alpha * (r + gamma (1 - terminated) max_a' Q(s', a') - Q(s, a)).
+
+``--num-envs`` mazes each take one epsilon-greedy step per collection (TorchRL ``Collector``
+and ``EGreedyModule``); transitions of the same (s, a) in one batch are averaged
+(``rlpipe.tabular.pair_weights``), so every pair gets at most one update of size alpha per
+step. alpha decays linearly from ``--alpha`` to ``--alpha-end`` over the run. Q* comes from
+value iteration on the maze's exact model; the log and summary report max |Q - Q*| and whether
+the greedy policy is optimal.
+
+    python recipes/q_learning.py
+    python recipes/q_learning.py --slip 0.2 --total-frames 1000000
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.modules import EGreedyModule
+
+from rlpipe import losses
+from rlpipe.models import make_q_table
+from rlpipe.options import check_range, cli
+from rlpipe.run import (
+    MazeOptions,
+    Trainer,
+    check_maze_options,
+    check_positive,
+    linear,
+    make_maze,
+    prepare,
+    whole_batches,
+)
+from rlpipe.tabular import compare_q, pair_weights, q_table, value_iteration
+
+RECIPE = "q_learning"
+
+
+@dataclass
+class Options(MazeOptions):
+    total_frames: int = 200_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the greedy policy (and compare Q with Q*) every this many frames."""
+    num_envs: int = 16
+    """Mazes stepped together."""
+    alpha: float = 0.5
+    """Initial step size in (0, 1]."""
+    alpha_end: float = 0.05
+    """Step size at the end of the run (linear decay), in (0, 1]."""
+    eps_start: float = 0.5
+    """Initial exploration rate."""
+    eps_end: float = 0.1
+    """Final exploration rate."""
+    eps_frames: int = 100_000
+    """Frames over which epsilon decays linearly."""
+
+
+def check(cfg: Options) -> None:
+    check_maze_options(cfg, RECIPE)
+    check_positive(cfg, "num_envs", "eps_frames")
+    for name in ("alpha", "alpha_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
+    for name in ("eps_start", "eps_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train tabular Q-learning; return the summary (also written to summary.json)."""
+    check(cfg)
+    prepare(cfg)
+    env = make_maze(cfg, cfg.num_envs, cfg.seed)
+    eval_env = make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6)
+    model = env.base_env.model
+    star = value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma)
+    qnet = make_q_table(env)
+    exploration = EGreedyModule(
+        env.action_spec,
+        eps_init=cfg.eps_start,
+        eps_end=cfg.eps_end,
+        annealing_num_steps=cfg.eps_frames,
+    )
+    loss = losses.q_learning(qnet, gamma=cfg.gamma)
+    optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
+        eval_policy=qnet,
+        eval_env=eval_env,
+        extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
+    )
+    if trainer.remaining:
+        collector = Collector(
+            env,
+            TensorDictSequential(qnet, exploration),
+            frames_per_batch=cfg.num_envs,
+            total_frames=whole_batches(trainer.remaining, cfg.num_envs),
+            auto_register_policy_transforms=False,
+        )
+        with trainer:
+            for batch in trainer.timed(collector, "collect"):
+                with trainer.time("update"):
+                    flat = batch.reshape(-1)
+                    cells = flat.get("observation").argmax(-1)
+                    flat.set("_weight", pair_weights(torch.stack([cells, flat["action"]], -1)))
+                    alpha = linear(cfg.alpha, cfg.alpha_end, trainer.frames / cfg.total_frames)
+                    optimizer.param_groups[0]["lr"] = alpha
+                    out = loss(flat)
+                    optimizer.zero_grad(set_to_none=True)
+                    losses.total(out).backward()
+                    optimizer.step()
+                exploration.step(batch.numel())
+                stats = {
+                    **losses.metrics(out),
+                    "train/alpha": alpha,
+                    "train/epsilon": exploration.eps.item(),
+                }
+                trainer.step(batch, stats, updates=1)
+        collector.shutdown()
+    return trainer.finish(**compare_q(q_table(qnet), star, model.terminal))
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

@@ -1,0 +1,137 @@
+"""REINFORCE (Williams 1992) with causality and an optional baseline.
+
+Each iteration plays one whole episode in each of ``--num-envs`` environments (a TorchRL
+rollout that stops when every env has finished its first episode; steps an env takes after
+its episode ended are masked out). Every step is weighted by its return-to-go (causality: a
+reward never credits actions taken after it),
+
+    A_t = G_t - b(s_t),   G_t = r_t + gamma r_{t+1} + ... (to the end of the episode)
+
+with ``--baseline none`` (b = 0), ``mean`` (the batch's mean return-to-go) or ``critic`` (a
+learned V(s), regressed on G_t by ``reinforce_with_critic``), and one gradient step on
+``PolicyGradient`` follows. REINFORCE is Monte Carlo: it needs whole episodes, so it uses
+rollouts rather than a fixed-size collector, whose batches cut episodes.
+
+    python recipes/reinforce.py
+    python recipes/reinforce.py --baseline mean --env maze
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from rlpipe import losses
+from rlpipe.estimators import MonteCarloEstimator
+from rlpipe.models import make_critic, make_policy
+from rlpipe.options import OptionError, check_range, cli
+from rlpipe.run import (
+    EnvOptions,
+    Trainer,
+    check_env_options,
+    check_positive,
+    episode_limit,
+    make_envs,
+    prepare,
+)
+
+RECIPE = "reinforce"
+
+
+@dataclass
+class Options(EnvOptions):
+    env: str = "CartPole-v1"
+    """Environment id: maze, cartpole-balance, cartpole-balance_sparse, cartpole-swingup,
+    cartpole-swingup_sparse or CartPole-v1."""
+    total_frames: int = 500_000
+    """Environment steps to train for (the steps of the episodes used)."""
+    eval_every: int = 25_000
+    """Evaluate the deterministic policy every this many frames."""
+    num_envs: int = 16
+    """Episodes per iteration, played side by side."""
+    baseline: Literal["none", "mean", "critic"] = "critic"
+    """What is subtracted from the return-to-go: nothing, its batch mean, or a learned V(s)."""
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    lr: float = 1e-3
+    """Adam's learning rate."""
+    value_coef: float = 0.5
+    """Weight of the critic's squared error (--baseline critic)."""
+    normalize_advantage: bool = True
+    """Divide each batch's advantages by their standard deviation (a step size, not a
+    baseline: the mean is left in)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the policy (and of the critic)."""
+
+
+def check(cfg: Options) -> None:
+    check_env_options(cfg)
+    check_positive(cfg, "num_envs")
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_range("lr", cfg.lr, low=0.0, low_open=True)
+    check_range("value_coef", cfg.value_coef, low=0.0)
+    if not cfg.hidden or min(cfg.hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+
+
+def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
+    """``[N, T, 1]`` mask of each row's steps up to and including its first ``done``."""
+    done = rollout.get(("next", "done"))
+    return (done.long().cumsum(-2) - done.long()) == 0
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train REINFORCE; return the summary (also written to summary.json in the run directory)."""
+    check(cfg)
+    prepare(cfg)
+    env, eval_env = make_envs(cfg, cfg.num_envs)
+    actor = make_policy(env, hidden=cfg.hidden)
+    modules = {"actor": actor}
+    if cfg.baseline == "critic":
+        critic = make_critic(env, hidden=cfg.hidden)
+        modules["critic"] = critic
+        estimator = MonteCarloEstimator(gamma=cfg.gamma, baseline=critic)
+        loss = losses.reinforce_with_critic(actor, critic, value_coef=cfg.value_coef)
+    else:
+        estimator = MonteCarloEstimator(gamma=cfg.gamma, baseline=cfg.baseline, mask_key="valid")
+        loss = losses.reinforce(actor)
+    model = nn.ModuleDict(modules).to(cfg.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"model": model, "optimizer": optimizer},
+        eval_policy=actor,
+        eval_env=eval_env,
+    )
+    with trainer:
+        while trainer.remaining:
+            with trainer.time("collect"), torch.no_grad():
+                rollout = env.rollout(
+                    episode_limit(cfg.env),
+                    actor,
+                    break_when_any_done=False,
+                    break_when_all_done=True,
+                    auto_cast_to_device=True,
+                )
+            with trainer.time("update"):
+                rollout.set("valid", first_episodes(rollout))
+                estimator(rollout)
+                batch = rollout[rollout.get("valid").squeeze(-1)].to(cfg.device)
+                if cfg.normalize_advantage:
+                    adv = batch.get("advantage")
+                    batch.set("advantage", adv / adv.std().clamp_min(1e-8))
+                out = loss(batch)
+                optimizer.zero_grad(set_to_none=True)
+                losses.total(out).backward()
+                optimizer.step()
+            trainer.step(batch, losses.metrics(out), updates=1)
+    return trainer.finish()
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

@@ -1,0 +1,133 @@
+"""Tabular SARSA (Rummery & Niranjan 1994) on the grid maze: on-policy TD control.
+
+The update uses the next action the epsilon-greedy policy actually takes,
+
+    Q(s, a) += alpha * (r + gamma (1 - terminated) Q(s', a') - Q(s, a)),
+
+so the loop is written with the env's own step: choose a in s, step, choose a' in s' (the
+action the next step will take), update, move on. ``env.step_and_maybe_reset`` resets finished
+mazes; for them a' is drawn in the final cell s' (it only matters for a truncated episode,
+where SARSA bootstraps). Same table, step sizes, averaging of repeated pairs and exact Q* as
+``q_learning.py``. SARSA learns the value of its epsilon-greedy policy, so its Q approaches Q*
+only as epsilon decays; the summary reports max |Q - Q*| and whether the greedy policy is
+optimal.
+
+    python recipes/sarsa.py
+    python recipes/sarsa.py --slip 0.2
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.modules import EGreedyModule
+
+from rlpipe import losses
+from rlpipe.models import make_q_table
+from rlpipe.options import check_range, cli
+from rlpipe.run import (
+    MazeOptions,
+    Trainer,
+    check_maze_options,
+    check_positive,
+    linear,
+    make_maze,
+    prepare,
+)
+from rlpipe.tabular import compare_q, pair_weights, q_table, value_iteration
+
+RECIPE = "sarsa"
+
+
+@dataclass
+class Options(MazeOptions):
+    total_frames: int = 200_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the greedy policy (and compare Q with Q*) every this many frames."""
+    num_envs: int = 16
+    """Mazes stepped together."""
+    alpha: float = 0.5
+    """Initial step size in (0, 1]."""
+    alpha_end: float = 0.05
+    """Step size at the end of the run (linear decay), in (0, 1]."""
+    eps_start: float = 0.5
+    """Initial exploration rate."""
+    eps_end: float = 0.01
+    """Final exploration rate (SARSA's Q tends to Q* as epsilon goes to 0)."""
+    eps_frames: int = 150_000
+    """Frames over which epsilon decays linearly."""
+
+
+def check(cfg: Options) -> None:
+    check_maze_options(cfg, RECIPE)
+    check_positive(cfg, "num_envs", "eps_frames")
+    for name in ("alpha", "alpha_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
+    for name in ("eps_start", "eps_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train tabular SARSA; return the summary (also written to summary.json)."""
+    check(cfg)
+    prepare(cfg)
+    env = make_maze(cfg, cfg.num_envs, cfg.seed)
+    eval_env = make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6)
+    model = env.base_env.model
+    star = value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma)
+    qnet = make_q_table(env)
+    exploration = EGreedyModule(
+        env.action_spec,
+        eps_init=cfg.eps_start,
+        eps_end=cfg.eps_end,
+        annealing_num_steps=cfg.eps_frames,
+    )
+    policy = TensorDictSequential(qnet, exploration)
+    loss = losses.sarsa(qnet, gamma=cfg.gamma)
+    optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
+        eval_policy=qnet,
+        eval_env=eval_env,
+        extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
+    )
+    with trainer, torch.no_grad():
+        td = policy(env.reset())
+        while trainer.remaining:
+            with trainer.time("collect"):
+                td, root = env.step_and_maybe_reset(td)
+                policy(root)
+                done = td.get(("next", "done")).squeeze(-1)
+                next_action = root.get("action").clone()
+                if done.any():
+                    final = policy(td.get("next").select("observation").clone())
+                    next_action[done] = final.get("action")[done]
+                td.set(("next", "action"), next_action)
+            with trainer.time("update"), torch.enable_grad():
+                cells = td.get("observation").argmax(-1)
+                td.set("_weight", pair_weights(torch.stack([cells, td.get("action")], -1)))
+                alpha = linear(cfg.alpha, cfg.alpha_end, trainer.frames / cfg.total_frames)
+                optimizer.param_groups[0]["lr"] = alpha
+                out = loss(td)
+                optimizer.zero_grad(set_to_none=True)
+                losses.total(out).backward()
+                optimizer.step()
+            exploration.step(td.numel())
+            stats = {
+                **losses.metrics(out),
+                "train/alpha": alpha,
+                "train/epsilon": exploration.eps.item(),
+            }
+            trainer.step(td, stats, updates=1)
+            td = root
+    return trainer.finish(**compare_q(q_table(qnet), star, model.terminal))
+
+
+if __name__ == "__main__":
+    cli(main, Options, description=__doc__)

@@ -1,0 +1,229 @@
+"""The learning recipes: tiny runs on every env they support, options, logs, checkpoints,
+resume, determinism and clean stops."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from rlpipe.options import OptionError
+from tests.conftest import load_recipe
+
+CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
+POLICY_ENVS = [
+    ("CartPole-v1", {}),
+    ("cartpole-balance", {}),
+    CONTINUOUS,
+    ("maze", {}),
+]
+TINY = {
+    "a2c": {"num_envs": 4, "t_max": 8},
+    "ppo": {"num_envs": 4, "steps_per_env": 16, "minibatch_size": 32, "epochs": 2},
+    "reinforce": {"num_envs": 2},
+    "dqn": {"num_envs": 4, "learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
+    "q_learning": {"num_envs": 4},
+    "sarsa": {"num_envs": 4},
+    "td_evaluation": {"num_envs": 4},
+}
+CASES = [
+    *[(name, env, extra) for name in ("a2c", "ppo", "reinforce") for env, extra in POLICY_ENVS],
+    *[(name, env, {}) for name in ("dqn",) for env in ("CartPole-v1", "cartpole-balance", "maze")],
+    *[(name, "maze", {}) for name in ("q_learning", "sarsa", "td_evaluation")],
+]
+SUMMARY_KEYS = {"algorithm", "env", "frames", "wall_time_s", "eval_return_mean", "eval_return_std"}
+
+
+def options(name, tmp_path, **overrides):
+    recipe = load_recipe(name)
+    settings = {
+        "total_frames": 256,
+        "eval_every": 128,
+        "eval_episodes": 2,
+        "log_every": 64,
+        "no_progress": True,
+        "log_dir": tmp_path / name,
+        **TINY[name],
+    }
+    if "hidden" in recipe.Options.__dataclass_fields__:
+        settings["hidden"] = (16,)
+    settings.update(overrides)
+    return recipe, recipe.Options(**settings)
+
+
+def metrics(log_dir):
+    rows = (log_dir / "metrics.csv").read_text().splitlines()
+    assert rows[0] == "frames,wall_time_s,key,value"
+    out: dict[str, list[tuple[int, float]]] = {}
+    for row in rows[1:]:
+        frames, _, key, value = row.split(",")
+        out.setdefault(key, []).append((int(frames), float(value)))
+    return out
+
+
+@pytest.mark.parametrize(("name", "env", "extra"), CASES)
+def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
+    recipe, cfg = options(name, tmp_path, env=env, **extra)
+    summary = recipe.main(cfg)
+    assert set(summary) >= SUMMARY_KEYS
+    assert summary["algorithm"] == name and summary["env"] == env
+    assert summary["frames"] >= 256
+    assert summary["updates"] >= 1
+    assert json.loads((cfg.log_dir / "summary.json").read_text()) == summary
+    assert json.loads((cfg.log_dir / "config.json").read_text())["recipe"] == name
+    assert (cfg.log_dir / "checkpoint.pt").is_file()
+    logged = metrics(cfg.log_dir)
+    assert any(key.startswith("loss/") for key in logged)
+    assert any(key.startswith("time/") for key in logged)
+    if name != "td_evaluation":
+        assert isinstance(summary["eval_return_mean"], float)
+        assert "eval/return_mean" in logged
+    else:
+        assert summary["eval_return_mean"] is None
+        assert "eval/mc_max_abs_error" in logged
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides", "message"),
+    [
+        ("a2c", {"lr": -1.0}, r"--lr must be in \(0, inf\), got -1.0"),
+        ("ppo", {"gamma": 1.5}, r"--gamma must be in \[0, 1\], got 1.5"),
+        ("ppo", {"minibatch_size": 48}, r"--minibatch-size 48 must divide .* = 64 frames"),
+        ("reinforce", {"env": "pong"}, r"--env must be one of maze, .*, got 'pong'"),
+        ("a2c", {"env": "maze", "backend": "mujoco"}, r"--backend applies to the cartpole"),
+        ("ppo", {"env": "cartpole-balance", "backend": "numpy"}, r"must be one of mujoco, dm_"),
+        ("dqn", {"env": "cartpole-balance", "discrete_actions": 0}, r"DQN needs discrete actions"),
+        ("dqn", {"batch_size": 2000}, r"--batch-size 2000 cannot exceed --buffer-size 1000"),
+        ("q_learning", {"env": "CartPole-v1"}, r"needs the maze's finite state space"),
+        ("sarsa", {"alpha": 0.0}, r"--alpha must be in \(0, 1\]"),
+        ("td_evaluation", {"start": "top"}, r"--start must be one of nonterminal"),
+        ("a2c", {"threads": 0}, r"--threads must be an int >= 1"),
+    ],
+)
+def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
+    recipe, cfg = options(name, tmp_path, **overrides)
+    with pytest.raises(OptionError, match=message):
+        recipe.main(cfg)
+    assert not (tmp_path / name).exists()
+
+
+def test_same_seed_same_metrics(tmp_path):
+    runs = []
+    for i in range(2):
+        recipe, cfg = options("ppo", tmp_path, env="CartPole-v1", log_dir=tmp_path / f"run{i}")
+        recipe.main(cfg)
+        runs.append({k: v for k, v in metrics(cfg.log_dir).items() if not k.startswith("time/")})
+    assert runs[0] == runs[1]
+    assert runs[0]["loss/policy"]
+
+
+def test_resume_continues_frames_optimizer_and_log(tmp_path):
+    recipe, cfg = options("a2c", tmp_path, env="CartPole-v1", total_frames=256)
+    first = recipe.main(cfg)
+    saved = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)
+    assert saved["frames"] == first["frames"] and saved["state"]["optimizer"]["state"]
+    _, more = options(
+        "a2c", tmp_path, env="CartPole-v1", total_frames=512, resume=cfg.log_dir / "checkpoint.pt"
+    )
+    more.log_dir = None
+    second = recipe.main(more)
+    assert second["log_dir"] == str(cfg.log_dir)
+    assert second["frames"] == 512 and second["updates"] == 2 * first["updates"]
+    assert second["wall_time_s"] > first["wall_time_s"]
+    frames = [f for f, _ in metrics(cfg.log_dir)["train/episode_return"]]
+    assert frames == sorted(frames) and frames[0] < 256 < frames[-1]
+    resumed = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)
+    steps = [s["step"].item() for s in resumed["state"]["optimizer"]["state"].values()]
+    assert steps == [second["updates"]] * len(steps)
+
+
+def test_checkpoints_of_another_recipe_or_shape_are_refused(tmp_path):
+    recipe, cfg = options("a2c", tmp_path, env="CartPole-v1")
+    recipe.main(cfg)
+    checkpoint = cfg.log_dir / "checkpoint.pt"
+    ppo, other = options("ppo", tmp_path, env="CartPole-v1", resume=checkpoint)
+    with pytest.raises(OptionError, match="written by recipe 'a2c', not 'ppo'"):
+        ppo.main(other)
+    _, wider = options("a2c", tmp_path, env="CartPole-v1", resume=checkpoint, hidden=(32,))
+    with pytest.raises(OptionError, match="its networks do not match these options"):
+        recipe.main(wider)
+
+
+def test_dqn_prioritized_memmap_run_keeps_transitions_small(tmp_path):
+    recipe, cfg = options(
+        "dqn",
+        tmp_path,
+        env="cartpole-balance",
+        prioritized=True,
+        buffer_storage="memmap",
+        double=True,
+        dueling=True,
+    )
+    summary = recipe.main(cfg)
+    assert summary["buffer_bytes_per_transition"] <= 128
+    assert any((cfg.log_dir / "replay").rglob("*.memmap"))
+
+
+def test_memmap_buffer_past_its_capacity_lives_on_disk(tmp_path):
+    dqn = load_recipe("dqn")
+    import envs
+
+    cfg = dqn.Options(buffer_size=5000, batch_size=64, buffer_storage="memmap")
+    buffer = dqn.make_buffer(cfg, tmp_path)
+    env = envs.make_env("cartpole-balance", num_envs=64, seed=0, discrete_actions=3)
+    rollout = env.rollout(200, break_when_any_done=False)
+    buffer.extend(dqn.transitions(rollout))
+    assert len(buffer) == 5000
+    files = list((tmp_path / "replay").rglob("*.memmap"))
+    on_disk = sum(f.stat().st_size for f in files)
+    assert on_disk >= 5000 * 53
+    latest = dqn.transitions(rollout)[-5000:]
+    stored = buffer.storage.get(torch.arange(5000))
+    assert set(stored["observation"].view(-1).tolist()) <= set(
+        latest["observation"].view(-1).tolist()
+    )
+    assert buffer.sample()["observation"].shape == (64, 5)
+
+
+def test_ctrl_c_checkpoints_summarises_and_exits_cleanly(tmp_path, root):
+    log_dir = tmp_path / "stopped"
+    command = [
+        sys.executable,
+        str(root / "recipes" / "ppo.py"),
+        "--env",
+        "CartPole-v1",
+        "--total-frames",
+        "100000000",
+        "--no-progress",
+        "--log-dir",
+        str(log_dir),
+    ]
+    process = subprocess.Popen(command, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    deadline = time.monotonic() + 60
+    while not (log_dir / "metrics.csv").exists() or (log_dir / "metrics.csv").stat().st_size < 500:
+        assert time.monotonic() < deadline, "the run never logged"
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=60) == 0
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["interrupted"] is True and 0 < summary["frames"] < 100_000_000
+    saved = torch.load(log_dir / "checkpoint.pt", weights_only=True)
+    assert saved["frames"] == summary["frames"]
+
+
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_help_lists_the_options(name, root):
+    result = subprocess.run(
+        [sys.executable, str(root / "recipes" / f"{name}.py"), "--help"],
+        capture_output=True,
+        text=True,
+        cwd=root,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    for flag in ("--env", "--total-frames", "--seed", "--device", "--resume", "--log-dir"):
+        assert flag in result.stdout
