@@ -25,7 +25,7 @@ from torchrl.collectors import Collector
 
 from rlpipe import losses
 from rlpipe.estimators import NStepEstimator, gae
-from rlpipe.models import make_critic, make_policy
+from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
@@ -109,13 +109,13 @@ def main(cfg: Options) -> dict[str, Any]:
         RECIPE,
         cfg,
         state={"model": model, "optimizer": optimizer},
-        eval_policy=actor,
+        eval_policy=fast_policy(actor),
         eval_env=eval_env,
     )
     if trainer.remaining:
         collector = Collector(
             env,
-            actor,
+            fast_policy(actor),
             frames_per_batch=cfg.num_envs * cfg.t_max,
             total_frames=whole_batches(trainer.remaining, cfg.num_envs * cfg.t_max),
             env_device="cpu",

@@ -28,7 +28,7 @@ from torchrl.collectors import Collector
 
 from rlpipe import losses
 from rlpipe.estimators import gae
-from rlpipe.models import make_critic, make_policy
+from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
@@ -125,14 +125,14 @@ def main(cfg: Options) -> dict[str, Any]:
         RECIPE,
         cfg,
         state={"model": model, "optimizer": optimizer, "loss": loss},
-        eval_policy=actor,
+        eval_policy=fast_policy(actor),
         eval_env=eval_env,
     )
     frames_per_batch = cfg.num_envs * cfg.steps_per_env
     if trainer.remaining:
         collector = Collector(
             env,
-            actor,
+            fast_policy(actor),
             frames_per_batch=frames_per_batch,
             total_frames=whole_batches(trainer.remaining, frames_per_batch),
             env_device="cpu",

@@ -27,7 +27,7 @@ from torch import nn
 
 from rlpipe import losses
 from rlpipe.estimators import MonteCarloEstimator
-from rlpipe.models import make_critic, make_policy
+from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
@@ -105,7 +105,7 @@ def main(cfg: Options) -> dict[str, Any]:
         RECIPE,
         cfg,
         state={"model": model, "optimizer": optimizer},
-        eval_policy=actor,
+        eval_policy=fast_policy(actor),
         eval_env=eval_env,
     )
     with trainer:
@@ -113,7 +113,7 @@ def main(cfg: Options) -> dict[str, Any]:
             with trainer.time("collect"), torch.no_grad():
                 rollout = env.rollout(
                     episode_limit(cfg.env),
-                    actor,
+                    fast_policy(actor),
                     break_when_any_done=False,
                     break_when_all_done=True,
                     auto_cast_to_device=True,

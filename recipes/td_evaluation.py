@@ -11,8 +11,9 @@ step from ``ValueLoss(loss="half_mse")`` with SGD on a one-hot linear table. Wit
 ``--alpha-schedule visits`` (default) each visit of a cell moves its value by N(s)^-power,
 N(s) its visits so far: power 1 (``--mc-power``'s default) makes Monte Carlo's V(s) exactly the
 average of the returns seen from s; TD(0) converges far faster with a slower decay
-(``--td-power`` 0.85; polynomial steps, Even-Dar & Mansour 2003). With ``linear``, visits of a cell in one batch
-are averaged and alpha decays linearly from ``--alpha`` to ``--alpha-end``. Episodes are
+(``--td-power`` 0.85; polynomial steps, Even-Dar & Mansour 2003). With ``linear``, visits of
+a cell in one batch are averaged and alpha decays linearly from ``--alpha`` to
+``--alpha-end``. Episodes are
 truncated at ``--max-steps`` (a truncated return would bias Monte Carlo; at 1000 steps under
 the random policy practically none is).
 The policy is epsilon-greedy on Q* (``--policy epsilon-optimal``, default) or uniform random

@@ -12,10 +12,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from torch import nn
 from torchrl.data import Bounded, Categorical
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import (
     MLP,
     ActorValueOperator,
@@ -109,6 +112,48 @@ def make_policy(
     spec = env.action_spec_unbatched
     out = int(spec.n) if isinstance(spec, Categorical) else 2 * int(spec.shape[-1])
     return _policy_head(env, _mlp(observation_size(env), out, hidden), "observation", continuous)
+
+
+class CategoricalSampler(TensorDictModuleBase):
+    """What a categorical ``make_policy`` actor writes (``logits``, ``action``,
+    ``action_log_prob``), computed directly from its network: about 5x cheaper per call than
+    the ``ProbabilisticActor`` path, which matters when a collector calls it every step.
+
+    It shares the actor's parameters; samples under exploration, takes the argmax under
+    ``ExplorationType.DETERMINISTIC`` (the distribution's mode, as the actor does). Losses keep
+    using the actor itself (``get_dist``).
+    """
+
+    def __init__(self, actor: ProbabilisticActor) -> None:
+        super().__init__()
+        head = actor.module[0]
+        if actor.out_keys[-1] != "action_log_prob" or "logits" not in head.out_keys:
+            raise ValueError("CategoricalSampler needs a categorical make_policy actor")
+        self.net = head.module
+        self.in_keys = list(head.in_keys)
+        self.out_keys = ["logits", "action", "action_log_prob"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        logits = self.net(tensordict.get(self.in_keys[0]))
+        if exploration_type() == ExplorationType.DETERMINISTIC:
+            action = logits.argmax(-1)
+        else:
+            probs = logits.softmax(-1)
+            flat = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1)
+            action = flat.reshape(probs.shape[:-1])
+        log_prob = F.log_softmax(logits, -1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        tensordict.set("logits", logits)
+        tensordict.set("action", action)
+        tensordict.set("action_log_prob", log_prob)
+        return tensordict
+
+
+def fast_policy(actor: ProbabilisticActor) -> TensorDictModuleBase:
+    """The cheapest module that acts as ``actor`` does: ``CategoricalSampler`` for a categorical
+    policy, the actor itself otherwise."""
+    if actor.module[-1].distribution_class is torch.distributions.Categorical:
+        return CategoricalSampler(actor)
+    return actor
 
 
 def make_critic(env: EnvBase, *, hidden: Hidden = (64, 64)) -> ValueOperator:

@@ -6,7 +6,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import envs
 from rlpipe.models import (
+    CategoricalSampler,
     DuelingHead,
+    fast_policy,
     make_actor_critic,
     make_critic,
     make_policy,
@@ -70,3 +72,30 @@ def test_q_table_starts_at_zero_and_reads_q_of_the_cell():
     td = env.reset()
     td["observation"] = torch.nn.functional.one_hot(torch.tensor([7]), 11).float()
     assert table(td)["action_value"][0].tolist() == [0.0, 0.0, 3.0, 0.0]
+
+
+def test_categorical_sampler_acts_as_the_actor_does():
+    env = envs.make_env("CartPole-v1", num_envs=4, seed=0)
+    actor = make_policy(env, hidden=(8,))
+    sampler = fast_policy(actor)
+    assert isinstance(sampler, CategoricalSampler)
+    assert set(sampler.parameters()) == set(actor.parameters())
+    td = env.reset()
+    out = sampler(td.clone())
+    dist = actor.get_dist(td.clone())
+    torch.testing.assert_close(out["logits"], actor(td.clone())["logits"])
+    torch.testing.assert_close(out["action_log_prob"], dist.log_prob(out["action"]))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        greedy = sampler(td.clone())["action"]
+        torch.testing.assert_close(greedy, actor(td.clone())["action"])
+    torch.manual_seed(0)
+    big = td[:1].expand(20000).clone()
+    frequency = sampler(big)["action"].float().mean()
+    expected = dist.probs[0, 1]
+    assert abs(frequency - expected) < 0.02
+
+
+def test_fast_policy_keeps_a_continuous_actor():
+    env = envs.make_env("cartpole-balance")
+    actor = make_policy(env, hidden=(8,))
+    assert fast_policy(actor) is actor
