@@ -12,6 +12,7 @@ from envs.cartpole import (
     DMC_TASKS,
     DiscreteActions,
     add_episode_counters,
+    cartpole_observations,
     make_dmc_cartpole,
     make_gym_cartpole,
 )
@@ -123,5 +124,6 @@ __all__ = [
     "MazeGymEnv",
     "MazeModel",
     "MujocoCartpoleEnv",
+    "cartpole_observations",
     "make_env",
 ]

@@ -156,3 +156,26 @@ def make_gym_cartpole(
         GymEnv, "CartPole-v1", categorical_action_encoding=True, device=device
     )
     return add_episode_counters(TransformedEnv(SerialEnv(num_envs, make_one)), max_steps)
+
+
+def cartpole_observations(
+    angle: torch.Tensor,
+    angular_velocity: torch.Tensor,
+    *,
+    cart_position: float = 0.0,
+    cart_velocity: float = 0.0,
+) -> torch.Tensor:
+    """dm-control cart-pole observations ``[..., 5]`` (cart position, cos, sin of the pole
+    angle, cart velocity, angular velocity) for pole ``angle`` (radians, 0 upright) and
+    ``angular_velocity`` (broadcast together), cart position and velocity fixed."""
+    angle, angular_velocity = torch.broadcast_tensors(angle, angular_velocity)
+    return torch.stack(
+        [
+            torch.full_like(angle, cart_position),
+            angle.cos(),
+            angle.sin(),
+            torch.full_like(angle, cart_velocity),
+            angular_velocity,
+        ],
+        dim=-1,
+    ).float()

@@ -30,20 +30,29 @@ from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
     Trainer,
+    budget_help,
     check_env_options,
     check_positive,
     make_envs,
     prepare,
     whole_batches,
+    with_budget,
 )
 
 RECIPE = "a2c"
 
+BUDGETS = {
+    "cartpole-balance": 400_000,
+    "cartpole-swingup": 2_000_000,
+    "cartpole": 1_000_000,
+    "CartPole-v1": 200_000,
+    "maze": 50_000,
+}
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
+
 
 @dataclass
 class Options(EnvOptions):
-    total_frames: int = 400_000
-    """Environment steps to train for."""
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     num_envs: int = 32
@@ -92,6 +101,7 @@ def make_optimizer(params: Any, kind: str, lr: float) -> torch.optim.Optimizer:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train A2C; return the summary (also written to summary.json in the run directory)."""
+    cfg = with_budget(cfg, BUDGETS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -139,4 +149,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")

@@ -42,7 +42,7 @@ from torchrl.collectors import Collector, MultiAsyncCollector
 import envs
 from rlpipe import losses
 from rlpipe.estimators import NStepEstimator
-from rlpipe.models import make_critic, make_policy
+from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     CommonOptions,
@@ -161,16 +161,21 @@ class ActorCritic(nn.Module):
 
 
 class VersionedPolicy(TensorDictModuleBase):
-    """The actor, writing the version of its weights into every step as ``policy_version``."""
+    """The actor, writing the version of its weights into every step as ``policy_version``.
+
+    It acts through ``fast_policy(actor)`` (the same parameters, a cheaper call per step), kept
+    out of the module tree so the weights pushed to workers are the model's alone.
+    """
 
     def __init__(self, model: ActorCritic) -> None:
         super().__init__()
         self.model = model
+        self.__dict__["act"] = fast_policy(model.actor)
         self.in_keys = list(model.actor.in_keys)
         self.out_keys = [*model.actor.out_keys, "policy_version"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        self.model.actor(tensordict)
+        self.act(tensordict)
         version = self.model.version.expand(tensordict.batch_size).clone()
         tensordict.set("policy_version", version)
         return tensordict
@@ -258,7 +263,11 @@ def hogwild_worker(
     estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
     loss = make_loss(local, cfg)
     collector = Collector(
-        env, local.actor, frames_per_batch=env.batch_size[0] * cfg.t_max, total_frames=-1
+        env,
+        fast_policy(local.actor),
+        frames_per_batch=env.batch_size[0] * cfg.t_max,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
     )
     batches = iter(collector)
     while not stop.is_set():
@@ -416,6 +425,7 @@ def _run_collector(
         policy,
         frames_per_batch=cfg.envs_per_worker * cfg.t_max,
         total_frames=cfg.total_frames - state["frames"],
+        auto_register_policy_transforms=False,
     )
 
     def save() -> None:

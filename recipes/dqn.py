@@ -46,14 +46,24 @@ from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
     Trainer,
+    budget_help,
     check_env_options,
     check_positive,
     make_envs,
     prepare,
     whole_batches,
+    with_budget,
 )
 
 RECIPE = "dqn"
+
+BUDGETS = {
+    "cartpole-balance": 150_000,
+    "cartpole": 300_000,
+    "CartPole-v1": 60_000,
+    "maze": 30_000,
+}
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
 
 STORED_KEYS = (
     "observation",
@@ -67,15 +77,13 @@ STORED_KEYS = (
 
 @dataclass
 class Options(EnvOptions):
-    total_frames: int = 300_000
-    """Environment steps to train for."""
     eval_every: int = 20_000
     """Evaluate the greedy policy every this many frames."""
     num_envs: int = 8
     """Environments stepped together; each collection is one step of each."""
-    updates_per_batch: int = 1
+    updates_per_batch: int = 4
     """Gradient steps after each collection of num_envs frames."""
-    batch_size: int = 128
+    batch_size: int = 64
     """Transitions per gradient step."""
     buffer_size: int = 100_000
     """Replay buffer capacity in transitions (the oldest are overwritten)."""
@@ -88,13 +96,13 @@ class Options(EnvOptions):
     """How strongly priorities skew sampling (0: uniform)."""
     priority_beta: float = 0.4
     """Importance-weight exponent (1: full correction)."""
-    learning_starts: int = 5_000
+    learning_starts: int = 1_000
     """Frames collected before the first gradient step."""
     gamma: float = 0.99
     """Discount factor in [0, 1]."""
-    lr: float = 1e-3
+    lr: float = 2.3e-3
     """Adam's learning rate."""
-    target_period: int = 500
+    target_period: int = 128
     """Copy the online network into the target every this many updates."""
     tau: float | None = None
     """Instead of periodic copies, move the target by this fraction every update (Polyak)."""
@@ -106,13 +114,13 @@ class Options(EnvOptions):
     """TD loss: huber (smooth L1, DQN's) or mse."""
     eps_start: float = 1.0
     """Initial exploration rate."""
-    eps_end: float = 0.05
+    eps_end: float = 0.04
     """Final exploration rate."""
-    eps_frames: int = 50_000
+    eps_frames: int = 8_000
     """Frames over which epsilon decays linearly."""
     max_grad_norm: float = 10.0
     """Clip each gradient step to this global norm."""
-    hidden: tuple[int, ...] = (64, 64)
+    hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes of the Q-network."""
 
 
@@ -172,6 +180,7 @@ def transitions(batch: TensorDictBase) -> TensorDictBase:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train DQN; return the summary (also written to summary.json in the run directory)."""
+    cfg = with_budget(cfg, BUDGETS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -262,4 +271,4 @@ def bytes_per_transition(buffer: TensorDictReplayBuffer) -> float | None:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")

@@ -19,7 +19,9 @@ stored, so the batch is never re-evaluated under the old weights.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -33,20 +35,29 @@ from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
     Trainer,
+    budget_help,
     check_env_options,
     check_positive,
     make_envs,
     prepare,
     whole_batches,
+    with_budget,
 )
 
 RECIPE = "ppo"
 
+BUDGETS = {
+    "cartpole-balance": 300_000,
+    "cartpole-swingup": 1_000_000,
+    "cartpole": 1_000_000,
+    "CartPole-v1": 150_000,
+    "maze": 50_000,
+}
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
+
 
 @dataclass
 class Options(EnvOptions):
-    total_frames: int = 400_000
-    """Environment steps to train for."""
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     variant: Literal["clip", "kl"] = "clip"
@@ -112,6 +123,7 @@ def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train PPO; return the summary (also written to summary.json in the run directory)."""
+    cfg = with_budget(cfg, BUDGETS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -149,6 +161,18 @@ def main(cfg: Options) -> dict[str, Any]:
     return trainer.finish()
 
 
+def load_actor_critic(run_dir: Path) -> tuple[Any, Any, Any]:
+    """The trained actor and critic of a PPO run directory, and an env of the run's kind."""
+    config = json.loads((run_dir / "config.json").read_text())
+    fields = {k: v for k, v in config.items() if k in Options.__dataclass_fields__}
+    cfg = Options(**{**fields, "hidden": tuple(fields["hidden"])})
+    env, _ = make_envs(cfg, 1)
+    actor, critic = make_policy(env, hidden=cfg.hidden), make_critic(env, hidden=cfg.hidden)
+    payload = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    nn.ModuleDict({"actor": actor, "critic": critic}).load_state_dict(payload["state"]["model"])
+    return actor, critic, env
+
+
 def steps(cfg: Options) -> int:
     """Gradient steps per iteration."""
     return cfg.epochs * (cfg.num_envs * cfg.steps_per_env // cfg.minibatch_size)
@@ -180,4 +204,4 @@ def update(
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")

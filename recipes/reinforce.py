@@ -32,14 +32,23 @@ from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
     Trainer,
+    budget_help,
     check_env_options,
     check_positive,
     episode_limit,
     make_envs,
     prepare,
+    with_budget,
 )
 
 RECIPE = "reinforce"
+
+BUDGETS = {
+    "CartPole-v1": 500_000,
+    "cartpole": 1_000_000,
+    "maze": 50_000,
+}
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
 
 
 @dataclass
@@ -47,8 +56,6 @@ class Options(EnvOptions):
     env: str = "CartPole-v1"
     """Environment id: maze, cartpole-balance, cartpole-balance_sparse, cartpole-swingup,
     cartpole-swingup_sparse or CartPole-v1."""
-    total_frames: int = 500_000
-    """Environment steps to train for (the steps of the episodes used)."""
     eval_every: int = 25_000
     """Evaluate the deterministic policy every this many frames."""
     num_envs: int = 16
@@ -86,6 +93,7 @@ def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train REINFORCE; return the summary (also written to summary.json in the run directory)."""
+    cfg = with_budget(cfg, BUDGETS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -134,4 +142,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")

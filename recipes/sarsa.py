@@ -126,7 +126,9 @@ def main(cfg: Options) -> dict[str, Any]:
             }
             trainer.step(td, stats, updates=1)
             td = root
-    return trainer.finish(**compare_q(q_table(qnet), star, model.terminal))
+    return trainer.finish(
+        **compare_q(q_table(qnet), star, model.terminal), q_table=q_table(qnet).tolist()
+    )
 
 
 if __name__ == "__main__":

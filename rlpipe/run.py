@@ -9,6 +9,7 @@ files with ``--logger tensorboard``), ``checkpoint.pt`` and ``summary.json``.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -36,6 +37,7 @@ import envs
 from rlpipe.options import OptionError, flag
 
 T = TypeVar("T")
+C = TypeVar("C", bound="CommonOptions")
 
 MAZE_MAX_STEPS = 100
 """Recipes truncate maze episodes here: a poor policy could otherwise wander for ever."""
@@ -55,8 +57,9 @@ class CommonOptions:
     env: str = "cartpole-balance"
     """Environment id: maze, cartpole-balance, cartpole-balance_sparse, cartpole-swingup,
     cartpole-swingup_sparse or CartPole-v1."""
-    total_frames: int = 1_000_000
-    """Environment steps to train for (all workers together)."""
+    total_frames: int | None = None
+    """Environment steps to train for, all workers together (default: the recipe's budget for
+    the env, listed in its --help)."""
     seed: int = 0
     """Seed of the run; workers and envs derive theirs from it."""
     device: str = "cpu"
@@ -80,6 +83,19 @@ class CommonOptions:
     threads: int = 1
     """Torch CPU threads (1 is fastest for these small networks, and leaves the other cores to
     the envs and other processes)."""
+
+
+def with_budget(cfg: C, budgets: dict[str, int]) -> C:
+    """``cfg`` with ``total_frames`` set from ``budgets`` (keyed by env id, or ``"cartpole"``
+    for every cart-pole task) when it was left at None."""
+    if cfg.total_frames is not None or cfg.env not in envs.ENV_IDS:
+        return cfg
+    key = cfg.env if cfg.env in budgets else _family(cfg.env)
+    return dataclasses.replace(cfg, total_frames=budgets[key])
+
+
+def budget_help(budgets: dict[str, int]) -> str:
+    return ", ".join(f"{env} {frames:,}" for env, frames in budgets.items())
 
 
 def check_common(cfg: CommonOptions) -> None:
@@ -431,7 +447,10 @@ class Trainer:
         counters: dict[str, float] | None = None,
         extra_eval: Callable[[], dict[str, float]] | None = None,
     ) -> None:
+        if cfg.total_frames is None:
+            raise ValueError("total_frames is None: resolve it first (rlpipe.run.with_budget)")
         self.recipe, self.cfg, self.state = recipe, cfg, state
+        self.total_frames: int = cfg.total_frames
         self.extra_eval = extra_eval
         self.eval_policy, self.eval_env = eval_policy, eval_env
         self.frames, self.updates = 0, 0
@@ -448,7 +467,7 @@ class Trainer:
             wall = payload["wall_time_s"]
             set_rng_state(payload["rng"])
         self.run = Run(
-            recipe, cfg, total=cfg.total_frames, start_frames=self.frames, start_wall_s=wall
+            recipe, cfg, total=self.total_frames, start_frames=self.frames, start_wall_s=wall
         )
         self.goal = GOALS.get(cfg.env)
         self.eval: tuple[float, float] = (math.nan, math.nan)
@@ -465,7 +484,7 @@ class Trainer:
     @property
     def remaining(self) -> int:
         """Frames still to collect."""
-        return max(0, self.cfg.total_frames - self.frames)
+        return max(0, self.total_frames - self.frames)
 
     def __enter__(self) -> Trainer:
         self._previous_sigterm = signal.signal(signal.SIGTERM, _raise_interrupt)

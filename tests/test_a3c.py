@@ -72,6 +72,39 @@ def test_collector_workers_receive_new_weights(tmp_path):
     assert versions[-1] > versions[0] >= 0 and versions[-1] >= 5
 
 
+def test_pushed_weights_reach_the_workers_sampler():
+    import functools
+
+    from torchrl.collectors import MultiAsyncCollector
+
+    cfg = a3c.Options(**{**TINY, "env": "CartPole-v1"})
+    model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
+    collector = MultiAsyncCollector(
+        [functools.partial(a3c.make_worker_env, cfg, 0)],
+        a3c.VersionedPolicy(model),
+        frames_per_batch=32,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
+    try:
+        batches = iter(collector)
+        assert next(batches)["action"].float().mean() not in (0.0, 1.0)
+        last = model.actor.module[0].module[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.copy_(torch.tensor([0.0, 50.0]))
+            model.version.fill_(7)
+        collector.update_policy_weights_()
+        for _ in range(10):
+            batch = next(batches)
+            if (batch["policy_version"] == 7).all():
+                break
+        assert (batch["policy_version"] == 7).all()
+        assert (batch["action"] == 1).all()
+    finally:
+        collector.shutdown()
+
+
 def test_update_is_the_a2c_composition_and_does_not_accumulate():
     cfg = a3c.Options(**TINY)
     env = a3c.make_worker_env(cfg, 0)

@@ -153,3 +153,15 @@ def test_step_count_episode_reward_and_max_steps_agree_across_backends(backend):
     assert rollout["episode_reward"][0, 5].item() == 0.0
     assert rollout["next", "episode_reward"].dtype == torch.float32
     assert rollout["next", "step_count"].dtype == torch.int64
+
+
+def test_cartpole_observations_match_the_env_layout():
+    env = envs.make_env("cartpole-balance", num_envs=1, seed=0)
+    qpos = np.array([0.3, 0.7])
+    qvel = np.array([-0.2, 1.5])
+    env.base_env.set_physics_state(0, qpos, qvel)
+    observed = env.base_env._observation()["observation"][0]
+    built = envs.cartpole_observations(
+        torch.tensor(0.7), torch.tensor(1.5), cart_position=0.3, cart_velocity=-0.2
+    )
+    torch.testing.assert_close(built, observed, atol=1e-6, rtol=0)

@@ -60,6 +60,19 @@ def test_notebook_runs_and_checks_the_chapter_numbers(root, name):
     assert float(checked.group(2)) == pytest.approx(0.629, abs=1e-3)
 
 
+def test_learning_notebook_runs_and_checks_its_estimates(root):
+    nb = _execute(root / "notebooks" / "learning_value_functions.ipynb")
+    out = _stdout(nb)
+    errors = re.search(r"max \|V - V\^pi\|: MC ([\d.]+), TD\(0\) ([\d.]+)", out)
+    assert errors is not None
+    assert float(errors.group(1)) < 0.2 and float(errors.group(2)) < 0.2
+    q = re.search(r"Q-learning slip 0.0: max \|Q - Q\*\| = ([\d.]+), greedy optimal: True", out)
+    assert q is not None and float(q.group(1)) < 0.1
+    assert re.search(r"SARSA      slip 0.0: .*greedy optimal: True", out)
+    critic = re.search(r"V\(upright, at rest\) = ([-\d.]+), V\(hanging.*\) = ([-\d.]+)", out)
+    assert critic is not None and float(critic.group(1)) > float(critic.group(2))
+
+
 def test_every_notebook_is_listed(root):
-    listed = {"value_functions.ipynb"}
+    listed = {"value_functions.ipynb", "learning_value_functions.ipynb"}
     assert {p.name for p in _notebooks(root)} == listed

@@ -227,3 +227,14 @@ def test_help_lists_the_options(name, root):
     assert result.returncode == 0, result.stderr
     for flag in ("--env", "--total-frames", "--seed", "--device", "--resume", "--log-dir"):
         assert flag in result.stdout
+
+
+def test_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path):
+    ppo, cfg = options("ppo", tmp_path, env="cartpole-swingup")
+    ppo.main(cfg)
+    actor, critic, env = ppo.load_actor_critic(cfg.log_dir)
+    saved = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)["state"]["model"]
+    for key, value in actor.state_dict().items():
+        torch.testing.assert_close(value, saved[f"actor.{key}"])
+    td = critic(actor(env.reset()))
+    assert td["state_value"].shape == (1, 1) and td["action"].shape == (1,)
