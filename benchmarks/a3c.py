@@ -2,7 +2,8 @@
 
 Runs ``recipes/a3c.py`` with its defaults (cartpole-balance) for each mode and worker count, as a
 subprocess, sampling the resident (RSS) and proportional (PSS) memory of the main process and of
-each worker every 0.5 s. Prints a table and writes ``results/a3c.md`` and ``results/a3c.json``.
+each worker every 0.5 s; then the synchronous ``recipes/a2c.py`` (one process) on the same budget
+and evaluation period. Prints a table and writes ``results/a3c.md`` and ``results/a3c.json``.
 
     python benchmarks/a3c.py
     python benchmarks/a3c.py --workers 2 --modes hogwild --total-frames 200000
@@ -33,7 +34,9 @@ class Options:
     workers: list[int] = field(default_factory=lambda: [1, 2])
     """Worker counts to run."""
     total_frames: int | None = None
-    """Frames per run (default: the recipe's default)."""
+    """Frames per run (default: the A3C recipe's default)."""
+    a2c: bool = True
+    """Also run the synchronous a2c.py on the same budget."""
     out_dir: Path = RESULTS
     """Where a3c.md and a3c.json are written."""
 
@@ -79,21 +82,26 @@ def _sample(pid: int, peaks: dict[str, Any], done: threading.Event) -> None:
         peaks["total_pss"] = max(peaks["total_pss"], main_pss + sum(pss))
 
 
+def load_a3c_default(name: str) -> Any:
+    """A default of ``recipes/a3c.py``'s options."""
+    sys.path.insert(0, str(ROOT))
+    from recipes.a3c import Options as A3COptions
+
+    return A3COptions.__dataclass_fields__[name].default
+
+
 def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]:
     log_dir = Path(tempfile.mkdtemp(prefix=f"a3c-{mode}-{workers}-"))
-    command = [
-        sys.executable,
-        str(ROOT / "recipes" / "a3c.py"),
-        "--mode",
-        mode,
-        "--workers",
-        str(workers),
-        "--log-dir",
-        str(log_dir),
-        "--no-progress",
-    ]
-    if total_frames is not None:
-        command += ["--total-frames", str(total_frames)]
+    if mode == "a2c":
+        frames = total_frames or load_a3c_default("total_frames")
+        command = [sys.executable, str(ROOT / "recipes" / "a2c.py"), "--total-frames", str(frames)]
+        command += ["--eval-every", str(load_a3c_default("eval_every"))]
+    else:
+        command = [sys.executable, str(ROOT / "recipes" / "a3c.py"), "--mode", mode]
+        command += ["--workers", str(workers)]
+        if total_frames is not None:
+            command += ["--total-frames", str(total_frames)]
+    command += ["--log-dir", str(log_dir), "--no-progress"]
     peaks = dict.fromkeys(
         ("main_rss", "main_pss", "worker_rss", "worker_pss", "total_rss", "total_pss"), 0
     )
@@ -122,7 +130,7 @@ def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]
         "process_time_s": time.perf_counter() - start,
         "fps": summary["fps"],
         "updates_per_s": summary["updates"] / summary["wall_time_s"],
-        "time_to_eval_950_s": summary["time_to_eval_950_s"],
+        "time_to_eval_950_s": summary.get("time_to_eval_950_s", summary.get("time_to_goal_s")),
         "final_eval_return": summary["eval_return_mean"],
         "eval_curve": [(int(f), float(t), float(v)) for f, t, _, v in evals],
         **{f"peak_{k}_mb": v / 1024 for k, v in peaks.items()},
@@ -164,13 +172,18 @@ def main(cfg: Options) -> list[dict[str, Any]]:
                 f"{record['final_eval_return']:.1f}, 950 at {record['time_to_eval_950_s']}",
                 flush=True,
             )
+    if cfg.a2c:
+        record = run_one("a2c", 1, cfg.total_frames)
+        records.append(record)
+        print(f"a2c: {record['fps']:,.0f} frames/s, 950 at {record['time_to_eval_950_s']}")
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     (cfg.out_dir / "a3c.json").write_text(json.dumps(records, indent=2))
     text = table(records)
     (cfg.out_dir / "a3c.md").write_text(
         "# A3C on cartpole-balance (recipe defaults), this 2-core machine\n\n"
         "`python benchmarks/a3c.py`. Wall time counts from the recipe's start (workers' start-up "
-        "included); memory is sampled every 0.5 s.\n\n" + text + "\n"
+        "included); memory is sampled every 0.5 s. The a2c row is `recipes/a2c.py` (one process, "
+        "its own defaults) on A3C's budget and evaluation period.\n\n" + text + "\n"
     )
     print(text)
     return records

@@ -45,9 +45,11 @@ from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
-    CommonOptions,
+    EnvOptions,
     Run,
-    check_common,
+    check_env_options,
+    env_kwargs,
+    episode_limit,
     evaluate,
     load_checkpoint,
     parameter_shapes,
@@ -62,7 +64,7 @@ RECIPE = "a3c"
 
 
 @dataclass
-class Options(CommonOptions):
+class Options(EnvOptions):
     total_frames: int = 600_000
     """Environment steps to train for, all workers together."""
     eval_every: int = 50_000
@@ -92,16 +94,10 @@ class Options(CommonOptions):
     """Hidden layer sizes of the actor and of the critic."""
     max_restarts: int = 3
     """How many times dead hogwild workers are restarted before the run stops."""
-    backend: Literal["mujoco", "dm_control"] = "mujoco"
-    """Cart-pole tasks: step the envs with rlpipe's batched MuJoCo backend or TorchRL's
-    DMControlEnv (the same physics, about 20-30x slower in a collector)."""
-    discrete_actions: int | None = None
-    """Cart-pole tasks: act with K evenly spaced force levels in [-1, 1] (default: 3, which
-    learns balance here far faster than a continuous force); 0: the continuous force."""
 
 
 def check(cfg: Options) -> None:
-    check_common(cfg)
+    check_env_options(cfg)
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
     for name in ("lr", "max_grad_norm"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
@@ -112,30 +108,11 @@ def check(cfg: Options) -> None:
             raise OptionError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     if cfg.max_restarts < 0:
         raise OptionError(f"--max-restarts must be >= 0, got {cfg.max_restarts}")
-    if cfg.backend != "mujoco" and not cfg.env.startswith("cartpole-"):
-        raise OptionError(f"--backend applies to the cartpole-* envs only, not {cfg.env!r}")
-    if cfg.discrete_actions is not None and not cfg.env.startswith("cartpole-"):
-        raise OptionError(
-            f"--discrete-actions applies to the cartpole-* envs only, not {cfg.env!r}"
-        )
-    if cfg.discrete_actions is not None and (cfg.discrete_actions == 1 or cfg.discrete_actions < 0):
-        raise OptionError(f"--discrete-actions must be 0 or >= 2, got {cfg.discrete_actions}")
     if not cfg.hidden or min(cfg.hidden) < 1:
         raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
 
 
 # ---- environment and model ---------------------------------------------------------------------
-
-
-def env_kwargs(cfg: Options) -> dict[str, Any]:
-    """Per-env options: the maze is truncated (a bad policy could wander forever)."""
-    if cfg.env == "maze":
-        return {"max_steps": 100}
-    if cfg.env.startswith("cartpole-"):
-        levels = 3 if cfg.discrete_actions is None else cfg.discrete_actions
-        backend = {"backend": cfg.backend}
-        return {**backend, "discrete_actions": levels} if levels else backend
-    return {}
 
 
 def worker_seed(cfg: Options, rank: int) -> int:
@@ -164,7 +141,9 @@ class VersionedPolicy(TensorDictModuleBase):
     """The actor, writing the version of its weights into every step as ``policy_version``.
 
     It acts through ``fast_policy(actor)`` (the same parameters, a cheaper call per step), kept
-    out of the module tree so the weights pushed to workers are the model's alone.
+    out of the module tree so the weights pushed to workers are the model's alone. The version
+    is read before acting: workers' weights live in shared memory and can change during a step,
+    so the tag is the oldest version the action may come from.
     """
 
     def __init__(self, model: ActorCritic) -> None:
@@ -175,8 +154,8 @@ class VersionedPolicy(TensorDictModuleBase):
         self.out_keys = [*model.actor.out_keys, "policy_version"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        self.act(tensordict)
         version = self.model.version.expand(tensordict.batch_size).clone()
+        self.act(tensordict)
         tensordict.set("policy_version", version)
         return tensordict
 
@@ -306,9 +285,6 @@ def main(cfg: Options) -> dict[str, Any]:
         set_rng_state(payload["rng"])
         start.update({k: payload[k] for k in ("frames", "updates", "optimizer", "shared")})
     run = Run(RECIPE, cfg, total=cfg.total_frames, start_frames=start["frames"])
-    max_eval_steps = (
-        1000 if cfg.env.startswith("cartpole-") else 500 if cfg.env == "CartPole-v1" else 100
-    )
     state: dict[str, Any] = {
         "frames": start["frames"],
         "updates": start["updates"],
@@ -321,7 +297,7 @@ def main(cfg: Options) -> dict[str, Any]:
     error: str | None = None
 
     def do_eval() -> None:
-        mean, std = evaluate(model.actor, eval_env, max_steps=max_eval_steps)
+        mean, std = evaluate(fast_policy(model.actor), eval_env, max_steps=episode_limit(cfg.env))
         state["eval"], state["eval_frames"] = (mean, std), state["frames"]
         run.log(
             state["frames"],
@@ -463,7 +439,8 @@ def _run_collector(
             returns = finished_returns(batch)
             if returns:
                 state["last_return"] = sum(returns) / len(returns)
-            if state["updates"] % 10 == 0:
+            if state["frames"] >= state.setdefault("next_log", 0):
+                state["next_log"] = (state["frames"] // cfg.log_every + 1) * cfg.log_every
                 run.log(
                     state["frames"],
                     {
@@ -621,14 +598,16 @@ def _run_hogwild(
                     state["last_return"] = sum(returns) / len(returns)
             state["frames"], state["updates"] = frames.value, updates.value
             model.version.fill_(state["updates"])
-            run.log(
-                state["frames"],
-                {
-                    "train/episode_return": state["last_return"],
-                    "train/updates": state["updates"],
-                    "time/fps": state["frames"] / run.elapsed(),
-                },
-            )
+            if state["frames"] >= state.setdefault("next_log", 0):
+                state["next_log"] = (state["frames"] // cfg.log_every + 1) * cfg.log_every
+                run.log(
+                    state["frames"],
+                    {
+                        "train/episode_return": state["last_return"],
+                        "train/updates": state["updates"],
+                        "time/fps": state["frames"] / run.elapsed(),
+                    },
+                )
             run.progress(
                 state["frames"],
                 ret=state["last_return"],

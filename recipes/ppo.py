@@ -38,6 +38,7 @@ from rlpipe.run import (
     budget_help,
     check_env_options,
     check_positive,
+    linear,
     make_envs,
     prepare,
     whole_batches,
@@ -76,6 +77,8 @@ class Options(EnvOptions):
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
+    anneal_lr: bool = False
+    """Decay the learning rate linearly to 0 over --total-frames."""
     epsilon: float = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
     beta: float = 1.0
@@ -154,8 +157,12 @@ def main(cfg: Options) -> dict[str, Any]:
         )
         with trainer:
             for batch in trainer.timed(collector, "collect"):
+                if cfg.anneal_lr:
+                    fraction = trainer.frames / trainer.total_frames
+                    optimizer.param_groups[0]["lr"] = linear(cfg.lr, 0.0, fraction)
                 with trainer.time("update"):
                     stats = update(batch, advantage, loss, model, optimizer, cfg)
+                stats["train/lr"] = optimizer.param_groups[0]["lr"]
                 trainer.step(batch, stats, updates=steps(cfg))
         collector.shutdown()
     return trainer.finish()

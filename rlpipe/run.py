@@ -131,8 +131,9 @@ class EnvOptions(CommonOptions):
     dm_control (TorchRL's DMControlEnv, same physics, 20-30x slower); CartPole-v1: numpy
     (default: gymnasium's equations batched) or gymnasium (TorchRL's GymEnv, ~5x slower)."""
     discrete_actions: int | None = None
-    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (default 3, which
-    learns far faster here than a continuous force); 0: the continuous force."""
+    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (default: 3 on the
+    balance tasks, 5 on swing-up, which learn far faster here than a continuous force); 0: the
+    continuous force."""
 
 
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
@@ -171,7 +172,9 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
         return {"max_steps": MAZE_MAX_STEPS}
     kwargs: dict[str, Any] = {} if cfg.backend is None else {"backend": cfg.backend}
     if _family(cfg.env) == "cartpole":
-        levels = 3 if cfg.discrete_actions is None else cfg.discrete_actions
+        levels = cfg.discrete_actions
+        if levels is None:
+            levels = 5 if "swingup" in cfg.env else 3
         if levels:
             kwargs["discrete_actions"] = levels
     return kwargs

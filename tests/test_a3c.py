@@ -24,6 +24,7 @@ TINY = dict(
     t_max=8,
     eval_every=512,
     eval_episodes=2,
+    log_every=64,
     no_progress=True,
     hidden=(16,),
 )
@@ -140,7 +141,7 @@ def test_workers_get_distinct_seeds():
         ({"gamma": 2.0}, r"--gamma must be in \[0, 1\], got 2.0"),
         ({"lr": -1e-3}, r"--lr must be in \(0, inf\)"),
         ({"env": "maze", "discrete_actions": 3}, r"--discrete-actions applies to the cartpole"),
-        ({"env": "CartPole-v1", "backend": "dm_control"}, r"--backend applies to the cartpole"),
+        ({"env": "CartPole-v1", "backend": "dm_control"}, r"--backend for CartPole-v1 must be"),
         ({"env": "pendulum"}, r"--env must be one of maze, cartpole-balance"),
         ({"total_frames": 0}, r"--total-frames must be an int >= 1"),
         ({"t_max": 0}, r"--t-max must be >= 1, got 0"),
