@@ -55,7 +55,7 @@ BUDGETS = {
 class Options(EnvOptions):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
-    num_envs: int = 32
+    num_envs: int = 16
     """Environments stepped together; a batch is num_envs * t_max frames."""
     t_max: int = 8
     """Steps per env per update: the n of the n-step targets."""
@@ -65,7 +65,7 @@ class Options(EnvOptions):
     """Discount factor in [0, 1]."""
     lmbda: float = 0.95
     """GAE's lambda in [0, 1] (--targets gae only)."""
-    lr: float = 1e-3
+    lr: float = 2e-3
     """Learning rate."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99, eps 1e-5, as A3C) or adam."""
