@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite
 
 
@@ -38,3 +39,16 @@ def transition(
         batch_size=[terminated.shape[0]],
         device=device,
     )
+
+
+def reset_ids(tensordict: TensorDictBase | None, num_envs: int) -> np.ndarray:
+    """Indices of the envs a ``_reset`` call resets: those its ``_reset`` mask marks, or all."""
+    reset = None if tensordict is None else tensordict.get("_reset", None)
+    if reset is None:
+        return np.arange(num_envs)
+    return np.flatnonzero(reset.reshape(-1).cpu().numpy())
+
+
+def not_done(num_envs: int, device: torch.device) -> torch.Tensor:
+    """``[num_envs, 1]`` all-False flags, as a reset returns them."""
+    return torch.zeros(num_envs, 1, dtype=torch.bool, device=device)

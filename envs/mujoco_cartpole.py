@@ -34,7 +34,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, transition
+from envs._batched import done_spec, not_done, reset_ids, transition
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -165,20 +165,18 @@ class MujocoCartpoleEnv(EnvBase):
         return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        reset = None if tensordict is None else tensordict.get("_reset", None)
-        if reset is None:
-            ids = np.arange(self.batch_size[0])
-        else:
-            ids = np.flatnonzero(reset.reshape(-1).cpu().numpy())
+        ids = reset_ids(tensordict, self.batch_size[0])
         if len(ids):
             self._batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
             self._qpos[ids], self._qvel[ids] = self._initial_state(len(ids))
             self._batch.forward(ids)
             self._steps[ids] = 0
             self._returns[ids] = 0.0
-        not_done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         return transition(
-            self._observation(), terminated=not_done, truncated=not_done.clone(), device=self.device
+            self._observation(),
+            terminated=not_done(self.batch_size[0], self.device),
+            truncated=not_done(self.batch_size[0], self.device),
+            device=self.device,
         )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -23,39 +23,24 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictSequential
-from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
-from rlpipe.models import make_q_table
-from rlpipe.options import check_range, cli
+from rlpipe.options import cli
 from rlpipe.run import (
-    MazeOptions,
+    TabularControlOptions,
     Trainer,
-    check_maze_options,
-    check_positive,
+    check_tabular_control,
     linear,
-    make_maze,
     prepare,
+    tabular_control,
 )
-from rlpipe.tabular import compare_q, pair_weights, q_table, value_iteration
+from rlpipe.tabular import compare_q, pair_weights, q_table
 
 RECIPE = "sarsa"
 
 
 @dataclass
-class Options(MazeOptions):
-    total_frames: int = 200_000
-    """Environment steps to train for."""
-    eval_every: int = 20_000
-    """Evaluate the greedy policy (and compare Q with Q*) every this many frames."""
-    num_envs: int = 16
-    """Mazes stepped together."""
-    alpha: float = 0.5
-    """Initial step size in (0, 1]."""
-    alpha_end: float = 0.05
-    """Step size at the end of the run (linear decay), in (0, 1]."""
-    eps_start: float = 0.5
-    """Initial exploration rate."""
+class Options(TabularControlOptions):
     eps_end: float = 0.01
     """Final exploration rate (SARSA's Q tends to Q* as epsilon goes to 0)."""
     eps_frames: int = 150_000
@@ -63,29 +48,16 @@ class Options(MazeOptions):
 
 
 def check(cfg: Options) -> None:
-    check_maze_options(cfg, RECIPE)
-    check_positive(cfg, "num_envs", "eps_frames")
-    for name in ("alpha", "alpha_end"):
-        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
-    for name in ("eps_start", "eps_end"):
-        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+    check_tabular_control(cfg, RECIPE)
 
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train tabular SARSA; return the summary (also written to summary.json)."""
     check(cfg)
     prepare(cfg)
-    env = make_maze(cfg, cfg.num_envs, cfg.seed)
-    eval_env = make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6)
-    model = env.base_env.model
-    star = value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma)
-    qnet = make_q_table(env)
-    exploration = EGreedyModule(
-        env.action_spec,
-        eps_init=cfg.eps_start,
-        eps_end=cfg.eps_end,
-        annealing_num_steps=cfg.eps_frames,
-    )
+    setup = tabular_control(cfg)
+    env, model, star, qnet = setup.env, setup.model, setup.star, setup.qnet
+    exploration = setup.exploration
     policy = TensorDictSequential(qnet, exploration)
     loss = losses.sarsa(qnet, gamma=cfg.gamma)
     optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
@@ -94,7 +66,7 @@ def main(cfg: Options) -> dict[str, Any]:
         cfg,
         state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
         eval_policy=qnet,
-        eval_env=eval_env,
+        eval_env=setup.eval_env,
         extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
     )
     with trainer, torch.no_grad():

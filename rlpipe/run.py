@@ -34,7 +34,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 import envs
-from rlpipe.options import OptionError, flag
+from rlpipe.options import OptionError, check_range, flag
 
 T = TypeVar("T")
 C = TypeVar("C", bound="CommonOptions")
@@ -220,6 +220,71 @@ def check_maze_options(cfg: MazeOptions, recipe: str) -> None:
         value = getattr(cfg, name)
         if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
             raise OptionError(f"{flag(name)} must be in [0, 1], got {value!r}")
+
+
+@dataclass
+class TabularControlOptions(MazeOptions):
+    total_frames: int = 200_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the greedy policy (and compare Q with Q*) every this many frames."""
+    num_envs: int = 16
+    """Mazes stepped together."""
+    alpha: float = 0.5
+    """Initial step size in (0, 1]."""
+    alpha_end: float = 0.05
+    """Step size at the end of the run (linear decay), in (0, 1]."""
+    eps_start: float = 0.5
+    """Initial exploration rate."""
+    eps_end: float = 0.1
+    """Final exploration rate."""
+    eps_frames: int = 100_000
+    """Frames over which epsilon decays linearly."""
+
+
+def check_tabular_control(cfg: TabularControlOptions, recipe: str) -> None:
+    check_maze_options(cfg, recipe)
+    check_positive(cfg, "num_envs", "eps_frames")
+    for name in ("alpha", "alpha_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
+    for name in ("eps_start", "eps_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+
+
+@dataclass
+class TabularControl:
+    """What tabular Q-learning and SARSA start from: training and evaluation mazes, the exact
+    model and its Q*, a zero Q-table and the epsilon-greedy exploration module."""
+
+    env: EnvBase
+    eval_env: EnvBase
+    model: Any
+    star: Any
+    qnet: Any
+    exploration: Any
+
+
+def tabular_control(cfg: TabularControlOptions) -> TabularControl:
+    from torchrl.modules import EGreedyModule
+
+    from rlpipe.models import make_q_table
+    from rlpipe.tabular import value_iteration
+
+    env = make_maze(cfg, cfg.num_envs, cfg.seed)
+    model = env.base_env.model
+    return TabularControl(
+        env=env,
+        eval_env=make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6),
+        model=model,
+        star=value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma),
+        qnet=make_q_table(env),
+        exploration=EGreedyModule(
+            env.action_spec,
+            eps_init=cfg.eps_start,
+            eps_end=cfg.eps_end,
+            annealing_num_steps=cfg.eps_frames,
+        ),
+    )
 
 
 def make_maze(
