@@ -31,10 +31,13 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import EGreedyModule
 from tqdm import tqdm
 
 import envs
+from rlpipe.models import make_q_table
 from rlpipe.options import OptionError, check_range, flag
+from rlpipe.tabular import value_iteration
 
 T = TypeVar("T")
 C = TypeVar("C", bound="CommonOptions")
@@ -265,11 +268,6 @@ class TabularControl:
 
 
 def tabular_control(cfg: TabularControlOptions) -> TabularControl:
-    from torchrl.modules import EGreedyModule
-
-    from rlpipe.models import make_q_table
-    from rlpipe.tabular import value_iteration
-
     env = make_maze(cfg, cfg.num_envs, cfg.seed)
     model = env.base_env.model
     return TabularControl(

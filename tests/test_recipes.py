@@ -102,6 +102,11 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("sarsa", {"alpha": 0.0}, r"--alpha must be in \(0, 1\]"),
         ("td_evaluation", {"start": "top"}, r"--start must be one of nonterminal"),
         ("a2c", {"threads": 0}, r"--threads must be an int >= 1"),
+        ("ppo", {"target_kl": 0.0}, r"--target-kl must be in \(0, inf\), got 0.0"),
+        ("dqn", {"tau": 0.0}, r"--tau must be in \(0, 1\], got 0.0"),
+        ("q_learning", {"eps_end": 2.0}, r"--eps-end must be in \[0, 1\], got 2.0"),
+        ("td_evaluation", {"mc_power": 0.3}, r"--mc-power must be in \(0.5, 1\], got 0.3"),
+        ("td_evaluation", {"max_steps": 0}, r"--max-steps must be an int >= 1, got 0"),
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
