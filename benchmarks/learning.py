@@ -1,7 +1,7 @@
 """Learning benchmark: every recipe's default run, each in a fresh process, against its goal.
 
     python benchmarks/learning.py                     # everything (about 20 minutes here)
-    python benchmarks/learning.py --only ppo a2c      # some recipes
+    python benchmarks/learning.py --only ppo a2c      # some recipes (the others' rows are kept)
     python benchmarks/learning.py --seeds 0 1 2       # seeds of the timed cart-pole runs
 
 Writes ``benchmarks/results/learning.md`` (tables) and ``learning.json`` (every summary). A run
@@ -190,6 +190,9 @@ def main() -> None:
         run_one(recipe, env, int(seed), log_dir)
         return
     results = []
+    if args.only and (RESULTS / "learning.json").is_file():
+        kept = json.loads((RESULTS / "learning.json").read_text())["runs"]
+        results = [r for r in kept if r["goal"]["recipe"] not in args.only]
     for goal in GOALS:
         if args.only and goal["recipe"] not in args.only:
             continue
@@ -202,6 +205,8 @@ def main() -> None:
                 f"{summary.get('time_to_goal_s')}), met: {summary['met']}",
                 flush=True,
             )
+    order = [(g["recipe"], g["env"]) for g in GOALS]
+    results.sort(key=lambda r: order.index((r["goal"]["recipe"], r["goal"]["env"])))
     write(results, dqn_buffer())
 
 

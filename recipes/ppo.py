@@ -19,6 +19,7 @@ stored, so the batch is never re-evaluated under the old weights.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +96,10 @@ class Options(EnvOptions):
     """Standardise the advantages of each batch (mean 0, std 1)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of the actor and of the critic."""
+    discrete_actions: int | None = None
+    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5;
+    on cartpole-balance 3 of 3 seeds reached 950 with 5 levels, 1 of 3 with 3); 0: the
+    continuous force."""
 
 
 def check(cfg: Options) -> None:
@@ -127,6 +132,8 @@ def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:
 def main(cfg: Options) -> dict[str, Any]:
     """Train PPO; return the summary (also written to summary.json in the run directory)."""
     cfg = with_budget(cfg, BUDGETS)
+    if cfg.discrete_actions is None and cfg.env.startswith("cartpole-"):
+        cfg = dataclasses.replace(cfg, discrete_actions=5)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
