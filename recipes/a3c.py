@@ -51,9 +51,11 @@ from rlpipe.run import (
     env_kwargs,
     episode_limit,
     evaluate,
+    format_summary,
     load_checkpoint,
     parameter_shapes,
     prepare,
+    raise_interrupt,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -316,7 +318,7 @@ def main(cfg: Options) -> dict[str, Any]:
             save()
             state["next_checkpoint"] += cfg.checkpoint_every
 
-    signal_previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    signal_previous = signal.signal(signal.SIGTERM, raise_interrupt)
     try:
         train = _run_collector if cfg.mode == "collector" else _run_hogwild
         train(cfg, model, run, state, start, maybe_eval_and_checkpoint)
@@ -356,10 +358,6 @@ class WorkerDied(RuntimeError):
     """A worker process ended unexpectedly and the run cannot go on."""
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
 def _format_summary(summary: dict[str, Any]) -> str:
     keys = (
         "algorithm",
@@ -375,11 +373,7 @@ def _format_summary(summary: dict[str, Any]) -> str:
         "time_to_eval_950_s",
         "log_dir",
     )
-    lines = [
-        f"  {k}: {summary[k]:.4g}" if isinstance(summary[k], float) else f"  {k}: {summary[k]}"
-        for k in keys
-    ]
-    return "summary:\n" + "\n".join(lines)
+    return format_summary({key: summary[key] for key in keys})
 
 
 def _run_collector(

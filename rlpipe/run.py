@@ -553,7 +553,7 @@ class Trainer:
         return max(0, self.total_frames - self.frames)
 
     def __enter__(self) -> Trainer:
-        self._previous_sigterm = signal.signal(signal.SIGTERM, _raise_interrupt)
+        self._previous_sigterm = signal.signal(signal.SIGTERM, raise_interrupt)
         return self
 
     def __exit__(
@@ -688,7 +688,8 @@ class Trainer:
         return summary
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
+def raise_interrupt(signum: int, frame: object) -> None:
+    """A signal handler that turns SIGTERM into the KeyboardInterrupt Ctrl-C raises."""
     raise KeyboardInterrupt
 
 
