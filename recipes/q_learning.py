@@ -31,12 +31,12 @@ from rlpipe.run import (
     TabularControlOptions,
     Trainer,
     check_tabular_control,
-    linear,
     prepare,
     tabular_control,
+    tabular_update,
     whole_batches,
 )
-from rlpipe.tabular import compare_q, pair_weights, q_table
+from rlpipe.tabular import compare_q, q_table
 
 RECIPE = "q_learning"
 
@@ -78,21 +78,9 @@ def main(cfg: Options) -> dict[str, Any]:
         with trainer:
             for batch in trainer.timed(collector, "collect"):
                 with trainer.time("update"):
-                    flat = batch.reshape(-1)
-                    cells = flat.get("observation").argmax(-1)
-                    flat.set("_weight", pair_weights(torch.stack([cells, flat["action"]], -1)))
-                    alpha = linear(cfg.alpha, cfg.alpha_end, trainer.frames / cfg.total_frames)
-                    optimizer.param_groups[0]["lr"] = alpha
-                    out = loss(flat)
-                    optimizer.zero_grad(set_to_none=True)
-                    losses.total(out).backward()
-                    optimizer.step()
-                exploration.step(batch.numel())
-                stats = {
-                    **losses.metrics(out),
-                    "train/alpha": alpha,
-                    "train/epsilon": exploration.eps.item(),
-                }
+                    stats = tabular_update(
+                        cfg, batch.reshape(-1), loss, optimizer, exploration, trainer.frames
+                    )
                 trainer.step(batch, stats, updates=1)
         collector.shutdown()
     return trainer.finish(

@@ -30,11 +30,11 @@ from rlpipe.run import (
     TabularControlOptions,
     Trainer,
     check_tabular_control,
-    linear,
     prepare,
     tabular_control,
+    tabular_update,
 )
-from rlpipe.tabular import compare_q, pair_weights, q_table
+from rlpipe.tabular import compare_q, q_table
 
 RECIPE = "sarsa"
 
@@ -81,21 +81,8 @@ def main(cfg: Options) -> dict[str, Any]:
                     final = policy(td.get("next").select("observation").clone())
                     next_action[done] = final.get("action")[done]
                 td.set(("next", "action"), next_action)
-            with trainer.time("update"), torch.enable_grad():
-                cells = td.get("observation").argmax(-1)
-                td.set("_weight", pair_weights(torch.stack([cells, td.get("action")], -1)))
-                alpha = linear(cfg.alpha, cfg.alpha_end, trainer.frames / cfg.total_frames)
-                optimizer.param_groups[0]["lr"] = alpha
-                out = loss(td)
-                optimizer.zero_grad(set_to_none=True)
-                losses.total(out).backward()
-                optimizer.step()
-            exploration.step(td.numel())
-            stats = {
-                **losses.metrics(out),
-                "train/alpha": alpha,
-                "train/epsilon": exploration.eps.item(),
-            }
+            with trainer.time("update"):
+                stats = tabular_update(cfg, td, loss, optimizer, exploration, trainer.frames)
             trainer.step(td, stats, updates=1)
             td = root
     return trainer.finish(

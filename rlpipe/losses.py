@@ -50,6 +50,21 @@ def metrics(out: TensorDictBase) -> dict[str, float]:
     return entries
 
 
+def _regression(
+    prediction: torch.Tensor, target: torch.Tensor, kind: str, batch: TensorDictBase
+) -> torch.Tensor:
+    """``huber`` / ``mse`` (means) or ``half_mse`` (``0.5 * sum``) of ``prediction - target``,
+    each sample weighted by the batch's ``_weight`` entry when it has one."""
+    if kind == "huber":
+        elementwise = F.smooth_l1_loss(prediction, target, reduction="none")
+    else:
+        elementwise = F.mse_loss(prediction, target, reduction="none")
+    weight = batch.get("_weight", None)
+    if weight is not None:
+        elementwise = elementwise * weight.detach().reshape(elementwise.shape)
+    return 0.5 * elementwise.sum() if kind == "half_mse" else elementwise.mean()
+
+
 def _distribution(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
 ) -> torch.distributions.Distribution:
@@ -289,15 +304,7 @@ class ValueLoss(LossTerm):
         keys = list(self.critic.in_keys)
         value = self.critic(batch.select(*keys).copy())["state_value"]
         target = batch.get("value_target").detach().reshape(value.shape)
-        if self.loss == "huber":
-            elementwise = F.smooth_l1_loss(value, target, reduction="none")
-        else:
-            elementwise = F.mse_loss(value, target, reduction="none")
-        weight = batch.get("_weight", None)
-        if weight is not None:
-            elementwise = elementwise * weight.detach().reshape(elementwise.shape)
-        loss = 0.5 * elementwise.sum() if self.loss == "half_mse" else elementwise.mean()
-        return self._out(loss, value=value.mean())
+        return self._out(_regression(value, target, self.loss, batch), value=value.mean())
 
 
 class TargetNetwork(nn.Module):
@@ -401,14 +408,7 @@ class TDLoss(LossTerm):
             reward = nxt.get("reward").reshape(q_sa.shape)
             not_terminated = 1.0 - nxt.get("terminated").reshape(q_sa.shape).to(q_sa.dtype)
             y = reward + self.gamma * not_terminated * bootstrap
-        if self.loss == "huber":
-            elementwise = F.smooth_l1_loss(q_sa, y, reduction="none")
-        else:
-            elementwise = F.mse_loss(q_sa, y, reduction="none")
-        weight = batch.get("_weight", None)
-        if weight is not None:
-            elementwise = elementwise * weight.detach().reshape(elementwise.shape)
-        value = 0.5 * elementwise.sum() if self.loss == "half_mse" else elementwise.mean()
+        value = _regression(q_sa, y, self.loss, batch)
         td_error = (y - q_sa).abs().detach()
         batch.set("td_error", td_error)
         return self._out(value, td_error=td_error.mean(), q_value=q_sa.mean())

@@ -35,9 +35,10 @@ from torchrl.modules import EGreedyModule
 from tqdm import tqdm
 
 import envs
+from rlpipe import losses
 from rlpipe.models import make_q_table
 from rlpipe.options import OptionError, check_range, flag
-from rlpipe.tabular import value_iteration
+from rlpipe.tabular import pair_weights, value_iteration
 
 T = TypeVar("T")
 C = TypeVar("C", bound="CommonOptions")
@@ -283,6 +284,29 @@ def tabular_control(cfg: TabularControlOptions) -> TabularControl:
             annealing_num_steps=cfg.eps_frames,
         ),
     )
+
+
+def tabular_update(
+    cfg: TabularControlOptions,
+    batch: TensorDictBase,
+    loss: Any,
+    optimizer: torch.optim.Optimizer,
+    exploration: EGreedyModule,
+    frames: int,
+) -> dict[str, float]:
+    """One tabular TD step on a flat batch of transitions: repeated (cell, action) pairs
+    averaged, alpha decayed linearly by ``frames``, then epsilon annealed; the step's metrics."""
+    cells = batch.get("observation").argmax(-1)
+    batch.set("_weight", pair_weights(torch.stack([cells, batch.get("action")], -1)))
+    alpha = linear(cfg.alpha, cfg.alpha_end, frames / cfg.total_frames)
+    optimizer.param_groups[0]["lr"] = alpha
+    with torch.enable_grad():
+        out = loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        losses.total(out).backward()
+    optimizer.step()
+    exploration.step(batch.numel())
+    return {**losses.metrics(out), "train/alpha": alpha, "train/epsilon": exploration.eps.item()}
 
 
 def make_maze(
