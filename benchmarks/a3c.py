@@ -35,6 +35,9 @@ class Options:
     """Worker counts to run."""
     total_frames: int | None = None
     """Frames per run (default: the A3C recipe's default)."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """Seeds of the default configuration (collector mode, 2 workers) and of a2c; the other
+    rows run the first seed only."""
     a2c: bool = True
     """Also run the synchronous a2c.py on the same budget."""
     out_dir: Path = RESULTS
@@ -90,7 +93,16 @@ def load_a3c_default(name: str) -> Any:
     return A3COptions.__dataclass_fields__[name].default
 
 
-def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]:
+def run_one(
+    mode: str,
+    workers: int,
+    total_frames: int | None,
+    *,
+    seed: int = 0,
+    extra: tuple[str, ...] = (),
+) -> dict[str, Any]:
+    """One run of the recipe (``mode`` a2c: ``a2c.py``) as a subprocess; ``extra`` options are
+    appended to its command line."""
     log_dir = Path(tempfile.mkdtemp(prefix=f"a3c-{mode}-{workers}-"))
     if mode == "a2c":
         frames = total_frames or load_a3c_default("total_frames")
@@ -101,7 +113,7 @@ def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]
         command += ["--workers", str(workers)]
         if total_frames is not None:
             command += ["--total-frames", str(total_frames)]
-    command += ["--log-dir", str(log_dir), "--no-progress"]
+    command += ["--seed", str(seed), "--log-dir", str(log_dir), "--no-progress", *extra]
     peaks = dict.fromkeys(
         ("main_rss", "main_pss", "worker_rss", "worker_pss", "total_rss", "total_pss"), 0
     )
@@ -124,6 +136,7 @@ def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]
     return {
         "mode": mode,
         "workers": workers,
+        "seed": seed,
         "frames": summary["frames"],
         "updates": summary["updates"],
         "wall_time_s": summary["wall_time_s"],
@@ -139,14 +152,16 @@ def run_one(mode: str, workers: int, total_frames: int | None) -> dict[str, Any]
 
 def table(records: list[dict[str, Any]]) -> str:
     head = (
-        "| mode | workers | frames | wall s | frames/s | updates/s | time to eval >= 950 (s) | "
-        "final eval | peak RSS main / worker / total (MB) | peak PSS total (MB) |"
+        "| mode | workers | seed | frames | wall s | frames/s | updates/s | "
+        "time to eval >= 950 (s) | final eval | peak RSS main / worker / total (MB) | "
+        "peak PSS total (MB) |"
     )
-    lines = [head, "| --- " * 10 + "|"]
+    lines = [head, "| --- " * 11 + "|"]
     for r in records:
         t950 = f"{r['time_to_eval_950_s']:.1f}" if r["time_to_eval_950_s"] else "not reached"
         lines.append(
-            f"| {r['mode']} | {r['workers']} | {r['frames']:,} | {r['wall_time_s']:.1f} | "
+            f"| {r['mode']} | {r['workers']} | {r['seed']} | {r['frames']:,} | "
+            f"{r['wall_time_s']:.1f} | "
             f"{r['fps']:,.0f} | {r['updates_per_s']:.0f} | {t950} | "
             f"{r['final_eval_return']:.1f} | {r['peak_main_rss_mb']:.0f} / "
             f"{r['peak_worker_rss_mb']:.0f} / {r['peak_total_rss_mb']:.0f} | "
@@ -163,19 +178,27 @@ def main(cfg: Options) -> list[dict[str, Any]]:
             f"{cfg.modes} {cfg.workers}"
         )
     records = []
+    default_workers = load_a3c_default("workers")
     for mode in cfg.modes:
         for workers in cfg.workers:
-            record = run_one(mode, workers, cfg.total_frames)
+            default = mode == "collector" and workers == default_workers
+            for seed in cfg.seeds if default else cfg.seeds[:1]:
+                record = run_one(mode, workers, cfg.total_frames, seed=seed)
+                records.append(record)
+                print(
+                    f"{mode} x{workers} seed {seed}: {record['fps']:,.0f} frames/s, eval "
+                    f"{record['final_eval_return']:.1f}, 950 at {record['time_to_eval_950_s']}",
+                    flush=True,
+                )
+    if cfg.a2c:
+        for seed in cfg.seeds:
+            record = run_one("a2c", 1, cfg.total_frames, seed=seed)
             records.append(record)
             print(
-                f"{mode} x{workers}: {record['fps']:,.0f} frames/s, eval "
-                f"{record['final_eval_return']:.1f}, 950 at {record['time_to_eval_950_s']}",
+                f"a2c seed {seed}: {record['fps']:,.0f} frames/s, 950 at "
+                f"{record['time_to_eval_950_s']}",
                 flush=True,
             )
-    if cfg.a2c:
-        record = run_one("a2c", 1, cfg.total_frames)
-        records.append(record)
-        print(f"a2c: {record['fps']:,.0f} frames/s, 950 at {record['time_to_eval_950_s']}")
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     (cfg.out_dir / "a3c.json").write_text(json.dumps(records, indent=2))
     text = table(records)

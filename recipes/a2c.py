@@ -21,9 +21,15 @@ from typing import Any, Literal
 
 import torch
 from torch import nn
-from torchrl.collectors import Collector
 
 from rlpipe import losses
+from rlpipe.distributed import (
+    CollectorBackendOptions,
+    RayWorkersOption,
+    check_backend,
+    env_batches,
+    make_collector,
+)
 from rlpipe.estimators import NStepEstimator, gae
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
@@ -52,7 +58,7 @@ BUDGETS = {
 
 
 @dataclass
-class Options(EnvOptions):
+class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     num_envs: int = 16
@@ -80,6 +86,7 @@ class Options(EnvOptions):
 
 
 def check(cfg: Options) -> None:
+    check_backend(cfg)
     check_env_options(cfg)
     check_positive(cfg, "num_envs", "t_max")
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
@@ -123,18 +130,15 @@ def main(cfg: Options) -> dict[str, Any]:
         eval_env=eval_env,
     )
     if trainer.remaining:
-        collector = Collector(
+        collector = make_collector(
+            cfg,
             env,
             fast_policy(actor),
             frames_per_batch=cfg.num_envs * cfg.t_max,
             total_frames=whole_batches(trainer.remaining, cfg.num_envs * cfg.t_max),
-            env_device="cpu",
-            policy_device=cfg.device,
-            storing_device=cfg.device,
-            auto_register_policy_transforms=False,
         )
         with trainer:
-            for batch in trainer.timed(collector, "collect"):
+            for batch in trainer.timed(env_batches(collector), "collect"):
                 with trainer.time("update"):
                     estimator(batch)
                     out = loss(batch)

@@ -9,14 +9,19 @@ and the global actor-critic minimises the A2C composition
 
 Two modes share the model, estimator and loss:
 - ``collector`` (default): TorchRL's ``MultiAsyncCollector`` runs the workers; the learner
-  consumes each batch as soon as any worker delivers it, steps, and pushes the new weights.
-  Every batch carries the policy version it was collected with (``train/staleness``).
+  consumes each batch as soon as any worker delivers it and steps. The workers act with the
+  learner's parameters in shared memory, so each step reaches them at once (``--weight-sync
+  push`` also waits for every worker's acknowledgement). With ``--collector-backend ray`` the
+  workers are Ray actors (TorchRL's Ray collector, on this machine or a cluster) and each gets
+  the weights by TorchRL's Ray weight sync before its next batch. Every batch carries the
+  policy version it was collected with (``train/staleness``).
 - ``hogwild``: the chapter's algorithm as written. Workers pull the global weights, collect with
   a TorchRL ``Collector``, compute gradients locally and step a shared optimizer (statistics and
   step count in shared memory) on the shared global network, without a lock.
 
     python recipes/a3c.py
     python recipes/a3c.py --mode hogwild --workers 2 --optimizer rmsprop
+    python recipes/a3c.py --collector-backend ray --ray-address auto --workers 8
     python recipes/a3c.py --env CartPole-v1 --total-frames 300000
 """
 
@@ -41,6 +46,13 @@ from torchrl.collectors import Collector, MultiAsyncCollector
 
 import envs
 from rlpipe import losses
+from rlpipe.distributed import (
+    CollectorBackendOptions,
+    WorkerDied,
+    check_backend,
+    is_ray_worker_death,
+    ray_collector,
+)
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
@@ -66,7 +78,7 @@ RECIPE = "a3c"
 
 
 @dataclass
-class Options(EnvOptions):
+class Options(EnvOptions, CollectorBackendOptions):
     total_frames: int = 600_000
     """Environment steps to train for, all workers together."""
     eval_every: int = 50_000
@@ -76,13 +88,13 @@ class Options(EnvOptions):
     compute gradients and step a shared optimizer on shared weights."""
     workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
     """Worker processes (default: one per CPU core, at least 2)."""
-    envs_per_worker: int = 16
+    envs_per_worker: int = 8
     """Environments each worker steps as one batch."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
     gamma: float = 0.99
     """Discount factor in [0, 1]."""
-    lr: float = 1e-3
+    lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
@@ -96,10 +108,28 @@ class Options(EnvOptions):
     """Hidden layer sizes of the actor and of the critic."""
     max_restarts: int = 3
     """How many times dead hogwild workers are restarted before the run stops."""
+    weight_sync: Literal["shared", "push"] = "shared"
+    """Collector mode: shared: workers act with the learner's parameters, which TorchRL's
+    SharedMemWeightSyncScheme puts in shared memory, so every optimizer step reaches them at
+    once; push: also call update_policy_weights_() after every update, a round trip to each
+    worker that waits for its acknowledgement (about 5 ms per update with 2 workers here).
+    With --collector-backend ray, the worker that delivered a batch always gets the weights by
+    TorchRL's Ray weight sync before its next one."""
 
 
 def check(cfg: Options) -> None:
+    if cfg.device.split(":")[0] == "cuda":
+        raise OptionError(
+            f"--device {cfg.device}: A3C's learner and workers run on the CPU and share the "
+            "weights in CPU memory; ppo.py and a2c.py train on a GPU"
+        )
+    check_backend(cfg)
     check_env_options(cfg)
+    if cfg.collector_backend == "ray" and cfg.mode == "hogwild":
+        raise OptionError(
+            "--collector-backend ray applies to --mode collector: hogwild workers share "
+            "memory with the learner, so they run on this machine"
+        )
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
     for name in ("lr", "max_grad_norm"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
@@ -354,10 +384,6 @@ def main(cfg: Options) -> dict[str, Any]:
     return summary
 
 
-class WorkerDied(RuntimeError):
-    """A worker process ended unexpectedly and the run cannot go on."""
-
-
 def _format_summary(summary: dict[str, Any]) -> str:
     keys = (
         "algorithm",
@@ -390,13 +416,26 @@ def _run_collector(
     estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     loss = make_loss(model, cfg)
     policy = VersionedPolicy(model)
-    collector = MultiAsyncCollector(
-        [functools.partial(make_worker_env, cfg, rank) for rank in range(cfg.workers)],
-        policy,
-        frames_per_batch=cfg.envs_per_worker * cfg.t_max,
-        total_frames=cfg.total_frames - state["frames"],
-        auto_register_policy_transforms=False,
-    )
+    env_fns = [functools.partial(make_worker_env, cfg, rank) for rank in range(cfg.workers)]
+    on_ray = cfg.collector_backend == "ray"
+    collector: Any
+    if on_ray:
+        collector = ray_collector(
+            cfg,
+            env_fns,
+            policy,
+            frames_per_batch=cfg.envs_per_worker * cfg.t_max,
+            total_frames=cfg.total_frames - state["frames"],
+            sync=False,
+        )
+    else:
+        collector = MultiAsyncCollector(
+            env_fns,
+            policy,
+            frames_per_batch=cfg.envs_per_worker * cfg.t_max,
+            total_frames=cfg.total_frames - state["frames"],
+            auto_register_policy_transforms=False,
+        )
 
     def save() -> None:
         save_checkpoint(
@@ -416,7 +455,7 @@ def _run_collector(
 
     state["saver"] = save
     timer = {"update": 0.0, "wait": 0.0}
-    watchdog = _Watchdog(collector.procs)
+    watchdog = None if on_ray else _Watchdog(collector.procs)
     tick = time.perf_counter()
     try:
         for batch in collector:
@@ -427,7 +466,8 @@ def _run_collector(
             optimizer.step()
             state["updates"] += 1
             model.version.fill_(state["updates"])
-            collector.update_policy_weights_()
+            if cfg.weight_sync == "push" and not on_ray:
+                collector.update_policy_weights_()
             state["frames"] += batch.numel()
             timer["update"] += time.perf_counter() - tick
             returns = finished_returns(batch)
@@ -463,17 +503,25 @@ def _run_collector(
             )
             periodic(save)
             tick = time.perf_counter()
-    except RuntimeError as error:
-        if "worker" in str(error) or "exit code" in str(error):
+    except Exception as error:
+        if is_ray_worker_death(error):
+            raise WorkerDied(f"a Ray collector worker died: {error}") from error
+        if isinstance(error, RuntimeError) and (
+            "worker" in str(error) or "exit code" in str(error)
+        ):
             raise WorkerDied(f"a collector worker died: {error}") from error
         raise
     finally:
-        watchdog.stop()
-        if watchdog.dead:
-            for process in collector.procs:
-                if _alive(process):
-                    process.kill()
-        collector.shutdown(timeout=10, raise_on_error=False)
+        if on_ray:
+            collector.shutdown(timeout=10)
+        else:
+            assert watchdog is not None
+            watchdog.stop()
+            if watchdog.dead:
+                for process in collector.procs:
+                    if _alive(process):
+                        process.kill()
+            collector.shutdown(timeout=10, raise_on_error=False)
 
 
 def _alive(process: Any) -> bool:

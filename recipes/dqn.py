@@ -31,7 +31,6 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 from torchrl.data import (
     LazyMemmapStorage,
     LazyTensorStorage,
@@ -41,6 +40,13 @@ from torchrl.data import (
 from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
+from rlpipe.distributed import (
+    CollectorBackendOptions,
+    RayWorkersOption,
+    check_backend,
+    env_batches,
+    make_collector,
+)
 from rlpipe.models import is_discrete, make_q_network
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
@@ -76,7 +82,7 @@ STORED_KEYS = (
 
 
 @dataclass
-class Options(EnvOptions):
+class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     eval_every: int = 20_000
     """Evaluate the greedy policy every this many frames."""
     num_envs: int = 8
@@ -125,6 +131,7 @@ class Options(EnvOptions):
 
 
 def check(cfg: Options) -> None:
+    check_backend(cfg)
     check_env_options(cfg)
     if cfg.env.startswith("cartpole-") and cfg.discrete_actions == 0:
         raise OptionError(
@@ -189,7 +196,7 @@ def main(cfg: Options) -> dict[str, Any]:
     qnet = make_q_network(env, hidden=cfg.hidden, dueling=cfg.dueling).to(cfg.device)
     target = losses.TargetNetwork(qnet, period=cfg.target_period, tau=cfg.tau)
     exploration = EGreedyModule(
-        env.action_spec,
+        env.action_spec_unbatched,
         eps_init=cfg.eps_start,
         eps_end=cfg.eps_end,
         annealing_num_steps=cfg.eps_frames,
@@ -209,18 +216,15 @@ def main(cfg: Options) -> dict[str, Any]:
     learning_starts = trainer.frames + cfg.learning_starts if cfg.resume else cfg.learning_starts
     out: TensorDictBase | None = None
     if trainer.remaining:
-        collector = Collector(
+        collector = make_collector(
+            cfg,
             env,
             policy,
             frames_per_batch=cfg.num_envs,
             total_frames=whole_batches(trainer.remaining, cfg.num_envs),
-            env_device="cpu",
-            policy_device=cfg.device,
-            storing_device=cfg.device,
-            auto_register_policy_transforms=False,
         )
         with trainer:
-            for batch in trainer.timed(collector, "collect"):
+            for batch in trainer.timed(env_batches(collector), "collect"):
                 with trainer.time("buffer"):
                     buffer.extend(transitions(batch))
                 exploration.step(batch.numel())

@@ -27,9 +27,15 @@ from typing import Any, Literal
 
 import torch
 from torch import nn
-from torchrl.collectors import Collector
 
 from rlpipe import losses
+from rlpipe.distributed import (
+    CollectorBackendOptions,
+    RayWorkersOption,
+    check_backend,
+    env_batches,
+    make_collector,
+)
 from rlpipe.estimators import gae
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_range, cli
@@ -59,7 +65,7 @@ BUDGETS = {
 
 
 @dataclass
-class Options(EnvOptions):
+class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     variant: Literal["clip", "kl"] = "clip"
@@ -103,6 +109,7 @@ class Options(EnvOptions):
 
 
 def check(cfg: Options) -> None:
+    check_backend(cfg)
     check_env_options(cfg)
     check_positive(cfg, "num_envs", "steps_per_env", "epochs", "minibatch_size")
     batch = cfg.num_envs * cfg.steps_per_env
@@ -152,18 +159,15 @@ def main(cfg: Options) -> dict[str, Any]:
     )
     frames_per_batch = cfg.num_envs * cfg.steps_per_env
     if trainer.remaining:
-        collector = Collector(
+        collector = make_collector(
+            cfg,
             env,
             fast_policy(actor),
             frames_per_batch=frames_per_batch,
             total_frames=whole_batches(trainer.remaining, frames_per_batch),
-            env_device="cpu",
-            policy_device=cfg.device,
-            storing_device=cfg.device,
-            auto_register_policy_transforms=False,
         )
         with trainer:
-            for batch in trainer.timed(collector, "collect"):
+            for batch in trainer.timed(env_batches(collector), "collect"):
                 if cfg.anneal_lr:
                     fraction = trainer.frames / trainer.total_frames
                     optimizer.param_groups[0]["lr"] = linear(cfg.lr, 0.0, fraction)

@@ -21,6 +21,10 @@ class OptionError(ValueError):
     """A recipe option holds a value the recipe cannot run with."""
 
 
+class RunError(RuntimeError):
+    """The run cannot go on (a worker died, say); the message says what happened."""
+
+
 def flag(name: str) -> str:
     """``step_reward`` -> ``--step-reward``, the spelling of the option on the command line."""
     return "--" + name.replace("_", "-")
@@ -65,3 +69,6 @@ def cli(main: Callable[[T], Any], options: type[T], description: str | None = No
     except OptionError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
+    except RunError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(1)

@@ -39,9 +39,12 @@ def _metrics(log_dir):
     return out
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_both_modes_train_and_summarise(mode, tmp_path):
-    summary = a3c.main(a3c.Options(mode=mode, log_dir=tmp_path, **TINY))
+@pytest.mark.parametrize(
+    ("mode", "weight_sync"), [("collector", "shared"), ("collector", "push"), ("hogwild", "shared")]
+)
+def test_both_modes_train_and_summarise(mode, weight_sync, tmp_path):
+    cfg = a3c.Options(mode=mode, weight_sync=weight_sync, log_dir=tmp_path, **TINY)
+    summary = a3c.main(cfg)
     assert summary["frames"] >= 1024 and summary["updates"] > 0
     for key in ("algorithm", "env", "frames", "wall_time_s", "eval_return_mean", "eval_return_std"):
         assert key in summary
@@ -73,7 +76,11 @@ def test_collector_workers_receive_new_weights(tmp_path):
     assert versions[-1] > versions[0] >= 0 and versions[-1] >= 5
 
 
-def test_pushed_weights_reach_the_workers_sampler():
+@pytest.mark.parametrize("push", [True, False], ids=["pushed", "shared-memory"])
+def test_new_weights_reach_the_workers_sampler(push):
+    """The learner's in-place change reaches the worker with or without update_policy_weights_()
+    (TorchRL's SharedMemWeightSyncScheme shares CPU parameters; --weight-sync shared relies on it).
+    """
     import functools
 
     from torchrl.collectors import MultiAsyncCollector
@@ -95,7 +102,8 @@ def test_pushed_weights_reach_the_workers_sampler():
             last.weight.zero_()
             last.bias.copy_(torch.tensor([0.0, 50.0]))
             model.version.fill_(7)
-        collector.update_policy_weights_()
+        if push:
+            collector.update_policy_weights_()
         for _ in range(10):
             batch = next(batches)
             if (batch["policy_version"] == 7).all():
@@ -148,6 +156,7 @@ def test_workers_get_distinct_seeds():
         ({"max_restarts": -1}, r"--max-restarts must be >= 0"),
         ({"hidden": (0,)}, r"--hidden must be positive layer sizes"),
         ({"device": "gpu"}, r"--device must be cpu, cuda or cuda:N, got 'gpu'"),
+        ({"device": "cuda:0"}, r"--device cuda:0: A3C's learner and workers run on the CPU"),
         ({"resume": Path("/nonexistent/c.pt")}, r"--resume .*/nonexistent/c.pt.: no such file"),
         ({"discrete_actions": 1}, r"--discrete-actions must be 0 or >= 2, got 1"),
     ],

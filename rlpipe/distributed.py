@@ -1,0 +1,205 @@
+"""Where collection runs: on this machine, or in Ray actors through TorchRL's Ray backend.
+
+``--collector-backend ray`` builds ``Collector(..., backend="ray")`` (TorchRL's ``RayCollector``):
+each collector worker is a Ray actor with its own environments and a copy of the policy, the
+learner stays in this process, batches come back as TensorDicts through Ray's object store and
+weights go out by TorchRL's ``RayWeightSyncScheme``. Without ``--ray-address`` a local Ray
+instance sized to this machine is started (and stopped at the end); ``--ray-address auto`` or
+``host:port`` joins a running cluster, whose nodes then host the workers.
+
+Ray is optional: ``pip install -e ".[distributed]"``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from tensordict import TensorDictBase
+from torchrl.collectors import BaseCollector, Collector
+
+import envs
+from rlpipe.options import OptionError, RunError, check_range
+from rlpipe.run import env_kwargs
+
+RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
+
+
+@dataclass
+class CollectorBackendOptions:
+    collector_backend: Literal["process", "ray"] = "process"
+    """process: collect on this machine; ray: collector workers are Ray actors (TorchRL's Ray
+    backend), on a local Ray instance or the cluster at --ray-address."""
+    ray_address: str | None = None
+    """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
+    ray_cpus_per_worker: float = 1.0
+    """CPUs Ray reserves for each collector actor."""
+
+
+@dataclass
+class RayWorkersOption:
+    ray_workers: int = 2
+    """Ray collector actors with --collector-backend ray; --num-envs is split among them."""
+
+
+def have_ray() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def check_backend(cfg: CollectorBackendOptions) -> None:
+    """Fail on a bad backend option, or on ``ray`` without Ray installed."""
+    if cfg.collector_backend not in ("process", "ray"):
+        raise OptionError(
+            f"--collector-backend must be process or ray, got {cfg.collector_backend!r}"
+        )
+    workers = getattr(cfg, "ray_workers", 1)
+    if workers < 1:
+        raise OptionError(f"--ray-workers must be >= 1, got {workers}")
+    check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
+    if cfg.collector_backend == "process":
+        if cfg.ray_address is not None:
+            raise OptionError(
+                f"--ray-address {cfg.ray_address} applies to --collector-backend ray only"
+            )
+        return
+    device = getattr(cfg, "device", "cpu")
+    if device != "cpu":
+        raise OptionError(
+            f"--device {device} with --collector-backend ray: the Ray workers and "
+            "the weights they receive are on the CPU; run the learner with --device cpu"
+        )
+    num_envs = getattr(cfg, "num_envs", None)
+    if num_envs is not None and num_envs % workers:
+        raise OptionError(
+            f"--num-envs {num_envs} must be a multiple of --ray-workers {workers}: each Ray "
+            "worker steps the same number of envs"
+        )
+    if not have_ray():
+        raise OptionError(RAY_MISSING)
+
+
+def ray_init_config(cfg: CollectorBackendOptions) -> dict[str, Any]:
+    """``ray.init`` arguments: join ``--ray-address``, or start a local instance on every CPU."""
+    config: dict[str, Any] = {
+        "include_dashboard": False,
+        "logging_level": "warning",
+        "log_to_driver": False,
+    }
+    if cfg.ray_address is None:
+        config["num_cpus"] = os.cpu_count() or 1
+    else:
+        config["address"] = cfg.ray_address
+    return config
+
+
+def ray_collector(
+    cfg: CollectorBackendOptions,
+    env_fns: Sequence[Callable[[], Any]],
+    policy: Any,
+    *,
+    frames_per_batch: int,
+    total_frames: int,
+    sync: bool,
+    update_after_each_batch: bool = True,
+) -> BaseCollector:
+    """TorchRL's Ray collector with one actor per env constructor.
+
+    Without ``sync`` batches come first-ready, first-served, ``frames_per_batch`` each; with
+    it every actor collects ``frames_per_batch / actors`` and the batches are stacked (a leading
+    worker dimension). With
+    ``update_after_each_batch`` the actor that delivered a batch gets the policy's current
+    weights before it collects the next one (the learner has updated in between).
+    """
+    if not have_ray():
+        raise OptionError(RAY_MISSING)
+    collector = Collector(
+        list(env_fns),
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        backend="ray",
+        sync=sync,
+        backend_options={
+            "ray_init_config": ray_init_config(cfg),
+            "remote_configs": {"num_cpus": cfg.ray_cpus_per_worker},
+            "update_after_each_batch": update_after_each_batch,
+            "collector_kwargs": {"auto_register_policy_transforms": False},
+        },
+    )
+    collector.update_policy_weights_()
+    return collector
+
+
+class WorkerDied(RunError):
+    """A collector worker (process or Ray actor) ended unexpectedly and the run cannot go on."""
+
+
+def ray_worker_envs(cfg: Any, num_envs: int, workers: int) -> list[Callable[[], Any]]:
+    """Constructors of ``workers`` batches of ``num_envs / workers`` training envs, seeded
+    apart from each other (worker ``rank`` gets ``--seed + 1000 (rank + 1)``)."""
+    return [
+        functools.partial(
+            envs.make_env,
+            cfg.env,
+            num_envs=num_envs // workers,
+            seed=cfg.seed + 1000 * (rank + 1),
+            **env_kwargs(cfg),
+        )
+        for rank in range(workers)
+    ]
+
+
+def make_collector(
+    cfg: Any, env: Any, policy: Any, *, frames_per_batch: int, total_frames: int
+) -> BaseCollector:
+    """A recipe's collector: TorchRL's ``Collector`` on ``env`` in this process, or
+    (``--collector-backend ray``) a synchronous Ray collector whose ``--ray-workers`` actors each
+    step ``--num-envs / --ray-workers`` envs and receive the weights before every batch.
+    Iterate it through ``env_batches``."""
+    if cfg.collector_backend == "ray":
+        return ray_collector(
+            cfg,
+            ray_worker_envs(cfg, cfg.num_envs, cfg.ray_workers),
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            sync=True,
+        )
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        env_device="cpu",
+        policy_device=cfg.device,
+        storing_device=cfg.device,
+        auto_register_policy_transforms=False,
+    )
+
+
+def env_batches(collector: Any) -> Iterator[TensorDictBase]:
+    """The collector's batches as ``[envs, time]``: a synchronous Ray collector stacks one
+    ``[envs / workers, time]`` batch per worker. A dead Ray worker raises ``WorkerDied``."""
+    try:
+        for batch in collector:
+            yield batch.reshape(-1, batch.shape[-1]) if batch.ndim > 2 else batch
+    except Exception as error:
+        if is_ray_worker_death(error):
+            raise WorkerDied(f"a Ray collector worker died: {error}") from error
+        raise
+
+
+def is_ray_worker_death(error: BaseException) -> bool:
+    """Whether ``error`` is Ray's report that a worker actor or its process died."""
+    if not have_ray():
+        return False
+    from ray import exceptions
+
+    return isinstance(error, exceptions.RayActorError | exceptions.WorkerCrashedError)

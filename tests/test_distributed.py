@@ -1,0 +1,239 @@
+"""--collector-backend ray: TorchRL's Ray collectors on a local Ray instance (2 CPUs) started by
+the run, weights reaching the actors, the missing-extra message, a killed actor, Ctrl-C."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from rlpipe import distributed
+from rlpipe.options import OptionError
+from tests.conftest import load_recipe
+
+a3c = load_recipe("a3c")
+ppo = load_recipe("ppo")
+
+needs_ray = pytest.mark.skipif(not distributed.have_ray(), reason='pip install -e ".[distributed]"')
+
+
+def _metrics(log_dir):
+    out: dict[str, list[float]] = {}
+    for row in (log_dir / "metrics.csv").read_text().splitlines()[1:]:
+        _, _, key, value = row.split(",")
+        out.setdefault(key, []).append(float(value))
+    return out
+
+
+def _ray_workers():
+    """Pids of this machine's Ray collector actors (processes named ray::<actor class>)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_text()
+        except OSError:
+            continue
+        if cmdline.startswith("ray::") and "Collector" in cmdline:
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.parametrize(
+    ("recipe", "options"),
+    [
+        ("a3c", {"collector_backend": "ray", "mode": "hogwild"}),
+        ("ppo", {"collector_backend": "ray", "device": "cuda"}),
+        ("ppo", {"collector_backend": "ray", "num_envs": 4, "ray_workers": 3}),
+        ("ppo", {"ray_address": "auto"}),
+        ("ppo", {"collector_backend": "ray", "ray_cpus_per_worker": 0.0}),
+        ("ppo", {"collector_backend": "ray", "ray_workers": 0}),
+    ],
+)
+def test_bad_backend_options_are_named(recipe, options, tmp_path):
+    messages = {
+        "mode": "applies to --mode collector",
+        "device": "--device cuda with --collector-backend ray",
+        "num_envs": "--num-envs 4 must be a multiple of --ray-workers 3",
+        "ray_address": "--ray-address auto applies to --collector-backend ray only",
+        "ray_cpus_per_worker": r"--ray-cpus-per-worker must be in \(0, inf\)",
+        "ray_workers": "--ray-workers must be >= 1, got 0",
+    }
+    key = next(k for k in options if k in messages and k != "collector_backend")
+    module = a3c if recipe == "a3c" else ppo
+    cfg = module.Options(
+        log_dir=tmp_path, total_frames=256, no_progress=True, **{"env": "CartPole-v1", **options}
+    )
+    with pytest.raises(OptionError, match=messages[key]):
+        module.main(cfg)
+
+
+def test_missing_ray_names_the_extra(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    cfg = ppo.Options(env="CartPole-v1", collector_backend="ray", log_dir=tmp_path)
+    with pytest.raises(OptionError, match=r'needs Ray: pip install -e "\.\[distributed\]"'):
+        ppo.main(cfg)
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+@needs_ray
+def test_a3c_collector_mode_on_ray(tmp_path):
+    cfg = a3c.Options(
+        env="CartPole-v1",
+        collector_backend="ray",
+        total_frames=4096,
+        workers=2,
+        envs_per_worker=4,
+        eval_every=2048,
+        eval_episodes=2,
+        log_every=64,
+        hidden=(16,),
+        log_dir=tmp_path,
+        no_progress=True,
+    )
+    summary = a3c.main(cfg)
+    assert summary["frames"] >= 4096 and summary["updates"] >= 100
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+    versions = _metrics(tmp_path)["train/batch_policy_version"]
+    assert versions[-1] >= 50 > versions[0]  # the actors act with weights pushed after updates
+    staleness = _metrics(tmp_path)["train/staleness"]
+    assert max(staleness) <= 5
+    assert not _ray_workers()
+
+
+@needs_ray
+def test_ppo_on_ray_splits_envs_among_workers(tmp_path):
+    cfg = ppo.Options(
+        env="CartPole-v1",
+        collector_backend="ray",
+        ray_workers=2,
+        num_envs=4,
+        steps_per_env=32,
+        minibatch_size=64,
+        total_frames=512,
+        eval_every=256,
+        eval_episodes=2,
+        hidden=(16,),
+        log_dir=tmp_path,
+        no_progress=True,
+    )
+    summary = ppo.main(cfg)
+    iterations, minibatches = 512 // (4 * 32), 4 * 32 // 64
+    assert summary["frames"] == 512 and summary["updates"] == iterations * 4 * minibatches
+    assert not _ray_workers()
+
+
+@needs_ray
+def test_dqn_collects_on_ray(tmp_path):
+    dqn = load_recipe("dqn")
+    cfg = dqn.Options(
+        env="CartPole-v1",
+        collector_backend="ray",
+        ray_workers=2,
+        num_envs=4,
+        total_frames=400,
+        learning_starts=100,
+        batch_size=16,
+        eval_every=200,
+        eval_episodes=2,
+        hidden=(16,),
+        log_dir=tmp_path,
+        no_progress=True,
+    )
+    summary = dqn.main(cfg)
+    assert summary["frames"] == 400 and summary["updates"] > 0
+    assert not _ray_workers()
+
+
+@needs_ray
+def test_weights_reach_the_ray_actors():
+    cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
+    model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
+    collector = distributed.ray_collector(
+        cfg,
+        [lambda: a3c.make_worker_env(cfg, 0)],
+        a3c.VersionedPolicy(model),
+        frames_per_batch=32,
+        total_frames=10**9,
+        sync=False,
+    )
+    try:
+        batches = iter(collector)
+        assert next(batches)["action"].float().mean() not in (0.0, 1.0)
+        last = model.actor.module[0].module[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.copy_(torch.tensor([0.0, 50.0]))
+            model.version.fill_(7)
+        for _ in range(3):
+            batch = next(batches)
+        assert (batch["policy_version"] == 7).all()
+        assert (batch["action"] == 1).all()
+    finally:
+        collector.shutdown()
+
+
+def _start(tmp_path):
+    command = [
+        sys.executable,
+        str(a3c.__file__),
+        "--env",
+        "CartPole-v1",
+        "--collector-backend",
+        "ray",
+        "--total-frames",
+        "100000000",
+        "--workers",
+        "2",
+        "--envs-per-worker",
+        "4",
+        "--hidden",
+        "16",
+        "--log-dir",
+        str(tmp_path),
+        "--no-progress",
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        metrics = tmp_path / "metrics.csv"
+        started = metrics.exists() and len(metrics.read_text().splitlines()) > 2
+        if started and len(_ray_workers()) >= 2:
+            return process
+        time.sleep(0.2)
+    process.kill()
+    raise AssertionError("the Ray run did not start training within 90 s")
+
+
+@needs_ray
+def test_killed_ray_worker_is_reported_and_does_not_hang(tmp_path):
+    process = _start(tmp_path)
+    os.kill(_ray_workers()[0], signal.SIGKILL)
+    try:
+        _, stderr = process.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError("the run hung after a Ray worker was killed") from None
+    assert process.returncode != 0
+    assert "Ray collector worker died" in stderr
+    assert (tmp_path / "checkpoint.pt").exists()
+    time.sleep(1)
+    assert not _ray_workers()
+
+
+@needs_ray
+def test_ctrl_c_shuts_the_ray_workers_down(tmp_path):
+    process = _start(tmp_path)
+    process.send_signal(signal.SIGINT)
+    stdout, stderr = process.communicate(timeout=90)
+    assert process.returncode == 0, stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] is True
+    assert "summary:" in stdout
+    time.sleep(1)
+    assert not _ray_workers()
