@@ -6,7 +6,7 @@ each worker every 0.5 s; then the synchronous ``recipes/a2c.py`` (one process) o
 and evaluation period. Prints a table and writes ``results/a3c.md`` and ``results/a3c.json``.
 
     python benchmarks/a3c.py
-    python benchmarks/a3c.py --workers 2 --modes hogwild --total-frames 200000
+    python benchmarks/a3c.py --workers 2 --modes hogwild --no-a2c --keep  # other rows kept
 """
 
 from __future__ import annotations
@@ -36,8 +36,10 @@ class Options:
     total_frames: int | None = None
     """Frames per run (default: the A3C recipe's default)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
-    """Seeds of the default configuration (collector mode, 2 workers) and of a2c; the other
-    rows run the first seed only."""
+    """Seeds of the runs with the default worker count (one per CPU core, at least 2) and of
+    a2c; the other rows run the first seed only."""
+    keep: bool = False
+    """Keep the rows of results/a3c.json that this invocation does not rerun."""
     a2c: bool = True
     """Also run the synchronous a2c.py on the same budget."""
     out_dir: Path = RESULTS
@@ -90,7 +92,8 @@ def load_a3c_default(name: str) -> Any:
     sys.path.insert(0, str(ROOT))
     from recipes.a3c import Options as A3COptions
 
-    return A3COptions.__dataclass_fields__[name].default
+    default = A3COptions.__dataclass_fields__[name]
+    return default.default_factory() if callable(default.default_factory) else default.default
 
 
 def run_one(
@@ -181,8 +184,7 @@ def main(cfg: Options) -> list[dict[str, Any]]:
     default_workers = load_a3c_default("workers")
     for mode in cfg.modes:
         for workers in cfg.workers:
-            default = mode == "collector" and workers == default_workers
-            for seed in cfg.seeds if default else cfg.seeds[:1]:
+            for seed in cfg.seeds if workers == default_workers else cfg.seeds[:1]:
                 record = run_one(mode, workers, cfg.total_frames, seed=seed)
                 records.append(record)
                 print(
@@ -200,6 +202,17 @@ def main(cfg: Options) -> list[dict[str, Any]]:
                 flush=True,
             )
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    previous = cfg.out_dir / "a3c.json"
+    if cfg.keep and previous.is_file():
+        rerun = {(r["mode"], r["workers"], r["seed"]) for r in records}
+        kept = [
+            r
+            for r in json.loads(previous.read_text())
+            if (r["mode"], r["workers"], r.get("seed", 0)) not in rerun
+        ]
+        records = sorted(
+            kept + records, key=lambda r: (r["mode"] == "a2c", r["mode"], r["workers"], r["seed"])
+        )
     (cfg.out_dir / "a3c.json").write_text(json.dumps(records, indent=2))
     text = table(records)
     (cfg.out_dir / "a3c.md").write_text(

@@ -37,7 +37,7 @@ from tqdm import tqdm
 import envs
 from rlpipe import losses
 from rlpipe.models import make_q_table
-from rlpipe.options import OptionError, check_range, flag
+from rlpipe.options import OptionError, RunError, check_range, flag
 from rlpipe.tabular import pair_weights, value_iteration
 
 T = TypeVar("T")
@@ -515,8 +515,9 @@ class Trainer:
     It restores ``--resume`` (every object in ``state``, the counters, the RNG), evaluates the
     deterministic policy every ``--eval-every`` frames on its own envs, checkpoints every
     ``--checkpoint-every`` frames, logs, drives the progress bar, turns Ctrl-C and SIGTERM into
-    a clean stop (inside ``with trainer:``), and ``finish()`` writes the last checkpoint, the
-    final evaluation and ``summary.json``::
+    a clean stop (inside ``with trainer:``; a ``RunError`` such as a dead worker is let through
+    after a checkpoint), and ``finish()`` writes the last checkpoint, the final evaluation and
+    ``summary.json``::
 
         trainer = Trainer("ppo", cfg, state={"model": model, "optimizer": optimizer}, ...)
         with trainer:
@@ -590,6 +591,8 @@ class Trainer:
         if kind is not None and issubclass(kind, KeyboardInterrupt):
             self.interrupted = True
             return True
+        if kind is not None and issubclass(kind, RunError):
+            self.save()
         return False
 
     @contextmanager

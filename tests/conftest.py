@@ -1,5 +1,9 @@
 import importlib
 import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
@@ -20,3 +24,34 @@ def load_recipe(name: str) -> ModuleType:
 @pytest.fixture(scope="session")
 def root() -> Path:
     return ROOT
+
+
+def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -> subprocess.Popen:
+    """``recipes/a3c.py`` on a long budget in a subprocess (2 workers of 4 envs, tiny network,
+    logging to ``tmp_path``), returned once it has logged and ``workers(pid)`` lists 2 workers."""
+    command = [
+        sys.executable,
+        str(ROOT / "recipes" / "a3c.py"),
+        "--total-frames",
+        "100000000",
+        "--workers",
+        "2",
+        "--envs-per-worker",
+        "4",
+        "--hidden",
+        "16",
+        "--log-dir",
+        str(tmp_path),
+        "--no-progress",
+        *args,
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        metrics = tmp_path / "metrics.csv"
+        started = metrics.exists() and len(metrics.read_text().splitlines()) > 2
+        if started and len(workers(process.pid)) >= 2:
+            return process
+        time.sleep(0.2)
+    process.kill()
+    raise AssertionError("the run did not start training within 90 s")

@@ -13,7 +13,7 @@ import torch
 
 from rlpipe import losses
 from rlpipe.options import OptionError
-from tests.conftest import load_recipe
+from tests.conftest import load_recipe, start_a3c
 
 a3c = load_recipe("a3c")
 
@@ -199,32 +199,7 @@ def _children(pid):
 
 
 def _start(tmp_path, *args):
-    command = [
-        sys.executable,
-        str(a3c.__file__),
-        "--total-frames",
-        "100000000",
-        "--workers",
-        "2",
-        "--envs-per-worker",
-        "4",
-        "--hidden",
-        "16",
-        "--log-dir",
-        str(tmp_path),
-        "--no-progress",
-        *args,
-    ]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while time.time() < deadline:
-        metrics = tmp_path / "metrics.csv"
-        started = metrics.exists() and len(metrics.read_text().splitlines()) > 2
-        if started and len(_children(process.pid)) >= 2:
-            return process
-        time.sleep(0.2)
-    process.kill()
-    raise AssertionError("the run did not start training within 60 s")
+    return start_a3c(tmp_path, *args, workers=_children)
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])

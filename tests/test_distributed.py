@@ -14,7 +14,7 @@ import torch
 
 from rlpipe import distributed
 from rlpipe.options import OptionError
-from tests.conftest import load_recipe
+from tests.conftest import load_recipe, start_a3c
 
 a3c = load_recipe("a3c")
 ppo = load_recipe("ppo")
@@ -180,35 +180,8 @@ def test_weights_reach_the_ray_actors():
 
 
 def _start(tmp_path):
-    command = [
-        sys.executable,
-        str(a3c.__file__),
-        "--env",
-        "CartPole-v1",
-        "--collector-backend",
-        "ray",
-        "--total-frames",
-        "100000000",
-        "--workers",
-        "2",
-        "--envs-per-worker",
-        "4",
-        "--hidden",
-        "16",
-        "--log-dir",
-        str(tmp_path),
-        "--no-progress",
-    ]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 90
-    while time.time() < deadline:
-        metrics = tmp_path / "metrics.csv"
-        started = metrics.exists() and len(metrics.read_text().splitlines()) > 2
-        if started and len(_ray_workers()) >= 2:
-            return process
-        time.sleep(0.2)
-    process.kill()
-    raise AssertionError("the Ray run did not start training within 90 s")
+    args = ("--env", "CartPole-v1", "--collector-backend", "ray")
+    return start_a3c(tmp_path, *args, workers=lambda _pid: _ray_workers())
 
 
 @needs_ray
