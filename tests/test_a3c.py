@@ -59,9 +59,12 @@ def test_both_modes_train_and_summarise(mode, weight_sync, tmp_path):
 def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
     summary = a3c.main(a3c.Options(mode="hogwild", log_dir=tmp_path, **TINY))
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    steps = {float(state["step"]) for state in checkpoint["shared"]}
-    assert steps == {float(summary["updates"])}  # one step count, summed over both workers
-    assert summary["updates"] >= 2
+    steps = [float(state["step"]) for state in checkpoint["shared"]]
+    updates = summary["updates"]
+    assert updates >= 10
+    # One step count summed over both workers (per-worker state would hold about updates / 2);
+    # lock-free, as the paper's, so two workers' simultaneous increments can lose a count.
+    assert all(0.9 * updates <= step <= updates for step in steps), (steps, updates)
     torch.manual_seed(0)
     fresh = a3c.ActorCritic(a3c.make_worker_env(a3c.Options(**TINY), 0), (16,)).state_dict()
     changed = [
