@@ -123,7 +123,7 @@ def check(cfg: Options) -> None:
             f"--device {cfg.device}: A3C's learner and workers run on the CPU and share the "
             "weights in CPU memory; ppo.py and a2c.py train on a GPU"
         )
-    check_backend(cfg)
+    check_backend(cfg, actors=cfg.workers)
     check_env_options(cfg)
     if cfg.collector_backend == "ray" and cfg.mode == "hogwild":
         raise OptionError(

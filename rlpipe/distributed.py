@@ -53,8 +53,9 @@ def have_ray() -> bool:
     return True
 
 
-def check_backend(cfg: CollectorBackendOptions) -> None:
-    """Fail on a bad backend option, or on ``ray`` without Ray installed."""
+def check_backend(cfg: CollectorBackendOptions, actors: int | None = None) -> None:
+    """Fail on a bad backend option, or on ``ray`` without Ray installed. ``actors``: how many
+    collector actors the recipe starts (default ``--ray-workers``)."""
     if cfg.collector_backend not in ("process", "ray"):
         raise OptionError(
             f"--collector-backend must be process or ray, got {cfg.collector_backend!r}"
@@ -80,6 +81,14 @@ def check_backend(cfg: CollectorBackendOptions) -> None:
         raise OptionError(
             f"--num-envs {num_envs} must be a multiple of --ray-workers {workers}: each Ray "
             "worker steps the same number of envs"
+        )
+    actors = workers if actors is None else actors
+    cpus = os.cpu_count() or 1
+    if cfg.ray_address is None and actors * cfg.ray_cpus_per_worker > cpus:
+        raise OptionError(
+            f"{actors} Ray workers x --ray-cpus-per-worker {cfg.ray_cpus_per_worker:g} need more "
+            f"than the local instance's {cpus} CPUs, and would wait for them for ever; lower "
+            "--ray-cpus-per-worker or the number of workers"
         )
     if not have_ray():
         raise OptionError(RAY_MISSING)

@@ -54,6 +54,7 @@ def _ray_workers():
         ("ppo", {"ray_address": "auto"}),
         ("ppo", {"collector_backend": "ray", "ray_cpus_per_worker": 0.0}),
         ("ppo", {"collector_backend": "ray", "ray_workers": 0}),
+        ("a3c", {"collector_backend": "ray", "workers": 64}),
     ],
 )
 def test_bad_backend_options_are_named(recipe, options, tmp_path):
@@ -64,6 +65,7 @@ def test_bad_backend_options_are_named(recipe, options, tmp_path):
         "ray_address": "--ray-address auto applies to --collector-backend ray only",
         "ray_cpus_per_worker": r"--ray-cpus-per-worker must be in \(0, inf\)",
         "ray_workers": "--ray-workers must be >= 1, got 0",
+        "workers": "64 Ray workers x --ray-cpus-per-worker 1 need more than the local",
     }
     key = next(k for k in options if k in messages and k != "collector_backend")
     module = a3c if recipe == "a3c" else ppo
