@@ -122,9 +122,9 @@ def ray_collector(
 
     Without ``sync`` batches come first-ready, first-served, ``frames_per_batch`` each; with
     it every actor collects ``frames_per_batch / actors`` and the batches are stacked (a leading
-    worker dimension). With
-    ``update_after_each_batch`` the actor that delivered a batch gets the policy's current
-    weights before it collects the next one (the learner has updated in between).
+    worker dimension). With ``update_after_each_batch`` the actor that delivered a batch gets
+    the policy's current weights before it collects the next one (the learner has updated in
+    between).
     """
     if not have_ray():
         raise OptionError(RAY_MISSING)

@@ -6,8 +6,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
+import torch
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -24,6 +26,16 @@ def load_recipe(name: str) -> ModuleType:
 @pytest.fixture(scope="session")
 def root() -> Path:
     return ROOT
+
+
+def force_second_action(model: Any, *, version: int) -> None:
+    """Make an A3C ``ActorCritic`` with two actions pick action 1 whatever it sees, and tag its
+    weights ``version``: a change a worker's sampler shows as soon as it has the new weights."""
+    last = model.actor.module[0].module[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, 50.0]))
+        model.version.fill_(version)
 
 
 def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -> subprocess.Popen:

@@ -13,7 +13,7 @@ import torch
 
 from rlpipe import losses
 from rlpipe.options import OptionError
-from tests.conftest import load_recipe, start_a3c
+from tests.conftest import force_second_action, load_recipe, start_a3c
 
 a3c = load_recipe("a3c")
 
@@ -100,11 +100,7 @@ def test_new_weights_reach_the_workers_sampler(push):
     try:
         batches = iter(collector)
         assert next(batches)["action"].float().mean() not in (0.0, 1.0)
-        last = model.actor.module[0].module[-1]
-        with torch.no_grad():
-            last.weight.zero_()
-            last.bias.copy_(torch.tensor([0.0, 50.0]))
-            model.version.fill_(7)
+        force_second_action(model, version=7)
         if push:
             collector.update_policy_weights_()
         for _ in range(10):

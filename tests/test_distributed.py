@@ -10,11 +10,10 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
 from rlpipe import distributed
 from rlpipe.options import OptionError
-from tests.conftest import load_recipe, start_a3c
+from tests.conftest import force_second_action, load_recipe, start_a3c
 
 a3c = load_recipe("a3c")
 ppo = load_recipe("ppo")
@@ -168,11 +167,7 @@ def test_weights_reach_the_ray_actors():
     try:
         batches = iter(collector)
         assert next(batches)["action"].float().mean() not in (0.0, 1.0)
-        last = model.actor.module[0].module[-1]
-        with torch.no_grad():
-            last.weight.zero_()
-            last.bias.copy_(torch.tensor([0.0, 50.0]))
-            model.version.fill_(7)
+        force_second_action(model, version=7)
         for _ in range(3):
             batch = next(batches)
         assert (batch["policy_version"] == 7).all()
