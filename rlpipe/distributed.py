@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from torchrl.collectors import BaseCollector, Collector
 
 import envs
-from rlpipe.options import OptionError, RunError, check_range
+from rlpipe.options import OptionError, RunError, check_range, flag
 from rlpipe.run import env_kwargs
 
 RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
@@ -65,10 +65,11 @@ def check_backend(cfg: CollectorBackendOptions, actors: int | None = None) -> No
         raise OptionError(f"--ray-workers must be >= 1, got {workers}")
     check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
     if cfg.collector_backend == "process":
-        if cfg.ray_address is not None:
-            raise OptionError(
-                f"--ray-address {cfg.ray_address} applies to --collector-backend ray only"
-            )
+        defaults = {"ray_address": None, "ray_cpus_per_worker": 1.0, "ray_workers": 2}
+        for name, default in defaults.items():
+            value = getattr(cfg, name, default)
+            if value != default:
+                raise OptionError(f"{flag(name)} {value} applies to --collector-backend ray only")
         return
     device = getattr(cfg, "device", "cpu")
     if device != "cpu":

@@ -44,35 +44,47 @@ def _ray_workers():
     return pids
 
 
+RAY = {"collector_backend": "ray"}
+
+
 @pytest.mark.parametrize(
-    ("recipe", "options"),
+    ("recipe", "options", "message"),
     [
-        ("a3c", {"collector_backend": "ray", "mode": "hogwild"}),
-        ("ppo", {"collector_backend": "ray", "device": "cuda"}),
-        ("ppo", {"collector_backend": "ray", "num_envs": 4, "ray_workers": 3}),
-        ("ppo", {"ray_address": "auto"}),
-        ("ppo", {"collector_backend": "ray", "ray_cpus_per_worker": 0.0}),
-        ("ppo", {"collector_backend": "ray", "ray_workers": 0}),
-        ("a3c", {"collector_backend": "ray", "workers": 64}),
+        ("a3c", {**RAY, "mode": "hogwild"}, "applies to --mode collector"),
+        ("ppo", {**RAY, "device": "cuda"}, "--device cuda with --collector-backend ray"),
+        (
+            "ppo",
+            {**RAY, "num_envs": 4, "ray_workers": 3},
+            "--num-envs 4 must be a multiple of --ray-workers 3",
+        ),
+        (
+            "ppo",
+            {**RAY, "ray_cpus_per_worker": 0.0},
+            r"--ray-cpus-per-worker must be in \(0, inf\)",
+        ),
+        ("ppo", {**RAY, "ray_workers": 0}, "--ray-workers must be >= 1, got 0"),
+        (
+            "a3c",
+            {**RAY, "workers": 64},
+            "64 Ray workers x --ray-cpus-per-worker 1 need more than the local",
+        ),
+        ("ppo", {"ray_address": "auto"}, "--ray-address auto applies to --collector-backend ray"),
+        ("ppo", {"ray_workers": 4}, "--ray-workers 4 applies to --collector-backend ray only"),
+        (
+            "a3c",
+            {"ray_cpus_per_worker": 0.5},
+            "--ray-cpus-per-worker 0.5 applies to --collector-backend ray only",
+        ),
     ],
 )
-def test_bad_backend_options_are_named(recipe, options, tmp_path):
-    messages = {
-        "mode": "applies to --mode collector",
-        "device": "--device cuda with --collector-backend ray",
-        "num_envs": "--num-envs 4 must be a multiple of --ray-workers 3",
-        "ray_address": "--ray-address auto applies to --collector-backend ray only",
-        "ray_cpus_per_worker": r"--ray-cpus-per-worker must be in \(0, inf\)",
-        "ray_workers": "--ray-workers must be >= 1, got 0",
-        "workers": "64 Ray workers x --ray-cpus-per-worker 1 need more than the local",
-    }
-    key = next(k for k in options if k in messages and k != "collector_backend")
+def test_bad_backend_options_are_named(recipe, options, message, tmp_path):
     module = a3c if recipe == "a3c" else ppo
     cfg = module.Options(
         log_dir=tmp_path, total_frames=256, no_progress=True, **{"env": "CartPole-v1", **options}
     )
-    with pytest.raises(OptionError, match=messages[key]):
+    with pytest.raises(OptionError, match=message):
         module.main(cfg)
+    assert not (tmp_path / "metrics.csv").exists()
 
 
 def test_missing_ray_names_the_extra(monkeypatch, tmp_path):
