@@ -52,6 +52,7 @@ from rlpipe.distributed import (
     check_backend,
     is_ray_worker_death,
     ray_collector,
+    worker_seed,
 )
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
@@ -145,10 +146,6 @@ def check(cfg: Options) -> None:
 
 
 # ---- environment and model ---------------------------------------------------------------------
-
-
-def worker_seed(cfg: Options, rank: int) -> int:
-    return cfg.seed + 1000 * (rank + 1)
 
 
 def make_worker_env(cfg: Options, rank: int) -> Any:

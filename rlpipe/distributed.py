@@ -12,6 +12,7 @@ Ray is optional: ``pip install -e ".[distributed]"``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 from collections.abc import Callable, Iterator, Sequence
@@ -45,6 +46,20 @@ class RayWorkersOption:
     """Ray collector actors with --collector-backend ray; --num-envs is split among them."""
 
 
+_RAY_DEFAULTS = {
+    field.name: field.default
+    for options in (CollectorBackendOptions, RayWorkersOption)
+    for field in dataclasses.fields(options)
+    if field.name.startswith("ray_")
+}
+"""The ``--ray-*`` options' defaults: any other value is refused with the process backend."""
+
+
+def worker_seed(cfg: Any, rank: int) -> int:
+    """The seed of collector worker ``rank``'s envs: ``--seed + 1000 (rank + 1)``."""
+    return int(cfg.seed) + 1000 * (rank + 1)
+
+
 def have_ray() -> bool:
     try:
         import ray  # noqa: F401
@@ -65,8 +80,7 @@ def check_backend(cfg: CollectorBackendOptions, actors: int | None = None) -> No
         raise OptionError(f"--ray-workers must be >= 1, got {workers}")
     check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
     if cfg.collector_backend == "process":
-        defaults = {"ray_address": None, "ray_cpus_per_worker": 1.0, "ray_workers": 2}
-        for name, default in defaults.items():
+        for name, default in _RAY_DEFAULTS.items():
             value = getattr(cfg, name, default)
             if value != default:
                 raise OptionError(f"{flag(name)} {value} applies to --collector-backend ray only")
@@ -153,13 +167,13 @@ class WorkerDied(RunError):
 
 def ray_worker_envs(cfg: Any, num_envs: int, workers: int) -> list[Callable[[], Any]]:
     """Constructors of ``workers`` batches of ``num_envs / workers`` training envs, seeded
-    apart from each other (worker ``rank`` gets ``--seed + 1000 (rank + 1)``)."""
+    apart from each other (``worker_seed``)."""
     return [
         functools.partial(
             envs.make_env,
             cfg.env,
             num_envs=num_envs // workers,
-            seed=cfg.seed + 1000 * (rank + 1),
+            seed=worker_seed(cfg, rank),
             **env_kwargs(cfg),
         )
         for rank in range(workers)
