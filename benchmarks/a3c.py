@@ -2,8 +2,9 @@
 
 Runs ``recipes/a3c.py`` with its defaults (cartpole-balance) for each mode and worker count, as a
 subprocess, sampling the resident (RSS) and proportional (PSS) memory of the main process and of
-each worker every 0.5 s; then the synchronous ``recipes/a2c.py`` (one process) on the same budget
-and evaluation period. Prints a table and writes ``results/a3c.md`` and ``results/a3c.json``.
+each worker every 0.5 s; then the synchronous ``recipes/a2c.py`` (one process) on the same budget,
+evaluation period and action repeat. Prints a table and writes ``results/a3c.md`` and
+``results/a3c.json``.
 
     python benchmarks/a3c.py
     python benchmarks/a3c.py --workers 2 --modes hogwild --no-a2c --keep  # other rows kept
@@ -92,6 +93,8 @@ def load_a3c_default(name: str) -> Any:
     sys.path.insert(0, str(ROOT))
     from recipes.a3c import Options as A3COptions
 
+    if name == "action_repeat":
+        return A3COptions.default_action_repeat
     default = A3COptions.__dataclass_fields__[name]
     return default.default_factory() if callable(default.default_factory) else default.default
 
@@ -111,6 +114,7 @@ def run_one(
         frames = total_frames or load_a3c_default("total_frames")
         command = [sys.executable, str(ROOT / "recipes" / "a2c.py"), "--total-frames", str(frames)]
         command += ["--eval-every", str(load_a3c_default("eval_every"))]
+        command += ["--action-repeat", str(load_a3c_default("action_repeat"))]
     else:
         command = [sys.executable, str(ROOT / "recipes" / "a3c.py"), "--mode", mode]
         command += ["--workers", str(workers)]
@@ -219,7 +223,9 @@ def main(cfg: Options) -> list[dict[str, Any]]:
         "# A3C on cartpole-balance (recipe defaults), this 2-core machine\n\n"
         "`python benchmarks/a3c.py`. Wall time counts from the recipe's start (workers' start-up "
         "included); memory is sampled every 0.5 s. The a2c row is `recipes/a2c.py` (one process, "
-        "its own defaults) on A3C's budget and evaluation period.\n\n" + text + "\n"
+        "its own defaults) on A3C's budget, evaluation period and action repeat. Frames are the "
+        f"agent's steps, {load_a3c_default('action_repeat')} control steps of the simulator "
+        "each.\n\n" + text + "\n"
     )
     print(text)
     return records

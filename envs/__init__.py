@@ -22,7 +22,7 @@ from envs.maze_gym import GYM_ID, MazeGymEnv, register
 from envs.mujoco_cartpole import MujocoCartpoleEnv
 
 _MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "start")
-_DMC_OPTIONS = ("backend", "threads", "discrete_actions")
+_DMC_OPTIONS = ("backend", "threads", "discrete_actions", "action_repeat")
 
 
 Builder = Callable[..., TransformedEnv]
@@ -90,8 +90,9 @@ def make_env(
         **options: per-env options. maze: layout, slip, step_reward, goal_reward, pit_reward,
             start (see ``envs.maze.MazeEnv``); cart-pole tasks: backend ("mujoco", the default,
             or "dm_control"), threads (mujoco backend), discrete_actions (K force levels evenly
-            spaced in [-1, 1]); CartPole-v1: backend ("numpy", the default: gymnasium's equations
-            batched, or "gymnasium": TorchRL's GymEnv, one gymnasium env per copy).
+            spaced in [-1, 1]), action_repeat (K control steps per step, rewards summed);
+            CartPole-v1: backend ("numpy", the default: gymnasium's equations batched, or
+            "gymnasium": TorchRL's GymEnv, one gymnasium env per copy).
     """
     _check_id(env_id)
     builder, accepted = _REGISTRY[env_id]

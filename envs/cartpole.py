@@ -16,6 +16,7 @@ from torchrl.envs import (
     Compose,
     DMControlEnv,
     DoubleToFloat,
+    FrameSkipTransform,
     GymEnv,
     RewardSum,
     SerialEnv,
@@ -81,6 +82,7 @@ def make_dmc_cartpole(
     backend: str = "mujoco",
     threads: int | None = None,
     discrete_actions: int | None = None,
+    action_repeat: int = 1,
 ) -> TransformedEnv:
     """dm-control's cart-pole ``task``, batch ``[num_envs]``.
 
@@ -93,6 +95,9 @@ def make_dmc_cartpole(
             the same physics, much faster); ``"dm_control"`` runs TorchRL's ``DMControlEnv``
             per env in a ``SerialEnv``.
         threads: MuJoCo threads for the ``mujoco`` backend (default 1; 0: one per CPU).
+        action_repeat: apply each action for this many 10 ms control steps and sum their
+            rewards (it must divide the 1000-step episode); ``max_steps`` counts these longer
+            steps. The ``dm_control`` backend repeats with TorchRL's ``FrameSkipTransform``.
     """
     if task not in DMC_TASKS:
         raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(DMC_TASKS)}")
@@ -103,12 +108,18 @@ def make_dmc_cartpole(
                 num_envs=num_envs,
                 threads=1 if threads is None else threads,
                 max_steps=max_steps,
+                action_repeat=action_repeat,
                 device=device,
             )
         )
     elif backend == "dm_control":
         if threads is not None:
             raise ValueError("threads applies to backend='mujoco' only, not 'dm_control'")
+        if not isinstance(action_repeat, int) or action_repeat < 1 or 1000 % action_repeat:
+            raise ValueError(
+                "action_repeat must be an int >= 1 that divides the 1000-step time limit "
+                f"(1, 2, 4, 5, 8, 10...), got {action_repeat!r}"
+            )
         make_one = functools.partial(DMControlEnv, "cartpole", task, device=device)
         env = TransformedEnv(
             SerialEnv(num_envs, make_one),
@@ -117,6 +128,8 @@ def make_dmc_cartpole(
                 DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
             ),
         )
+        if action_repeat > 1:
+            env.append_transform(FrameSkipTransform(action_repeat))
         add_episode_counters(env, max_steps)
     else:
         raise ValueError(f"backend must be 'mujoco' or 'dm_control', got {backend!r}")

@@ -11,7 +11,10 @@ bit-identical to a loop over one ``MjData`` each. Everything else is dm-control'
   dm-control's legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``, leaves current);
 - observations: ``position`` = (cart position, pole angle cosine, sine) from ``xmat``,
   ``velocity`` = ``qvel``; rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
-- episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps.
+- episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps;
+- ``action_repeat=K``: each step applies the action for K of those control steps and returns
+  the sum of their rewards, so an episode is 1000 / K steps and its return is still in
+  [0, 1000] (the "action repeat" of PlaNet and DrQ on the Control Suite).
 
 It also counts steps and sums the episode's reward itself (``step_count``, ``episode_reward``),
 so ``envs.make_env`` adds no transform to it: TorchRL transforms cost 70-200 us a step each.
@@ -58,7 +61,10 @@ class MujocoCartpoleEnv(EnvBase):
         task: balance, balance_sparse, swingup or swingup_sparse.
         num_envs: number of cart-poles stepped together.
         threads: MuJoCo threads stepping the batch (0: one per CPU). Results do not depend on it.
-        max_steps: truncate episodes earlier than dm-control's 1000 steps (None: 1000).
+        max_steps: truncate episodes after this many steps, if earlier than dm-control's time
+            limit (None: the time limit, 1000 / ``action_repeat`` steps).
+        action_repeat: control steps (10 ms each) per step, with the same action; their
+            rewards are summed. It must divide the 1000-step time limit.
         device: where the returned tensors live (the physics runs on the CPU).
     """
 
@@ -69,6 +75,7 @@ class MujocoCartpoleEnv(EnvBase):
         num_envs: int = 1,
         threads: int = 1,
         max_steps: int | None = None,
+        action_repeat: int = 1,
         device: torch.device | str = "cpu",
     ) -> None:
         if task not in _TASKS:
@@ -84,7 +91,14 @@ class MujocoCartpoleEnv(EnvBase):
         self._swing_up, self._sparse = _TASKS[task]
         xml, assets = cartpole.get_model_and_assets()
         self.mj_model = mujoco.MjModel.from_xml_string(xml, assets)
-        self.time_limit_steps = round(cartpole._DEFAULT_TIME_LIMIT / self.mj_model.opt.timestep)
+        control_steps = round(cartpole._DEFAULT_TIME_LIMIT / self.mj_model.opt.timestep)
+        if not isinstance(action_repeat, int) or action_repeat < 1 or control_steps % action_repeat:
+            raise ValueError(
+                f"action_repeat must be an int >= 1 that divides the {control_steps}-step time "
+                f"limit (1, 2, 4, 5, 8, 10...), got {action_repeat!r}"
+            )
+        self.action_repeat = action_repeat
+        self.time_limit_steps = control_steps // action_repeat
         if max_steps is not None:
             self.time_limit_steps = min(self.time_limit_steps, max_steps)
         self._pole = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole_1")
@@ -182,8 +196,10 @@ class MujocoCartpoleEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().reshape(self.batch_size[0], 1)
         self._ctrl[:] = action.cpu().numpy()
-        self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
-        reward = self._reward()
+        reward = np.zeros(self.batch_size[0])
+        for _ in range(self.action_repeat):
+            self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
+            reward += self._reward()
         self._steps += 1
         self._returns += reward
         truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)

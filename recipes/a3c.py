@@ -35,7 +35,7 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 import torch.multiprocessing as mp
@@ -60,6 +60,7 @@ from rlpipe.options import OptionError, check_range, cli
 from rlpipe.run import (
     EnvOptions,
     Run,
+    action_repeat,
     check_env_options,
     env_kwargs,
     episode_limit,
@@ -80,9 +81,15 @@ RECIPE = "a3c"
 
 @dataclass
 class Options(EnvOptions, CollectorBackendOptions):
-    total_frames: int = 600_000
-    """Environment steps to train for, all workers together."""
-    eval_every: int = 50_000
+    default_action_repeat: ClassVar[int] = 2
+    """On the cart-pole tasks each action holds for 2 control steps (20 ms): in sweeps here that
+    halved the frames to eval >= 950 (its 10 ms steps make a 100-step horizon of gamma 0.99
+    only 1 s of physics); 4 was too coarse to keep the cart centred."""
+
+    total_frames: int = 300_000
+    """Environment steps to train for, all workers together (with the action repeat, each is
+    that many control steps of the simulator)."""
+    eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
     mode: Literal["collector", "hogwild"] = "collector"
     """collector: TorchRL MultiAsyncCollector workers, one learner; hogwild: workers that each
@@ -95,6 +102,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     """Steps per worker batch: the n of the n-step returns."""
     gamma: float = 0.99
     """Discount factor in [0, 1]."""
+    reward_scale: float = 0.1
+    """The learner multiplies rewards by this before forming returns, so the critic fits values
+    of about 10 instead of 100 (returns to 1000 at gamma 0.99 and rewards up to 1, or 2 with
+    the action repeat); logged returns are unscaled."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
@@ -132,7 +143,7 @@ def check(cfg: Options) -> None:
             "memory with the learner, so they run on this machine"
         )
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
-    for name in ("lr", "max_grad_norm"):
+    for name in ("lr", "max_grad_norm", "reward_scale"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
     for name in ("value_coef", "entropy_coef"):
         check_range(name, getattr(cfg, name), low=0.0)
@@ -232,7 +243,9 @@ def update(
     estimator: NStepEstimator,
     loss: losses.LossSum,
 ) -> tuple[TensorDictBase, torch.Tensor]:
-    """n-step targets and the A2C loss on one batch; fills the model's gradients."""
+    """n-step targets and the A2C loss on one batch (rewards times ``reward_scale``); fills the
+    model's gradients."""
+    batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.reward_scale)
     estimator(batch)
     out = loss(batch)
     model.zero_grad(set_to_none=True)
@@ -326,7 +339,7 @@ def main(cfg: Options) -> dict[str, Any]:
     error: str | None = None
 
     def do_eval() -> None:
-        mean, std = evaluate(fast_policy(model.actor), eval_env, max_steps=episode_limit(cfg.env))
+        mean, std = evaluate(fast_policy(model.actor), eval_env, max_steps=episode_limit(cfg))
         state["eval"], state["eval_frames"] = (mean, std), state["frames"]
         run.log(
             state["frames"],
@@ -363,6 +376,7 @@ def main(cfg: Options) -> dict[str, Any]:
         "env": cfg.env,
         "mode": cfg.mode,
         "workers": cfg.workers,
+        "action_repeat": action_repeat(cfg),
         "frames": state["frames"],
         "updates": state["updates"],
         "wall_time_s": run.elapsed(),
@@ -387,6 +401,7 @@ def _format_summary(summary: dict[str, Any]) -> str:
         "mode",
         "env",
         "workers",
+        "action_repeat",
         "frames",
         "updates",
         "wall_time_s",

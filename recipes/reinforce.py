@@ -120,7 +120,7 @@ def main(cfg: Options) -> dict[str, Any]:
         while trainer.remaining:
             with trainer.time("collect"), torch.no_grad():
                 rollout = env.rollout(
-                    episode_limit(cfg.env),
+                    episode_limit(cfg),
                     fast_policy(actor),
                     break_when_any_done=False,
                     break_when_all_done=True,

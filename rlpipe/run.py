@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal, Protocol, TypeVar
+from typing import Any, ClassVar, Literal, Protocol, TypeVar
 
 import numpy as np
 import torch
@@ -138,8 +138,16 @@ class EnvOptions(CommonOptions):
     """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (default: 3 on the
     balance tasks, 5 on swing-up, which learn far faster here than a continuous force); 0: the
     continuous force."""
+    action_repeat: int | None = None
+    """cartpole-* only: apply each action for K of dm-control's 10 ms control steps, their
+    rewards summed, so an episode is 1000 / K steps and its return stays in [0, 1000]; K must
+    divide 1000 (default: the recipe's, 1 except in a3c.py)."""
+
+    default_action_repeat: ClassVar[int] = 1
+    """What ``action_repeat=None`` means on the cart-pole tasks; a recipe may raise it."""
 
 
+CARTPOLE_CONTROL_STEPS = 1000
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
 
 
@@ -168,6 +176,24 @@ def check_env_options(cfg: EnvOptions) -> None:
             )
         if cfg.discrete_actions == 1 or cfg.discrete_actions < 0:
             raise OptionError(f"--discrete-actions must be 0 or >= 2, got {cfg.discrete_actions}")
+    if cfg.action_repeat is not None:
+        if family != "cartpole":
+            raise OptionError(
+                f"--action-repeat applies to the cartpole-* envs only, not {cfg.env!r}"
+            )
+        if cfg.action_repeat < 1 or CARTPOLE_CONTROL_STEPS % cfg.action_repeat:
+            raise OptionError(
+                f"--action-repeat must divide the cart-pole's {CARTPOLE_CONTROL_STEPS}-step "
+                f"episode (1, 2, 4, 5, 8, 10...), got {cfg.action_repeat}"
+            )
+
+
+def action_repeat(cfg: EnvOptions) -> int:
+    """Control steps per agent step: ``--action-repeat``, else the recipe's default on the
+    cart-pole tasks, else 1."""
+    if cfg.action_repeat is not None:
+        return cfg.action_repeat
+    return cfg.default_action_repeat if _family(cfg.env) == "cartpole" else 1
 
 
 def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
@@ -181,14 +207,18 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
             levels = 5 if "swingup" in cfg.env else 3
         if levels:
             kwargs["discrete_actions"] = levels
+        if action_repeat(cfg) != 1:
+            kwargs["action_repeat"] = action_repeat(cfg)
     return kwargs
 
 
-def episode_limit(env_id: str) -> int:
-    """The most steps an episode of ``env_id`` lasts in a recipe (1000, 500, or the maze's)."""
-    if env_id.startswith("cartpole-"):
-        return 1000
-    return 500 if env_id == "CartPole-v1" else MAZE_MAX_STEPS
+def episode_limit(cfg: CommonOptions) -> int:
+    """The most steps an episode lasts in a recipe: 1000 control steps on the cart-pole tasks
+    (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
+    if _family(cfg.env) == "cartpole":
+        repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
+        return CARTPOLE_CONTROL_STEPS // repeat
+    return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
 
 
 def whole_batches(frames: int, batch: int) -> int:
@@ -213,13 +243,10 @@ def check_maze_options(cfg: MazeOptions, recipe: str) -> None:
     check_common(cfg)
     if cfg.env != "maze":
         raise OptionError(
-            f"--env {cfg.env}: tabular {recipe} needs the maze's finite state space; use "
-            f"--env maze"
+            f"--env {cfg.env}: tabular {recipe} needs the maze's finite state space; use --env maze"
         )
     if cfg.start not in ("nonterminal", "uniform", "layout"):
-        raise OptionError(
-            f"--start must be one of nonterminal, uniform, layout, got {cfg.start!r}"
-        )
+        raise OptionError(f"--start must be one of nonterminal, uniform, layout, got {cfg.start!r}")
     for name in ("slip", "gamma"):
         value = getattr(cfg, name)
         if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
@@ -659,7 +686,7 @@ class Trainer:
         with self.time("eval"):
             if self.eval_env is not None:
                 mean, std = evaluate(
-                    self.eval_policy, self.eval_env, max_steps=episode_limit(self.cfg.env)
+                    self.eval_policy, self.eval_env, max_steps=episode_limit(self.cfg)
                 )
                 self.eval = (mean, std)
                 logged = {"eval/return_mean": mean, "eval/return_std": std}

@@ -124,9 +124,11 @@ def test_update_is_the_a2c_composition_and_does_not_accumulate():
     loss = a3c.make_loss(model, cfg)
     out, _ = a3c.update(model, batch.clone(), cfg, estimator, loss)
     first = [p.grad.clone() for p in model.parameters()]
+    scaled = batch.clone()
+    scaled["next", "reward"] = scaled["next", "reward"] * cfg.reward_scale
     reference = losses.a2c(
         model.actor, model.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
-    )(estimator(batch.clone()))
+    )(estimator(scaled))
     assert losses.total(out).item() == pytest.approx(losses.total(reference).item())
     a3c.update(model, batch.clone(), cfg, estimator, loss)
     for g1, p in zip(first, model.parameters(), strict=True):
@@ -158,6 +160,9 @@ def test_workers_get_distinct_seeds():
         ({"device": "cuda:0"}, r"--device cuda:0: A3C's learner and workers run on the CPU"),
         ({"resume": Path("/nonexistent/c.pt")}, r"--resume .*/nonexistent/c.pt.: no such file"),
         ({"discrete_actions": 1}, r"--discrete-actions must be 0 or >= 2, got 1"),
+        ({"action_repeat": 3}, r"--action-repeat must divide the cart-pole's 1000-step episode"),
+        ({"env": "CartPole-v1", "action_repeat": 2}, r"--action-repeat applies to the cartpole"),
+        ({"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\)"),
     ],
 )
 def test_bad_options_are_named(options, message):

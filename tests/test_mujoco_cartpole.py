@@ -6,7 +6,7 @@ import torch
 from dm_control import suite
 from tensordict import TensorDict
 from torchrl.collectors import Collector
-from torchrl.envs.utils import check_env_specs
+from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs
 from envs.mujoco_cartpole import MujocoCartpoleEnv
@@ -165,3 +165,42 @@ def test_cartpole_observations_match_the_env_layout():
         torch.tensor(0.7), torch.tensor(1.5), cart_position=0.3, cart_velocity=-0.2
     )
     torch.testing.assert_close(built, observed, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_action_repeat_sums_the_rewards_of_repeated_control_steps(backend):
+    n, repeat = 2, 2
+    env = envs.make_env("cartpole-balance", num_envs=n, backend=backend, action_repeat=repeat)
+    td = env.reset()
+    references = _suite_envs("balance", n)
+    for i, reference in enumerate(references):
+        reference.reset()
+        if backend == "mujoco":
+            env.base_env.set_physics_state(
+                i, reference.physics.data.qpos, reference.physics.data.qvel
+            )
+        else:
+            inner = env.base_env._envs[i]._env.physics
+            with inner.reset_context():
+                inner.data.qpos[:] = reference.physics.data.qpos
+                inner.data.qvel[:] = reference.physics.data.qvel
+    actions = np.random.default_rng(2).uniform(-1, 1, size=(500, n, 1)).astype(np.float32)
+    for t, action in enumerate(actions):
+        td = env.step(td.set("action", torch.from_numpy(action)))
+        out, td = td["next"], step_mdp(td)
+        for i, reference in enumerate(references):
+            steps = [reference.step(action[i]) for _ in range(repeat)]
+            assert out["reward"][i].item() == pytest.approx(sum(s.reward for s in steps), abs=1e-5)
+            np.testing.assert_allclose(
+                out["position"][i].numpy(), steps[-1].observation["position"], atol=1e-9
+            )
+            assert out["truncated"][i].item() == steps[-1].last(), t
+    assert out["truncated"].all() and out["step_count"].squeeze(-1).tolist() == [500, 500]
+    episode_return = out["episode_reward"].squeeze(-1)
+    assert (0 < episode_return).all() and (episode_return <= 1000).all()
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_action_repeat_must_divide_the_episode(backend):
+    with pytest.raises(ValueError, match=r"action_repeat must be an int >= 1 that divides the "):
+        envs.make_env("cartpole-balance", backend=backend, action_repeat=3)
