@@ -108,6 +108,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     the action repeat); logged returns are unscaled."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
+    lr_schedule: Literal["constant", "linear"] = "constant"
+    """constant, or linear: anneal the learning rate to 0 over --total-frames, as the paper
+    does (here 3 of 6 seeds then reached 950 and held 980-990 to the end, against 9 of 9 for
+    constant, whose policy can drift back down after reaching it)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
     value_coef: float = 0.5
@@ -225,6 +229,16 @@ def make_optimizer(
     return optimizer
 
 
+def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int) -> None:
+    """The learning rate after ``frames`` frames: ``lr * (1 - frames / total_frames)`` when
+    annealed linearly (Mnih et al. 2016), else ``lr``."""
+    lr = cfg.lr
+    if cfg.lr_schedule == "linear":
+        lr *= max(0.0, 1.0 - frames / cfg.total_frames)
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
 def shared_optimizer_state(params: list[nn.Parameter], kind: str) -> list[dict[str, torch.Tensor]]:
     """Optimizer statistics in shared memory: one step count and moment tensors per parameter."""
     names = ("square_avg",) if kind == "rmsprop" else ("exp_avg", "exp_avg_sq")
@@ -297,6 +311,7 @@ def hogwild_worker(
         update(local, batch, cfg, estimator, loss)
         for global_param, local_param in zip(global_params, local.parameters(), strict=True):
             global_param.grad = local_param.grad
+        set_lr(optimizer, cfg, frames.value)
         optimizer.step()
         with updates.get_lock():
             updates.value += 1
@@ -475,6 +490,7 @@ def _run_collector(
             tick = time.perf_counter()
             staleness = (state["updates"] - batch["policy_version"].double()).mean().item()
             out, grad_norm = update(model, batch, cfg, estimator, loss)
+            set_lr(optimizer, cfg, state["frames"])
             optimizer.step()
             state["updates"] += 1
             model.version.fill_(state["updates"])
@@ -501,6 +517,7 @@ def _run_collector(
                         "loss/entropy": out["loss_entropy"].item(),
                         "train/entropy": out["entropy"].item(),
                         "train/grad_norm": float(grad_norm),
+                        "train/lr": optimizer.param_groups[0]["lr"],
                         "time/update_s": timer["update"],
                         "time/wait_s": timer["wait"],
                         "time/fps": state["frames"] / run.elapsed(),

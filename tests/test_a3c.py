@@ -30,6 +30,9 @@ TINY = dict(
 )
 
 
+TINY_LR = a3c.Options.__dataclass_fields__["lr"].default
+
+
 def _metrics(log_dir):
     rows = (log_dir / "metrics.csv").read_text().splitlines()[1:]
     out: dict[str, list[float]] = {}
@@ -133,6 +136,24 @@ def test_update_is_the_a2c_composition_and_does_not_accumulate():
     a3c.update(model, batch.clone(), cfg, estimator, loss)
     for g1, p in zip(first, model.parameters(), strict=True):
         torch.testing.assert_close(g1, p.grad)
+
+
+def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
+    model = torch.nn.Linear(2, 1)
+    optimizer = torch.optim.RMSprop(model.parameters(), lr=1.0)
+    cfg = a3c.Options(**{**TINY, "lr": 1e-3, "total_frames": 1000, "lr_schedule": "linear"})
+    for frames, expected in ((0, 1e-3), (250, 7.5e-4), (1000, 0.0), (1200, 0.0)):
+        a3c.set_lr(optimizer, cfg, frames)
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+    a3c.set_lr(optimizer, a3c.Options(**{**TINY, "lr": 1e-3}), 250)
+    assert optimizer.param_groups[0]["lr"] == 1e-3
+    a3c.main(a3c.Options(**{**TINY, "lr_schedule": "linear", "log_dir": tmp_path}))
+    logged = _metrics(tmp_path)["train/lr"]
+    assert (
+        logged[0] <= TINY_LR
+        and logged == sorted(logged, reverse=True)
+        and logged[-1] < 0.5 * TINY_LR
+    )
 
 
 def test_workers_get_distinct_seeds():

@@ -197,7 +197,7 @@ def test_action_repeat_sums_the_rewards_of_repeated_control_steps(backend):
             assert out["truncated"][i].item() == steps[-1].last(), t
     assert out["truncated"].all() and out["step_count"].squeeze(-1).tolist() == [500, 500]
     episode_return = out["episode_reward"].squeeze(-1)
-    assert (0 < episode_return).all() and (episode_return <= 1000).all()
+    assert (episode_return > 0).all() and (episode_return <= 1000).all()
 
 
 @pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
