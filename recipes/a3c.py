@@ -6,6 +6,8 @@ Each worker collects t_max steps, forms n-step returns bootstrapped from the cri
 
 and the global actor-critic minimises the A2C composition
 ``PolicyGradient + value_coef * ValueLoss - entropy_coef * Entropy`` with A_t = R_t - V(s_t).
+The learner scales rewards by ``--reward-scale`` before forming R_t; on the cart-pole tasks each
+action holds for ``--action-repeat`` (default 2) control steps.
 
 Two modes share the model, estimator and loss:
 - ``collector`` (default): TorchRL's ``MultiAsyncCollector`` runs the workers; the learner
