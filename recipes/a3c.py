@@ -76,6 +76,7 @@ from rlpipe.run import (
     save_checkpoint,
     seed_everything,
     set_rng_state,
+    whole_batches,
 )
 
 RECIPE = "a3c"
@@ -446,6 +447,8 @@ def _run_collector(
     loss = make_loss(model, cfg)
     policy = VersionedPolicy(model)
     env_fns = [functools.partial(make_worker_env, cfg, rank) for rank in range(cfg.workers)]
+    frames_per_batch = cfg.envs_per_worker * cfg.t_max
+    remaining = whole_batches(cfg.total_frames - state["frames"], frames_per_batch)
     on_ray = cfg.collector_backend == "ray"
     collector: Any
     if on_ray:
@@ -453,16 +456,16 @@ def _run_collector(
             cfg,
             env_fns,
             policy,
-            frames_per_batch=cfg.envs_per_worker * cfg.t_max,
-            total_frames=cfg.total_frames - state["frames"],
+            frames_per_batch=frames_per_batch,
+            total_frames=remaining,
             sync=False,
         )
     else:
         collector = MultiAsyncCollector(
             env_fns,
             policy,
-            frames_per_batch=cfg.envs_per_worker * cfg.t_max,
-            total_frames=cfg.total_frames - state["frames"],
+            frames_per_batch=frames_per_batch,
+            total_frames=remaining,
             auto_register_policy_transforms=False,
         )
 
