@@ -107,8 +107,8 @@ class Options(EnvOptions, CollectorBackendOptions):
     """Discount factor in [0, 1]."""
     reward_scale: float = 0.1
     """The learner multiplies rewards by this before forming returns, so the critic fits values
-    of about 10 instead of 100 (returns to 1000 at gamma 0.99 and rewards up to 1, or 2 with
-    the action repeat); logged returns are unscaled."""
+    of 10-20 instead of 100-200 (cart-pole: up to 1 per control step, 2 per step with the action
+    repeat, discounted by gamma 0.99); logged returns are unscaled."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
     lr_schedule: Literal["constant", "linear"] = "constant"
