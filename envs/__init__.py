@@ -19,7 +19,7 @@ from envs.cartpole import (
 from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
 from envs.maze_gym import GYM_ID, MazeGymEnv, register
-from envs.mujoco_cartpole import MujocoCartpoleEnv
+from envs.mujoco_cartpole import CONTROL_STEPS, MujocoCartpoleEnv
 
 _MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "start")
 _DMC_OPTIONS = ("backend", "threads", "discrete_actions", "action_repeat")
@@ -115,6 +115,7 @@ def make_env(
 register()
 
 __all__ = [
+    "CONTROL_STEPS",
     "DEFAULT_LAYOUT",
     "DMC_TASKS",
     "ENV_IDS",

@@ -26,7 +26,7 @@ from torchrl.envs import (
 )
 
 from envs.gym_cartpole import BatchedCartPoleEnv
-from envs.mujoco_cartpole import MujocoCartpoleEnv
+from envs.mujoco_cartpole import MujocoCartpoleEnv, check_action_repeat
 
 DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
 
@@ -115,11 +115,7 @@ def make_dmc_cartpole(
     elif backend == "dm_control":
         if threads is not None:
             raise ValueError("threads applies to backend='mujoco' only, not 'dm_control'")
-        if not isinstance(action_repeat, int) or action_repeat < 1 or 1000 % action_repeat:
-            raise ValueError(
-                "action_repeat must be an int >= 1 that divides the 1000-step time limit "
-                f"(1, 2, 4, 5, 8, 10...), got {action_repeat!r}"
-            )
+        check_action_repeat(action_repeat)
         make_one = functools.partial(DMControlEnv, "cartpole", task, device=device)
         env = TransformedEnv(
             SerialEnv(num_envs, make_one),

@@ -47,6 +47,18 @@ _TASKS: dict[str, tuple[bool, bool]] = {
 }
 _XMAT_ZZ, _XMAT_XZ = 8, 2
 
+CONTROL_STEPS = 1000
+"""Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
+
+
+def check_action_repeat(action_repeat: object) -> None:
+    """A ValueError unless ``action_repeat`` is an int >= 1 that divides ``CONTROL_STEPS``."""
+    if not isinstance(action_repeat, int) or action_repeat < 1 or CONTROL_STEPS % action_repeat:
+        raise ValueError(
+            f"action_repeat must be an int >= 1 that divides the {CONTROL_STEPS}-step time "
+            f"limit (1, 2, 4, 5, 8, 10...), got {action_repeat!r}"
+        )
+
 
 class MujocoCartpoleEnv(EnvBase):
     """``num_envs`` dm-control cart-poles stepped together by MuJoCo; batch size ``[num_envs]``.
@@ -91,14 +103,9 @@ class MujocoCartpoleEnv(EnvBase):
         self._swing_up, self._sparse = _TASKS[task]
         xml, assets = cartpole.get_model_and_assets()
         self.mj_model = mujoco.MjModel.from_xml_string(xml, assets)
-        control_steps = round(cartpole._DEFAULT_TIME_LIMIT / self.mj_model.opt.timestep)
-        if not isinstance(action_repeat, int) or action_repeat < 1 or control_steps % action_repeat:
-            raise ValueError(
-                f"action_repeat must be an int >= 1 that divides the {control_steps}-step time "
-                f"limit (1, 2, 4, 5, 8, 10...), got {action_repeat!r}"
-            )
+        check_action_repeat(action_repeat)
         self.action_repeat = action_repeat
-        self.time_limit_steps = control_steps // action_repeat
+        self.time_limit_steps = CONTROL_STEPS // action_repeat
         if max_steps is not None:
             self.time_limit_steps = min(self.time_limit_steps, max_steps)
         self._pole = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole_1")

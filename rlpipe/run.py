@@ -147,7 +147,6 @@ class EnvOptions(CommonOptions):
     """What ``action_repeat=None`` means on the cart-pole tasks; a recipe may raise it."""
 
 
-CARTPOLE_CONTROL_STEPS = 1000
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
 
 
@@ -181,9 +180,9 @@ def check_env_options(cfg: EnvOptions) -> None:
             raise OptionError(
                 f"--action-repeat applies to the cartpole-* envs only, not {cfg.env!r}"
             )
-        if cfg.action_repeat < 1 or CARTPOLE_CONTROL_STEPS % cfg.action_repeat:
+        if cfg.action_repeat < 1 or envs.CONTROL_STEPS % cfg.action_repeat:
             raise OptionError(
-                f"--action-repeat must divide the cart-pole's {CARTPOLE_CONTROL_STEPS}-step "
+                f"--action-repeat must divide the cart-pole's {envs.CONTROL_STEPS}-step "
                 f"episode (1, 2, 4, 5, 8, 10...), got {cfg.action_repeat}"
             )
 
@@ -207,8 +206,9 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
             levels = 5 if "swingup" in cfg.env else 3
         if levels:
             kwargs["discrete_actions"] = levels
-        if action_repeat(cfg) != 1:
-            kwargs["action_repeat"] = action_repeat(cfg)
+        repeat = action_repeat(cfg)
+        if repeat != 1:
+            kwargs["action_repeat"] = repeat
     return kwargs
 
 
@@ -217,7 +217,7 @@ def episode_limit(cfg: CommonOptions) -> int:
     (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
     if _family(cfg.env) == "cartpole":
         repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
-        return CARTPOLE_CONTROL_STEPS // repeat
+        return envs.CONTROL_STEPS // repeat
     return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
 
 
