@@ -114,7 +114,7 @@ class Options(EnvOptions, CollectorBackendOptions):
     lr_schedule: Literal["constant", "linear"] = "constant"
     """constant, or linear: anneal the learning rate to 0 over --total-frames, as the paper
     does. Here linear reached eval 950 in 10 of 14 runs, each then ending at 988-991; constant
-    in 20 of 21, sooner, but 6 of those ended below 950 (two below 300)."""
+    in 21 of 22, sooner, but 5 of those ended below 950 (two below 300)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
     value_coef: float = 0.5
