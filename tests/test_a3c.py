@@ -184,6 +184,8 @@ def test_workers_get_distinct_seeds():
         ({"action_repeat": 3}, r"--action-repeat must divide the cart-pole's 1000-step episode"),
         ({"env": "CartPole-v1", "action_repeat": 2}, r"--action-repeat applies to the cartpole"),
         ({"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\)"),
+        ({"lr_schedule": "cosine"}, r"--lr-schedule must be one of constant, linear, got 'c"),
+        ({"mode": "sync"}, r"--mode must be one of collector, hogwild, got 'sync'"),
     ],
 )
 def test_bad_options_are_named(options, message):
