@@ -58,7 +58,7 @@ from rlpipe.distributed import (
 )
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_choice, check_range, cli
+from rlpipe.options import OptionError, check_literals, check_range, cli
 from rlpipe.run import (
     EnvOptions,
     Run,
@@ -142,13 +142,7 @@ def check(cfg: Options) -> None:
             f"--device {cfg.device}: A3C's learner and workers run on the CPU and share the "
             "weights in CPU memory; ppo.py and a2c.py train on a GPU"
         )
-    for name, choices in (
-        ("mode", ("collector", "hogwild")),
-        ("optimizer", ("rmsprop", "adam")),
-        ("weight_sync", ("shared", "push")),
-        ("lr_schedule", ("constant", "linear")),
-    ):
-        check_choice(name, getattr(cfg, name), choices)
+    check_literals(cfg, ("mode", "optimizer", "weight_sync", "lr_schedule"))
     check_backend(cfg, actors=cfg.workers)
     check_env_options(cfg)
     if cfg.collector_backend == "ray" and cfg.mode == "hogwild":

@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import math
 import sys
+import typing
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import tyro
 
@@ -59,6 +60,16 @@ def check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> None:
         raise OptionError(
             f"{flag(name)} must be one of {', '.join(map(str, choices))}, got {value!r}"
         )
+
+
+def check_literals(cfg: Any, names: tuple[str, ...]) -> None:
+    """``check_choice`` for each option in ``names``, against the values its ``Literal[...]``
+    annotation in ``cfg``'s dataclass admits (tyro enforces them only on the command line)."""
+    hints = typing.get_type_hints(type(cfg))
+    for name in names:
+        if typing.get_origin(hints[name]) is not Literal:
+            raise TypeError(f"option {name!r} is not annotated with a Literal")
+        check_choice(name, getattr(cfg, name), typing.get_args(hints[name]))
 
 
 def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:
