@@ -150,8 +150,8 @@ def run_one(
         "process_time_s": time.perf_counter() - start,
         "fps": summary["fps"],
         "updates_per_s": summary["updates"] / summary["wall_time_s"],
-        "time_to_eval_950_s": summary.get("time_to_eval_950_s", summary.get("time_to_goal_s")),
-        "final_eval_return": summary["eval_return_mean"],
+        "time_to_eval_950_s": summary["time_to_goal_s"],
+        "final_eval_return": summary["final_eval_return"],
         "eval_curve": [(int(f), float(t), float(v)) for f, t, _, v in evals],
         **{f"peak_{k}_mb": v / 1024 for k, v in peaks.items()},
     }

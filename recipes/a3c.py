@@ -32,10 +32,8 @@ from __future__ import annotations
 import functools
 import multiprocessing.connection
 import os
-import queue
 import signal
 import threading
-import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -61,21 +59,12 @@ from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_literals, check_range, cli
 from rlpipe.run import (
     EnvOptions,
-    Run,
+    Trainer,
     action_repeat,
     check_env_options,
     env_kwargs,
-    episode_limit,
-    evaluate,
-    format_summary,
-    load_checkpoint,
-    parameter_shapes,
     prepare,
-    raise_interrupt,
-    rng_state,
-    save_checkpoint,
     seed_everything,
-    set_rng_state,
     whole_batches,
 )
 
@@ -126,7 +115,8 @@ class Options(EnvOptions, CollectorBackendOptions):
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of the actor and of the critic."""
     max_restarts: int = 3
-    """How many times dead hogwild workers are restarted before the run stops."""
+    """How many times dead hogwild workers are restarted before the run stops (logged as
+    train/worker_restarts)."""
     weight_sync: Literal["shared", "push"] = "shared"
     """Collector mode: shared: workers act with the learner's parameters, which TorchRL's
     SharedMemWeightSyncScheme puts in shared memory, so every optimizer step reaches them at
@@ -280,25 +270,60 @@ def finished_returns(batch: TensorDictBase) -> list[float]:
 # ---- hogwild workers ---------------------------------------------------------------------------
 
 
+class SharedOptimizerState:
+    """Hogwild's optimizer statistics in shared memory, as a ``Stateful`` for the checkpoints."""
+
+    def __init__(self, params: list[nn.Parameter], kind: str) -> None:
+        self.tensors = shared_optimizer_state(params, kind)
+
+    def state_dict(self) -> list[dict[str, torch.Tensor]]:
+        return [{k: v.clone() for k, v in s.items()} for s in self.tensors]
+
+    def load_state_dict(self, state: list[dict[str, torch.Tensor]]) -> None:
+        for target, saved in zip(self.tensors, state, strict=True):
+            for key, value in saved.items():
+                target[key].copy_(value)
+
+
+@dataclass
+class HogwildShared:
+    """What the hogwild learner and workers share, each slot written by one process only, so a
+    worker killed at any instruction leaves nothing locked: per-worker frame and update counts
+    (``counts[rank] = (frames, updates)``, the learner sums them) and the mean return of the
+    episodes each worker finished last (``returns[rank]``, NaN until it finishes one)."""
+
+    counts: torch.Tensor
+    returns: torch.Tensor
+    start_frames: int
+
+    @classmethod
+    def create(cls, workers: int, start_frames: int) -> HogwildShared:
+        return cls(
+            counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
+            returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
+            start_frames=start_frames,
+        )
+
+    def frames(self) -> int:
+        return self.start_frames + int(self.counts[:, 0].sum())
+
+
 def hogwild_worker(
     rank: int,
     cfg: Options,
     global_model: ActorCritic,
-    shared_state: list[dict[str, torch.Tensor]],
-    frames: Any,
-    updates: Any,
+    optimizer_state: list[dict[str, torch.Tensor]],
+    shared: HogwildShared,
     stop: Any,
-    reports: Any,
 ) -> None:
     """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    reports.cancel_join_thread()
     torch.set_num_threads(1)
     seed_everything(worker_seed(cfg, rank))
     env = make_worker_env(cfg, rank)
     local = ActorCritic(env, cfg.hidden)
     global_params = list(global_model.parameters())
-    optimizer = make_optimizer(global_params, cfg, shared_state)
+    optimizer = make_optimizer(global_params, cfg, optimizer_state)
     estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
     loss = make_loss(local, cfg)
     collector = Collector(
@@ -315,13 +340,13 @@ def hogwild_worker(
         update(local, batch, cfg, estimator, loss)
         for global_param, local_param in zip(global_params, local.parameters(), strict=True):
             global_param.grad = local_param.grad
-        set_lr(optimizer, cfg, frames.value)
+        set_lr(optimizer, cfg, shared.frames())
         optimizer.step()
-        with updates.get_lock():
-            updates.value += 1
-        with frames.get_lock():
-            frames.value += batch.numel()
-        reports.put(finished_returns(batch))
+        shared.counts[rank, 1] += 1
+        shared.counts[rank, 0] += batch.numel()
+        returns = finished_returns(batch)
+        if returns:
+            shared.returns[rank] = sum(returns) / len(returns)
     collector.shutdown()
 
 
@@ -336,120 +361,45 @@ def main(cfg: Options) -> dict[str, Any]:
         cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
     )
     model = ActorCritic(eval_env, cfg.hidden)
-    shapes = parameter_shapes(model)
-    start = {"frames": 0, "updates": 0, "optimizer": None, "shared": None}
-    if cfg.resume is not None:
-        payload = load_checkpoint(cfg.resume, recipe=RECIPE, shapes=shapes)
-        if payload["mode"] != cfg.mode:
-            raise OptionError(f"--resume {cfg.resume}: a {payload['mode']} run, not {cfg.mode}")
-        model.load_state_dict(payload["model"])
-        set_rng_state(payload["rng"])
-        start.update({k: payload[k] for k in ("frames", "updates", "optimizer", "shared")})
-    run = Run(RECIPE, cfg, total=cfg.total_frames, start_frames=start["frames"])
-    state: dict[str, Any] = {
-        "frames": start["frames"],
-        "updates": start["updates"],
-        "eval": (float("nan"), float("nan")),
-        "next_eval": (start["frames"] // cfg.eval_every + 1) * cfg.eval_every,
-        "next_checkpoint": start["frames"] + cfg.checkpoint_every,
-        "last_return": float("nan"),
-    }
-    interrupted = False
-    error: str | None = None
-
-    def do_eval() -> None:
-        mean, std = evaluate(fast_policy(model.actor), eval_env, max_steps=episode_limit(cfg))
-        state["eval"], state["eval_frames"] = (mean, std), state["frames"]
-        run.log(
-            state["frames"],
-            {"eval/return_mean": mean, "eval/return_std": std, "time/wall_s": run.elapsed()},
-        )
-        if "time_to_950" not in state and mean >= 950:
-            state["time_to_950"] = run.elapsed()
-
-    def maybe_eval_and_checkpoint(save: Any) -> None:
-        if state["frames"] >= state["next_eval"]:
-            do_eval()
-            state["next_eval"] += cfg.eval_every * max(
-                1, (state["frames"] - state["next_eval"]) // cfg.eval_every + 1
-            )
-        if state["frames"] >= state["next_checkpoint"]:
-            save()
-            state["next_checkpoint"] += cfg.checkpoint_every
-
-    signal_previous = signal.signal(signal.SIGTERM, raise_interrupt)
-    try:
-        train = _run_collector if cfg.mode == "collector" else _run_hogwild
-        train(cfg, model, run, state, start, maybe_eval_and_checkpoint)
-    except KeyboardInterrupt:
-        interrupted = True
-    except WorkerDied as died:
-        error = str(died)
-    finally:
-        signal.signal(signal.SIGTERM, signal_previous)
-    if "saver" in state:
-        state["saver"]()
-    if not interrupted and error is None and state.get("eval_frames") != state["frames"]:
-        do_eval()
-    summary = {
-        "env": cfg.env,
-        "mode": cfg.mode,
-        "workers": cfg.workers,
-        "action_repeat": action_repeat(cfg),
-        "frames": state["frames"],
-        "updates": state["updates"],
-        "wall_time_s": run.elapsed(),
-        "fps": state["frames"] / max(run.elapsed(), 1e-9),
-        "eval_return_mean": state["eval"][0],
-        "eval_return_std": state["eval"][1],
-        "time_to_eval_950_s": state.get("time_to_950"),
-        "interrupted": interrupted,
-        "error": error,
-        "restarts": state.get("restarts", 0),
-    }
-    summary = run.finish(summary)
-    print(_format_summary(summary))
-    if error is not None:
-        raise SystemExit(f"error: {error}")
-    return summary
-
-
-def _format_summary(summary: dict[str, Any]) -> str:
-    keys = (
-        "algorithm",
-        "mode",
-        "env",
-        "workers",
-        "action_repeat",
-        "frames",
-        "updates",
-        "wall_time_s",
-        "fps",
-        "eval_return_mean",
-        "eval_return_std",
-        "time_to_eval_950_s",
-        "log_dir",
+    params = list(model.parameters())
+    optimizer: torch.optim.Optimizer | SharedOptimizerState
+    if cfg.mode == "hogwild":
+        model.share_memory()
+        optimizer = SharedOptimizerState(params, cfg.optimizer)
+    else:
+        optimizer = make_optimizer(params, cfg)
+    trainer = Trainer(
+        RECIPE,
+        cfg,
+        state={"model": model, "optimizer": optimizer},
+        eval_policy=fast_policy(model.actor),
+        eval_env=eval_env,
+        tags={"mode": cfg.mode},
     )
-    return format_summary({key: summary[key] for key in keys})
+    restarts = 0
+    if trainer.remaining:
+        with trainer:
+            if isinstance(optimizer, SharedOptimizerState):
+                restarts = _run_hogwild(cfg, model, optimizer, trainer)
+            else:
+                _run_collector(cfg, model, optimizer, trainer)
+    return trainer.finish(
+        mode=cfg.mode,
+        workers=cfg.workers,
+        action_repeat=action_repeat(cfg),
+        worker_restarts=restarts,
+    )
 
 
 def _run_collector(
-    cfg: Options,
-    model: ActorCritic,
-    run: Run,
-    state: dict[str, Any],
-    start: dict[str, Any],
-    periodic: Any,
+    cfg: Options, model: ActorCritic, optimizer: torch.optim.Optimizer, trainer: Trainer
 ) -> None:
-    optimizer = make_optimizer(list(model.parameters()), cfg)
-    if start["optimizer"] is not None:
-        optimizer.load_state_dict(start["optimizer"])
     estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     loss = make_loss(model, cfg)
     policy = VersionedPolicy(model)
     env_fns = [functools.partial(make_worker_env, cfg, rank) for rank in range(cfg.workers)]
     frames_per_batch = cfg.envs_per_worker * cfg.t_max
-    remaining = whole_batches(cfg.total_frames - state["frames"], frames_per_batch)
+    remaining = whole_batches(trainer.remaining, frames_per_batch)
     on_ray = cfg.collector_backend == "ray"
     collector: Any
     if on_ray:
@@ -469,82 +419,33 @@ def _run_collector(
             total_frames=remaining,
             auto_register_policy_transforms=False,
         )
-
-    def save() -> None:
-        save_checkpoint(
-            run.checkpoint_path,
-            {
-                "recipe": RECIPE,
-                "mode": cfg.mode,
-                "shapes": parameter_shapes(model),
-                "model": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "shared": None,
-                "frames": state["frames"],
-                "updates": state["updates"],
-                "rng": rng_state(),
-            },
-        )
-
-    state["saver"] = save
-    timer = {"update": 0.0, "wait": 0.0}
     watchdog = None if on_ray else _Watchdog(collector.procs)
-    tick = time.perf_counter()
     try:
-        for batch in collector:
-            timer["wait"] += time.perf_counter() - tick
-            tick = time.perf_counter()
-            staleness = (state["updates"] - batch["policy_version"].double()).mean().item()
-            out, grad_norm = update(model, batch, cfg, estimator, loss)
-            set_lr(optimizer, cfg, state["frames"])
-            optimizer.step()
-            state["updates"] += 1
-            model.version.fill_(state["updates"])
-            if cfg.weight_sync == "push" and not on_ray:
-                collector.update_policy_weights_()
-            state["frames"] += batch.numel()
-            timer["update"] += time.perf_counter() - tick
-            returns = finished_returns(batch)
-            if returns:
-                state["last_return"] = sum(returns) / len(returns)
-            if state["frames"] >= state.setdefault("next_log", 0):
-                state["next_log"] = (state["frames"] // cfg.log_every + 1) * cfg.log_every
-                run.log(
-                    state["frames"],
-                    {
-                        "train/episode_return": state["last_return"],
-                        "train/staleness": staleness,
-                        "train/batch_policy_version": batch["policy_version"]
-                        .double()
-                        .mean()
-                        .item(),
-                        "loss/policy": out["loss_policy"].item(),
-                        "loss/value": out["loss_value"].item(),
-                        "loss/entropy": out["loss_entropy"].item(),
-                        "train/entropy": out["entropy"].item(),
-                        "train/grad_norm": float(grad_norm),
-                        "train/lr": optimizer.param_groups[0]["lr"],
-                        "time/update_s": timer["update"],
-                        "time/wait_s": timer["wait"],
-                        "time/fps": state["frames"] / run.elapsed(),
-                    },
-                )
-            run.progress(
-                state["frames"],
-                ret=state["last_return"],
-                eval=state["eval"][0],
-                updates=state["updates"],
-                stale=staleness,
-            )
-            periodic(save)
-            tick = time.perf_counter()
+        for batch in trainer.timed(collector, "wait"):
+            with trainer.time("update"):
+                versions = batch["policy_version"]
+                out, grad_norm = update(model, batch, cfg, estimator, loss)
+                set_lr(optimizer, cfg, trainer.frames)
+                optimizer.step()
+                model.version.fill_(trainer.updates + 1)
+                if cfg.weight_sync == "push" and not on_ray:
+                    collector.update_policy_weights_()
+            metrics = None
+            if trainer.log_due:
+                metrics = {
+                    **losses.metrics(out),
+                    "train/staleness": (trainer.updates - versions.double()).mean().item(),
+                    "train/batch_policy_version": versions.double().mean().item(),
+                    "train/grad_norm": float(grad_norm),
+                    "train/lr": optimizer.param_groups[0]["lr"],
+                }
+            trainer.step(batch, metrics, updates=1)
     except Exception as error:
         if is_ray_worker_death(error):
             raise WorkerDied(f"a Ray collector worker died: {error}") from error
-        if isinstance(error, RuntimeError) and (
-            "worker" in str(error) or "exit code" in str(error)
-        ):
-            raise WorkerDied(f"a collector worker died: {error}") from error
+        dead = watchdog.check() if watchdog is not None else ""
+        if dead:
+            raise WorkerDied(dead) from error
         raise
     finally:
         if on_ray:
@@ -585,14 +486,19 @@ class _Watchdog:
     def _raise(self, signum: int, frame: object) -> None:
         raise WorkerDied(self.dead or "a collector worker died")
 
+    def check(self) -> str:
+        """Which worker has ended, and its exit code ("" while all live)."""
+        for index, process in enumerate(self.processes):
+            if not self.dead and not _alive(process):
+                self.dead = f"collector worker {index} died (exit code {process.exitcode})"
+        return self.dead
+
     def _watch(self) -> None:
         while not self._stopping.wait(0.5):
-            for index, process in enumerate(self.processes):
-                if not _alive(process):
-                    self.dead = f"collector worker {index} died (exit code {process.exitcode})"
-                    assert self._main is not None
-                    signal.pthread_kill(self._main, signal.SIGUSR1)
-                    return
+            if self.check():
+                assert self._main is not None
+                signal.pthread_kill(self._main, signal.SIGUSR1)
+                return
 
     def stop(self) -> None:
         self._stopping.set()
@@ -601,63 +507,44 @@ class _Watchdog:
 
 
 def _run_hogwild(
-    cfg: Options,
-    model: ActorCritic,
-    run: Run,
-    state: dict[str, Any],
-    start: dict[str, Any],
-    periodic: Any,
-) -> None:
-    model.share_memory()
-    params = list(model.parameters())
-    shared = shared_optimizer_state(params, cfg.optimizer)
-    if start["shared"] is not None:
-        for target, saved in zip(shared, start["shared"], strict=True):
-            for key, value in saved.items():
-                target[key].copy_(value)
+    cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
+) -> int:
+    """Run the hogwild workers until the budget is spent; return how many were restarted."""
     ctx = mp.get_context("spawn")
-    frames = ctx.Value("q", state["frames"])
-    updates = ctx.Value("q", state["updates"])
+    shared = HogwildShared.create(cfg.workers, trainer.frames)
     stop = ctx.Event()
-    reports = ctx.Queue()
 
     def spawn(rank: int) -> Any:
         process = ctx.Process(
             target=hogwild_worker,
-            args=(rank, cfg, model, shared, frames, updates, stop, reports),
+            args=(rank, cfg, model, optimizer.tensors, shared, stop),
             daemon=True,
         )
         process.start()
         return process
 
-    def save() -> None:
-        save_checkpoint(
-            run.checkpoint_path,
-            {
-                "recipe": RECIPE,
-                "mode": cfg.mode,
-                "shapes": parameter_shapes(model),
-                "model": model.state_dict(),
-                "optimizer": None,
-                "shared": [{k: v.clone() for k, v in s.items()} for s in shared],
-                "frames": state["frames"],
-                "updates": state["updates"],
-                "rng": rng_state(),
-            },
-        )
-
-    state["saver"] = save
-    state["restarts"] = 0
+    restarts, counted = 0, torch.zeros(2, dtype=torch.int64)
     workers = [spawn(rank) for rank in range(cfg.workers)]
+
+    def count() -> None:
+        nonlocal counted
+        now = shared.counts.sum(0)
+        frames, updates = (int(x) for x in now - counted)
+        counted = now
+        returns = [r for r in shared.returns.tolist() if r == r]
+        model.version.fill_(trainer.updates + updates)
+        metrics = {"train/updates": float(trainer.updates + updates)} if trainer.log_due else None
+        trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
+
     try:
-        while state["frames"] < cfg.total_frames:
+        while trainer.remaining:
             multiprocessing.connection.wait([w.sentinel for w in workers], timeout=0.2)
             for rank, worker in enumerate(workers):
                 if worker.exitcode is None:
                     continue
-                state["restarts"] += 1
-                run.log(state["frames"], {"train/worker_restarts": state["restarts"]})
-                if state["restarts"] > cfg.max_restarts:
+                restarts += 1
+                trainer.run.log(trainer.frames, {"train/worker_restarts": restarts})
+                if restarts > cfg.max_restarts:
                     raise WorkerDied(
                         f"hogwild worker {rank} died (exit code {worker.exitcode}); "
                         f"{cfg.max_restarts} restarts used up"
@@ -666,39 +553,15 @@ def _run_hogwild(
                     f"worker {rank} died (exit code {worker.exitcode}); restarting it", flush=True
                 )
                 workers[rank] = spawn(rank)
-            while True:
-                try:
-                    returns = reports.get_nowait()
-                except queue.Empty:
-                    break
-                if returns:
-                    state["last_return"] = sum(returns) / len(returns)
-            state["frames"], state["updates"] = frames.value, updates.value
-            model.version.fill_(state["updates"])
-            if state["frames"] >= state.setdefault("next_log", 0):
-                state["next_log"] = (state["frames"] // cfg.log_every + 1) * cfg.log_every
-                run.log(
-                    state["frames"],
-                    {
-                        "train/episode_return": state["last_return"],
-                        "train/updates": state["updates"],
-                        "time/fps": state["frames"] / run.elapsed(),
-                    },
-                )
-            run.progress(
-                state["frames"],
-                ret=state["last_return"],
-                eval=state["eval"][0],
-                updates=state["updates"],
-            )
-            periodic(save)
+            count()
     finally:
         stop.set()
         for worker in workers:
             worker.join(timeout=10)
             if worker.is_alive():
                 worker.kill()
-        state["frames"], state["updates"] = frames.value, updates.value
+    count()
+    return restarts
 
 
 if __name__ == "__main__":

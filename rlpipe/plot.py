@@ -4,7 +4,8 @@
     python -m rlpipe.plot RUN_DIR --keys eval/return_mean train/staleness --x wall_time_s
 
 Reads each run directory's ``metrics.csv`` (rows of ``frames, wall_time_s, key, value``) and draws
-one panel per metric key, one line per run.
+one panel per metric key, one line per run; on the ``eval/return_mean`` panel a star marks each
+run's best evaluation (the policy its ``best.pt`` holds).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections import defaultdict
 from pathlib import Path
 
 DEFAULT_KEYS = ("eval/return_mean", "train/episode_return")
+BEST_KEY = "eval/return_mean"
 
 
 def read_metrics(run_dir: Path) -> dict[str, list[tuple[float, float, float]]]:
@@ -32,6 +34,15 @@ def read_metrics(run_dir: Path) -> dict[str, list[tuple[float, float, float]]]:
                 (float(row["frames"]), float(row["wall_time_s"]), float(row["value"]))
             )
     return dict(series)
+
+
+def best_evaluation(
+    series: dict[str, list[tuple[float, float, float]]],
+) -> tuple[float, float, float] | None:
+    """The ``(frames, wall_time_s, return)`` of a run's best ``eval/return_mean`` (the first of
+    equal ones), or None if it has none."""
+    points = series.get(BEST_KEY, [])
+    return max(points, key=lambda p: p[2]) if points else None
 
 
 def plot(
@@ -55,7 +66,19 @@ def plot(
     for ax, key in zip(axes[:, 0], keys, strict=True):
         for run_dir, series in runs.items():
             points = series.get(key, [])
-            ax.plot([p[column] for p in points], [p[2] for p in points], label=run_dir.name)
+            (line,) = ax.plot(
+                [p[column] for p in points], [p[2] for p in points], label=run_dir.name
+            )
+            best = best_evaluation(series) if key == BEST_KEY else None
+            if best is not None:
+                ax.plot(best[column], best[2], "*", markersize=12, color=line.get_color())
+                ax.annotate(
+                    f"best {best[2]:.4g}",
+                    (best[column], best[2]),
+                    fontsize=8,
+                    textcoords="offset points",
+                    xytext=(4, 4),
+                )
         ax.set_ylabel(key)
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(x)

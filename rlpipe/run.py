@@ -3,7 +3,8 @@ checkpoints and the summary.
 
 A run directory holds ``config.json`` (the options), ``metrics.csv`` (long format: one row per
 ``frames, wall_time_s, key, value``, readable by ``python -m rlpipe.plot``; or TensorBoard event
-files with ``--logger tensorboard``), ``checkpoint.pt`` and ``summary.json``.
+files with ``--logger tensorboard``), ``checkpoint.pt`` (the last state), ``best.pt`` (the state
+of the best evaluation) and ``summary.json``.
 """
 
 from __future__ import annotations
@@ -74,6 +75,9 @@ class CommonOptions:
     """Evaluate the deterministic policy every this many frames (and at the end)."""
     eval_episodes: int = 5
     """Episodes per evaluation, run as one batch of envs separate from training."""
+    final_eval_episodes: int = 20
+    """Episodes of the final evaluation of the policy the run ends with (more than the periodic
+    ones, so the number a run reports is firm)."""
     logger: Literal["csv", "tensorboard"] = "csv"
     """Where metrics go: metrics.csv, or TensorBoard event files (pip install tensorboard)."""
     no_progress: bool = False
@@ -106,7 +110,14 @@ def check_common(cfg: CommonOptions) -> None:
     """Validate the common options before any work; each error names its option."""
     if cfg.env not in envs.ENV_IDS:
         raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {cfg.env!r}")
-    names = ("total_frames", "eval_every", "eval_episodes", "checkpoint_every", "log_every")
+    names = (
+        "total_frames",
+        "eval_every",
+        "eval_episodes",
+        "final_eval_episodes",
+        "checkpoint_every",
+        "log_every",
+    )
     for name in (*names, "threads"):
         value = getattr(cfg, name)
         if not isinstance(value, int) or value < 1:
@@ -393,10 +404,14 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """Write ``payload`` atomically: to a temporary file, then rename over ``path``."""
+    """Write ``payload`` atomically: to a temporary file, then rename over ``path``, so a write
+    that fails part-way leaves the previous file as it was."""
     tmp = path.with_suffix(".pt.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[str, Any]:
@@ -423,20 +438,27 @@ def parameter_shapes(module: torch.nn.Module) -> dict[str, list[int]]:
     return {name: list(p.shape) for name, p in module.state_dict().items()}
 
 
-def evaluate(policy: TensorDictModuleBase, env: EnvBase, *, max_steps: int) -> tuple[float, float]:
+def evaluate(
+    policy: TensorDictModuleBase, env: EnvBase, *, max_steps: int, episodes: int | None = None
+) -> tuple[float, float]:
     """Mean and standard deviation of the deterministic policy's episode returns.
 
-    ``env`` holds one env per episode (batch ``[episodes]``); each one's first episode counts.
+    ``env`` holds a batch of envs, and each rollout counts each env's first episode; rollouts
+    are repeated until ``episodes`` returns are in (default: one rollout, one episode per env).
     Episodes still running after ``max_steps`` count with their return so far.
     """
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(
-            max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
-        )
-    done = rollout["next", "done"].squeeze(-1)
-    returns = rollout["next", "episode_reward"].squeeze(-1)
-    first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
-    episode = returns.gather(-1, first.unsqueeze(-1)).squeeze(-1).double()
+    wanted = env.batch_size.numel() if episodes is None else episodes
+    found: list[torch.Tensor] = []
+    while sum(len(e) for e in found) < wanted:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(
+                max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
+            )
+        done = rollout["next", "done"].squeeze(-1)
+        returns = rollout["next", "episode_reward"].squeeze(-1)
+        first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
+        found.append(returns.gather(-1, first.unsqueeze(-1)).reshape(-1).double().cpu())
+    episode = torch.cat(found)[:wanted]
     std = episode.std(unbiased=False).item() if episode.numel() > 1 else 0.0
     return episode.mean().item(), std
 
@@ -524,10 +546,16 @@ def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
     """The training envs (``num_envs``, seeded by ``--seed``) and the evaluation envs (one per
     ``--eval-episodes``, seeded apart)."""
     train = envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed, **env_kwargs(cfg))
-    held_out = envs.make_env(
-        cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
-    )
-    return train, held_out
+    return train, make_eval_env(cfg, cfg.eval_episodes)
+
+
+def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
+    """``num_envs`` evaluation envs of the kind the options describe, seeded apart from the
+    training envs."""
+    if isinstance(cfg, MazeOptions):
+        return make_maze(cfg, num_envs, cfg.seed + 10**6)
+    kwargs = env_kwargs(cfg) if isinstance(cfg, EnvOptions) else {}
+    return envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed + 10**6, **kwargs)
 
 
 class Stateful(Protocol):
@@ -540,11 +568,13 @@ class Trainer:
     """Everything around a recipe's training loop but the algorithm itself.
 
     It restores ``--resume`` (every object in ``state``, the counters, the RNG), evaluates the
-    deterministic policy every ``--eval-every`` frames on its own envs, checkpoints every
-    ``--checkpoint-every`` frames, logs, drives the progress bar, turns Ctrl-C and SIGTERM into
-    a clean stop (inside ``with trainer:``; a ``RunError`` such as a dead worker is let through
-    after a checkpoint), and ``finish()`` writes the last checkpoint, the final evaluation and
-    ``summary.json``::
+    deterministic policy every ``--eval-every`` frames on its own envs and keeps the state of
+    the best evaluation in ``best.pt``, checkpoints every ``--checkpoint-every`` frames, logs,
+    drives the progress bar, turns Ctrl-C and SIGTERM into a clean stop (inside
+    ``with trainer:``; a ``RunError`` such as a dead worker is let through after a checkpoint),
+    and ``finish()`` writes the last checkpoint, evaluates the final policy on
+    ``--final-eval-episodes`` episodes and writes ``summary.json``. ``tags`` (say, the mode of
+    a recipe) are stored in the checkpoints, and a resumed run must have the same::
 
         trainer = Trainer("ppo", cfg, state={"model": model, "optimizer": optimizer}, ...)
         with trainer:
@@ -564,6 +594,7 @@ class Trainer:
         eval_env: EnvBase | None,
         counters: dict[str, float] | None = None,
         extra_eval: Callable[[], dict[str, float]] | None = None,
+        tags: dict[str, str] | None = None,
     ) -> None:
         if cfg.total_frames is None:
             raise ValueError("total_frames is None: resolve it first (rlpipe.run.with_budget)")
@@ -573,15 +604,24 @@ class Trainer:
         self.eval_policy, self.eval_env = eval_policy, eval_env
         self.frames, self.updates = 0, 0
         self.counters: dict[str, float] = dict(counters or {})
+        self.tags = dict(tags or {})
         modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
         self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
+        self.best_return, self.best_frames = -math.inf, -1
         wall = 0.0
         if cfg.resume is not None:
             payload = load_checkpoint(cfg.resume, recipe=recipe, shapes=self.shapes)
+            for key, value in self.tags.items():
+                saved = payload.get("tags", {}).get(key)
+                if saved != value:
+                    raise OptionError(
+                        f"--resume {cfg.resume}: written with {key} {saved!r}, not {value!r}"
+                    )
             for name, obj in state.items():
                 obj.load_state_dict(payload["state"][name])
             self.frames, self.updates = payload["frames"], payload["updates"]
             self.counters.update(payload["counters"])
+            self.best_return, self.best_frames = payload.get("best", (-math.inf, -1))
             wall = payload["wall_time_s"]
             set_rng_state(payload["rng"])
         self.run = Run(
@@ -589,7 +629,9 @@ class Trainer:
         )
         self.goal = GOALS.get(cfg.env)
         self.eval: tuple[float, float] = (math.nan, math.nan)
+        self.final_eval: tuple[float, float] | None = None
         self.eval_frames = -1
+        self._warned_save = False
         self.time_to_goal: float | None = None
         self.last_return = math.nan
         self.timers: dict[str, float] = defaultdict(float)
@@ -603,6 +645,15 @@ class Trainer:
     def remaining(self) -> int:
         """Frames still to collect."""
         return max(0, self.total_frames - self.frames)
+
+    @property
+    def log_due(self) -> bool:
+        """Whether the next ``step`` logs its metrics (so a recipe can skip computing them)."""
+        return self.frames >= self._next_log
+
+    @property
+    def best_path(self) -> Path:
+        return self.run.dir / "best.pt"
 
     def __enter__(self) -> Trainer:
         self._previous_sigterm = signal.signal(signal.SIGTERM, raise_interrupt)
@@ -649,10 +700,11 @@ class Trainer:
         *,
         frames: int | None = None,
         updates: int = 0,
+        returns: list[float] | None = None,
     ) -> None:
         """Count a batch's frames (``batch.numel()`` unless ``frames``) and ``updates``, note
-        the returns of the episodes it finished, and, when due, log ``metrics`` (every
-        ``--log-every`` frames), evaluate and checkpoint."""
+        the returns of the episodes it finished (or ``returns``, reported by workers), and,
+        when due, log ``metrics`` (every ``--log-every`` frames), evaluate and checkpoint."""
         if frames is None:
             if batch is None:
                 raise ValueError("step() needs a batch or frames=")
@@ -662,8 +714,10 @@ class Trainer:
         if batch is not None and ("next", "episode_reward") in batch.keys(True):
             done = batch.get(("next", "done")).squeeze(-1)
             if done.any():
-                returns = batch.get(("next", "episode_reward")).squeeze(-1)[done]
-                self.last_return = returns.double().mean().item()
+                finished = batch.get(("next", "episode_reward")).squeeze(-1)[done]
+                self.last_return = finished.double().mean().item()
+        if returns:
+            self.last_return = sum(returns) / len(returns)
         if metrics is not None and self.frames >= self._next_log:
             self._next_log = (self.frames // self.cfg.log_every + 1) * self.cfg.log_every
             logged = {"train/episode_return": self.last_return, **metrics}
@@ -679,14 +733,18 @@ class Trainer:
             step = self.cfg.checkpoint_every
             self._next_checkpoint = (self.frames // step + 1) * step
 
-    def evaluate(self) -> tuple[float, float]:
-        """Mean and std of the deterministic policy's return over ``--eval-episodes``; also
-        logs what ``extra_eval()`` reports, under ``eval/``."""
+    def evaluate(self, episodes: int | None = None) -> tuple[float, float]:
+        """Mean and std of the deterministic policy's return over ``episodes`` (default
+        ``--eval-episodes``); also logs what ``extra_eval()`` reports, under ``eval/``. A new
+        best return writes ``best.pt``."""
         logged: dict[str, float] = {}
         with self.time("eval"):
             if self.eval_env is not None:
                 mean, std = evaluate(
-                    self.eval_policy, self.eval_env, max_steps=episode_limit(self.cfg)
+                    self.eval_policy,
+                    self.eval_env,
+                    max_steps=episode_limit(self.cfg),
+                    episodes=episodes,
                 )
                 self.eval = (mean, std)
                 logged = {"eval/return_mean": mean, "eval/return_std": std}
@@ -698,30 +756,48 @@ class Trainer:
         if self.time_to_goal is None and goal_met:
             self.time_to_goal = wall
         self.run.log(self.frames, {**logged, "time/wall_s": wall})
+        if self.eval[0] > self.best_return:
+            self.best_return, self.best_frames = self.eval[0], self.frames
+            self.save(self.best_path)
         return self.eval
 
-    def save(self) -> None:
-        """Write ``checkpoint.pt`` in the run directory (atomically)."""
-        save_checkpoint(
-            self.run.checkpoint_path,
-            {
-                "recipe": self.recipe,
-                "shapes": self.shapes,
-                "state": {name: obj.state_dict() for name, obj in self.state.items()},
-                "frames": self.frames,
-                "updates": self.updates,
-                "counters": self.counters,
-                "wall_time_s": self.run.elapsed(),
-                "rng": rng_state(),
-            },
-        )
+    def save(self, path: Path | None = None) -> None:
+        """Write ``checkpoint.pt`` (or ``path``) in the run directory, atomically. A write that
+        fails (a full disk, say) leaves the previous file intact, warns once and the run goes
+        on."""
+        path = self.run.checkpoint_path if path is None else path
+        payload = {
+            "recipe": self.recipe,
+            "tags": self.tags,
+            "shapes": self.shapes,
+            "state": {name: obj.state_dict() for name, obj in self.state.items()},
+            "frames": self.frames,
+            "updates": self.updates,
+            "counters": self.counters,
+            "best": (self.best_return, self.best_frames),
+            "eval_return": self.eval[0],
+            "wall_time_s": self.run.elapsed(),
+            "rng": rng_state(),
+        }
+        try:
+            save_checkpoint(path, payload)
+        except OSError as error:
+            if not self._warned_save:
+                print(
+                    f"warning: could not write {path} ({error}); kept the previous one",
+                    file=sys.stderr,
+                )
+                self._warned_save = True
 
     def finish(self, **extra: Any) -> dict[str, Any]:
-        """Checkpoint, evaluate once more unless stopped or just done, write and print the
-        summary; return it."""
+        """Checkpoint, evaluate the final policy on ``--final-eval-episodes`` episodes unless
+        the run was stopped, write and print the summary; return it."""
         self.save()
-        if not self.interrupted and self.eval_frames != self.frames:
-            self.evaluate()
+        if not self.interrupted:
+            episodes = self.cfg.final_eval_episodes
+            if self.eval_env is not None and self.eval_env.batch_size.numel() < episodes:
+                self.eval_env = make_eval_env(self.cfg, episodes)
+            self.final_eval = self.evaluate(episodes)
         wall = self.run.elapsed()
         summary = {
             "env": self.cfg.env,
@@ -729,8 +805,12 @@ class Trainer:
             "updates": self.updates,
             "wall_time_s": wall,
             "fps": self.frames / max(wall, 1e-9),
-            "eval_return_mean": None if math.isnan(self.eval[0]) else self.eval[0],
-            "eval_return_std": None if math.isnan(self.eval[1]) else self.eval[1],
+            "eval_return_mean": _finite(self.eval[0]),
+            "eval_return_std": _finite(self.eval[1]),
+            "final_eval_return": _finite(self.final_eval[0] if self.final_eval else math.nan),
+            "final_eval_episodes": self.cfg.final_eval_episodes if self.final_eval else None,
+            "best_eval_return": _finite(self.best_return),
+            "best_eval_frames": self.best_frames if self.best_frames >= 0 else None,
             "goal": self.goal,
             "time_to_goal_s": self.time_to_goal,
             "interrupted": self.interrupted,
@@ -740,6 +820,11 @@ class Trainer:
         summary = self.run.finish(summary)
         print(format_summary(summary))
         return summary
+
+
+def _finite(value: float) -> float | None:
+    """``value``, or None (JSON's null) where it is NaN or infinite."""
+    return value if math.isfinite(value) else None
 
 
 def raise_interrupt(signum: int, frame: object) -> None:

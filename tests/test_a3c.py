@@ -24,6 +24,7 @@ TINY = dict(
     t_max=8,
     eval_every=512,
     eval_episodes=2,
+    final_eval_episodes=4,
     log_every=64,
     no_progress=True,
     hidden=(16,),
@@ -62,7 +63,7 @@ def test_both_modes_train_and_summarise(mode, weight_sync, tmp_path):
 def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
     summary = a3c.main(a3c.Options(mode="hogwild", log_dir=tmp_path, **TINY))
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
-    steps = [float(state["step"]) for state in checkpoint["shared"]]
+    steps = [float(state["step"]) for state in checkpoint["state"]["optimizer"]]
     updates = summary["updates"]
     assert updates >= 10
     # One step count summed over both workers (per-worker state would hold about updates / 2);
@@ -71,7 +72,9 @@ def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
     torch.manual_seed(0)
     fresh = a3c.ActorCritic(a3c.make_worker_env(a3c.Options(**TINY), 0), (16,)).state_dict()
     changed = [
-        not torch.equal(fresh[k], v) for k, v in checkpoint["model"].items() if k != "version"
+        not torch.equal(fresh[k], v)
+        for k, v in checkpoint["state"]["model"].items()
+        if k != "version"
     ]
     assert all(changed)
 

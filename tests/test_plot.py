@@ -2,7 +2,7 @@
 
 import pytest
 
-from rlpipe.plot import main, plot, read_metrics
+from rlpipe.plot import best_evaluation, main, plot, read_metrics
 
 
 def _run(tmp_path, name, rows):
@@ -33,3 +33,11 @@ def test_bad_inputs_are_named(tmp_path, capsys):
         plot([tmp_path], out=tmp_path / "c.png")
     assert main([str(tmp_path / "missing"), "--out", str(tmp_path / "c.png")]) == 2
     assert "no metrics.csv" in capsys.readouterr().err
+
+
+def test_the_best_evaluation_is_marked(tmp_path):
+    rows = [(100, 1.0, "eval/return_mean", 10.0), (200, 2.0, "eval/return_mean", 30.0)]
+    rows += [(300, 3.0, "eval/return_mean", 30.0), (300, 3.0, "train/episode_return", 99.0)]
+    a = _run(tmp_path, "a", rows)
+    assert best_evaluation(read_metrics(a)) == (200.0, 2.0, 30.0)
+    assert best_evaluation({"train/episode_return": [(1.0, 1.0, 5.0)]}) is None

@@ -44,6 +44,7 @@ def options(name, tmp_path, **overrides):
         "total_frames": 256,
         "eval_every": 128,
         "eval_episodes": 2,
+        "final_eval_episodes": 4,
         "log_every": 64,
         "no_progress": True,
         "log_dir": tmp_path / name,

@@ -1,0 +1,288 @@
+"""Seed benchmark: a recipe's default command once per seed, and what the seeds say together.
+
+    python benchmarks/seeds.py --recipe a3c --env cartpole-balance --seeds 20
+    python benchmarks/seeds.py --recipe a3c --env cartpole-balance --seeds 20 --load
+    python benchmarks/seeds.py --recipe ppo --env CartPole-v1 --seeds 10 --within 7
+    python benchmarks/seeds.py --recipe a3c --seeds 10 --tag entropy -- --entropy-coef 0.01
+
+Each seed runs ``python recipes/<recipe>.py --env E --seed S`` (plus the options after ``--``) in
+a fresh process, one after the other. From each run's ``metrics.csv`` and ``summary.json`` it
+takes the wall time and frames at which an evaluation first reached the goal, the best periodic
+evaluation and the final policy's return (``final_eval_return``: the recipes evaluate it on
+``--final-eval-episodes`` episodes). Over the seeds it reports the fraction that reached the goal,
+the fraction whose final policy holds it, the median and interquartile range of the time to the
+goal, and the interquartile mean (IQM) of the final return with its 95% stratified bootstrap
+interval, computed by ``rliable`` (Agarwal et al. 2021).
+
+``--load`` keeps one busy process spinning on one core for the whole benchmark: users' machines
+are not idle, and asynchronous runs change with the schedule.
+
+Writes ``benchmarks/results/seeds-<recipe>-<env>[-load][-<tag>].md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shlex
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(ROOT))
+
+from rlpipe.plot import read_metrics  # noqa: E402
+from rlpipe.run import GOALS  # noqa: E402
+
+BOOTSTRAP_REPS = 20_000
+RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn")
+
+
+def seed_record(seed: int, run_dir: Path, goal: float, returncode: int) -> dict[str, Any]:
+    """What one seed's run directory says: time and frames to ``goal``, best and final eval."""
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    evals = read_metrics(run_dir).get("eval/return_mean", []) if run_dir.is_dir() else []
+    reached = next(((f, w) for f, w, v in evals if v >= goal), None)
+    best = max(evals, key=lambda row: row[2], default=None)
+    final = summary.get("final_eval_return", summary.get("eval_return_mean"))
+    return {
+        "seed": seed,
+        "returncode": returncode,
+        "frames": summary.get("frames"),
+        "wall_time_s": summary.get("wall_time_s"),
+        "fps": summary.get("fps"),
+        "frames_to_goal": None if reached is None else int(reached[0]),
+        "time_to_goal_s": None if reached is None else reached[1],
+        "best_eval_return": None if best is None else best[2],
+        "best_eval_frames": None if best is None else int(best[0]),
+        "final_eval_return": final,
+    }
+
+
+def iqm_interval(scores: list[float], *, reps: int = BOOTSTRAP_REPS) -> tuple[float, float, float]:
+    """Interquartile mean of ``scores`` (one per seed) and its 95% stratified bootstrap
+    confidence interval, by rliable."""
+    from rliable import library, metrics
+
+    matrix = {"run": np.asarray(scores, dtype=np.float64).reshape(-1, 1)}
+    point, interval = library.get_interval_estimates(
+        matrix,
+        lambda x: np.array([metrics.aggregate_iqm(x)]),
+        reps=reps,
+        random_state=np.random.RandomState(0),
+    )
+    low, high = interval["run"][:, 0]
+    return float(point["run"][0]), float(low), float(high)
+
+
+def summarize(
+    records: list[dict[str, Any]], *, goal: float, within: float | None = None
+) -> dict[str, Any]:
+    """Over seeds: how many reached ``goal`` (and within ``within`` seconds), how many final
+    policies hold it, the median and quartiles of the time to it, the IQM of the final return."""
+    n = len(records)
+    times = sorted(r["time_to_goal_s"] for r in records if r["time_to_goal_s"] is not None)
+    finals = [r["final_eval_return"] for r in records if r["final_eval_return"] is not None]
+    held = sum(1 for value in finals if value >= goal)
+    out: dict[str, Any] = {
+        "seeds": n,
+        "goal": goal,
+        "reached": len(times),
+        "reached_fraction": len(times) / n,
+        "final_holds": held,
+        "final_holds_fraction": held / n,
+        "time_to_goal_median_s": float(np.median(times)) if times else None,
+        "time_to_goal_q25_s": float(np.percentile(times, 25)) if times else None,
+        "time_to_goal_q75_s": float(np.percentile(times, 75)) if times else None,
+        "failed_runs": sum(1 for r in records if r["returncode"] != 0),
+    }
+    if within is not None:
+        fast = sum(1 for t in times if t <= within)
+        out.update(
+            {"within_s": within, "reached_within": fast, "reached_within_fraction": fast / n}
+        )
+    if finals:
+        iqm, low, high = iqm_interval(finals)
+        out.update({"final_iqm": iqm, "final_iqm_ci95": [low, high]})
+    return out
+
+
+def busy_core() -> subprocess.Popen:
+    """A process spinning on the last CPU core (the whole core, for as long as it lives)."""
+    cpu = (os.cpu_count() or 1) - 1
+    code = f"import os\nif hasattr(os, 'sched_setaffinity'): os.sched_setaffinity(0, {{{cpu}}})\n"
+    code += "while True: pass\n"
+    return subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+
+
+def run_seed(recipe: str, env: str, seed: int, extra: list[str], run_dir: Path) -> int:
+    """Run the recipe for one seed in its own process group; end the group on Ctrl-C."""
+    command = [
+        sys.executable,
+        str(ROOT / "recipes" / f"{recipe}.py"),
+        "--env",
+        env,
+        "--seed",
+        str(seed),
+        "--log-dir",
+        str(run_dir),
+        "--no-progress",
+        *extra,
+    ]
+    log = (run_dir.parent / f"{run_dir.name}.log").open("w")
+    process = subprocess.Popen(
+        command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+    )
+    try:
+        return process.wait()
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+        log.close()
+
+
+def _fmt(value: float | None, spec: str = ".1f") -> str:
+    return (
+        "-"
+        if value is None or (isinstance(value, float) and math.isnan(value))
+        else format(value, spec)
+    )
+
+
+def markdown(result: dict[str, Any]) -> str:
+    s, records = result["summary"], result["records"]
+    title = f"{result['recipe']} on {result['env']}"
+    lines = [
+        f"# Seeds: {title}{' (loaded: one core busy)' if result['load'] else ''}",
+        "",
+        f"`{result['command']}` on {result['machine']}, {result['date']}. Each seed is "
+        f"`{result['recipe_command']}` in a fresh process; goal: eval >= {s['goal']:g}.",
+        "",
+        "| seeds | reached goal | final policy holds it |"
+        + (f" reached within {s['within_s']:g} s |" if "within_s" in s else "")
+        + " time to goal, median [IQR] s | final return IQM [95% CI] |",
+        "| --- | --- | --- |" + (" --- |" if "within_s" in s else "") + " --- | --- |",
+    ]
+    row = f"| {s['seeds']} | {s['reached']} / {s['seeds']} | {s['final_holds']} / {s['seeds']} |"
+    if "within_s" in s:
+        row += f" {s['reached_within']} / {s['seeds']} |"
+    row += (
+        f" {_fmt(s['time_to_goal_median_s'])} [{_fmt(s['time_to_goal_q25_s'])}, "
+        f"{_fmt(s['time_to_goal_q75_s'])}] |"
+    )
+    if "final_iqm" in s:
+        low, high = s["final_iqm_ci95"]
+        row += f" {s['final_iqm']:.1f} [{low:.1f}, {high:.1f}] |"
+    else:
+        row += " - |"
+    lines += [row, ""]
+    lines += [
+        "| seed | exit | frames | wall s | frames/s | time to goal s | frames to goal | best eval "
+        "| at frames | final eval |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in records:
+        lines.append(
+            f"| {r['seed']} | {r['returncode']} | {_fmt(r['frames'], ',')} | "
+            f"{_fmt(r['wall_time_s'])} | {_fmt(r['fps'], ',.0f')} | {_fmt(r['time_to_goal_s'])} | "
+            f"{_fmt(r['frames_to_goal'], ',')} | {_fmt(r['best_eval_return'])} | "
+            f"{_fmt(r['best_eval_frames'], ',')} | {_fmt(r['final_eval_return'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    given = list(argv)
+    extra: list[str] = []
+    if "--" in argv:
+        split = argv.index("--")
+        argv, extra = argv[:split], argv[split + 1 :]
+    parser = argparse.ArgumentParser(
+        prog="python benchmarks/seeds.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--recipe", default="a3c", choices=RECIPES, help="recipe to run")
+    parser.add_argument("--env", default="cartpole-balance", choices=sorted(GOALS))
+    parser.add_argument("--seeds", type=int, default=10, help="how many seeds (default 10)")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
+    parser.add_argument("--load", action="store_true", help="keep one core busy throughout")
+    parser.add_argument(
+        "--goal", type=float, default=None, help="eval return to reach (default: the env's goal)"
+    )
+    parser.add_argument("--within", type=float, default=None, help="also count goals in S s")
+    parser.add_argument("--tag", default=None, help="suffix of the result files' names")
+    parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
+    parser.add_argument("--runs-dir", type=Path, default=None, help="keep the run directories here")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.tag is not None and not args.tag.replace("-", "").replace("_", "").isalnum():
+        parser.error(f"--tag must be letters, digits, - and _, got {args.tag!r}")
+    goal = GOALS[args.env] if args.goal is None else args.goal
+    name = f"seeds-{args.recipe}-{args.env}{'-load' if args.load else ''}"
+    name += f"-{args.tag}" if args.tag else ""
+    recipe_command = shlex.join(
+        ["python", f"recipes/{args.recipe}.py", "--env", args.env, "--seed", "S", *extra]
+    )
+    records = []
+    load = busy_core() if args.load else None
+    try:
+        with tempfile.TemporaryDirectory(prefix="rlpipe-seeds-") as scratch:
+            if args.runs_dir is not None:
+                args.runs_dir.mkdir(parents=True, exist_ok=True)
+                scratch = str(args.runs_dir)
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
+                run_dir = Path(scratch) / f"seed{seed}"
+                code = run_seed(args.recipe, args.env, seed, extra, run_dir)
+                record = seed_record(seed, run_dir, goal, code)
+                if code != 0:
+                    tail = (Path(scratch) / f"seed{seed}.log").read_text()[-2000:]
+                    print(f"seed {seed} exited with {code}:\n{tail}", file=sys.stderr)
+                records.append(record)
+                best, final = record["best_eval_return"], record["final_eval_return"]
+                print(
+                    f"seed {seed}: goal at {_fmt(record['time_to_goal_s'])} s, "
+                    f"best {_fmt(best)}, final {_fmt(final)}",
+                    flush=True,
+                )
+    finally:
+        if load is not None:
+            load.kill()
+            load.wait()
+    result = {
+        "recipe": args.recipe,
+        "env": args.env,
+        "load": args.load,
+        "extra_options": extra,
+        "command": shlex.join(["python", "benchmarks/seeds.py", *given]),
+        "recipe_command": recipe_command,
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "date": time.strftime("%Y-%m-%d"),
+        "summary": summarize(records, goal=goal, within=args.within),
+        "records": records,
+    }
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    text = markdown(result)
+    (args.out_dir / f"{name}.md").write_text(text)
+    (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

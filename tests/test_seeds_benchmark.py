@@ -1,0 +1,75 @@
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def seeds():
+    spec = importlib.util.spec_from_file_location("bench_seeds", ROOT / "benchmarks" / "seeds.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def record(seed, time_to_goal, final, returncode=0):
+    return {
+        "seed": seed,
+        "returncode": returncode,
+        "time_to_goal_s": time_to_goal,
+        "final_eval_return": final,
+    }
+
+
+def test_iqm_of_ten_scores_is_the_mean_of_the_middle_six(seeds):
+    iqm, low, high = seeds.iqm_interval([0, 100, 200, 300, 400, 500, 600, 700, 800, 900], reps=500)
+    assert iqm == pytest.approx(450.0)
+    assert 0 <= low < 450 < high <= 900
+
+
+def test_iqm_ignores_an_outlier_that_moves_the_mean(seeds):
+    iqm, _, _ = seeds.iqm_interval([990, 991, 992, 993, 0, 994, 995, 996], reps=200)
+    assert iqm == pytest.approx((991 + 992 + 993 + 994) / 4)
+
+
+def test_summary_counts_reached_held_and_quartiles_of_the_time(seeds):
+    records = [
+        record(0, 10.0, 990.0),
+        record(1, 20.0, 960.0),
+        record(2, 30.0, 400.0),
+        record(3, None, 500.0),
+    ]
+    s = seeds.summarize(records, goal=950, within=25)
+    assert (s["seeds"], s["reached"], s["final_holds"], s["reached_within"]) == (4, 3, 2, 2)
+    assert s["reached_fraction"] == 0.75 and s["final_holds_fraction"] == 0.5
+    assert s["time_to_goal_median_s"] == 20.0
+    assert (s["time_to_goal_q25_s"], s["time_to_goal_q75_s"]) == (15.0, 25.0)
+    assert s["final_iqm"] == pytest.approx((500 + 960) / 2)
+
+
+def test_summary_of_runs_that_never_reached_the_goal(seeds):
+    s = seeds.summarize([record(0, None, 10.0), record(1, None, None, returncode=1)], goal=950)
+    assert s["reached"] == 0 and s["time_to_goal_median_s"] is None
+    assert s["failed_runs"] == 1 and s["final_holds"] == 0
+    assert "within_s" not in s
+
+
+def test_seed_record_reads_the_first_eval_at_the_goal_and_the_best(seeds, tmp_path):
+    rows = [
+        "frames,wall_time_s,key,value",
+        "1000,1.0,eval/return_mean,500.0",
+        "1000,1.0,train/episode_return,480.0",
+        "2000,2.5,eval/return_mean,960.0",
+        "3000,4.0,eval/return_mean,990.0",
+        "4000,5.0,eval/return_mean,700.0",
+    ]
+    (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    summary = {"frames": 4000, "wall_time_s": 5.2, "fps": 769.0, "final_eval_return": 705.0}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    r = seeds.seed_record(3, tmp_path, 950.0, 0)
+    assert (r["frames_to_goal"], r["time_to_goal_s"]) == (2000, 2.5)
+    assert (r["best_eval_return"], r["best_eval_frames"]) == (990.0, 3000)
+    assert r["final_eval_return"] == 705.0 and r["seed"] == 3

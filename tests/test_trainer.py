@@ -1,0 +1,149 @@
+"""rlpipe.run.Trainer: when it evaluates and checkpoints, best.pt, the final evaluation, resume."""
+
+import errno
+import json
+
+import pytest
+import torch
+from torch import nn
+
+import envs
+from rlpipe import run
+from rlpipe.options import OptionError
+from rlpipe.plot import read_metrics
+
+
+def options(tmp_path, **changes):
+    fields = dict(
+        env="maze",
+        total_frames=40,
+        eval_every=10,
+        checkpoint_every=20,
+        eval_episodes=5,
+        final_eval_episodes=12,
+        log_dir=tmp_path,
+        no_progress=True,
+    )
+    return run.CommonOptions(**{**fields, **changes})
+
+
+@pytest.fixture
+def scripted(monkeypatch):
+    """``rlpipe.run.evaluate`` replaced: it returns the next scripted mean and records the
+    number of episodes and envs it was asked for."""
+    calls = []
+
+    def install(means):
+        means = list(means)
+
+        def fake(policy, env, *, max_steps, episodes=None):
+            calls.append((episodes, env.batch_size.numel()))
+            return means.pop(0), 0.0
+
+        monkeypatch.setattr(run, "evaluate", fake)
+        return calls
+
+    return install
+
+
+def make_trainer(cfg, model=None, tags=None):
+    model = model if model is not None else nn.Linear(2, 2)
+    return run.Trainer(
+        "test",
+        cfg,
+        state={"model": model},
+        eval_policy=None,
+        eval_env=envs.make_env("maze", num_envs=cfg.eval_episodes, seed=1),
+        tags=tags,
+    )
+
+
+def test_evaluates_on_multiples_keeps_the_best_and_evaluates_the_final_policy(tmp_path, scripted):
+    calls = scripted([5.0, 9.0, 7.0, 3.0, 4.0])
+    model = nn.Linear(2, 2)
+    trainer = make_trainer(options(tmp_path), model)
+    for _ in range(6):
+        trainer.step(None, {"loss/x": 1.0}, frames=6, updates=1)
+        if trainer.frames == 24:
+            with torch.no_grad():
+                model.weight.add_(1.0)
+    trainer.step(None, {"loss/x": 1.0}, frames=4, updates=1)
+    summary = trainer.finish()
+    evals = [(f, v) for f, _, v in read_metrics(tmp_path)["eval/return_mean"]]
+    # frames 6, 12, ..., 36, 40: due at 10 (done at 12), then 20 (at 24), 30 (at 30), 40 (at
+    # 40), and the final evaluation at 40
+    assert evals == [(12, 5.0), (24, 9.0), (30, 7.0), (40, 3.0), (40, 4.0)]
+    assert calls[:4] == [(None, 5)] * 4
+    assert calls[4] == (12, 12), "the final evaluation runs 12 episodes on 12 envs at once"
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert (best["frames"], best["eval_return"]) == (24, 9.0)
+    last = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert not torch.equal(best["state"]["model"]["weight"], last["state"]["model"]["weight"])
+    assert summary["best_eval_return"] == 9.0 and summary["best_eval_frames"] == 24
+    assert summary["final_eval_return"] == 4.0 and summary["final_eval_episodes"] == 12
+    assert summary["eval_return_mean"] == 4.0
+    assert json.loads((tmp_path / "summary.json").read_text()) == summary
+
+
+def test_an_interrupted_run_reports_no_final_evaluation(tmp_path, scripted):
+    scripted([5.0])
+    trainer = make_trainer(options(tmp_path))
+    with trainer:
+        trainer.step(None, frames=12)
+        raise KeyboardInterrupt
+    summary = trainer.finish()
+    assert summary["interrupted"] is True
+    assert summary["final_eval_return"] is None and summary["best_eval_return"] == 5.0
+
+
+def test_a_failed_checkpoint_write_keeps_the_previous_file_and_warns_once(
+    tmp_path, scripted, monkeypatch, capsys
+):
+    scripted([1.0, 2.0, 3.0])
+    trainer = make_trainer(options(tmp_path, eval_every=1000))
+    trainer.step(None, frames=20)
+    before = (tmp_path / "checkpoint.pt").read_bytes()
+
+    def full_disk(obj, path, *args, **kwargs):
+        with open(path, "wb") as handle:
+            handle.write(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    trainer.step(None, frames=20)
+    trainer.save()
+    assert (tmp_path / "checkpoint.pt").read_bytes() == before
+    assert not list(tmp_path.glob("*.tmp"))
+    assert capsys.readouterr().err.count("could not write") == 1
+
+
+def test_resume_restores_counters_and_best_and_refuses_other_tags(tmp_path, scripted):
+    scripted([5.0, 8.0, 8.0])
+    first = make_trainer(options(tmp_path, total_frames=20), tags={"mode": "hogwild"})
+    first.step(None, frames=12)
+    first.step(None, frames=12)
+    first.save()
+    path = tmp_path / "checkpoint.pt"
+    resumed = make_trainer(options(tmp_path, resume=path), tags={"mode": "hogwild"})
+    assert (resumed.frames, resumed.best_return, resumed.best_frames) == (24, 8.0, 24)
+    with pytest.raises(OptionError, match="written with mode 'hogwild', not 'collector'"):
+        make_trainer(options(tmp_path, resume=path), tags={"mode": "collector"})
+
+
+def test_evaluate_repeats_rollouts_until_it_has_the_episodes():
+    env = envs.make_env("maze", num_envs=3, seed=0, max_steps=100, start=(1, 1))
+    right_then_up = _Constant(3)
+    mean, std = run.evaluate(right_then_up, env, max_steps=100, episodes=7)
+    # from (1,1) "right" goes (2,1), (3,1), (4,1) and stays there: never a terminal cell,
+    # so each of the 7 episodes runs the 100 steps at -1 each
+    assert (mean, std) == (-100.0, 0.0)
+
+
+class _Constant(nn.Module):
+    def __init__(self, action):
+        super().__init__()
+        self.action = action
+
+    def forward(self, td):
+        td.set("action", torch.full(td.batch_size, self.action, dtype=torch.int64))
+        return td
