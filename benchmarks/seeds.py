@@ -154,6 +154,10 @@ def run_seed(recipe: str, env: str, seed: int, extra: list[str], run_dir: Path) 
         log.close()
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def _fmt(value: float | None, spec: str = ".1f") -> str:
     return (
         "-"
@@ -240,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         ["python", f"recipes/{args.recipe}.py", "--env", args.env, "--seed", "S", *extra]
     )
     records = []
+    signal.signal(signal.SIGTERM, _interrupt)
     load = busy_core() if args.load else None
     try:
         with tempfile.TemporaryDirectory(prefix="rlpipe-seeds-") as scratch:

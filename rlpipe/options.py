@@ -8,6 +8,7 @@ the option (as spelled on the command line), the bad value and what would be acc
 from __future__ import annotations
 
 import math
+import signal
 import sys
 import typing
 from collections.abc import Callable
@@ -73,7 +74,12 @@ def check_literals(cfg: Any, names: tuple[str, ...]) -> None:
 
 
 def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:
-    """Parse the command line into ``options``, run ``main`` and exit 2 on a bad option."""
+    """Parse the command line into ``options``, run ``main`` and exit 2 on a bad option.
+
+    A process started in the background by a non-interactive shell inherits SIGINT ignored;
+    Ctrl-C's KeyboardInterrupt (a clean stop with a checkpoint) is restored for it."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     cfg = tyro.cli(options, description=description)
     try:
         main(cfg)

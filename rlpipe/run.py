@@ -418,8 +418,10 @@ def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[
     """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``."""
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as error:
-        raise OptionError(f"--resume {path}: not a readable checkpoint ({error})") from None
+    except Exception:
+        raise OptionError(
+            f"--resume {path}: not a readable checkpoint (truncated, or not written by rlpipe)"
+        ) from None
     if not isinstance(payload, dict) or "recipe" not in payload:
         raise OptionError(f"--resume {path}: not an rlpipe checkpoint")
     if payload["recipe"] != recipe:
@@ -558,6 +560,11 @@ def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
     return envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed + 10**6, **kwargs)
 
 
+class NonFiniteError(RunError):
+    """A loss or a parameter became NaN or infinite: the run stops, and the last checkpoint
+    written before it is kept."""
+
+
 class Stateful(Protocol):
     def state_dict(self) -> Any: ...
 
@@ -669,7 +676,7 @@ class Trainer:
         if kind is not None and issubclass(kind, KeyboardInterrupt):
             self.interrupted = True
             return True
-        if kind is not None and issubclass(kind, RunError):
+        if kind is not None and issubclass(kind, RunError) and not issubclass(kind, NonFiniteError):
             self.save()
         return False
 
@@ -718,6 +725,12 @@ class Trainer:
                 self.last_return = finished.double().mean().item()
         if returns:
             self.last_return = sum(returns) / len(returns)
+        for key, value in (metrics or {}).items():
+            if key.startswith("loss/") and not math.isfinite(value):
+                raise NonFiniteError(
+                    f"{key} is {value} at frame {self.frames}; the last checkpoint, written "
+                    "before it, is kept (a lower --lr may help)"
+                )
         if metrics is not None and self.frames >= self._next_log:
             self._next_log = (self.frames // self.cfg.log_every + 1) * self.cfg.log_every
             logged = {"train/episode_return": self.last_return, **metrics}
@@ -766,6 +779,7 @@ class Trainer:
         fails (a full disk, say) leaves the previous file intact, warns once and the run goes
         on."""
         path = self.run.checkpoint_path if path is None else path
+        self._check_parameters()
         payload = {
             "recipe": self.recipe,
             "tags": self.tags,
@@ -788,6 +802,18 @@ class Trainer:
                     file=sys.stderr,
                 )
                 self._warned_save = True
+
+    def _check_parameters(self) -> None:
+        """Raise ``NonFiniteError`` if any module's parameter holds a NaN or an infinity."""
+        for name, obj in self.state.items():
+            if not isinstance(obj, torch.nn.Module):
+                continue
+            for key, tensor in obj.state_dict().items():
+                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                    raise NonFiniteError(
+                        f"parameter {name}.{key} is not finite at frame {self.frames}; the last "
+                        "checkpoint, written before it, is kept (a lower --lr may help)"
+                    )
 
     def finish(self, **extra: Any) -> dict[str, Any]:
         """Checkpoint, evaluate the final policy on ``--final-eval-episodes`` episodes unless

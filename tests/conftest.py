@@ -1,5 +1,7 @@
+import contextlib
 import importlib
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -38,6 +40,62 @@ def force_second_action(model: Any, *, version: int) -> None:
         model.version.fill_(version)
 
 
+_GROUPS: list[int] = []
+"""Process groups started by the tests (each ``spawn`` starts one, led by its process)."""
+
+
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def spawn(command: list[str], **kwargs: Any) -> subprocess.Popen:
+    """``subprocess.Popen(command)`` in a process group of its own, with SIGINT at its default
+    (a shell that runs pytest in the background leaves it ignored, and then Python installs no
+    KeyboardInterrupt handler). Every test's teardown kills the group, whatever the outcome."""
+    process = subprocess.Popen(
+        command, start_new_session=True, preexec_fn=_default_sigint, **kwargs
+    )
+    _GROUPS.append(process.pid)
+    return process
+
+
+def _group_members(pgid: int) -> list[int]:
+    members = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            continue
+        if fields[0] != "Z" and int(fields[2]) == pgid:
+            members.append(int(stat.parent.name))
+    return members
+
+
+def _kill_group(pgid: int) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(pgid, signal.SIGKILL)
+
+
+@pytest.fixture(autouse=True)
+def _end_started_processes():
+    first = len(_GROUPS)
+    yield
+    for pgid in _GROUPS[first:]:
+        _kill_group(pgid)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Fail the run if a process a test started outlived its test's teardown."""
+    time.sleep(0.5)
+    left = {pgid: _group_members(pgid) for pgid in _GROUPS}
+    left = {pgid: pids for pgid, pids in left.items() if pids}
+    for pgid in left:
+        _kill_group(pgid)
+    if left:
+        print(f"\nprocesses started by tests were still running: {left}")
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -> subprocess.Popen:
     """``recipes/a3c.py`` on a long budget in a subprocess (2 workers of 4 envs, tiny network,
     logging to ``tmp_path``), returned once it has logged and ``workers(pid)`` lists 2 workers."""
@@ -57,7 +115,7 @@ def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -
         "--no-progress",
         *args,
     ]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = spawn(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 90
     while time.time() < deadline:
         metrics = tmp_path / "metrics.csv"

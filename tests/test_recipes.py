@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from rlpipe.options import OptionError
-from tests.conftest import load_recipe
+from tests.conftest import load_recipe, spawn
 
 CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
 POLICY_ENVS = [
@@ -208,7 +208,7 @@ def test_ctrl_c_checkpoints_summarises_and_exits_cleanly(tmp_path, root):
         "--log-dir",
         str(log_dir),
     ]
-    process = subprocess.Popen(command, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
+    process = spawn(command, cwd=root, env={**os.environ, "PYTHONPATH": str(root)})
     deadline = time.monotonic() + 60
     while not (log_dir / "metrics.csv").exists() or (log_dir / "metrics.csv").stat().st_size < 500:
         assert time.monotonic() < deadline, "the run never logged"

@@ -147,3 +147,35 @@ class _Constant(nn.Module):
     def forward(self, td):
         td.set("action", torch.full(td.batch_size, self.action, dtype=torch.int64))
         return td
+
+
+def test_a_truncated_checkpoint_is_one_clear_error(tmp_path, scripted):
+    scripted([1.0])
+    trainer = make_trainer(options(tmp_path))
+    trainer.save()
+    path = tmp_path / "checkpoint.pt"
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(OptionError) as error:
+        make_trainer(options(tmp_path, resume=path))
+    message = str(error.value)
+    assert (
+        message
+        == f"--resume {path}: not a readable checkpoint (truncated, or not written by rlpipe)"
+    )
+    assert "weights_only" not in message
+
+
+def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, scripted):
+    scripted([1.0])
+    model = nn.Linear(2, 2)
+    trainer = make_trainer(options(tmp_path, eval_every=1000, checkpoint_every=10), model)
+    trainer.step(None, {"loss/value": 0.5}, frames=10)
+    good = (tmp_path / "checkpoint.pt").read_bytes()
+    with torch.no_grad():
+        model.weight.fill_(float("nan"))
+    with pytest.raises(run.NonFiniteError, match="loss/value is nan at frame 20"), trainer:
+        trainer.step(None, {"loss/value": float("nan")}, frames=10)
+    assert (tmp_path / "checkpoint.pt").read_bytes() == good
+    with pytest.raises(run.NonFiniteError, match=r"parameter model\.weight is not finite"):
+        trainer.save()
+    assert (tmp_path / "checkpoint.pt").read_bytes() == good
