@@ -115,8 +115,9 @@ class Options(EnvOptions, CollectorBackendOptions):
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of the actor and of the critic."""
     max_restarts: int = 3
-    """How many times dead hogwild workers are restarted before the run stops (logged as
-    train/worker_restarts)."""
+    """How many times a dead worker is replaced before the run stops with an error (logged as
+    train/worker_restarts; hogwild restarts the worker, collector mode starts a new collector
+    with the current weights; a dead Ray worker stops the run)."""
     weight_sync: Literal["shared", "push"] = "shared"
     """Collector mode: shared: workers act with the learner's parameters, which TorchRL's
     SharedMemWeightSyncScheme puts in shared memory, so every optimizer step reaches them at
@@ -375,25 +376,52 @@ def main(cfg: Options) -> dict[str, Any]:
         eval_policy=fast_policy(model.actor),
         eval_env=eval_env,
         tags={"mode": cfg.mode},
+        counters={"worker_restarts": 0},
     )
-    restarts = 0
     if trainer.remaining:
         with trainer:
             if isinstance(optimizer, SharedOptimizerState):
-                restarts = _run_hogwild(cfg, model, optimizer, trainer)
+                _run_hogwild(cfg, model, optimizer, trainer)
             else:
                 _run_collector(cfg, model, optimizer, trainer)
     return trainer.finish(
         mode=cfg.mode,
         workers=cfg.workers,
         action_repeat=action_repeat(cfg),
-        worker_restarts=restarts,
+        worker_restarts=int(trainer.counters["worker_restarts"]),
     )
+
+
+def _replaced_worker(trainer: Trainer, cfg: Options, died: str) -> None:
+    """Count and log a dead worker's replacement, or raise ``WorkerDied`` once
+    ``--max-restarts`` are used up."""
+    restarts = int(trainer.counters["worker_restarts"])
+    if restarts >= cfg.max_restarts:
+        raise WorkerDied(f"{died}; {restarts} of --max-restarts {cfg.max_restarts} used")
+    trainer.counters["worker_restarts"] = restarts + 1
+    trainer.run.log(trainer.frames, {"train/worker_restarts": restarts + 1})
+    print(f"{died}; replacing it ({restarts + 1} of --max-restarts {cfg.max_restarts})", flush=True)
 
 
 def _run_collector(
     cfg: Options, model: ActorCritic, optimizer: torch.optim.Optimizer, trainer: Trainer
 ) -> None:
+    """Train until the budget is spent, replacing the workers when one dies (up to
+    ``--max-restarts`` times: TorchRL's ``MultiAsyncCollector`` cannot restart one worker, so a
+    new collector starts from the learner's current weights and counters)."""
+    while trainer.remaining:
+        try:
+            _collect(cfg, model, optimizer, trainer)
+        except WorkerDied as died:
+            if cfg.collector_backend == "ray":
+                raise
+            _replaced_worker(trainer, cfg, str(died))
+
+
+def _collect(
+    cfg: Options, model: ActorCritic, optimizer: torch.optim.Optimizer, trainer: Trainer
+) -> None:
+    """One collector's life: train on its batches until the budget is spent or a worker dies."""
     estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     loss = make_loss(model, cfg)
     policy = VersionedPolicy(model)
@@ -508,8 +536,8 @@ class _Watchdog:
 
 def _run_hogwild(
     cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
-) -> int:
-    """Run the hogwild workers until the budget is spent; return how many were restarted."""
+) -> None:
+    """Run the hogwild workers until the budget is spent, restarting any that dies."""
     ctx = mp.get_context("spawn")
     shared = HogwildShared.create(cfg.workers, trainer.frames)
     stop = ctx.Event()
@@ -523,7 +551,7 @@ def _run_hogwild(
         process.start()
         return process
 
-    restarts, counted = 0, torch.zeros(2, dtype=torch.int64)
+    counted = torch.zeros(2, dtype=torch.int64)
     workers = [spawn(rank) for rank in range(cfg.workers)]
 
     def count() -> None:
@@ -542,16 +570,8 @@ def _run_hogwild(
             for rank, worker in enumerate(workers):
                 if worker.exitcode is None:
                     continue
-                restarts += 1
-                trainer.run.log(trainer.frames, {"train/worker_restarts": restarts})
-                if restarts > cfg.max_restarts:
-                    raise WorkerDied(
-                        f"hogwild worker {rank} died (exit code {worker.exitcode}); "
-                        f"{cfg.max_restarts} restarts used up"
-                    )
-                print(
-                    f"worker {rank} died (exit code {worker.exitcode}); restarting it", flush=True
-                )
+                died = f"hogwild worker {rank} died (exit code {worker.exitcode})"
+                _replaced_worker(trainer, cfg, died)
                 workers[rank] = spawn(rank)
             count()
     finally:
@@ -561,7 +581,6 @@ def _run_hogwild(
             if worker.is_alive():
                 worker.kill()
     count()
-    return restarts
 
 
 if __name__ == "__main__":

@@ -19,6 +19,19 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def logged(log_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    """A run's metrics.csv as ``{key: [(frames, value), ...]}`` (through ``rlpipe.plot``'s
+    reader, the one every test uses)."""
+    from rlpipe.plot import read_metrics
+
+    return {k: [(int(f), v) for f, _, v in rows] for k, rows in read_metrics(log_dir).items()}
+
+
+def logged_values(log_dir: Path) -> dict[str, list[float]]:
+    """A run's metrics.csv as ``{key: [value, ...]}``."""
+    return {key: [v for _, v in rows] for key, rows in logged(log_dir).items()}
+
+
 def load_recipe(name: str) -> ModuleType:
     """Import ``recipes/<name>.py`` as ``recipes.<name>``: worker processes started with the
     spawn method can then unpickle the recipe's functions."""

@@ -13,7 +13,9 @@ import torch
 
 from rlpipe import losses
 from rlpipe.options import OptionError
-from tests.conftest import force_second_action, load_recipe, start_a3c
+from rlpipe.plot import read_metrics
+from tests.conftest import force_second_action, load_recipe, logged_values, start_a3c
+from tests.test_recipes import SUMMARY_KEYS
 
 a3c = load_recipe("a3c")
 
@@ -34,15 +36,6 @@ TINY = dict(
 TINY_LR = a3c.Options.__dataclass_fields__["lr"].default
 
 
-def _metrics(log_dir):
-    rows = (log_dir / "metrics.csv").read_text().splitlines()[1:]
-    out: dict[str, list[float]] = {}
-    for row in rows:
-        _, _, key, value = row.split(",")
-        out.setdefault(key, []).append(float(value))
-    return out
-
-
 @pytest.mark.parametrize(
     ("mode", "weight_sync"), [("collector", "shared"), ("collector", "push"), ("hogwild", "shared")]
 )
@@ -50,13 +43,16 @@ def test_both_modes_train_and_summarise(mode, weight_sync, tmp_path):
     cfg = a3c.Options(mode=mode, weight_sync=weight_sync, log_dir=tmp_path, **TINY)
     summary = a3c.main(cfg)
     assert summary["frames"] >= 1024 and summary["updates"] > 0
-    for key in ("algorithm", "env", "frames", "wall_time_s", "eval_return_mean", "eval_return_std"):
-        assert key in summary
+    assert set(summary) >= SUMMARY_KEYS
+    assert summary["final_eval_episodes"] == 4 and summary["goal"] == 950
+    best = torch.load(tmp_path / "best.pt", weights_only=True)
+    assert best["eval_return"] == summary["best_eval_return"]
+    assert best["frames"] == summary["best_eval_frames"]
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
     assert 0.0 <= summary["eval_return_mean"] <= 1000.0
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert checkpoint["frames"] == summary["frames"]
-    metrics = _metrics(tmp_path)
+    metrics = logged_values(tmp_path)
     assert "eval/return_mean" in metrics and "time/fps" in metrics
 
 
@@ -81,7 +77,7 @@ def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
 
 def test_collector_workers_receive_new_weights(tmp_path):
     a3c.main(a3c.Options(mode="collector", log_dir=tmp_path, **{**TINY, "total_frames": 4096}))
-    versions = _metrics(tmp_path)["train/batch_policy_version"]
+    versions = logged_values(tmp_path)["train/batch_policy_version"]
     assert versions[-1] > versions[0] >= 0 and versions[-1] >= 5
 
 
@@ -151,7 +147,7 @@ def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
     a3c.set_lr(optimizer, a3c.Options(**{**TINY, "lr": 1e-3}), 250)
     assert optimizer.param_groups[0]["lr"] == 1e-3
     a3c.main(a3c.Options(**{**TINY, "lr_schedule": "linear", "log_dir": tmp_path}))
-    logged = _metrics(tmp_path)["train/lr"]
+    logged = logged_values(tmp_path)["train/lr"]
     assert (
         logged[0] <= TINY_LR
         and logged == sorted(logged, reverse=True)
@@ -246,19 +242,29 @@ def test_killed_worker_is_reported_and_does_not_hang(mode, tmp_path):
     assert (tmp_path / "checkpoint.pt").exists()
 
 
-def test_hogwild_restarts_a_killed_worker(tmp_path):
-    process = _start(tmp_path, "--mode", "hogwild", "--max-restarts", "2")
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_a_killed_worker_is_replaced_and_the_run_goes_on(mode, tmp_path):
+    process = _start(tmp_path, "--mode", mode, "--max-restarts", "2")
     os.kill(_children(process.pid)[0], signal.SIGKILL)
-    deadline = time.time() + 60
-    while (
-        time.time() < deadline
-        and "train/worker_restarts" not in (tmp_path / "metrics.csv").read_text()
-    ):
+    deadline = time.time() + 90
+    restarted_at = None
+    while time.time() < deadline:
+        metrics = read_metrics(tmp_path)
+        if restarted_at is None and "train/worker_restarts" in metrics:
+            restarted_at = metrics["train/worker_restarts"][0][0]
+        if restarted_at is not None and max(f for f, _, _ in metrics["time/fps"]) > restarted_at:
+            break
         time.sleep(0.2)
+    assert restarted_at is not None, "the dead worker was not replaced"
+    assert max(f for f, _, _ in read_metrics(tmp_path)["time/fps"]) > restarted_at, (
+        "no training after"
+    )
     assert len(_children(process.pid)) == 2
     process.send_signal(signal.SIGINT)
-    stdout, _ = process.communicate(timeout=60)
-    assert process.returncode == 0 and "summary:" in stdout
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 0 and "summary:" in stdout, stderr
+    assert json.loads((tmp_path / "summary.json").read_text())["worker_restarts"] == 1
+    assert "died (exit code -9)" in stdout
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])

@@ -13,20 +13,12 @@ import pytest
 
 from rlpipe import distributed
 from rlpipe.options import OptionError
-from tests.conftest import force_second_action, load_recipe, start_a3c
+from tests.conftest import force_second_action, load_recipe, logged_values, start_a3c
 
 a3c = load_recipe("a3c")
 ppo = load_recipe("ppo")
 
 needs_ray = pytest.mark.skipif(not distributed.have_ray(), reason='pip install -e ".[distributed]"')
-
-
-def _metrics(log_dir):
-    out: dict[str, list[float]] = {}
-    for row in (log_dir / "metrics.csv").read_text().splitlines()[1:]:
-        _, _, key, value = row.split(",")
-        out.setdefault(key, []).append(float(value))
-    return out
 
 
 def _ray_workers():
@@ -114,9 +106,9 @@ def test_a3c_collector_mode_on_ray(tmp_path):
     summary = a3c.main(cfg)
     assert summary["frames"] >= 4096 and summary["updates"] >= 100
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
-    versions = _metrics(tmp_path)["train/batch_policy_version"]
+    versions = logged_values(tmp_path)["train/batch_policy_version"]
     assert versions[-1] >= 50 > versions[0]  # the actors act with weights pushed after updates
-    staleness = _metrics(tmp_path)["train/staleness"]
+    staleness = logged_values(tmp_path)["train/staleness"]
     assert max(staleness) <= 5
     assert not _ray_workers()
 

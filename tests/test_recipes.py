@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from rlpipe.options import OptionError
-from tests.conftest import load_recipe, spawn
+from tests.conftest import load_recipe, logged, spawn
 
 CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
 POLICY_ENVS = [
@@ -35,7 +35,21 @@ CASES = [
     *[(name, env, {}) for name in ("dqn",) for env in ("CartPole-v1", "cartpole-balance", "maze")],
     *[(name, "maze", {}) for name in ("q_learning", "sarsa", "td_evaluation")],
 ]
-SUMMARY_KEYS = {"algorithm", "env", "frames", "wall_time_s", "eval_return_mean", "eval_return_std"}
+SUMMARY_KEYS = {
+    "algorithm",
+    "env",
+    "frames",
+    "wall_time_s",
+    "eval_return_mean",
+    "eval_return_std",
+    "final_eval_return",
+    "best_eval_return",
+    "best_eval_frames",
+    "goal",
+    "time_to_goal_s",
+    "interrupted",
+}
+"""What every learning recipe's summary holds, A3C's included (tests/test_a3c.py)."""
 
 
 def options(name, tmp_path, **overrides):
@@ -56,16 +70,6 @@ def options(name, tmp_path, **overrides):
     return recipe, recipe.Options(**settings)
 
 
-def metrics(log_dir):
-    rows = (log_dir / "metrics.csv").read_text().splitlines()
-    assert rows[0] == "frames,wall_time_s,key,value"
-    out: dict[str, list[tuple[int, float]]] = {}
-    for row in rows[1:]:
-        frames, _, key, value = row.split(",")
-        out.setdefault(key, []).append((int(frames), float(value)))
-    return out
-
-
 @pytest.mark.parametrize(("name", "env", "extra"), CASES)
 def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
     recipe, cfg = options(name, tmp_path, env=env, **extra)
@@ -77,15 +81,15 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
     assert json.loads((cfg.log_dir / "summary.json").read_text()) == summary
     assert json.loads((cfg.log_dir / "config.json").read_text())["recipe"] == name
     assert (cfg.log_dir / "checkpoint.pt").is_file()
-    logged = metrics(cfg.log_dir)
-    assert any(key.startswith("loss/") for key in logged)
-    assert any(key.startswith("time/") for key in logged)
+    keys = logged(cfg.log_dir)
+    assert any(key.startswith("loss/") for key in keys)
+    assert any(key.startswith("time/") for key in keys)
     if name != "td_evaluation":
         assert isinstance(summary["eval_return_mean"], float)
-        assert "eval/return_mean" in logged
+        assert "eval/return_mean" in keys
     else:
         assert summary["eval_return_mean"] is None
-        assert "eval/mc_max_abs_error" in logged
+        assert "eval/mc_max_abs_error" in keys
 
 
 @pytest.mark.parametrize(
@@ -122,7 +126,7 @@ def test_same_seed_same_metrics(tmp_path):
     for i in range(2):
         recipe, cfg = options("ppo", tmp_path, env="CartPole-v1", log_dir=tmp_path / f"run{i}")
         recipe.main(cfg)
-        runs.append({k: v for k, v in metrics(cfg.log_dir).items() if not k.startswith("time/")})
+        runs.append({k: v for k, v in logged(cfg.log_dir).items() if not k.startswith("time/")})
     assert runs[0] == runs[1]
     assert runs[0]["loss/policy"]
 
@@ -140,7 +144,7 @@ def test_resume_continues_frames_optimizer_and_log(tmp_path):
     assert second["log_dir"] == str(cfg.log_dir)
     assert second["frames"] == 512 and second["updates"] == 2 * first["updates"]
     assert second["wall_time_s"] > first["wall_time_s"]
-    frames = [f for f, _ in metrics(cfg.log_dir)["train/episode_return"]]
+    frames = [f for f, _ in logged(cfg.log_dir)["train/episode_return"]]
     assert frames == sorted(frames) and frames[0] < 256 < frames[-1]
     resumed = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)
     steps = [s["step"].item() for s in resumed["state"]["optimizer"]["state"].values()]
