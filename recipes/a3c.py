@@ -100,10 +100,12 @@ class Options(EnvOptions, CollectorBackendOptions):
     repeat, discounted by gamma 0.99); logged returns are unscaled."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
-    lr_schedule: Literal["constant", "linear"] = "constant"
-    """constant, or linear: anneal the learning rate to 0 over --total-frames, as the paper
-    does. Here linear reached eval 950 in 10 of 14 runs, each then ending at 988-991; constant
-    in 21 of 22, sooner, but 5 of those ended below 950 (two below 300)."""
+    lr_schedule: Literal["constant", "linear", "cooldown"] = "constant"
+    """constant; linear: anneal the learning rate to 0 over --total-frames, as the paper does;
+    cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run."""
+    lr_cooldown: float = 0.3
+    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
+    rate decays to 0, in (0, 1]."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
     value_coef: float = 0.5
@@ -142,6 +144,7 @@ def check(cfg: Options) -> None:
             "memory with the learner, so they run on this machine"
         )
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
     for name in ("lr", "max_grad_norm", "reward_scale"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
     for name in ("value_coef", "entropy_coef"):
@@ -225,11 +228,14 @@ def make_optimizer(
 
 
 def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int) -> None:
-    """The learning rate after ``frames`` frames: ``lr * (1 - frames / total_frames)`` when
-    annealed linearly (Mnih et al. 2016), else ``lr``."""
-    lr = cfg.lr
+    """The learning rate after ``frames`` frames: ``lr``, times ``1 - frames / total_frames``
+    when annealed linearly (Mnih et al. 2016), or times ``remaining / (cooldown total_frames)``
+    once fewer than that many frames remain."""
+    lr, remaining = cfg.lr, max(0.0, 1.0 - frames / cfg.total_frames)
     if cfg.lr_schedule == "linear":
-        lr *= max(0.0, 1.0 - frames / cfg.total_frames)
+        lr *= remaining
+    elif cfg.lr_schedule == "cooldown":
+        lr *= min(1.0, remaining / cfg.lr_cooldown)
     for group in optimizer.param_groups:
         group["lr"] = lr
 

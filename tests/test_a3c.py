@@ -155,6 +155,15 @@ def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
     )
 
 
+def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
+    optimizer = torch.optim.RMSprop(torch.nn.Linear(2, 1).parameters(), lr=1.0)
+    changes = {"lr": 1.0, "total_frames": 100, "lr_schedule": "cooldown", "lr_cooldown": 0.4}
+    cfg = a3c.Options(**{**TINY, **changes})
+    for frames, expected in ((0, 1.0), (60, 1.0), (70, 0.75), (90, 0.25), (100, 0.0)):
+        a3c.set_lr(optimizer, cfg, frames)
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+
+
 def test_workers_get_distinct_seeds():
     cfg = a3c.Options(**TINY)
     seeds = {a3c.worker_seed(cfg, rank) for rank in range(4)}
@@ -183,7 +192,8 @@ def test_workers_get_distinct_seeds():
         ({"action_repeat": 3}, r"--action-repeat must divide the cart-pole's 1000-step episode"),
         ({"env": "CartPole-v1", "action_repeat": 2}, r"--action-repeat applies to the cartpole"),
         ({"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\)"),
-        ({"lr_schedule": "cosine"}, r"--lr-schedule must be one of constant, linear, got 'c"),
+        ({"lr_schedule": "cosine"}, r"--lr-schedule must be one of constant, linear, cooldown, "),
+        ({"lr_cooldown": 0.0}, r"--lr-cooldown must be in \(0, 1\], got 0.0"),
         ({"mode": "sync"}, r"--mode must be one of collector, hogwild, got 'sync'"),
     ],
 )
