@@ -80,7 +80,7 @@ def measure(goal: dict, seed: int) -> dict:
 def met(goal: dict, summary: dict) -> bool:
     ok = True
     if "return" in goal:
-        ok &= (summary["eval_return_mean"] or 0.0) >= goal["return"]
+        ok &= (summary["final_eval_return"] or 0.0) >= goal["return"]
     if "seconds" in goal:
         reached = summary.get("time_to_goal_s")
         ok &= reached is not None and reached <= goal["seconds"]
@@ -111,7 +111,7 @@ def goal_text(goal: dict) -> str:
 def result_text(summary: dict) -> str:
     if "mc_max_abs_error" in summary:
         return f"MC {summary['mc_max_abs_error']:.3f}, TD(0) {summary['td0_max_abs_error']:.3f}"
-    text = f"{summary['eval_return_mean']:.1f}"
+    text = f"{summary['final_eval_return']:.1f}"
     if "max_abs_q_error" in summary:
         optimal = "optimal" if summary["greedy_optimal"] == 1.0 else "not optimal"
         text += f"; max abs(Q - Q*) {summary['max_abs_q_error']:.2g}, {optimal}"

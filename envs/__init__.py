@@ -5,6 +5,10 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+from envs.gl import choose_backend
+
+choose_backend()  # before anything imports dm-control, which reads MUJOCO_GL once
+
 import torch
 from torchrl.envs import TransformedEnv
 
