@@ -88,8 +88,9 @@ class Options(EnvOptions, CollectorBackendOptions):
     compute gradients and step a shared optimizer on shared weights."""
     workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
     """Worker processes (default: one per CPU core, at least 2)."""
-    envs_per_worker: int = 8
-    """Environments each worker steps as one batch."""
+    envs_per_worker: int = 16
+    """Environments each worker steps as one batch (16: an update sees 128 frames; with 8 the
+    default run stalled or fell back on more seeds, docs/experiments.md)."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
     gamma: float = 0.99
@@ -100,9 +101,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     repeat, discounted by gamma 0.99); logged returns are unscaled."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
-    lr_schedule: Literal["constant", "linear", "cooldown"] = "constant"
-    """constant; linear: anneal the learning rate to 0 over --total-frames, as the paper does;
-    cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run."""
+    lr_schedule: Literal["constant", "linear", "cooldown"] = "cooldown"
+    """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run (the final
+    policy then holds what the run reached); linear: anneal to 0 over the whole run, as the
+    paper does (slower: more seeds stalled); constant."""
     lr_cooldown: float = 0.3
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
