@@ -17,7 +17,8 @@ interval, computed by ``rliable`` (Agarwal et al. 2021).
 ``--load`` keeps one busy process spinning on one core for the whole benchmark: users' machines
 are not idle, and asynchronous runs change with the schedule.
 
-Writes ``benchmarks/results/seeds-<recipe>-<env>[-load][-<tag>].md`` and ``.json``.
+Writes ``benchmarks/results/seeds-<recipe>-<env>[-load][-<tag>].md`` and ``.json``, anew after
+every seed, so a benchmark stopped part-way keeps the seeds it finished.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 from rlpipe.plot import read_metrics  # noqa: E402
 from rlpipe.run import GOALS  # noqa: E402
 
-BOOTSTRAP_REPS = 20_000
+BOOTSTRAP_REPS = 10_000
 RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn")
 
 
@@ -88,7 +89,11 @@ def iqm_interval(scores: list[float], *, reps: int = BOOTSTRAP_REPS) -> tuple[fl
 
 
 def summarize(
-    records: list[dict[str, Any]], *, goal: float, within: float | None = None
+    records: list[dict[str, Any]],
+    *,
+    goal: float,
+    within: float | None = None,
+    reps: int = BOOTSTRAP_REPS,
 ) -> dict[str, Any]:
     """Over seeds: how many reached ``goal`` (and within ``within`` seconds), how many final
     policies hold it, the median and quartiles of the time to it, the IQM of the final return."""
@@ -114,7 +119,7 @@ def summarize(
             {"within_s": within, "reached_within": fast, "reached_within_fraction": fast / n}
         )
     if finals:
-        iqm, low, high = iqm_interval(finals)
+        iqm, low, high = iqm_interval(finals, reps=reps)
         out.update({"final_iqm": iqm, "final_iqm_ci95": [low, high]})
     return out
 
@@ -229,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         "--goal", type=float, default=None, help="eval return to reach (default: the env's goal)"
     )
     parser.add_argument("--within", type=float, default=None, help="also count goals in S s")
+    parser.add_argument(
+        "--reps", type=int, default=BOOTSTRAP_REPS, help="bootstrap resamples of the interval"
+    )
     parser.add_argument("--tag", default=None, help="suffix of the result files' names")
     parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
     parser.add_argument("--runs-dir", type=Path, default=None, help="keep the run directories here")
@@ -243,7 +251,27 @@ def main(argv: list[str] | None = None) -> int:
     recipe_command = shlex.join(
         ["python", f"recipes/{args.recipe}.py", "--env", args.env, "--seed", "S", *extra]
     )
-    records = []
+    records: list[dict[str, Any]] = []
+    result: dict[str, Any] = {
+        "recipe": args.recipe,
+        "env": args.env,
+        "load": args.load,
+        "extra_options": extra,
+        "command": shlex.join(["python", "benchmarks/seeds.py", *given]),
+        "recipe_command": recipe_command,
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "date": time.strftime("%Y-%m-%d"),
+        "records": records,
+    }
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+
+    def write() -> str:
+        result["summary"] = summarize(records, goal=goal, within=args.within, reps=args.reps)
+        text = markdown(result)
+        (args.out_dir / f"{name}.md").write_text(text)
+        (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
+        return text
+
     signal.signal(signal.SIGTERM, _interrupt)
     load = busy_core() if args.load else None
     try:
@@ -259,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                     tail = (Path(scratch) / f"seed{seed}.log").read_text()[-2000:]
                     print(f"seed {seed} exited with {code}:\n{tail}", file=sys.stderr)
                 records.append(record)
+                write()
                 best, final = record["best_eval_return"], record["final_eval_return"]
                 print(
                     f"seed {seed}: goal at {_fmt(record['time_to_goal_s'])} s, "
@@ -269,23 +298,9 @@ def main(argv: list[str] | None = None) -> int:
         if load is not None:
             load.kill()
             load.wait()
-    result = {
-        "recipe": args.recipe,
-        "env": args.env,
-        "load": args.load,
-        "extra_options": extra,
-        "command": shlex.join(["python", "benchmarks/seeds.py", *given]),
-        "recipe_command": recipe_command,
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
-        "date": time.strftime("%Y-%m-%d"),
-        "summary": summarize(records, goal=goal, within=args.within),
-        "records": records,
-    }
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    text = markdown(result)
-    (args.out_dir / f"{name}.md").write_text(text)
-    (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
-    print(text)
+    if not records:
+        return 1
+    print(write())
     return 0
 
 

@@ -42,7 +42,7 @@ def test_summary_counts_reached_held_and_quartiles_of_the_time(seeds):
         record(2, 30.0, 400.0),
         record(3, None, 500.0),
     ]
-    s = seeds.summarize(records, goal=950, within=25)
+    s = seeds.summarize(records, goal=950, within=25, reps=200)
     assert (s["seeds"], s["reached"], s["final_holds"], s["reached_within"]) == (4, 3, 2, 2)
     assert s["reached_fraction"] == 0.75 and s["final_holds_fraction"] == 0.5
     assert s["time_to_goal_median_s"] == 20.0
@@ -73,3 +73,17 @@ def test_seed_record_reads_the_first_eval_at_the_goal_and_the_best(seeds, tmp_pa
     assert (r["frames_to_goal"], r["time_to_goal_s"]) == (2000, 2.5)
     assert (r["best_eval_return"], r["best_eval_frames"]) == (990.0, 3000)
     assert r["final_eval_return"] == 705.0 and r["seed"] == 3
+
+
+def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
+    tiny = ["--total-frames", "512", "--eval-every", "256", "--eval-episodes", "2"]
+    tiny += ["--final-eval-episodes", "2", "--num-envs", "4", "--steps-per-env", "64"]
+    argv = ["--recipe", "ppo", "--env", "CartPole-v1", "--seeds", "2", "--goal", "5"]
+    argv += ["--out-dir", str(tmp_path), "--tag", "tiny", "--reps", "200", "--", *tiny]
+    assert seeds.main(argv) == 0
+    result = json.loads((tmp_path / "seeds-ppo-CartPole-v1-tiny.json").read_text())
+    assert [r["seed"] for r in result["records"]] == [0, 1]
+    assert all(r["returncode"] == 0 and r["frames"] == 512 for r in result["records"])
+    assert result["summary"]["seeds"] == 2 and result["extra_options"] == tiny
+    table = (tmp_path / "seeds-ppo-CartPole-v1-tiny.md").read_text()
+    assert "| 0 | 0 | 512 |" in table and "final return IQM" in table
