@@ -134,7 +134,7 @@ def dqn_buffer() -> dict:
             ".".join(
                 key if isinstance(key, tuple) else (key,)
             ): f"{value.dtype} {list(value.shape[1:])}"
-            for key, value in buffer.storage._storage.items(True, True)
+            for key, value in buffer.storage[0:1].items(True, True)
         }
     return {"bytes_per_transition": per, "mb_per_million": per * 1e6 / 2**20, "fields": fields}
 

@@ -78,9 +78,9 @@ class Options(EnvOptions, CollectorBackendOptions):
     halved the frames to eval >= 950 (its 10 ms steps make a 100-step horizon of gamma 0.99
     only 1 s of physics); 4 was too coarse to keep the cart centred."""
 
-    total_frames: int = 300_000
+    total_frames: int = 400_000
     """Environment steps to train for, all workers together (with the action repeat, each is
-    that many control steps of the simulator)."""
+    two control steps of the simulator)."""
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
     mode: Literal["collector", "hogwild"] = "collector"
@@ -105,7 +105,7 @@ class Options(EnvOptions, CollectorBackendOptions):
     """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run (the final
     policy then holds what the run reached); linear: anneal to 0 over the whole run, as the
     paper does (slower: more seeds stalled); constant."""
-    lr_cooldown: float = 0.3
+    lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"

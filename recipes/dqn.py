@@ -211,7 +211,6 @@ def main(cfg: Options) -> dict[str, Any]:
         eval_policy=qnet,
         eval_env=eval_env,
     )
-    target.calls = trainer.updates
     buffer = make_buffer(cfg, trainer.run.dir)
     learning_starts = trainer.frames + cfg.learning_starts if cfg.resume else cfg.learning_starts
     out: TensorDictBase | None = None
@@ -260,18 +259,17 @@ def gradient_step(
     torch.nn.utils.clip_grad_norm_(qnet.parameters(), cfg.max_grad_norm)
     optimizer.step()
     if cfg.prioritized:
+        sample.set("td_error", out["sample_td_error"])
         buffer.update_tensordict_priority(sample)
     return out
 
 
 def bytes_per_transition(buffer: TensorDictReplayBuffer) -> float | None:
     """Bytes the storage holds per transition slot (None before anything was stored)."""
-    storage = buffer.storage
-    if len(storage) == 0:
+    if len(buffer.storage) == 0:
         return None
-    data = storage._storage
-    nbytes = sum(t.numel() * t.element_size() for t in data.values(True, True))
-    return nbytes / storage.max_size
+    slot = buffer.storage[0:1]
+    return float(sum(t.numel() * t.element_size() for t in slot.values(True, True)))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """Loss terms that compose: every objective of the chapter as a weighted sum of small modules.
 
 A term reads a batch TensorDict and returns a TensorDict with one ``loss_<name>`` scalar and,
-where useful, detached diagnostics (``entropy``, ``kl``, ``clip_fraction``, ``td_error``...).
+where useful, detached diagnostics (``entropy``, ``kl``, ``clip_fraction``, ``td_error``...):
+scalars, except per-sample diagnostics named ``sample_*`` (``TDLoss``'s ``sample_td_error``,
+which prioritized replay reads), which ``metrics`` leaves out of the log.
 Terms combine with ``+``, ``-`` and scalar ``*`` into a ``LossSum``, whose output holds every
 weighted ``loss_*`` entry and every diagnostic; ``total(out)``, the sum of the ``loss_*``
 entries, is what the optimizer minimises:
@@ -43,6 +45,8 @@ def metrics(out: TensorDictBase) -> dict[str, float]:
     entries = {}
     for key, value in out.items():
         name = str(key)
+        if name.startswith("sample_"):
+            continue
         if name.startswith("loss_"):
             entries[f"loss/{name[5:]}"] = value.item()
         else:
@@ -314,6 +318,8 @@ class TargetNetwork(nn.Module):
     with ``tau``, moves softly: ``theta' <- tau theta + (1 - tau) theta'`` every call (Polyak).
     """
 
+    calls: torch.Tensor
+
     def __init__(self, online: nn.Module, *, period: int = 1, tau: float | None = None) -> None:
         super().__init__()
         if period < 1:
@@ -322,7 +328,8 @@ class TargetNetwork(nn.Module):
             raise ValueError(f"tau must be in (0, 1], got {tau}")
         self.online = [online]  # in a list, so that it is not registered as a submodule twice
         self.network = copy.deepcopy(online).requires_grad_(False)
-        self.period, self.tau, self.calls = period, tau, 0
+        self.period, self.tau = period, tau
+        self.register_buffer("calls", torch.zeros((), dtype=torch.int64))
 
     def forward(self, batch: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
@@ -330,13 +337,15 @@ class TargetNetwork(nn.Module):
 
     @torch.no_grad()
     def update(self) -> None:
-        self.calls += 1
+        """Count a call (``calls``, a buffer, so checkpoints keep the hard update's phase) and
+        update the copy when due."""
+        self.calls.add_(1)
         online = self.online[0].state_dict()
         if self.tau is not None:
             for key, value in self.network.state_dict().items():
                 if value.dtype.is_floating_point:
                     value.lerp_(online[key], self.tau)
-        elif self.calls % self.period == 0:
+        elif int(self.calls) % self.period == 0:
             self.network.load_state_dict(online)
 
 
@@ -357,9 +366,9 @@ class TDLoss(LossTerm):
     ``"half_mse"``, ``0.5 (Q - y)^2``, one SGD step of size alpha is the tabular update.
 
     For prioritized replay, each sample's loss is weighted by the batch's ``_weight`` entry
-    when it has one (TorchRL's ``PrioritizedSampler`` writes it), and each sample's ``|y - Q|``
-    is written back into the batch as ``td_error``, the key TorchRL's
-    ``update_tensordict_priority`` reads.
+    when it has one (TorchRL's ``PrioritizedSampler`` writes it), and the output holds each
+    sample's ``|y - Q|`` as ``sample_td_error`` (the batch is left as it was): the recipe sets it
+    as the sample's ``td_error``, the key TorchRL's ``update_tensordict_priority`` reads.
     """
 
     def __init__(
@@ -410,8 +419,9 @@ class TDLoss(LossTerm):
             y = reward + self.gamma * not_terminated * bootstrap
         value = _regression(q_sa, y, self.loss, batch)
         td_error = (y - q_sa).abs().detach()
-        batch.set("td_error", td_error)
-        return self._out(value, td_error=td_error.mean(), q_value=q_sa.mean())
+        return self._out(
+            value, td_error=td_error.mean(), q_value=q_sa.mean(), sample_td_error=td_error
+        )
 
 
 # Named compositions: the chapter's objectives, written as the sums they are.

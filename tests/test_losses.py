@@ -345,6 +345,35 @@ def test_td_target_on_termination_does_not_bootstrap():
     assert out["loss_td"].item() == pytest.approx((10.0 + 2.5 - 5.0) ** 2)
 
 
+def test_td_loss_reports_per_sample_errors_and_leaves_the_batch_alone():
+    table = make_q_table(envs.make_env("maze"))
+    with torch.no_grad():
+        table.module[0].module.weight.fill_(5.0)
+    batch = torch.cat(
+        [_transition(0, 0, 10.0, 1, 0, terminated=True), _transition(0, 0, 1.0, 1, 0)]
+    )
+    keys = set(batch.keys(True))
+    out = losses.TDLoss(table, gamma=0.5, loss="mse")(batch)
+    # |y - Q|: terminated 10 - 5; bootstrapped 1 + 0.5 * 5 - 5
+    torch.testing.assert_close(out["sample_td_error"], torch.tensor([5.0, 1.5]))
+    assert set(batch.keys(True)) == keys
+    assert "train/sample_td_error" not in losses.metrics(out)
+    assert losses.metrics(out)["train/td_error"] == pytest.approx(3.25)
+
+
+def test_target_network_keeps_its_update_phase_through_a_checkpoint():
+    online = nn.Linear(3, 2)
+    target = losses.TargetNetwork(online, period=2)
+    target.update()
+    restored = losses.TargetNetwork(online, period=2)
+    restored.load_state_dict(target.state_dict())
+    with torch.no_grad():
+        online.weight.add_(1.0)
+    restored.update()
+    assert int(restored.calls) == 2
+    assert torch.equal(restored.network.weight, online.weight)
+
+
 def test_bad_term_options():
     actor = fixed_actor()
     with pytest.raises(ValueError, match="epsilon must be in"):

@@ -78,12 +78,16 @@ def test_seed_record_reads_the_first_eval_at_the_goal_and_the_best(seeds, tmp_pa
 def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
     tiny = ["--total-frames", "512", "--eval-every", "256", "--eval-episodes", "2"]
     tiny += ["--final-eval-episodes", "2", "--num-envs", "4", "--steps-per-env", "64"]
-    argv = ["--recipe", "ppo", "--env", "CartPole-v1", "--seeds", "2", "--goal", "5"]
-    argv += ["--out-dir", str(tmp_path), "--tag", "tiny", "--reps", "200", "--", *tiny]
+    argv = ["--recipe", "ppo", "--env", "CartPole-v1", "--seeds", "1", "--first-seed", "3"]
+    argv += ["--out-dir", str(tmp_path), "--runs-dir", str(tmp_path / "runs"), "--tag", "tiny"]
+    argv += ["--reps", "200", "--", *tiny]
     assert seeds.main(argv) == 0
     result = json.loads((tmp_path / "seeds-ppo-CartPole-v1-tiny.json").read_text())
-    assert [r["seed"] for r in result["records"]] == [0, 1]
+    assert [r["seed"] for r in result["records"]] == [3]
     assert all(r["returncode"] == 0 and r["frames"] == 512 for r in result["records"])
-    assert result["summary"]["seeds"] == 2 and result["extra_options"] == tiny
+    assert result["summary"]["seeds"] == 1 and result["summary"]["goal"] == 475
+    assert result["extra_options"] == tiny
+    config = json.loads((tmp_path / "runs" / "seed3" / "config.json").read_text())
+    assert (config["seed"], config["total_frames"], config["env"]) == (3, 512, "CartPole-v1")
     table = (tmp_path / "seeds-ppo-CartPole-v1-tiny.md").read_text()
-    assert "| 0 | 0 | 512 |" in table and "final return IQM" in table
+    assert "| 3 | 0 | 512 |" in table and "final return IQM" in table
