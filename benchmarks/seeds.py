@@ -44,7 +44,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
 from rlpipe.plot import read_metrics  # noqa: E402
-from rlpipe.run import GOALS  # noqa: E402
+from rlpipe.run import GOALS, raise_interrupt  # noqa: E402
 
 BOOTSTRAP_REPS = 10_000
 RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn")
@@ -159,10 +159,6 @@ def run_seed(recipe: str, env: str, seed: int, extra: list[str], run_dir: Path) 
         log.close()
 
 
-def _interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
-
-
 def _fmt(value: float | None, spec: str = ".1f") -> str:
     return (
         "-"
@@ -272,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
         return text
 
-    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGTERM, raise_interrupt)
     load = busy_core() if args.load else None
     try:
         with tempfile.TemporaryDirectory(prefix="rlpipe-seeds-") as scratch:

@@ -30,6 +30,7 @@ Two modes share the model, estimator and loss:
 from __future__ import annotations
 
 import functools
+import math
 import multiprocessing.connection
 import os
 import signal
@@ -567,7 +568,7 @@ def _run_hogwild(
         now = shared.counts.sum(0)
         frames, updates = (int(x) for x in now - counted)
         counted = now
-        returns = [r for r in shared.returns.tolist() if r == r]
+        returns = [r for r in shared.returns.tolist() if not math.isnan(r)]
         model.version.fill_(trainer.updates + updates)
         metrics = {"train/updates": float(trainer.updates + updates)} if trainer.log_due else None
         trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
