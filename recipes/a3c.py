@@ -39,7 +39,6 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 import torch
-import torch.multiprocessing as mp
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
@@ -53,6 +52,7 @@ from rlpipe.distributed import (
     check_backend,
     is_ray_worker_death,
     ray_collector,
+    worker_context,
     worker_seed,
 )
 from rlpipe.estimators import NStepEstimator
@@ -449,6 +449,7 @@ def _collect(
             sync=False,
         )
     else:
+        worker_context()
         collector = MultiAsyncCollector(
             env_fns,
             policy,
@@ -547,7 +548,7 @@ def _run_hogwild(
     cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
 ) -> None:
     """Run the hogwild workers until the budget is spent, restarting any that dies."""
-    ctx = mp.get_context("spawn")
+    ctx = worker_context()
     shared = HogwildShared.create(cfg.workers, trainer.frames)
     stop = ctx.Event()
 

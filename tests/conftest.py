@@ -109,6 +109,29 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
+def _child_pids(pid: int) -> list[int]:
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except FileNotFoundError:
+        return []
+
+
+def worker_pids(pid: int) -> list[int]:
+    """The multiprocessing workers of process ``pid``: its spawned children, or the children of
+    its forkserver (``rlpipe.distributed.worker_context``)."""
+    found = []
+    for child in _child_pids(pid):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_text()
+        except FileNotFoundError:
+            continue
+        if "multiprocessing.forkserver" in cmdline:
+            found.extend(_child_pids(child))
+        elif "spawn_main" in cmdline:
+            found.append(child)
+    return found
+
+
 def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -> subprocess.Popen:
     """``recipes/a3c.py`` on a long budget in a subprocess (2 workers of 4 envs, tiny network,
     logging to ``tmp_path``), returned once it has logged and ``workers(pid)`` lists 2 workers."""

@@ -14,7 +14,13 @@ import torch
 from rlpipe import losses
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
-from tests.conftest import force_second_action, load_recipe, logged_values, start_a3c
+from tests.conftest import (
+    force_second_action,
+    load_recipe,
+    logged_values,
+    start_a3c,
+    worker_pids,
+)
 from tests.test_recipes import SUMMARY_KEYS
 
 a3c = load_recipe("a3c")
@@ -224,24 +230,14 @@ def test_resume_continues_frames_and_log(tmp_path):
     assert len((tmp_path / "metrics.csv").read_text().splitlines()) > rows_before
 
 
-def _children(pid):
-    path = f"/proc/{pid}/task/{pid}/children"
-    found = []
-    for child in Path(path).read_text().split():
-        cmdline = Path(f"/proc/{child}/cmdline").read_text()
-        if "spawn_main" in cmdline and "resource_tracker" not in cmdline:
-            found.append(int(child))
-    return found
-
-
 def _start(tmp_path, *args):
-    return start_a3c(tmp_path, *args, workers=_children)
+    return start_a3c(tmp_path, *args, workers=worker_pids)
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
 def test_killed_worker_is_reported_and_does_not_hang(mode, tmp_path):
     process = _start(tmp_path, "--mode", mode, "--max-restarts", "0")
-    os.kill(_children(process.pid)[0], signal.SIGKILL)
+    os.kill(worker_pids(process.pid)[0], signal.SIGKILL)
     try:
         _, stderr = process.communicate(timeout=60)
     except subprocess.TimeoutExpired:
@@ -252,10 +248,25 @@ def test_killed_worker_is_reported_and_does_not_hang(mode, tmp_path):
     assert (tmp_path / "checkpoint.pt").exists()
 
 
+def _stop_and_check(process, stop, tmp_path):
+    """Send ``stop``; the run must checkpoint, write an interrupted summary and leave no worker."""
+    workers = worker_pids(process.pid)
+    process.send_signal(stop)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == 0 and "summary:" in stdout, stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] is True
+    assert (tmp_path / "checkpoint.pt").exists()
+    time.sleep(0.5)
+    stat = [Path(f"/proc/{pid}/stat") for pid in workers]
+    assert not [s for s in stat if s.exists() and s.read_text().split()[2] != "Z"]
+    return stdout, summary
+
+
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_a_killed_worker_is_replaced_and_the_run_goes_on(mode, tmp_path):
+def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_path):
     process = _start(tmp_path, "--mode", mode, "--max-restarts", "2")
-    os.kill(_children(process.pid)[0], signal.SIGKILL)
+    os.kill(worker_pids(process.pid)[0], signal.SIGKILL)
     deadline = time.time() + 90
     restarted_at = None
     while time.time() < deadline:
@@ -269,28 +280,15 @@ def test_a_killed_worker_is_replaced_and_the_run_goes_on(mode, tmp_path):
     assert max(f for f, _, _ in read_metrics(tmp_path)["time/fps"]) > restarted_at, (
         "no training after"
     )
-    assert len(_children(process.pid)) == 2
-    process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=60)
-    assert process.returncode == 0 and "summary:" in stdout, stderr
-    assert json.loads((tmp_path / "summary.json").read_text())["worker_restarts"] == 1
+    assert len(worker_pids(process.pid)) == 2
+    stdout, summary = _stop_and_check(process, signal.SIGINT, tmp_path)
+    assert summary["worker_restarts"] == 1
     assert "died (exit code -9)" in stdout
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
-@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM])
-def test_stop_signal_checkpoints_summarises_and_leaves_no_child(mode, stop, tmp_path):
-    process = _start(tmp_path, "--mode", mode)
-    children = _children(process.pid)
-    process.send_signal(stop)
-    stdout, stderr = process.communicate(timeout=60)
-    assert process.returncode == 0, stderr
-    assert "summary:" in stdout and "interrupted" in (tmp_path / "summary.json").read_text()
-    assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] is True
-    assert (tmp_path / "checkpoint.pt").exists()
-    time.sleep(0.5)
-    stat = [Path(f"/proc/{c}/stat") for c in children]
-    assert not [s for s in stat if s.exists() and s.read_text().split()[2] != "Z"]
+def test_sigterm_checkpoints_summarises_and_leaves_no_worker(mode, tmp_path):
+    _stop_and_check(_start(tmp_path, "--mode", mode), signal.SIGTERM, tmp_path)
 
 
 def test_tensorboard_logger_without_the_package_is_named(monkeypatch):

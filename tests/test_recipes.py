@@ -3,8 +3,8 @@ resume, determinism and clean stops."""
 
 import json
 import os
+import runpy
 import signal
-import subprocess
 import sys
 import time
 
@@ -226,17 +226,17 @@ def test_ctrl_c_checkpoints_summarises_and_exits_cleanly(tmp_path, root):
 
 
 @pytest.mark.parametrize("name", sorted(TINY))
-def test_help_lists_the_options(name, root):
-    result = subprocess.run(
-        [sys.executable, str(root / "recipes" / f"{name}.py"), "--help"],
-        capture_output=True,
-        text=True,
-        cwd=root,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stderr
+def test_help_lists_the_options(name, root, monkeypatch, capsys):
+    """``python recipes/NAME.py --help``, run in this process (``runpy``, as ``__main__``) to
+    spare a fresh interpreter's imports."""
+    script = root / "recipes" / f"{name}.py"
+    monkeypatch.setattr(sys, "argv", [str(script), "--help"])
+    with pytest.raises(SystemExit) as exited:
+        runpy.run_path(str(script), run_name="__main__")
+    assert exited.value.code == 0
+    out = capsys.readouterr().out
     for flag in ("--env", "--total-frames", "--seed", "--device", "--resume", "--log-dir"):
-        assert flag in result.stdout
+        assert flag in out
 
 
 def test_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path):
