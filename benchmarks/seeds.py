@@ -43,8 +43,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
+from rlpipe.config import GOALS  # noqa: E402
 from rlpipe.plot import read_metrics  # noqa: E402
-from rlpipe.run import GOALS, raise_interrupt  # noqa: E402
+from rlpipe.trainer import raise_interrupt  # noqa: E402
 
 BOOTSTRAP_REPS = 10_000
 RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn")

@@ -23,27 +23,25 @@ import torch
 from torch import nn
 
 from rlpipe import losses
-from rlpipe.distributed import (
+from rlpipe.collectors import (
     CollectorBackendOptions,
     RayWorkersOption,
     check_backend,
     env_batches,
     make_collector,
 )
-from rlpipe.estimators import NStepEstimator, gae
-from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_range, cli
-from rlpipe.run import (
+from rlpipe.config import (
     EnvOptions,
-    Trainer,
     budget_help,
     check_env_options,
-    check_positive,
     make_envs,
-    prepare,
     whole_batches,
     with_budget,
 )
+from rlpipe.estimators import NStepEstimator, gae
+from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a2c"
 

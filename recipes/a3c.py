@@ -46,7 +46,8 @@ from torchrl.collectors import Collector, MultiAsyncCollector
 
 import envs
 from rlpipe import losses
-from rlpipe.distributed import (
+from rlpipe.checkpoint import seed_everything
+from rlpipe.collectors import (
     CollectorBackendOptions,
     WorkerDied,
     check_backend,
@@ -55,19 +56,11 @@ from rlpipe.distributed import (
     worker_context,
     worker_seed,
 )
+from rlpipe.config import EnvOptions, action_repeat, check_env_options, env_kwargs, whole_batches
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_literals, check_range, cli
-from rlpipe.run import (
-    EnvOptions,
-    Trainer,
-    action_repeat,
-    check_env_options,
-    env_kwargs,
-    prepare,
-    seed_everything,
-    whole_batches,
-)
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a3c"
 

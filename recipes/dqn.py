@@ -40,26 +40,24 @@ from torchrl.data import (
 from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
-from rlpipe.distributed import (
+from rlpipe.collectors import (
     CollectorBackendOptions,
     RayWorkersOption,
     check_backend,
     env_batches,
     make_collector,
 )
-from rlpipe.models import is_discrete, make_q_network
-from rlpipe.options import OptionError, check_range, cli
-from rlpipe.run import (
+from rlpipe.config import (
     EnvOptions,
-    Trainer,
     budget_help,
     check_env_options,
-    check_positive,
     make_envs,
-    prepare,
     whole_batches,
     with_budget,
 )
+from rlpipe.models import is_discrete, make_q_network
+from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "dqn"
 

@@ -26,17 +26,11 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
 from rlpipe import losses
+from rlpipe.config import TabularControlOptions, check_tabular_control, whole_batches
 from rlpipe.options import cli
-from rlpipe.run import (
-    TabularControlOptions,
-    Trainer,
-    check_tabular_control,
-    prepare,
-    tabular_control,
-    tabular_update,
-    whole_batches,
-)
 from rlpipe.tabular import compare_q, q_table
+from rlpipe.tabular_control import tabular_control, tabular_update
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "q_learning"
 

@@ -26,20 +26,18 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from rlpipe import losses
-from rlpipe.estimators import MonteCarloEstimator
-from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_range, cli
-from rlpipe.run import (
+from rlpipe.config import (
     EnvOptions,
-    Trainer,
     budget_help,
     check_env_options,
-    check_positive,
     episode_limit,
     make_envs,
-    prepare,
     with_budget,
 )
+from rlpipe.estimators import MonteCarloEstimator
+from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "reinforce"
 

@@ -25,16 +25,11 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from rlpipe import losses
+from rlpipe.config import TabularControlOptions, check_tabular_control
 from rlpipe.options import cli
-from rlpipe.run import (
-    TabularControlOptions,
-    Trainer,
-    check_tabular_control,
-    prepare,
-    tabular_control,
-    tabular_update,
-)
 from rlpipe.tabular import compare_q, q_table
+from rlpipe.tabular_control import tabular_control, tabular_update
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "sarsa"
 

@@ -35,19 +35,13 @@ from torch import nn
 from torchrl.modules import ValueOperator
 
 from rlpipe import losses
+from rlpipe.config import MazeOptions, check_maze_options, make_maze
 from rlpipe.estimators import MonteCarloEstimator, td0
 from rlpipe.models import observation_size
-from rlpipe.options import check_range, cli
-from rlpipe.run import (
-    MazeOptions,
-    Trainer,
-    check_maze_options,
-    check_positive,
-    linear,
-    make_maze,
-    prepare,
-)
+from rlpipe.options import check_positive, check_range, cli
+from rlpipe.schedules import linear
 from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
+from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "td_evaluation"
 

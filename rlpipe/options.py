@@ -89,3 +89,11 @@ def cli(main: Callable[[T], Any], options: type[T], description: str | None = No
     except RunError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(1)
+
+
+def check_positive(cfg: Any, *names: str) -> None:
+    """Fail unless each named int option of ``cfg`` is >= 1."""
+    for name in names:
+        value = getattr(cfg, name)
+        if not isinstance(value, int) or value < 1:
+            raise OptionError(f"{flag(name)} must be an int >= 1, got {value!r}")

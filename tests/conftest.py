@@ -53,6 +53,19 @@ def force_second_action(model: Any, *, version: int) -> None:
         model.version.fill_(version)
 
 
+LONGEST_FIRST = ("test_notebooks.py", "test_distributed.py", "test_a3c.py")
+"""Files whose tests take the longest, run first: ``-n 2 --dist loadfile`` (pyproject's addopts)
+hands files out in collection order, so the two workers then finish together."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        name = item.path.name
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)
+
+
 _GROUPS: list[int] = []
 """Process groups started by the tests (each ``spawn`` starts one, led by its process)."""
 
@@ -118,7 +131,7 @@ def _child_pids(pid: int) -> list[int]:
 
 def worker_pids(pid: int) -> list[int]:
     """The multiprocessing workers of process ``pid``: its spawned children, or the children of
-    its forkserver (``rlpipe.distributed.worker_context``)."""
+    its forkserver (``rlpipe.collectors.worker_context``)."""
     found = []
     for child in _child_pids(pid):
         try:

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from rlpipe import distributed
+from rlpipe import collectors
 from rlpipe.options import OptionError
 from tests.conftest import force_second_action, load_recipe, logged_values, start_a3c
 
 a3c = load_recipe("a3c")
 ppo = load_recipe("ppo")
 
-needs_ray = pytest.mark.skipif(not distributed.have_ray(), reason='pip install -e ".[distributed]"')
+needs_ray = pytest.mark.skipif(not collectors.have_ray(), reason='pip install -e ".[distributed]"')
 
 
 def _ray_workers():
@@ -163,7 +163,7 @@ def test_dqn_collects_on_ray(tmp_path):
 def test_weights_reach_the_ray_actors():
     cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
-    collector = distributed.ray_collector(
+    collector = collectors.ray_collector(
         cfg,
         [lambda: a3c.make_worker_env(cfg, 0)],
         a3c.VersionedPolicy(model),

@@ -1,4 +1,5 @@
-"""rlpipe.run.Trainer: when it evaluates and checkpoints, best.pt, the final evaluation, resume."""
+"""rlpipe.trainer.Trainer: when it evaluates and checkpoints, best.pt, the final evaluation,
+resume."""
 
 import errno
 import json
@@ -8,7 +9,8 @@ import torch
 from torch import nn
 
 import envs
-from rlpipe import run
+from rlpipe import config
+from rlpipe import trainer as training
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 
@@ -24,12 +26,12 @@ def options(tmp_path, **changes):
         log_dir=tmp_path,
         no_progress=True,
     )
-    return run.CommonOptions(**{**fields, **changes})
+    return config.CommonOptions(**{**fields, **changes})
 
 
 @pytest.fixture
 def scripted(monkeypatch):
-    """``rlpipe.run.evaluate`` replaced: it returns the next scripted mean and records the
+    """``rlpipe.trainer.evaluate`` replaced: it returns the next scripted mean and records the
     number of episodes and envs it was asked for."""
     calls = []
 
@@ -40,7 +42,7 @@ def scripted(monkeypatch):
             calls.append((episodes, env.batch_size.numel()))
             return means.pop(0), 0.0
 
-        monkeypatch.setattr(run, "evaluate", fake)
+        monkeypatch.setattr(training, "evaluate", fake)
         return calls
 
     return install
@@ -48,7 +50,7 @@ def scripted(monkeypatch):
 
 def make_trainer(cfg, model=None, tags=None):
     model = model if model is not None else nn.Linear(2, 2)
-    return run.Trainer(
+    return training.Trainer(
         "test",
         cfg,
         state={"model": model},
@@ -133,7 +135,7 @@ def test_resume_restores_counters_and_best_and_refuses_other_tags(tmp_path, scri
 def test_evaluate_repeats_rollouts_until_it_has_the_episodes():
     env = envs.make_env("maze", num_envs=3, seed=0, max_steps=100, start=(1, 1))
     right_then_up = _Constant(3)
-    mean, std = run.evaluate(right_then_up, env, max_steps=100, episodes=7)
+    mean, std = training.evaluate(right_then_up, env, max_steps=100, episodes=7)
     # from (1,1) "right" goes (2,1), (3,1), (4,1) and stays there: never a terminal cell,
     # so each of the 7 episodes runs the 100 steps at -1 each
     assert (mean, std) == (-100.0, 0.0)
@@ -173,9 +175,9 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, s
     good = (tmp_path / "checkpoint.pt").read_bytes()
     with torch.no_grad():
         model.weight.fill_(float("nan"))
-    with pytest.raises(run.NonFiniteError, match="loss/value is nan at frame 20"), trainer:
+    with pytest.raises(training.NonFiniteError, match="loss/value is nan at frame 20"), trainer:
         trainer.step(None, {"loss/value": float("nan")}, frames=10)
     assert (tmp_path / "checkpoint.pt").read_bytes() == good
-    with pytest.raises(run.NonFiniteError, match=r"parameter model\.weight is not finite"):
+    with pytest.raises(training.NonFiniteError, match=r"parameter model\.weight is not finite"):
         trainer.save()
     assert (tmp_path / "checkpoint.pt").read_bytes() == good

@@ -25,8 +25,8 @@ from tensordict import TensorDictBase
 from torchrl.collectors import BaseCollector, Collector
 
 import envs
+from rlpipe.config import env_kwargs
 from rlpipe.options import OptionError, RunError, check_range, flag
-from rlpipe.run import env_kwargs
 
 RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
 

@@ -1,0 +1,74 @@
+"""Checkpoints and RNG state: atomic writes, loads that refuse another recipe's file or
+another network shape, and the Python, NumPy and torch RNG states in a ``weights_only`` form."""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rlpipe.options import OptionError
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict[str, Any]:
+    """Python, NumPy and torch RNG states in a form ``torch.load(weights_only=True)`` accepts."""
+    kind, keys, position, has_gauss, cached = np.random.get_state(legacy=True)
+    return {
+        "python": random.getstate(),
+        "numpy": [kind, torch.from_numpy(np.array(keys)), position, has_gauss, cached],
+        "torch": torch.get_rng_state(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    kind, keys, *rest = state["numpy"]
+    np.random.set_state((kind, keys.numpy(), *rest))
+    torch.set_rng_state(state["torch"])
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` atomically: to a temporary file, then rename over ``path``, so a write
+    that fails part-way leaves the previous file as it was."""
+    tmp = path.with_suffix(".pt.tmp")
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[str, Any]:
+    """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``."""
+    try:
+        payload = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception:
+        raise OptionError(
+            f"--resume {path}: not a readable checkpoint (truncated, or not written by rlpipe)"
+        ) from None
+    if not isinstance(payload, dict) or "recipe" not in payload:
+        raise OptionError(f"--resume {path}: not an rlpipe checkpoint")
+    if payload["recipe"] != recipe:
+        raise OptionError(
+            f"--resume {path}: written by recipe {payload['recipe']!r}, not {recipe!r}"
+        )
+    if payload.get("shapes") != shapes:
+        raise OptionError(
+            f"--resume {path}: its networks do not match these options (checkpoint "
+            f"{payload.get('shapes')}, options {shapes})"
+        )
+    return payload
+
+
+def parameter_shapes(module: torch.nn.Module) -> dict[str, list[int]]:
+    return {name: list(p.shape) for name, p in module.state_dict().items()}

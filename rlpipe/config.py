@@ -1,0 +1,299 @@
+"""The options every recipe shares, their checks, and the envs they describe.
+
+``CommonOptions`` (budget, seed, device, logging, evaluation, checkpoints), ``EnvOptions`` (the
+env's backend, discrete force levels, action repeat), ``MazeOptions`` and
+``TabularControlOptions`` for the tabular recipes; ``check_*`` refuse a bad value before any
+work, naming the option; ``env_kwargs``, ``make_envs``, ``make_eval_env`` and ``make_maze``
+turn options into TorchRL envs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Literal, TypeVar
+
+import torch
+from torchrl.envs import EnvBase
+
+import envs
+from rlpipe.options import OptionError, check_positive, check_range, flag
+
+C = TypeVar("C", bound="CommonOptions")
+
+MAZE_MAX_STEPS = 100
+"""Recipes truncate maze episodes here: a poor policy could otherwise wander for ever."""
+
+GOALS: dict[str, float] = {
+    "cartpole-balance": 950.0,
+    "cartpole-balance_sparse": 950.0,
+    "cartpole-swingup": 850.0,
+    "cartpole-swingup_sparse": 850.0,
+    "CartPole-v1": 475.0,
+}
+"""Evaluation return a run counts as having reached its goal at (``time_to_goal_s``)."""
+
+
+@dataclass
+class CommonOptions:
+    env: str = "cartpole-balance"
+    """Environment id: maze, cartpole-balance, cartpole-balance_sparse, cartpole-swingup,
+    cartpole-swingup_sparse or CartPole-v1."""
+    total_frames: int | None = None
+    """Environment steps to train for, all workers together (default: the recipe's budget for
+    the env, listed in its --help)."""
+    seed: int = 0
+    """Seed of the run; workers and envs derive theirs from it."""
+    device: str = "cpu"
+    """Where the learner's networks live: cpu, cuda, cuda:1..."""
+    log_dir: Path | None = None
+    """Run directory (default: runs/<recipe>-<env>-<time>)."""
+    eval_every: int = 50_000
+    """Evaluate the deterministic policy every this many frames (and at the end)."""
+    eval_episodes: int = 5
+    """Episodes per evaluation, run as one batch of envs separate from training."""
+    final_eval_episodes: int = 20
+    """Episodes of the final evaluation of the policy the run ends with (more than the periodic
+    ones, so the number a run reports is firm)."""
+    logger: Literal["csv", "tensorboard"] = "csv"
+    """Where metrics go: metrics.csv, or TensorBoard event files (pip install tensorboard)."""
+    no_progress: bool = False
+    """Hide the progress bar (it is hidden anyway when stderr is not a terminal)."""
+    resume: Path | None = None
+    """Continue from this checkpoint (.pt), in its run directory unless --log-dir is given."""
+    checkpoint_every: int = 200_000
+    """Write a checkpoint every this many frames (also at the end and on Ctrl-C)."""
+    log_every: int = 5_000
+    """Log training metrics (train/, loss/, time/) every this many frames."""
+    threads: int = 1
+    """Torch CPU threads (1 is fastest for these small networks, and leaves the other cores to
+    the envs and other processes)."""
+
+
+def with_budget(cfg: C, budgets: dict[str, int]) -> C:
+    """``cfg`` with ``total_frames`` set from ``budgets`` (keyed by env id, or ``"cartpole"``
+    for every cart-pole task) when it was left at None."""
+    if cfg.total_frames is not None or cfg.env not in envs.ENV_IDS:
+        return cfg
+    key = cfg.env if cfg.env in budgets else _family(cfg.env)
+    return dataclasses.replace(cfg, total_frames=budgets[key])
+
+
+def budget_help(budgets: dict[str, int]) -> str:
+    return ", ".join(f"{env} {frames:,}" for env, frames in budgets.items())
+
+
+def check_common(cfg: CommonOptions) -> None:
+    """Validate the common options before any work; each error names its option."""
+    if cfg.env not in envs.ENV_IDS:
+        raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {cfg.env!r}")
+    check_positive(
+        cfg,
+        "total_frames",
+        "eval_every",
+        "eval_episodes",
+        "final_eval_episodes",
+        "checkpoint_every",
+        "log_every",
+        "threads",
+    )
+    try:
+        device = torch.device(cfg.device)
+    except RuntimeError:
+        raise OptionError(f"--device must be cpu, cuda or cuda:N, got {cfg.device!r}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise OptionError(f"--device {cfg.device}: CUDA is not available on this machine")
+    if cfg.resume is not None and not cfg.resume.is_file():
+        raise OptionError(f"--resume {str(cfg.resume)!r}: no such file")
+    if cfg.logger == "tensorboard":
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            raise OptionError(
+                "--logger tensorboard needs the tensorboard package: pip install tensorboard"
+            ) from None
+
+
+@dataclass
+class EnvOptions(CommonOptions):
+    backend: Literal["mujoco", "dm_control", "numpy", "gymnasium"] | None = None
+    """How the env is stepped. cartpole-*: mujoco (default: rlpipe's batched MuJoCo) or
+    dm_control (TorchRL's DMControlEnv, same physics, 20-30x slower); CartPole-v1: numpy
+    (default: gymnasium's equations batched) or gymnasium (TorchRL's GymEnv, ~5x slower)."""
+    discrete_actions: int | None = None
+    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (default: 3 on the
+    balance tasks, 5 on swing-up, which learn far faster here than a continuous force); 0: the
+    continuous force."""
+    action_repeat: int | None = None
+    """cartpole-* only: apply each action for K of dm-control's 10 ms control steps, their
+    rewards summed, so an episode is 1000 / K steps and its return stays in [0, 1000]; K must
+    divide 1000 (default: the recipe's, 1 except in a3c.py)."""
+
+    default_action_repeat: ClassVar[int] = 1
+    """What ``action_repeat=None`` means on the cart-pole tasks; a recipe may raise it."""
+
+
+_BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
+
+
+def _family(env_id: str) -> str:
+    return "cartpole" if env_id.startswith("cartpole-") else env_id
+
+
+def check_env_options(cfg: EnvOptions) -> None:
+    """``check_common`` plus ``--backend`` and ``--discrete-actions`` against the chosen env."""
+    check_common(cfg)
+    family = _family(cfg.env)
+    if cfg.backend is not None:
+        accepted = _BACKENDS.get(family)
+        if accepted is None:
+            raise OptionError(
+                f"--backend applies to the cartpole-* envs and CartPole-v1, not {cfg.env!r}"
+            )
+        if cfg.backend not in accepted:
+            raise OptionError(
+                f"--backend for {cfg.env} must be one of {', '.join(accepted)}, got {cfg.backend!r}"
+            )
+    if cfg.discrete_actions is not None:
+        if family != "cartpole":
+            raise OptionError(
+                f"--discrete-actions applies to the cartpole-* envs only, not {cfg.env!r}"
+            )
+        if cfg.discrete_actions == 1 or cfg.discrete_actions < 0:
+            raise OptionError(f"--discrete-actions must be 0 or >= 2, got {cfg.discrete_actions}")
+    if cfg.action_repeat is not None:
+        if family != "cartpole":
+            raise OptionError(
+                f"--action-repeat applies to the cartpole-* envs only, not {cfg.env!r}"
+            )
+        if cfg.action_repeat < 1 or envs.CONTROL_STEPS % cfg.action_repeat:
+            raise OptionError(
+                f"--action-repeat must divide the cart-pole's {envs.CONTROL_STEPS}-step "
+                f"episode (1, 2, 4, 5, 8, 10...), got {cfg.action_repeat}"
+            )
+
+
+def action_repeat(cfg: EnvOptions) -> int:
+    """Control steps per agent step: ``--action-repeat``, else the recipe's default on the
+    cart-pole tasks, else 1."""
+    if cfg.action_repeat is not None:
+        return cfg.action_repeat
+    return cfg.default_action_repeat if _family(cfg.env) == "cartpole" else 1
+
+
+def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
+    """The ``envs.make_env`` options these recipe options ask for."""
+    if cfg.env == "maze":
+        return {"max_steps": MAZE_MAX_STEPS}
+    kwargs: dict[str, Any] = {} if cfg.backend is None else {"backend": cfg.backend}
+    if _family(cfg.env) == "cartpole":
+        levels = cfg.discrete_actions
+        if levels is None:
+            levels = 5 if "swingup" in cfg.env else 3
+        if levels:
+            kwargs["discrete_actions"] = levels
+        repeat = action_repeat(cfg)
+        if repeat != 1:
+            kwargs["action_repeat"] = repeat
+    return kwargs
+
+
+def episode_limit(cfg: CommonOptions) -> int:
+    """The most steps an episode lasts in a recipe: 1000 control steps on the cart-pole tasks
+    (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
+    if _family(cfg.env) == "cartpole":
+        repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
+        return envs.CONTROL_STEPS // repeat
+    return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
+
+
+def whole_batches(frames: int, batch: int) -> int:
+    """``frames`` rounded up to whole batches (what a collector delivers)."""
+    return -(-frames // batch) * batch
+
+
+@dataclass
+class MazeOptions(CommonOptions):
+    env: str = "maze"
+    """Environment id: only maze (tabular methods need a finite state space)."""
+    slip: float = 0.0
+    """Probability of slipping to a perpendicular cell, in [0, 1]."""
+    start: str = "nonterminal"
+    """Where episodes start: nonterminal (any non-terminal cell, so every cell gets visited),
+    uniform (any cell) or layout (the S cells)."""
+    gamma: float = 0.9
+    """Discount factor in [0, 1] (the exact solution uses the same)."""
+
+
+def check_maze_options(cfg: MazeOptions, recipe: str) -> None:
+    check_common(cfg)
+    if cfg.env != "maze":
+        raise OptionError(
+            f"--env {cfg.env}: tabular {recipe} needs the maze's finite state space; use --env maze"
+        )
+    if cfg.start not in ("nonterminal", "uniform", "layout"):
+        raise OptionError(f"--start must be one of nonterminal, uniform, layout, got {cfg.start!r}")
+    for name in ("slip", "gamma"):
+        value = getattr(cfg, name)
+        if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
+            raise OptionError(f"{flag(name)} must be in [0, 1], got {value!r}")
+
+
+@dataclass
+class TabularControlOptions(MazeOptions):
+    total_frames: int = 200_000
+    """Environment steps to train for."""
+    eval_every: int = 20_000
+    """Evaluate the greedy policy (and compare Q with Q*) every this many frames."""
+    num_envs: int = 16
+    """Mazes stepped together."""
+    alpha: float = 0.5
+    """Initial step size in (0, 1]."""
+    alpha_end: float = 0.05
+    """Step size at the end of the run (linear decay), in (0, 1]."""
+    eps_start: float = 0.5
+    """Initial exploration rate."""
+    eps_end: float = 0.1
+    """Final exploration rate."""
+    eps_frames: int = 100_000
+    """Frames over which epsilon decays linearly."""
+
+
+def check_tabular_control(cfg: TabularControlOptions, recipe: str) -> None:
+    check_maze_options(cfg, recipe)
+    check_positive(cfg, "num_envs", "eps_frames")
+    for name in ("alpha", "alpha_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
+    for name in ("eps_start", "eps_end"):
+        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+
+
+def make_maze(
+    cfg: MazeOptions, num_envs: int, seed: int, max_steps: int = MAZE_MAX_STEPS
+) -> EnvBase:
+    """Mazes as the options describe them, truncated at ``max_steps``."""
+    return envs.make_env(
+        "maze",
+        num_envs=num_envs,
+        seed=seed,
+        max_steps=max_steps,
+        slip=cfg.slip,
+        start=cfg.start,
+    )
+
+
+def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
+    """The training envs (``num_envs``, seeded by ``--seed``) and the evaluation envs (one per
+    ``--eval-episodes``, seeded apart)."""
+    train = envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed, **env_kwargs(cfg))
+    return train, make_eval_env(cfg, cfg.eval_episodes)
+
+
+def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
+    """``num_envs`` evaluation envs of the kind the options describe, seeded apart from the
+    training envs."""
+    if isinstance(cfg, MazeOptions):
+        return make_maze(cfg, num_envs, cfg.seed + 10**6)
+    kwargs = env_kwargs(cfg) if isinstance(cfg, EnvOptions) else {}
+    return envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed + 10**6, **kwargs)

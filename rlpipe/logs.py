@@ -1,0 +1,101 @@
+"""A run's directory: ``config.json``, the metrics log, the progress bar and ``summary.json``.
+
+A run directory holds ``config.json`` (the options), ``metrics.csv`` (long format: one row per
+``frames, wall_time_s, key, value``, readable by ``python -m rlpipe.plot``; or TensorBoard event
+files with ``--logger tensorboard``), ``checkpoint.pt`` (the last state), ``best.pt`` (the state
+of the best evaluation) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from rlpipe.config import CommonOptions
+
+
+class Run:
+    """One run's directory, logger, progress bar and summary.
+
+    ``log(frames, metrics)`` writes namespaced metrics (``train/``, ``eval/``, ``loss/``,
+    ``time/``); ``finish(summary)`` writes ``summary.json`` and returns it.
+    """
+
+    def __init__(
+        self,
+        recipe: str,
+        cfg: CommonOptions,
+        *,
+        total: int,
+        start_frames: int = 0,
+        start_wall_s: float = 0.0,
+    ):
+        if cfg.log_dir is not None:
+            self.dir = cfg.log_dir
+        elif cfg.resume is not None:
+            self.dir = cfg.resume.parent
+        else:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.dir = Path("runs") / f"{recipe}-{cfg.env}-{stamp}"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.recipe = recipe
+        self.checkpoint_path = self.dir / "checkpoint.pt"
+        config = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
+        (self.dir / "config.json").write_text(json.dumps({"recipe": recipe, **config}, indent=2))
+        self.start = time.perf_counter() - start_wall_s
+        self._csv_file = None
+        self._writer: Any = None
+        if cfg.logger == "csv":
+            path = self.dir / "metrics.csv"
+            fresh = not path.exists() or cfg.resume is None
+            self._csv_file = path.open("w" if fresh else "a", newline="")
+            self._csv = csv.writer(self._csv_file)
+            if fresh:
+                self._csv.writerow(["frames", "wall_time_s", "key", "value"])
+        else:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.dir))
+        show = not cfg.no_progress and sys.stderr.isatty()
+        self.bar = tqdm(
+            total=total, initial=start_frames, unit="frames", disable=not show, dynamic_ncols=True
+        )
+        self.latest: dict[str, float] = {}
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def log(self, frames: int, metrics: dict[str, float]) -> None:
+        wall = self.elapsed()
+        for key, value in metrics.items():
+            value = float(value)
+            self.latest[key] = value
+            if self._csv_file is not None:
+                self._csv.writerow([frames, f"{wall:.3f}", key, repr(value)])
+            else:
+                self._writer.add_scalar(key, value, frames)
+        if self._csv_file is not None:
+            self._csv_file.flush()
+
+    def progress(self, frames: int, **postfix: float) -> None:
+        self.bar.update(frames - self.bar.n)
+        shown = {k: f"{v:.4g}" for k, v in postfix.items() if not math.isnan(v)}
+        self.bar.set_postfix(shown, refresh=False)
+
+    def finish(self, summary: dict[str, Any]) -> dict[str, Any]:
+        self.bar.close()
+        summary = {"algorithm": self.recipe, **summary, "log_dir": str(self.dir)}
+        (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        if self._csv_file is not None:
+            self._csv_file.close()
+        if self._writer is not None:
+            self._writer.close()
+        return summary

@@ -1,0 +1,373 @@
+"""``Trainer``: everything around a recipe's training loop but the algorithm itself (resume,
+evaluation, ``best.pt``, checkpoints, logs, clean stops, the final evaluation and summary), and
+``evaluate``, the deterministic policy's mean return on a batch of envs."""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Protocol, TypeVar
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from rlpipe.checkpoint import (
+    load_checkpoint,
+    parameter_shapes,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    set_rng_state,
+)
+from rlpipe.config import GOALS, CommonOptions, episode_limit, make_eval_env
+from rlpipe.logs import Run
+from rlpipe.options import OptionError, RunError
+
+T = TypeVar("T")
+
+
+def prepare(cfg: CommonOptions) -> None:
+    """Set torch's thread count and seed every RNG, before anything is built."""
+    torch.set_num_threads(cfg.threads)
+    seed_everything(cfg.seed)
+
+
+def evaluate(
+    policy: TensorDictModuleBase, env: EnvBase, *, max_steps: int, episodes: int | None = None
+) -> tuple[float, float]:
+    """Mean and standard deviation of the deterministic policy's episode returns.
+
+    ``env`` holds a batch of envs, and each rollout counts each env's first episode; rollouts
+    are repeated until ``episodes`` returns are in (default: one rollout, one episode per env).
+    Episodes still running after ``max_steps`` count with their return so far.
+    """
+    wanted = env.batch_size.numel() if episodes is None else episodes
+    found: list[torch.Tensor] = []
+    while sum(len(e) for e in found) < wanted:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(
+                max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
+            )
+        done = rollout["next", "done"].squeeze(-1)
+        returns = rollout["next", "episode_reward"].squeeze(-1)
+        first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
+        found.append(returns.gather(-1, first.unsqueeze(-1)).reshape(-1).double().cpu())
+    episode = torch.cat(found)[:wanted]
+    std = episode.std(unbiased=False).item() if episode.numel() > 1 else 0.0
+    return episode.mean().item(), std
+
+
+class NonFiniteError(RunError):
+    """A loss or a parameter became NaN or infinite: the run stops, and the last checkpoint
+    written before it is kept."""
+
+
+class Stateful(Protocol):
+    def state_dict(self) -> Any: ...
+
+    def load_state_dict(self, state: Any, /) -> Any: ...
+
+
+class Trainer:
+    """Everything around a recipe's training loop but the algorithm itself.
+
+    It restores ``--resume`` (every object in ``state``, the counters, the RNG), evaluates the
+    deterministic policy every ``--eval-every`` frames on its own envs and keeps the state of
+    the best evaluation in ``best.pt``, checkpoints every ``--checkpoint-every`` frames, logs,
+    drives the progress bar, turns Ctrl-C and SIGTERM into a clean stop (inside
+    ``with trainer:``; a ``RunError`` such as a dead worker is let through after a checkpoint),
+    and ``finish()`` writes the last checkpoint, evaluates the final policy on
+    ``--final-eval-episodes`` episodes and writes ``summary.json``. ``tags`` (say, the mode of
+    a recipe) are stored in the checkpoints, and a resumed run must have the same::
+
+        trainer = Trainer("ppo", cfg, state={"model": model, "optimizer": optimizer}, ...)
+        with trainer:
+            for batch in trainer.timed(collector, "collect"):
+                ...  # the algorithm
+                trainer.step(batch, {"loss/policy": ...}, updates=1)
+        return trainer.finish()
+    """
+
+    def __init__(
+        self,
+        recipe: str,
+        cfg: CommonOptions,
+        *,
+        state: dict[str, Stateful],
+        eval_policy: TensorDictModuleBase,
+        eval_env: EnvBase | None,
+        counters: dict[str, float] | None = None,
+        extra_eval: Callable[[], dict[str, float]] | None = None,
+        tags: dict[str, str] | None = None,
+    ) -> None:
+        if cfg.total_frames is None:
+            raise ValueError("total_frames is None: resolve it first (rlpipe.config.with_budget)")
+        self.recipe, self.cfg, self.state = recipe, cfg, state
+        self.total_frames: int = cfg.total_frames
+        self.extra_eval = extra_eval
+        self.eval_policy, self.eval_env = eval_policy, eval_env
+        self.frames, self.updates = 0, 0
+        self.counters: dict[str, float] = dict(counters or {})
+        self.tags = dict(tags or {})
+        modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
+        self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
+        self.best_return, self.best_frames = -math.inf, -1
+        wall = 0.0
+        if cfg.resume is not None:
+            payload = load_checkpoint(cfg.resume, recipe=recipe, shapes=self.shapes)
+            for key, value in self.tags.items():
+                saved = payload.get("tags", {}).get(key)
+                if saved != value:
+                    raise OptionError(
+                        f"--resume {cfg.resume}: written with {key} {saved!r}, not {value!r}"
+                    )
+            for name, obj in state.items():
+                obj.load_state_dict(payload["state"][name])
+            self.frames, self.updates = payload["frames"], payload["updates"]
+            self.counters.update(payload["counters"])
+            self.best_return, self.best_frames = payload.get("best", (-math.inf, -1))
+            wall = payload["wall_time_s"]
+            set_rng_state(payload["rng"])
+        self.run = Run(
+            recipe, cfg, total=self.total_frames, start_frames=self.frames, start_wall_s=wall
+        )
+        self.goal = GOALS.get(cfg.env)
+        self.eval: tuple[float, float] = (math.nan, math.nan)
+        self.final_eval: tuple[float, float] | None = None
+        self.eval_frames = -1
+        self._warned_save = False
+        self.time_to_goal: float | None = None
+        self.last_return = math.nan
+        self.timers: dict[str, float] = defaultdict(float)
+        self.interrupted = False
+        self._next_eval = (self.frames // cfg.eval_every + 1) * cfg.eval_every
+        self._next_log = 0
+        self._next_checkpoint = (self.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self._previous_sigterm: Any = None
+
+    @property
+    def remaining(self) -> int:
+        """Frames still to collect."""
+        return max(0, self.total_frames - self.frames)
+
+    @property
+    def log_due(self) -> bool:
+        """Whether the next ``step`` logs its metrics (so a recipe can skip computing them)."""
+        return self.frames >= self._next_log
+
+    @property
+    def best_path(self) -> Path:
+        return self.run.dir / "best.pt"
+
+    def __enter__(self) -> Trainer:
+        self._previous_sigterm = signal.signal(signal.SIGTERM, raise_interrupt)
+        return self
+
+    def __exit__(
+        self,
+        kind: type[BaseException] | None,
+        error: BaseException | None,
+        trace: TracebackType | None,
+    ) -> bool:
+        signal.signal(signal.SIGTERM, self._previous_sigterm)
+        if kind is not None and issubclass(kind, KeyboardInterrupt):
+            self.interrupted = True
+            return True
+        if kind is not None and issubclass(kind, RunError) and not issubclass(kind, NonFiniteError):
+            self.save()
+        return False
+
+    @contextmanager
+    def time(self, name: str) -> Iterator[None]:
+        """Add the block's wall time to ``time/<name>_s``."""
+        tick = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timers[name] += time.perf_counter() - tick
+
+    def timed(self, items: Iterable[T], name: str) -> Iterator[T]:
+        """``items``, with the time spent producing each one added to ``time/<name>_s``."""
+        iterator = iter(items)
+        while True:
+            with self.time(name):
+                try:
+                    item = next(iterator)
+                except StopIteration:
+                    return
+            yield item
+
+    def step(
+        self,
+        batch: TensorDictBase | None,
+        metrics: dict[str, float] | None = None,
+        *,
+        frames: int | None = None,
+        updates: int = 0,
+        returns: list[float] | None = None,
+    ) -> None:
+        """Count a batch's frames (``batch.numel()`` unless ``frames``) and ``updates``, note
+        the returns of the episodes it finished (or ``returns``, reported by workers), and,
+        when due, log ``metrics`` (every ``--log-every`` frames), evaluate and checkpoint."""
+        if frames is None:
+            if batch is None:
+                raise ValueError("step() needs a batch or frames=")
+            frames = batch.numel()
+        self.frames += frames
+        self.updates += updates
+        if batch is not None and ("next", "episode_reward") in batch.keys(True):
+            done = batch.get(("next", "done")).squeeze(-1)
+            if done.any():
+                finished = batch.get(("next", "episode_reward")).squeeze(-1)[done]
+                self.last_return = finished.double().mean().item()
+        if returns:
+            self.last_return = sum(returns) / len(returns)
+        for key, value in (metrics or {}).items():
+            if key.startswith("loss/") and not math.isfinite(value):
+                raise NonFiniteError(
+                    f"{key} is {value} at frame {self.frames}; the last checkpoint, written "
+                    "before it, is kept (a lower --lr may help)"
+                )
+        if metrics is not None and self.frames >= self._next_log:
+            self._next_log = (self.frames // self.cfg.log_every + 1) * self.cfg.log_every
+            logged = {"train/episode_return": self.last_return, **metrics}
+            logged.update({f"time/{k}_s": v for k, v in self.timers.items()})
+            logged["time/fps"] = self.frames / max(self.run.elapsed(), 1e-9)
+            self.run.log(self.frames, logged)
+        self.run.progress(self.frames, ret=self.last_return, eval=self.eval[0])
+        if self.frames >= self._next_eval:
+            self.evaluate()
+            self._next_eval = (self.frames // self.cfg.eval_every + 1) * self.cfg.eval_every
+        if self.frames >= self._next_checkpoint:
+            self.save()
+            step = self.cfg.checkpoint_every
+            self._next_checkpoint = (self.frames // step + 1) * step
+
+    def evaluate(self, episodes: int | None = None) -> tuple[float, float]:
+        """Mean and std of the deterministic policy's return over ``episodes`` (default
+        ``--eval-episodes``); also logs what ``extra_eval()`` reports, under ``eval/``. A new
+        best return writes ``best.pt``."""
+        logged: dict[str, float] = {}
+        with self.time("eval"):
+            if self.eval_env is not None:
+                mean, std = evaluate(
+                    self.eval_policy,
+                    self.eval_env,
+                    max_steps=episode_limit(self.cfg),
+                    episodes=episodes,
+                )
+                self.eval = (mean, std)
+                logged = {"eval/return_mean": mean, "eval/return_std": std}
+            if self.extra_eval is not None:
+                logged.update({f"eval/{k}": v for k, v in self.extra_eval().items()})
+        self.eval_frames = self.frames
+        wall = self.run.elapsed()
+        goal_met = self.goal is not None and self.eval[0] >= self.goal
+        if self.time_to_goal is None and goal_met:
+            self.time_to_goal = wall
+        self.run.log(self.frames, {**logged, "time/wall_s": wall})
+        if self.eval[0] > self.best_return:
+            self.best_return, self.best_frames = self.eval[0], self.frames
+            self.save(self.best_path)
+        return self.eval
+
+    def save(self, path: Path | None = None) -> None:
+        """Write ``checkpoint.pt`` (or ``path``) in the run directory, atomically. A write that
+        fails (a full disk, say) leaves the previous file intact, warns once and the run goes
+        on."""
+        path = self.run.checkpoint_path if path is None else path
+        self._check_parameters()
+        payload = {
+            "recipe": self.recipe,
+            "tags": self.tags,
+            "shapes": self.shapes,
+            "state": {name: obj.state_dict() for name, obj in self.state.items()},
+            "frames": self.frames,
+            "updates": self.updates,
+            "counters": self.counters,
+            "best": (self.best_return, self.best_frames),
+            "eval_return": self.eval[0],
+            "wall_time_s": self.run.elapsed(),
+            "rng": rng_state(),
+        }
+        try:
+            save_checkpoint(path, payload)
+        except OSError as error:
+            if not self._warned_save:
+                print(
+                    f"warning: could not write {path} ({error}); kept the previous one",
+                    file=sys.stderr,
+                )
+                self._warned_save = True
+
+    def _check_parameters(self) -> None:
+        """Raise ``NonFiniteError`` if any module's parameter holds a NaN or an infinity."""
+        for name, obj in self.state.items():
+            if not isinstance(obj, torch.nn.Module):
+                continue
+            for key, tensor in obj.state_dict().items():
+                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                    raise NonFiniteError(
+                        f"parameter {name}.{key} is not finite at frame {self.frames}; the last "
+                        "checkpoint, written before it, is kept (a lower --lr may help)"
+                    )
+
+    def finish(self, **extra: Any) -> dict[str, Any]:
+        """Checkpoint, evaluate the final policy on ``--final-eval-episodes`` episodes unless
+        the run was stopped, write and print the summary; return it."""
+        self.save()
+        if not self.interrupted:
+            episodes = self.cfg.final_eval_episodes
+            if self.eval_env is not None and self.eval_env.batch_size.numel() < episodes:
+                self.eval_env = make_eval_env(self.cfg, episodes)
+            self.final_eval = self.evaluate(episodes)
+        wall = self.run.elapsed()
+        summary = {
+            "env": self.cfg.env,
+            "frames": self.frames,
+            "updates": self.updates,
+            "wall_time_s": wall,
+            "fps": self.frames / max(wall, 1e-9),
+            "eval_return_mean": _finite(self.eval[0]),
+            "eval_return_std": _finite(self.eval[1]),
+            "final_eval_return": _finite(self.final_eval[0] if self.final_eval else math.nan),
+            "final_eval_episodes": self.cfg.final_eval_episodes if self.final_eval else None,
+            "best_eval_return": _finite(self.best_return),
+            "best_eval_frames": self.best_frames if self.best_frames >= 0 else None,
+            "goal": self.goal,
+            "time_to_goal_s": self.time_to_goal,
+            "interrupted": self.interrupted,
+            **{f"time_{k}_s": v for k, v in self.timers.items()},
+            **extra,
+        }
+        summary = self.run.finish(summary)
+        print(format_summary(summary))
+        return summary
+
+
+def _finite(value: float) -> float | None:
+    """``value``, or None (JSON's null) where it is NaN or infinite."""
+    return value if math.isfinite(value) else None
+
+
+def raise_interrupt(signum: int, frame: object) -> None:
+    """A signal handler that turns SIGTERM into the KeyboardInterrupt Ctrl-C raises."""
+    raise KeyboardInterrupt
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The summary as indented ``key: value`` lines, floats to 4 significant digits."""
+    lines = [
+        f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}" for k, v in summary.items()
+    ]
+    return "summary:\n" + "\n".join(lines)

@@ -1,0 +1,48 @@
+"""The house refactor (run.py split into config, trainer, checkpoint, logs...) changed no number.
+
+``data/ppo-CartPole-v1-seed3-41b05e6.json`` holds every non-time metric a tiny PPO run logged
+at commit 41b05e6, before the split; the same run now must log the same values. A change that
+alters PPO's numbers on purpose regenerates the file from this test's options and says why.
+"""
+
+import json
+
+import pytest
+
+from rlpipe.plot import read_metrics
+from tests.conftest import load_recipe
+
+REFERENCE = "ppo-CartPole-v1-seed3-41b05e6.json"
+
+
+def test_ppo_logs_what_it_logged_before_the_split(root, tmp_path):
+    ppo = load_recipe("ppo")
+    cfg = ppo.Options(
+        env="CartPole-v1",
+        seed=3,
+        num_envs=4,
+        steps_per_env=16,
+        minibatch_size=32,
+        epochs=2,
+        total_frames=512,
+        eval_every=256,
+        eval_episodes=2,
+        final_eval_episodes=4,
+        log_every=64,
+        hidden=(16,),
+        no_progress=True,
+        log_dir=tmp_path,
+    )
+    summary = ppo.main(cfg)
+    reference = json.loads((root / "tests" / "data" / REFERENCE).read_text())
+    logged = {
+        key: [[frames, value] for frames, _, value in rows]
+        for key, rows in read_metrics(tmp_path).items()
+        if not key.startswith("time/")
+    }
+    assert sorted(logged) == sorted(reference["metrics"])
+    for key, rows in reference["metrics"].items():
+        assert [f for f, _ in logged[key]] == [f for f, _ in rows], key
+        assert [v for _, v in logged[key]] == pytest.approx([v for _, v in rows], rel=1e-6), key
+    assert summary["final_eval_return"] == pytest.approx(reference["final"])
+    assert summary["eval_return_mean"] == pytest.approx(reference["eval"])
