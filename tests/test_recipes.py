@@ -112,6 +112,7 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("q_learning", {"eps_end": 2.0}, r"--eps-end must be in \[0, 1\], got 2.0"),
         ("td_evaluation", {"mc_power": 0.3}, r"--mc-power must be in \(0.5, 1\], got 0.3"),
         ("td_evaluation", {"max_steps": 0}, r"--max-steps must be an int >= 1, got 0"),
+        ("ppo", {"final_eval_episodes": 0}, r"--final-eval-episodes must be an int >= 1, got 0"),
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):

@@ -91,3 +91,19 @@ def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
     assert (config["seed"], config["total_frames"], config["env"]) == (3, 512, "CartPole-v1")
     table = (tmp_path / "seeds-ppo-CartPole-v1-tiny.md").read_text()
     assert "| 3 | 0 | 512 |" in table and "final return IQM" in table
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--seeds", "0"], "--seeds must be >= 1, got 0"),
+        (["--tag", "two words"], "--tag must be letters, digits, - and _, got 'two words'"),
+        (["--recipe", "sac"], "invalid choice: 'sac'"),
+    ],
+)
+def test_bad_arguments_are_named_before_any_run(seeds, argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exited:
+        seeds.main([*argv, "--out-dir", str(tmp_path)])
+    assert exited.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
