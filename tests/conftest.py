@@ -122,24 +122,34 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
-def _child_pids(pid: int) -> list[int]:
+def child_pids(pid: int) -> list[int]:
+    """The direct children of process ``pid`` (none once it has ended)."""
     try:
         return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except FileNotFoundError:
         return []
 
 
+def alive(pid: int) -> bool:
+    """Whether process ``pid`` exists and is not a zombie."""
+    stat = Path(f"/proc/{pid}/stat")
+    try:
+        return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
 def worker_pids(pid: int) -> list[int]:
     """The multiprocessing workers of process ``pid``: its spawned children, or the children of
     its forkserver (``rlpipe.collectors.worker_context``)."""
     found = []
-    for child in _child_pids(pid):
+    for child in child_pids(pid):
         try:
             cmdline = Path(f"/proc/{child}/cmdline").read_text()
         except FileNotFoundError:
             continue
         if "multiprocessing.forkserver" in cmdline:
-            found.extend(_child_pids(child))
+            found.extend(child_pids(child))
         elif "spawn_main" in cmdline:
             found.append(child)
     return found

@@ -15,6 +15,7 @@ from rlpipe import losses
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 from tests.conftest import (
+    alive,
     force_second_action,
     load_recipe,
     logged_values,
@@ -258,8 +259,7 @@ def _stop_and_check(process, stop, tmp_path):
     assert summary["interrupted"] is True
     assert (tmp_path / "checkpoint.pt").exists()
     time.sleep(0.5)
-    stat = [Path(f"/proc/{pid}/stat") for pid in workers]
-    assert not [s for s in stat if s.exists() and s.read_text().split()[2] != "Z"]
+    assert not [pid for pid in workers if alive(pid)]
     return stdout, summary
 
 

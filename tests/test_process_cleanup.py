@@ -3,9 +3,8 @@
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-from tests.conftest import spawn
+from tests.conftest import alive, child_pids, spawn
 
 STARTED: list[int] = []
 
@@ -16,29 +15,23 @@ time.sleep(600)
 """
 
 
-def _alive(pid: int) -> bool:
-    stat = Path(f"/proc/{pid}/stat")
-    return stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def test_a_test_that_leaves_a_process_and_its_child_running():
     process = spawn([sys.executable, "-c", PARENT_AND_CHILD])
     deadline = time.time() + 30
-    children: list[str] = []
+    children: list[int] = []
     while not children and time.time() < deadline:
-        path = Path(f"/proc/{process.pid}/task/{process.pid}/children")
-        children = path.read_text().split() if path.exists() else []
+        children = child_pids(process.pid)
         time.sleep(0.1)
     assert children, "the child never started"
-    STARTED.extend([process.pid, int(children[0])])
+    STARTED.extend([process.pid, children[0]])
 
 
 def test_the_previous_tests_processes_were_ended_by_its_teardown():
     assert len(STARTED) == 2
     deadline = time.time() + 5
-    while any(_alive(pid) for pid in STARTED) and time.time() < deadline:
+    while any(alive(pid) for pid in STARTED) and time.time() < deadline:
         time.sleep(0.1)
-    assert not [pid for pid in STARTED if _alive(pid)]
+    assert not [pid for pid in STARTED if alive(pid)]
 
 
 def test_spawned_processes_get_sigint_at_its_default(tmp_path):
