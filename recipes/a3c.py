@@ -106,8 +106,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
     value_coef: float = 0.5
     """Weight of the critic's squared error."""
-    entropy_coef: float = 0.0
-    """Weight of the entropy bonus."""
+    entropy_coef: float = 0.01
+    """Weight of the entropy bonus (0.01 as in the paper: without it the policy's entropy fell
+    to ~0.1 within 25k frames and 1 seed of 10 stalled, 2 of 5 with a core busy;
+    docs/experiments.md)."""
     max_grad_norm: float = 0.5
     """Clip each update's gradient to this global norm."""
     hidden: tuple[int, ...] = (64, 64)
