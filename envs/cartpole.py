@@ -49,12 +49,16 @@ class DiscreteActions(Transform):
         super().__init__(in_keys_inv=["action"], out_keys_inv=["action"])
         self.num_actions = num_actions
         self.register_buffer("levels", torch.zeros(num_actions))
+        self._levels_set = False
 
     def _inv_apply_transform(self, action: torch.Tensor) -> torch.Tensor:
+        if not self._levels_set and self.parent is not None:
+            # TorchRL runs transform_input_spec when the specs are first read: a step before
+            # that (env.step on a fresh env) would otherwise apply zero force.
+            self._set_levels(self.parent.full_action_spec["action"])
         return self.levels[action.long()].unsqueeze(-1)
 
-    def transform_input_spec(self, input_spec: Composite) -> Composite:
-        continuous = input_spec["full_action_spec", "action"]
+    def _set_levels(self, continuous: object) -> None:
         if not isinstance(continuous, Bounded) or continuous.shape[-1] != 1:
             raise ValueError(
                 f"DiscreteActions needs a bounded one-dimensional action, got {continuous}"
@@ -64,6 +68,11 @@ class DiscreteActions(Transform):
         self.levels = torch.linspace(
             low, high, self.num_actions, dtype=continuous.dtype, device=continuous.device
         )
+        self._levels_set = True
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        continuous = input_spec["full_action_spec", "action"]
+        self._set_levels(continuous)
         input_spec["full_action_spec", "action"] = Categorical(
             self.num_actions,
             shape=continuous.shape[:-1],

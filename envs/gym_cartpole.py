@@ -150,6 +150,10 @@ class BatchedCartPoleEnv(EnvBase):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
 
+    def state(self, index: int) -> np.ndarray:
+        """A copy of environment ``index``'s state (x, x_dot, theta, theta_dot)."""
+        return self._state[index].copy()
+
     def set_state(self, index: int, state: np.ndarray) -> None:
         """Put environment ``index`` in ``state`` (x, x_dot, theta, theta_dot), as after a reset."""
         self._state[index] = state

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -286,7 +287,6 @@ class MazeModel:
         Returns the matplotlib Axes (a new figure's when ``ax`` is None).
         """
         import matplotlib.pyplot as plt
-        import numpy as np
 
         if ax is None:
             _, ax = plt.subplots(figsize=(1.3 * self.width + 1, 1.3 * self.height))
@@ -313,6 +313,71 @@ class MazeModel:
         if title is not None:
             ax.set_title(title)
         return ax
+
+    def greedy_path(self, policy: torch.Tensor, start: int, *, max_steps: int = 100) -> list[int]:
+        """The cells a greedy agent visits from cell ``start`` without slipping, ``start``
+        first, up to the terminal cell it reaches (or ``max_steps`` moves, if it loops).
+        ``policy``: ``[S]`` actions or ``[S, A]`` action values or probabilities."""
+        if not 0 <= start < self.num_states:
+            raise ValueError(f"start must be a cell index in 0..{self.num_states - 1}, got {start}")
+        actions = self._greedy(policy)
+        path = [start]
+        while not self.terminal[path[-1]] and len(path) <= max_steps:
+            path.append(int(self.next_cell[path[-1], actions[path[-1]]]))
+        return path
+
+    def frame(
+        self,
+        *,
+        agent: int | None = None,
+        values: torch.Tensor | None = None,
+        policy: torch.Tensor | None = None,
+        path: list[int] | None = None,
+        title: str | None = None,
+        height: int = 240,
+        width: int = 320,
+    ) -> np.ndarray:
+        """The maze as an RGB image ``[height, width, 3]`` (uint8): walls black, goal green, pit
+        red; ``values`` and greedy ``policy`` arrows as ``plot`` draws them; the cells of
+        ``path`` joined by a line; a blue disc on cell ``agent``."""
+        import matplotlib.pyplot as plt
+        from matplotlib.figure import Figure
+
+        from envs.render import figure_to_array
+
+        figure = Figure(figsize=(width / 100, height / 100), dpi=100)
+        ax = figure.add_subplot()
+        if values is not None:
+            self.plot(values, policy, ax=ax, title=title)
+        else:
+            kind_value = {"wall": np.nan, "goal": 1.0, "pit": -1.0}
+            grid = np.array(
+                [[kind_value.get(k, 0.0) for k in row] for row in self._kind_grid()], dtype=float
+            )
+            cmap = plt.get_cmap("RdYlGn").with_extremes(bad="black")
+            ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=-1.5, vmax=1.5)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if title is not None:
+                ax.set_title(title)
+        if path:
+            cols = [x - 1 for x, _ in (self.cells[s] for s in path)]
+            rows = [self.height - y for _, y in (self.cells[s] for s in path)]
+            ax.plot(cols, rows, color="tab:blue", linewidth=2, alpha=0.6)
+        if agent is not None:
+            x, y = self.cells[agent]
+            ax.scatter(
+                [x - 1], [self.height - y], s=500, color="tab:blue", alpha=0.45, edgecolors="white"
+            )
+        figure.tight_layout()
+        image = figure_to_array(figure)
+        return image[:height, :width]
+
+    def _kind_grid(self) -> list[list[str]]:
+        grid: list[list[str]] = [["wall"] * self.width for _ in range(self.height)]
+        for (x, y), kind in zip(self.cells, self.kinds, strict=True):
+            grid[self.height - y][x - 1] = kind
+        return grid
 
 
 class MazeEnv(EnvBase):
@@ -430,6 +495,10 @@ class MazeEnv(EnvBase):
         if seed is not None:
             self._rng.manual_seed(seed)
 
+    def cell(self, index: int = 0) -> int:
+        """The cell index where environment ``index`` of the batch stands."""
+        return int(self._cell[index])
+
     def render_text(self, index: int = 0) -> str:
         """The layout with ``A`` where environment ``index`` of the batch stands."""
-        return self.model.render_text(agent=int(self._cell[index]))
+        return self.model.render_text(agent=self.cell(index))

@@ -20,9 +20,7 @@ stored, so the batch is never re-evaluated under the old weights.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -175,18 +173,6 @@ def main(cfg: Options) -> dict[str, Any]:
                 trainer.step(batch, stats, updates=steps(cfg))
         collector.shutdown()
     return trainer.finish()
-
-
-def load_actor_critic(run_dir: Path) -> tuple[Any, Any, Any]:
-    """The trained actor and critic of a PPO run directory, and an env of the run's kind."""
-    config = json.loads((run_dir / "config.json").read_text())
-    fields = {k: v for k, v in config.items() if k in Options.__dataclass_fields__}
-    cfg = Options(**{**fields, "hidden": tuple(fields["hidden"])})
-    env, _ = make_envs(cfg, 1)
-    actor, critic = make_policy(env, hidden=cfg.hidden), make_critic(env, hidden=cfg.hidden)
-    payload = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    nn.ModuleDict({"actor": actor, "critic": critic}).load_state_dict(payload["state"]["model"])
-    return actor, critic, env
 
 
 def steps(cfg: Options) -> int:

@@ -4,7 +4,7 @@
 env's backend, discrete force levels, action repeat), ``MazeOptions`` and
 ``TabularControlOptions`` for the tabular recipes; ``check_*`` refuse a bad value before any
 work, naming the option; ``env_kwargs``, ``make_envs``, ``make_eval_env`` and ``make_maze``
-turn options into TorchRL envs.
+turn options into TorchRL envs; ``env_spec`` is what a run writes to ``env.json``.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import torch
 from torchrl.envs import EnvBase
 
 import envs
+from envs.gl import RenderingUnavailable, require_backend
 from rlpipe.options import OptionError, check_positive, check_range, flag
 
 C = TypeVar("C", bound="CommonOptions")
@@ -69,6 +70,10 @@ class CommonOptions:
     threads: int = 1
     """Torch CPU threads (1 is fastest for these small networks, and leaves the other cores to
     the envs and other processes)."""
+    video_every: int | None = None
+    """Record one episode of the deterministic policy every this many frames (at the first
+    evaluation at or after each multiple, and at the end) into videos/eval-<frames>.gif in the
+    run directory (default: no videos; a finished run plays with python -m rlpipe.play)."""
 
 
 def with_budget(cfg: C, budgets: dict[str, int]) -> C:
@@ -98,6 +103,13 @@ def check_common(cfg: CommonOptions) -> None:
         "log_every",
         "threads",
     )
+    if cfg.video_every is not None:
+        check_positive(cfg, "video_every")
+        try:
+            if cfg.env.startswith("cartpole-"):
+                require_backend()
+        except RenderingUnavailable as error:
+            raise OptionError(f"--video-every: {error}") from None
     try:
         device = torch.device(cfg.device)
     except RuntimeError:
@@ -290,10 +302,22 @@ def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
     return train, make_eval_env(cfg, cfg.eval_episodes)
 
 
+def env_spec(cfg: CommonOptions) -> dict[str, Any]:
+    """The evaluation env the options describe, as ``envs.make_env`` arguments less ``num_envs``
+    and ``seed``: ``{"env_id": ..., **options}``. Runs write it to ``env.json`` so that a run
+    directory can be replayed without the recipe (``rlpipe.runs.load_run``)."""
+    if isinstance(cfg, MazeOptions):
+        options: dict[str, Any] = {
+            "max_steps": MAZE_MAX_STEPS,
+            "slip": cfg.slip,
+            "start": cfg.start,
+        }
+    else:
+        options = env_kwargs(cfg) if isinstance(cfg, EnvOptions) else {}
+    return {"env_id": cfg.env, **options}
+
+
 def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
     """``num_envs`` evaluation envs of the kind the options describe, seeded apart from the
     training envs."""
-    if isinstance(cfg, MazeOptions):
-        return make_maze(cfg, num_envs, cfg.seed + 10**6)
-    kwargs = env_kwargs(cfg) if isinstance(cfg, EnvOptions) else {}
-    return envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed + 10**6, **kwargs)
+    return envs.make_env(num_envs=num_envs, seed=cfg.seed + 10**6, **env_spec(cfg))

@@ -4,6 +4,7 @@ evaluation, ``best.pt``, checkpoints, logs, clean stops, the final evaluation an
 
 from __future__ import annotations
 
+import json
 import math
 import signal
 import sys
@@ -21,6 +22,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+import envs
 from rlpipe.checkpoint import (
     load_checkpoint,
     parameter_shapes,
@@ -29,7 +31,7 @@ from rlpipe.checkpoint import (
     seed_everything,
     set_rng_state,
 )
-from rlpipe.config import GOALS, CommonOptions, episode_limit, make_eval_env
+from rlpipe.config import GOALS, CommonOptions, env_spec, episode_limit, make_eval_env
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
 
@@ -141,6 +143,7 @@ class Trainer:
         self.run = Run(
             recipe, cfg, total=self.total_frames, start_frames=self.frames, start_wall_s=wall
         )
+        (self.run.dir / "env.json").write_text(json.dumps(env_spec(cfg), indent=2))
         self.goal = GOALS.get(cfg.env)
         self.eval: tuple[float, float] = (math.nan, math.nan)
         self.final_eval: tuple[float, float] | None = None
@@ -153,6 +156,9 @@ class Trainer:
         self._next_eval = (self.frames // cfg.eval_every + 1) * cfg.eval_every
         self._next_log = 0
         self._next_checkpoint = (self.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        video_every = cfg.video_every or 1
+        self._next_video = (self.frames // video_every + 1) * video_every
+        self._video_frames = -1
         self._previous_sigterm: Any = None
 
     @property
@@ -279,7 +285,36 @@ class Trainer:
         if self.eval[0] > self.best_return:
             self.best_return, self.best_frames = self.eval[0], self.frames
             self.save(self.best_path)
+        if self._video_due():
+            self.record_video()
         return self.eval
+
+    def _video_due(self) -> bool:
+        every = self.cfg.video_every
+        if every is None or self._video_frames == self.frames:
+            return False
+        if self.frames < self._next_video and self.remaining > 0:
+            return False
+        self._next_video = (self.frames // every + 1) * every
+        return True
+
+    def record_video(self) -> Path:
+        """One episode of the deterministic policy, rendered to ``videos/eval-<frames>.gif``;
+        its return is logged as ``eval/video_return``."""
+        from envs.render import frame
+        from rlpipe.play import PLAY_SEED_OFFSET, play_episode, real_time_fps, render_spec
+        from rlpipe.video import write_video
+
+        spec = env_spec(self.cfg)
+        env = envs.make_env(num_envs=1, seed=self.cfg.seed + PLAY_SEED_OFFSET, **render_spec(spec))
+        with self.time("video"):
+            total, _, frames = play_episode(env, self.eval_policy, lambda: frame(env))
+            path = self.run.dir / "videos" / f"eval-{self.frames}.gif"
+            write_video(frames, path, fps=real_time_fps(spec))
+        env.close()
+        self._video_frames = self.frames
+        self.run.log(self.frames, {"eval/video_return": total})
+        return path
 
     def save(self, path: Path | None = None) -> None:
         """Write ``checkpoint.pt`` (or ``path``) in the run directory, atomically. A write that

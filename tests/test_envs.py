@@ -134,6 +134,16 @@ def test_discrete_actions_apply_evenly_spaced_forces(backend):
         assert _applied_force(env) == pytest.approx(force)
 
 
+@pytest.mark.parametrize("backend", ["mujoco", "dm_control"])
+def test_discrete_actions_push_before_anything_reads_the_specs(backend):
+    """TorchRL computes a transform's spec lazily; the force levels must not wait for it (a
+    fresh env stepped by hand, as ``rlpipe.play`` does, applied zero force before the fix)."""
+    env = envs.make_env("cartpole-balance", discrete_actions=3, seed=0, backend=backend)
+    td = env.step(env.reset().set("action", torch.tensor([2])))
+    assert _applied_force(env) == pytest.approx(1.0)
+    assert td["next", "velocity"][0, 0] - td["velocity"][0, 0] > 0.05
+
+
 def test_torchrl_action_discretizer_is_rejected_by_qvalue_actor():
     """Why envs has its own DiscreteActions (torchrl issue 2615)."""
     base = envs.make_env("cartpole-balance")

@@ -15,6 +15,8 @@ def _notebooks(root):
 def _execute(path):
     nb = nbformat.read(path, as_version=4)
     env_backend = os.environ.pop("MPLBACKEND", None)  # let the kernel use its inline backend
+    gl_backend = os.environ.get("MUJOCO_GL")
+    os.environ["MUJOCO_GL"] = "egl"  # the learning notebook draws the cart-pole off-screen
     try:
         NotebookClient(
             nb,
@@ -25,6 +27,10 @@ def _execute(path):
     finally:
         if env_backend is not None:
             os.environ["MPLBACKEND"] = env_backend
+        if gl_backend is None:
+            os.environ.pop("MUJOCO_GL")
+        else:
+            os.environ["MUJOCO_GL"] = gl_backend
     return nb
 
 
@@ -71,6 +77,10 @@ def test_learning_notebook_runs_and_checks_its_estimates(root):
     assert re.search(r"SARSA      slip 0.0: .*greedy optimal: True", out)
     critic = re.search(r"V\(upright, at rest\) = ([-\d.]+), V\(hanging.*\) = ([-\d.]+)", out)
     assert critic is not None and float(critic.group(1)) > float(critic.group(2))
+    drawn = re.search(r"checked: 6 frames drawn, episode return ([\d.]+)", out)
+    assert drawn is not None and 0.0 <= float(drawn.group(1)) <= 1000.0
+    strip = nb.cells[-1].outputs
+    assert any("image/png" in o.get("data", {}) for o in strip), "no strip of cart-pole frames"
 
 
 def test_every_notebook_is_listed(root):

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from rlpipe.options import OptionError
+from rlpipe.runs import load_run
 from tests.conftest import load_recipe, logged, spawn
 
 CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
@@ -240,12 +241,16 @@ def test_help_lists_the_options(name, root, monkeypatch, capsys):
         assert flag in out
 
 
-def test_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path):
+@pytest.mark.parametrize("checkpoint", ["last", "best"])
+def test_a_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path, checkpoint):
     ppo, cfg = options("ppo", tmp_path, env="cartpole-swingup")
     ppo.main(cfg)
-    actor, critic, env = ppo.load_actor_critic(cfg.log_dir)
-    saved = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)["state"]["model"]
-    for key, value in actor.state_dict().items():
-        torch.testing.assert_close(value, saved[f"actor.{key}"])
-    td = critic(actor(env.reset()))
+    run = load_run(cfg.log_dir, checkpoint=checkpoint)
+    file = "checkpoint.pt" if checkpoint == "last" else "best.pt"
+    saved = torch.load(cfg.log_dir / file, weights_only=True)
+    assert run.frames == saved["frames"] and run.recipe == "ppo"
+    for key, value in run.policy.state_dict().items():
+        torch.testing.assert_close(value, saved["state"]["model"][f"actor.{key}"])
+    env = run.make_env()
+    td = run.critic(run.policy(env.reset()))
     assert td["state_value"].shape == (1, 1) and td["action"].shape == (1,)
