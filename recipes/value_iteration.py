@@ -10,6 +10,7 @@ nothing. Prints V* as a grid (top row first, walls blank) and the greedy policy 
     python recipes/value_iteration.py
     python recipes/value_iteration.py --gamma 0.99 --slip 0.2 --json
     python recipes/value_iteration.py --layout my_maze.txt --method policy-iteration
+    python recipes/value_iteration.py --path-gif path.gif --path-start 1 1
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any, Literal
 from envs.maze import ACTIONS, ARROWS, MazeModel
 from rlpipe.options import OptionError, check_range, cli
 from rlpipe.tabular import bellman_optimality_residual, policy_iteration, value_iteration
+from rlpipe.video import write_video
 
 
 @dataclass
@@ -45,6 +47,11 @@ class Options:
     """Value iteration stops when no value changes by more than this (> 0)."""
     json: bool = False
     """Print {"V", "Q", "policy"} as JSON instead of text grids."""
+    path_gif: Path | None = None
+    """Also write the greedy agent's path as an animated GIF here: one frame per move from
+    --path-start over V* and the greedy arrows."""
+    path_start: tuple[int, int] = (1, 1)
+    """The (x, y) cell the --path-gif agent starts from (bottom-left is (1, 1))."""
 
 
 def main(cfg: Options) -> dict[str, Any]:
@@ -54,6 +61,8 @@ def main(cfg: Options) -> dict[str, Any]:
     check_range("tol", cfg.tol, low=0.0, low_open=True)
     for name in ("step_reward", "goal_reward", "pit_reward"):
         check_range(name, getattr(cfg, name))
+    if cfg.path_gif is not None and cfg.path_gif.suffix.lower() != ".gif":
+        raise OptionError(f"--path-gif must end in .gif, got {str(cfg.path_gif)!r}")
     if cfg.layout is not None and not cfg.layout.is_file():
         raise OptionError(f"--layout {str(cfg.layout)!r}: no such file")
     try:
@@ -85,6 +94,18 @@ def main(cfg: Options) -> dict[str, Any]:
         "iterations": solution.iterations,
         "bellman_residual": residual,
     }
+    if cfg.path_gif is not None:
+        try:
+            start = model.index(*cfg.path_start)
+        except ValueError as error:
+            raise OptionError(f"--path-start {cfg.path_start}: {error}") from None
+        path = model.greedy_path(solution.policy, start)
+        frames = [
+            model.frame(agent=cell, values=solution.V, policy=solution.policy, path=path[: i + 1])
+            for i, cell in enumerate(path)
+        ]
+        write_video(frames, cfg.path_gif, fps=2)
+        result["path"] = [model.coords(cell) for cell in path]
     if cfg.json:
         print(json.dumps(result))
     else:

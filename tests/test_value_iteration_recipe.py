@@ -77,3 +77,16 @@ def test_command_line_json_and_error(root):
     bad = subprocess.run([sys.executable, script, "--gamma", "2"], capture_output=True, text=True)
     assert bad.returncode == 2
     assert bad.stderr.strip() == "error: --gamma must be in [0, 1], got 2.0"
+
+
+def test_path_gif_animates_the_greedy_path(tmp_path, capsys):
+    from PIL import Image
+
+    result = vi.main(vi.Options(path_gif=tmp_path / "path.gif"))
+    assert result["path"] == [(1, 1), (1, 2), (1, 3), (2, 3), (3, 3), (4, 3)]
+    gif = Image.open(tmp_path / "path.gif")
+    assert gif.n_frames == 6 and gif.size == (320, 240)
+    with pytest.raises(OptionError, match=r"--path-gif must end in \.gif"):
+        vi.main(vi.Options(path_gif=tmp_path / "path.mp4"))
+    with pytest.raises(OptionError, match=r"--path-start \(2, 2\): .*must not be a wall"):
+        vi.main(vi.Options(path_gif=tmp_path / "p.gif", path_start=(2, 2)))
