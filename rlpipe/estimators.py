@@ -112,8 +112,9 @@ class NStepEstimator(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = list(self.critic.in_keys)
         with torch.no_grad():
-            value = self.critic(tensordict.select(*keys).copy())["state_value"]
-            next_value = self.critic(tensordict.get("next").select(*keys).copy())["state_value"]
+            # V(s_t) and V(s_{t+1}) in one critic call, on the two stacked along the batch dim
+            both = torch.cat([tensordict.select(*keys), tensordict.get("next").select(*keys)])
+            value, next_value = self.critic(both)["state_value"].chunk(2)
         terminated = tensordict.get(("next", "terminated")).to(next_value.dtype)
         R = returns_to_go(
             tensordict.get(("next", "reward")),

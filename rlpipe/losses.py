@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Iterator
+from contextvars import ContextVar
 
 import torch
 import torch.nn.functional as F
@@ -69,11 +70,26 @@ def _regression(
     return 0.5 * elementwise.sum() if kind == "half_mse" else elementwise.mean()
 
 
+_SHARED_DISTRIBUTIONS: ContextVar[dict[tuple[int, int], torch.distributions.Distribution] | None]
+_SHARED_DISTRIBUTIONS = ContextVar("rlpipe_shared_distributions", default=None)
+
+
 def _distribution(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
 ) -> torch.distributions.Distribution:
-    """pi(.|s) under the actor's current parameters, without writing into ``batch``."""
-    return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+    """pi(.|s) under the actor's current parameters, without writing into ``batch``.
+
+    Inside a ``LossSum`` call, the terms that read the same actor on the same batch (A2C's
+    policy gradient and entropy, PPO's surrogate and entropy) share one forward pass: the same
+    distribution object, so the same autograd graph and the same gradients as separate passes.
+    """
+    shared = _SHARED_DISTRIBUTIONS.get()
+    if shared is None:
+        return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+    key = (id(actor), id(batch))
+    if key not in shared:
+        shared[key] = actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+    return shared[key]
 
 
 def _entropy(dist: torch.distributions.Distribution) -> torch.Tensor:
@@ -141,9 +157,13 @@ class LossSum(nn.Module):
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         out = TensorDict({}, batch_size=[])
-        for weight, term in self:
-            for key, value in term(batch).items():
-                out.set(key, weight * value if str(key).startswith("loss_") else value)
+        token = _SHARED_DISTRIBUTIONS.set({})
+        try:
+            for weight, term in self:
+                for key, value in term(batch).items():
+                    out.set(key, weight * value if str(key).startswith("loss_") else value)
+        finally:
+            _SHARED_DISTRIBUTIONS.reset(token)
         return out
 
     def __add__(self, other: LossTerm | LossSum) -> LossSum:

@@ -267,6 +267,27 @@ def test_gradients_go_only_where_they_should():
     )
 
 
+def test_a_loss_sum_runs_each_actor_once_with_the_gradients_of_separate_terms():
+    torch.manual_seed(0)
+    env = envs.make_env("CartPole-v1")
+    actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
+    td = env.rollout(6, actor)
+    td["advantage"] = torch.randn(1, 6, 1)
+    td["value_target"] = torch.randn(1, 6, 1)
+    calls = []
+    actor.module[0].register_forward_hook(lambda *_: calls.append(1))
+    combined = losses.a2c(actor, critic, entropy_coef=0.01)
+    total = losses.total(combined(td))
+    assert len(calls) == 1, "policy gradient and entropy share one actor forward"
+    shared = torch.autograd.grad(total, list(actor.parameters()))
+    separate = sum(
+        weight * term(td)[f"loss_{term.name}"] for weight, term in combined if term.name != "value"
+    )
+    assert len(calls) == 3, "outside a LossSum each term runs the actor"
+    for a, b in zip(shared, torch.autograd.grad(separate, list(actor.parameters())), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-7)
+
+
 def test_target_network_is_frozen_and_updates():
     torch.manual_seed(0)
     online = nn.Linear(3, 2)

@@ -1,0 +1,362 @@
+"""One learner update, timed: A3C's (the default batch of 16 envs x 8 steps = 128 frames) and one
+PPO minibatch step (256 frames), both with the default 64x64 actor and critic, on one thread.
+
+For each it reports the whole step and its parts (targets, loss forward, backward with gradient
+clipping, optimizer step), and a floor: the same arithmetic written as plain torch on tensors
+(two MLPs, log-softmax, the losses, backward, the optimizer), with no TensorDict or module
+plumbing. With ``--baseline REV`` the whole step is also timed with ``rlpipe/losses.py`` and
+``rlpipe/estimators.py`` as they were at git revision REV (the same actor, critic, batch and
+optimizer), interleaved with the current code in the same process, and the ratio is reported.
+
+    python benchmarks/update.py
+    python benchmarks/update.py --baseline b6206a2
+
+Writes ``results/update.md`` and ``results/update.json``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+from torchrl.collectors import Collector
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import envs  # noqa: E402
+from recipes import a3c, ppo  # noqa: E402
+from rlpipe import losses  # noqa: E402
+from rlpipe.estimators import NStepEstimator  # noqa: E402
+from rlpipe.models import fast_policy, make_critic, make_policy  # noqa: E402
+
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+@dataclass
+class Options:
+    baseline: str | None = None
+    """Also time the whole step with rlpipe/losses.py at this git revision (for a ratio)."""
+    repeats: int = 300
+    """Steps per timed block."""
+    blocks: int = 7
+    """Timed blocks per measurement; the median block is reported."""
+    out_dir: Path = RESULTS
+    """Where update.md and update.json go."""
+
+
+def load_at(revision: str, name: str) -> ModuleType:
+    """``rlpipe/<name>.py`` as it was at git ``revision``, imported as a module of its own
+    (``losses`` and ``estimators`` import nothing from rlpipe)."""
+    source = subprocess.run(
+        ["git", "show", f"{revision}:rlpipe/{name}.py"],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    path = Path(tempfile.mkdtemp()) / f"baseline_{name}.py"
+    path.write_text(source)
+    spec = importlib.util.spec_from_file_location(f"baseline_{name}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@dataclass
+class Baseline:
+    revision: str
+    losses: ModuleType
+    estimators: ModuleType
+
+
+def median_ms(step: Callable[[], Any], repeats: int, blocks: int) -> float:
+    for _ in range(20):
+        step()
+    times = []
+    for _ in range(blocks):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            step()
+        times.append((time.perf_counter() - start) / repeats * 1e3)
+    return statistics.median(times)
+
+
+def interleaved_ms(
+    steps: dict[str, Callable[[], Any]], repeats: int, blocks: int
+) -> dict[str, float]:
+    """Median block time of each step, the blocks of the steps taking turns (so that a change in
+    the machine's load falls on all of them alike)."""
+    for step in steps.values():
+        for _ in range(20):
+            step()
+    times: dict[str, list[float]] = {name: [] for name in steps}
+    for _ in range(blocks):
+        for name, step in steps.items():
+            start = time.perf_counter()
+            for _ in range(repeats):
+                step()
+            times[name].append((time.perf_counter() - start) / repeats * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def collect(env: Any, actor: Any, frames: int) -> Any:
+    collector = Collector(
+        env,
+        fast_policy(actor),
+        frames_per_batch=frames,
+        total_frames=frames,
+        auto_register_policy_transforms=False,
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    return batch
+
+
+def plain_mlp(module: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    return [(m.weight, m.bias) for m in module.modules() if isinstance(m, nn.Linear)]
+
+
+def plain_forward(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+    for i, (weight, bias) in enumerate(layers):
+        x = F.linear(x, weight, bias)
+        if i < len(layers) - 1:
+            x = torch.tanh(x)
+    return x
+
+
+def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
+    opts = a3c.Options()
+    env = a3c.make_worker_env(opts, 0)
+    model = a3c.ActorCritic(env, opts.hidden)
+    batch = collect(env, model.actor, opts.envs_per_worker * opts.t_max)
+    optimizer = a3c.make_optimizer(list(model.parameters()), opts)
+    estimator = NStepEstimator(gamma=opts.gamma, critic=model.critic)
+
+    def step_with(loss: Any, estimator: Any) -> Callable[[], None]:
+        def step() -> None:
+            a3c.update(model, batch.clone(), opts, estimator, loss)
+            optimizer.step()
+
+        return step
+
+    steps = {"rlpipe": step_with(a3c.make_loss(model, opts), estimator)}
+    if baseline is not None:
+        steps["baseline"] = step_with(
+            baseline.losses.a2c(
+                model.actor,
+                model.critic,
+                value_coef=opts.value_coef,
+                entropy_coef=opts.entropy_coef,
+            ),
+            baseline.estimators.NStepEstimator(gamma=opts.gamma, critic=model.critic),
+        )
+    whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
+
+    loss = a3c.make_loss(model, opts)
+    prepared = batch.clone()
+    prepared.set(("next", "reward"), prepared.get(("next", "reward")) * opts.reward_scale)
+    estimator(prepared)
+    out = loss(prepared)
+
+    def backward() -> None:
+        out_ = loss(prepared)
+        model.zero_grad(set_to_none=True)
+        losses.total(out_).backward()
+        nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+
+    forward_ms = median_ms(lambda: loss(prepared), cfg.repeats, cfg.blocks)
+    parts = {
+        "n-step targets": median_ms(
+            lambda: estimator(batch.clone()), cfg.repeats, cfg.blocks
+        ),
+        "loss forward": forward_ms,
+        "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
+        "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
+    }
+    del out
+
+    actor_layers = plain_mlp(model.actor)
+    critic_layers = plain_mlp(model.critic)
+    obs = batch["observation"].reshape(-1, 5)
+    next_obs = batch["next", "observation"].reshape(-1, 5)
+    action = batch["action"].reshape(-1)
+    reward = batch["next", "reward"].reshape(opts.envs_per_worker, opts.t_max) * opts.reward_scale
+    done = batch["next", "done"].reshape(opts.envs_per_worker, opts.t_max)
+    params = list(model.parameters())
+
+    def plain_step() -> None:
+        with torch.no_grad():
+            bootstrap = plain_forward(critic_layers, next_obs).reshape(reward.shape)
+            returns = torch.empty_like(reward)
+            running = bootstrap[:, -1]
+            for t in range(opts.t_max - 1, -1, -1):
+                running = torch.where(done[:, t], bootstrap[:, t], running)
+                running = reward[:, t] + opts.gamma * running
+                returns[:, t] = running
+        value = plain_forward(critic_layers, obs).reshape(-1)
+        target = returns.reshape(-1)
+        advantage = (target - value).detach()
+        log_probs = F.log_softmax(plain_forward(actor_layers, obs), -1)
+        chosen = log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+        total = (
+            -(chosen * advantage).mean()
+            + opts.value_coef * F.mse_loss(value, target)
+            - opts.entropy_coef * entropy
+        )
+        for p in params:
+            p.grad = None
+        total.backward()
+        nn.utils.clip_grad_norm_(params, opts.max_grad_norm)
+        optimizer.step()
+
+    return {
+        "what": "A3C learner update (16 envs x 8 steps = 128 frames)",
+        "whole_ms": whole,
+        "parts_ms": parts,
+        "plain_torch_ms": median_ms(plain_step, cfg.repeats, cfg.blocks),
+    }
+
+
+def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
+    opts = ppo.Options()
+    env = envs.make_env("cartpole-balance", num_envs=16, seed=0, discrete_actions=3)
+    actor = make_policy(env, hidden=opts.hidden)
+    critic = make_critic(env, hidden=opts.hidden)
+    model = nn.ModuleDict({"actor": actor, "critic": critic})
+    minibatch = collect(env, actor, 256).reshape(-1)
+    minibatch["advantage"] = torch.randn(256, 1)
+    minibatch["value_target"] = torch.randn(256, 1)
+    optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
+
+    def step_with(loss: Any) -> Callable[[], None]:
+        def step() -> None:
+            out = loss(minibatch)
+            optimizer.zero_grad(set_to_none=True)
+            losses.total(out).backward()
+            nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+            optimizer.step()
+
+        return step
+
+    common = {"value_coef": opts.value_coef, "entropy_coef": opts.entropy_coef}
+    loss = losses.ppo_clip(actor, critic, epsilon=opts.epsilon, **common)
+    steps = {"rlpipe": step_with(loss)}
+    if baseline is not None:
+        steps["baseline"] = step_with(
+            baseline.losses.ppo_clip(actor, critic, epsilon=opts.epsilon, **common)
+        )
+    whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
+
+    def backward() -> None:
+        out = loss(minibatch)
+        optimizer.zero_grad(set_to_none=True)
+        losses.total(out).backward()
+        nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+
+    forward_ms = median_ms(lambda: loss(minibatch), cfg.repeats, cfg.blocks)
+    parts = {
+        "loss forward": forward_ms,
+        "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
+        "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
+    }
+
+    actor_layers, critic_layers = plain_mlp(actor), plain_mlp(critic)
+    obs = minibatch["observation"]
+    action = minibatch["action"]
+    old_log_prob = minibatch["action_log_prob"]
+    advantage = minibatch["advantage"].reshape(-1)
+    target = minibatch["value_target"].reshape(-1)
+
+    def plain_step() -> None:
+        log_probs = F.log_softmax(plain_forward(actor_layers, obs), -1)
+        ratio = (log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1) - old_log_prob).exp()
+        clipped = ratio.clamp(1 - opts.epsilon, 1 + opts.epsilon)
+        surrogate = -torch.min(ratio * advantage, clipped * advantage).mean()
+        value = plain_forward(critic_layers, obs).reshape(-1)
+        entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+        total = (
+            surrogate + opts.value_coef * F.mse_loss(value, target) - opts.entropy_coef * entropy
+        )
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+        optimizer.step()
+
+    return {
+        "what": "PPO minibatch step (256 frames)",
+        "whole_ms": whole,
+        "parts_ms": parts,
+        "plain_torch_ms": median_ms(plain_step, cfg.repeats, cfg.blocks),
+    }
+
+
+def table(results: list[dict[str, Any]], baseline: str | None) -> str:
+    head = "| step | rlpipe ms |"
+    rule = "| --- | --- |"
+    if baseline is not None:
+        head += f" losses.py, estimators.py at {baseline} ms | speed-up |"
+        rule += " --- | --- |"
+    head += " plain torch ms | parts (ms) |"
+    rule += " --- | --- |"
+    rows = [head, rule]
+    for r in results:
+        new = r["whole_ms"]["rlpipe"]
+        row = f"| {r['what']} | {new:.2f} |"
+        if baseline is not None:
+            old = r["whole_ms"]["baseline"]
+            row += f" {old:.2f} | {old / new:.2f}x |"
+        parts = "; ".join(f"{k} {v:.2f}" for k, v in r["parts_ms"].items())
+        row += f" {r['plain_torch_ms']:.2f} | {parts} |"
+        rows.append(row)
+    return "\n".join(rows)
+
+
+def main(cfg: Options) -> list[dict[str, Any]]:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    baseline = None
+    if cfg.baseline is not None:
+        baseline = Baseline(
+            cfg.baseline, load_at(cfg.baseline, "losses"), load_at(cfg.baseline, "estimators")
+        )
+    results = [a3c_case(cfg, baseline), ppo_case(cfg, baseline)]
+    text = table(results, cfg.baseline)
+    machine = f"{platform.machine()}, {torch.get_num_threads()} torch thread"
+    command = "python benchmarks/update.py" + (
+        f" --baseline {cfg.baseline}" if cfg.baseline else ""
+    )
+    cfg.out_dir.mkdir(parents=True, exist_ok=True)
+    (cfg.out_dir / "update.md").write_text(
+        f"# One learner update\n\n`{command}` on {machine}, torch {torch.__version__}; median of "
+        f"{cfg.blocks} blocks of {cfg.repeats} steps.\n\n{text}\n"
+    )
+    (cfg.out_dir / "update.json").write_text(
+        json.dumps(
+            {"options": {**asdict(cfg), "out_dir": str(cfg.out_dir)}, "results": results},
+            indent=2,
+        )
+    )
+    print(text)
+    return results
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Options, description=__doc__))
