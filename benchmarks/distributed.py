@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -34,6 +35,9 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.a3c import run_one  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+# The benchmark's local Ray instance binds to 127.0.0.1, not to the machine's network address.
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 
 
 @dataclass
@@ -55,7 +59,7 @@ def transport(backend: str, batches: int) -> dict[str, float]:
     from torchrl.collectors import Collector, MultiAsyncCollector
 
     from recipes import a3c
-    from rlpipe.distributed import ray_collector
+    from rlpipe.collectors import ray_collector
 
     torch.set_num_threads(1)
     cfg = a3c.Options(collector_backend=backend, workers=1)

@@ -183,9 +183,7 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
     forward_ms = median_ms(lambda: loss(prepared), cfg.repeats, cfg.blocks)
     parts = {
-        "n-step targets": median_ms(
-            lambda: estimator(batch.clone()), cfg.repeats, cfg.blocks
-        ),
+        "n-step targets": median_ms(lambda: estimator(batch.clone()), cfg.repeats, cfg.blocks),
         "loss forward": forward_ms,
         "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
         "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),

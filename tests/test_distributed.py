@@ -15,6 +15,10 @@ from rlpipe import collectors
 from rlpipe.options import OptionError
 from tests.conftest import force_second_action, load_recipe, logged_values, start_a3c
 
+# Ray on the loopback address only: without this a local instance (and the runs these tests
+# start, which inherit the environment) talks to the machine's network address.
+os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+
 a3c = load_recipe("a3c")
 ppo = load_recipe("ppo")
 

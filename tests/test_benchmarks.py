@@ -1,9 +1,14 @@
-"""benchmarks/update.py on a few steps: both cases, the baseline ratio, the floor, the files."""
+"""Every benchmark script starts (its imports are current: --help runs it as __main__), and
+benchmarks/update.py on a few steps: both cases, the baseline ratio, the floor, the files.
+benchmarks/seeds.py's statistics: tests/test_seeds_benchmark.py."""
 
 import importlib.util
 import json
+import runpy
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -23,3 +28,21 @@ def test_update_benchmark_times_both_steps_against_a_baseline(tmp_path, monkeypa
     assert "losses.py, estimators.py at HEAD ms" in text and text.count("x |") == 2
     saved = json.loads((tmp_path / "update.json").read_text())
     assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 2
+
+
+BENCHMARKS = ["a3c", "distributed", "learning", "seeds", "throughput", "update"]
+
+
+@pytest.mark.parametrize("name", BENCHMARKS)
+def test_every_benchmark_starts(name, monkeypatch, capsys):
+    script = ROOT / "benchmarks" / f"{name}.py"
+    monkeypatch.setattr(sys, "argv", [str(script), "--help"])
+    with pytest.raises(SystemExit) as exited:
+        runpy.run_path(str(script), run_name="__main__")
+    assert exited.value.code == 0
+    assert "usage" in capsys.readouterr().out.lower()
+
+
+def test_every_benchmark_is_listed():
+    scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py") if not p.stem.startswith("_")}
+    assert scripts == set(BENCHMARKS)
