@@ -72,7 +72,7 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     lr: float = 2e-3
     """Learning rate."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
-    """rmsprop (alpha 0.99, eps 1e-5, as A3C) or adam."""
+    """rmsprop (alpha 0.99, eps 1e-5, as a3c.py's) or adam."""
     value_coef: float = 0.5
     """Weight of the critic's squared error."""
     entropy_coef: float = 0.0

@@ -103,7 +103,8 @@ class Options(EnvOptions, CollectorBackendOptions):
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
-    """rmsprop as in the paper (alpha 0.99, eps 1e-5), or adam."""
+    """rmsprop (alpha 0.99, eps 1e-5; the paper's shared RMSProp used eps 0.1, untried here:
+    docs/experiments.md), or adam."""
     value_coef: float = 0.5
     """Weight of the critic's squared error."""
     entropy_coef: float = 0.01
@@ -209,7 +210,7 @@ def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
 def make_optimizer(
     params: list[nn.Parameter], cfg: Options, shared: list[dict[str, torch.Tensor]] | None = None
 ) -> torch.optim.Optimizer:
-    """RMSProp (alpha 0.99, eps 1e-5, as in the paper) or Adam; ``shared`` state if given.
+    """RMSProp (alpha 0.99, eps 1e-5) or Adam; ``shared`` state if given.
 
     With ``shared`` (from ``shared_optimizer_state``), every process that builds the optimizer
     on the shared parameters updates the same statistics and step count, in shared memory.

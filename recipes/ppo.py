@@ -80,8 +80,10 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
-    anneal_lr: bool = False
-    """Decay the learning rate linearly to 0 over --total-frames."""
+    lr_schedule: Literal["auto", "constant", "linear"] = "auto"
+    """linear: decay the learning rate to 0 over --total-frames; constant; auto: linear on
+    CartPole-v1 (10 of 10 seeds held 475 with it, 9 of 10 constant), constant elsewhere (on
+    cartpole-balance 0 of 3 seeds reached 950 with it, 3 of 3 constant: docs/experiments.md)."""
     epsilon: float = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
     beta: float = 1.0
@@ -123,6 +125,17 @@ def check(cfg: Options) -> None:
         check_range(name, getattr(cfg, name), low=0.0)
     if not cfg.hidden or min(cfg.hidden) < 1:
         raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+    if cfg.lr_schedule not in ("auto", "constant", "linear"):
+        raise OptionError(
+            f"--lr-schedule must be one of auto, constant, linear, got {cfg.lr_schedule!r}"
+        )
+
+
+def anneals_lr(cfg: Options) -> bool:
+    """Whether the learning rate decays linearly to 0 (``--lr-schedule``, ``auto`` resolved)."""
+    if cfg.lr_schedule == "auto":
+        return cfg.env == "CartPole-v1"
+    return cfg.lr_schedule == "linear"
 
 
 def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:
@@ -164,7 +177,7 @@ def main(cfg: Options) -> dict[str, Any]:
         )
         with trainer:
             for batch in trainer.timed(env_batches(collector), "collect"):
-                if cfg.anneal_lr:
+                if anneals_lr(cfg):
                     fraction = trainer.frames / trainer.total_frames
                     optimizer.param_groups[0]["lr"] = linear(cfg.lr, 0.0, fraction)
                 with trainer.time("update"):
@@ -172,7 +185,7 @@ def main(cfg: Options) -> dict[str, Any]:
                 stats["train/lr"] = optimizer.param_groups[0]["lr"]
                 trainer.step(batch, stats, updates=steps(cfg))
         collector.shutdown()
-    return trainer.finish()
+    return trainer.finish(lr_schedule="linear" if anneals_lr(cfg) else "constant")
 
 
 def steps(cfg: Options) -> int:

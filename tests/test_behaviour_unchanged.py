@@ -30,6 +30,7 @@ def test_ppo_logs_what_it_logged_before_the_split(root, tmp_path):
         final_eval_episodes=4,
         log_every=64,
         hidden=(16,),
+        lr_schedule="constant",  # recorded before CartPole-v1's default became linear
         no_progress=True,
         log_dir=tmp_path,
     )

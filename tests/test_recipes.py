@@ -254,3 +254,15 @@ def test_a_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path, checkpoi
     env = run.make_env()
     td = run.critic(run.policy(env.reset()))
     assert td["state_value"].shape == (1, 1) and td["action"].shape == (1,)
+
+
+def test_ppo_anneals_its_learning_rate_on_cartpole_v1_only_by_default(tmp_path):
+    ppo, cfg = options("ppo", tmp_path / "gym", env="CartPole-v1")
+    assert ppo.main(cfg)["lr_schedule"] == "linear"
+    lrs = [v for _, v in logged(cfg.log_dir)["train/lr"]]
+    assert lrs[0] <= cfg.lr and lrs == sorted(lrs, reverse=True) and lrs[-1] < lrs[0]
+    ppo, cfg = options("ppo", tmp_path / "maze", env="maze")
+    assert ppo.main(cfg)["lr_schedule"] == "constant"
+    assert {v for _, v in logged(cfg.log_dir)["train/lr"]} == {cfg.lr}
+    with pytest.raises(OptionError, match="--lr-schedule must be one of auto, constant, linear"):
+        ppo.main(ppo.Options(lr_schedule="cosine"))
