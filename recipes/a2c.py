@@ -75,8 +75,9 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     """rmsprop (alpha 0.99, eps 1e-5, as a3c.py's) or adam."""
     value_coef: float = 0.5
     """Weight of the critic's squared error."""
-    entropy_coef: float = 0.0
-    """Weight of the entropy bonus."""
+    entropy_coef: float = 0.01
+    """Weight of the entropy bonus (0.01, as a3c.py: without it seeds 0 and 2 of
+    cartpole-balance stalled at 543 and 575; with it they reached 950: docs/experiments.md)."""
     max_grad_norm: float = 0.5
     """Clip each update's gradient to this global norm."""
     hidden: tuple[int, ...] = (64, 64)
