@@ -285,14 +285,7 @@ def make_maze(
     cfg: MazeOptions, num_envs: int, seed: int, max_steps: int = MAZE_MAX_STEPS
 ) -> EnvBase:
     """Mazes as the options describe them, truncated at ``max_steps``."""
-    return envs.make_env(
-        "maze",
-        num_envs=num_envs,
-        seed=seed,
-        max_steps=max_steps,
-        slip=cfg.slip,
-        start=cfg.start,
-    )
+    return envs.make_env(num_envs=num_envs, seed=seed, **{**env_spec(cfg), "max_steps": max_steps})
 
 
 def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:

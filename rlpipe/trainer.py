@@ -156,8 +156,8 @@ class Trainer:
         self._next_eval = (self.frames // cfg.eval_every + 1) * cfg.eval_every
         self._next_log = 0
         self._next_checkpoint = (self.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-        video_every = cfg.video_every or 1
-        self._next_video = (self.frames // video_every + 1) * video_every
+        every = cfg.video_every
+        self._next_video = 0 if every is None else (self.frames // every + 1) * every
         self._video_frames = -1
         self._previous_sigterm: Any = None
 
@@ -285,18 +285,18 @@ class Trainer:
         if self.eval[0] > self.best_return:
             self.best_return, self.best_frames = self.eval[0], self.frames
             self.save(self.best_path)
-        if self._video_due():
+        every = self.cfg.video_every
+        if every is not None and self._video_due():
             self.record_video()
+            self._next_video = (self.frames // every + 1) * every
         return self.eval
 
     def _video_due(self) -> bool:
-        every = self.cfg.video_every
-        if every is None or self._video_frames == self.frames:
+        """At the first evaluation at or after each multiple of ``--video-every``, and at the
+        final one, once per frame count."""
+        if self._video_frames == self.frames:
             return False
-        if self.frames < self._next_video and self.remaining > 0:
-            return False
-        self._next_video = (self.frames // every + 1) * every
-        return True
+        return self.frames >= self._next_video or self.remaining == 0
 
     def record_video(self) -> Path:
         """One episode of the deterministic policy, rendered to ``videos/eval-<frames>.gif``;
