@@ -141,6 +141,14 @@ def plain_forward(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tens
     return x
 
 
+def backward_clipped(total: torch.Tensor, params: list[nn.Parameter], max_norm: float) -> None:
+    """The gradients of ``total`` alone (earlier ones dropped), clipped to ``max_norm``."""
+    for param in params:
+        param.grad = None
+    total.backward()
+    nn.utils.clip_grad_norm_(params, max_norm)
+
+
 def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     opts = a3c.Options()
     env = a3c.make_worker_env(opts, 0)
@@ -173,13 +181,11 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     prepared = batch.clone()
     prepared.set(("next", "reward"), prepared.get(("next", "reward")) * opts.reward_scale)
     estimator(prepared)
-    out = loss(prepared)
+
+    params = list(model.parameters())
 
     def backward() -> None:
-        out_ = loss(prepared)
-        model.zero_grad(set_to_none=True)
-        losses.total(out_).backward()
-        nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+        backward_clipped(losses.total(loss(prepared)), params, opts.max_grad_norm)
 
     forward_ms = median_ms(lambda: loss(prepared), cfg.repeats, cfg.blocks)
     parts = {
@@ -188,7 +194,6 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
         "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
     }
-    del out
 
     actor_layers = plain_mlp(model.actor)
     critic_layers = plain_mlp(model.critic)
@@ -197,7 +202,6 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     action = batch["action"].reshape(-1)
     reward = batch["next", "reward"].reshape(opts.envs_per_worker, opts.t_max) * opts.reward_scale
     done = batch["next", "done"].reshape(opts.envs_per_worker, opts.t_max)
-    params = list(model.parameters())
 
     def plain_step() -> None:
         with torch.no_grad():
@@ -219,10 +223,7 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
             + opts.value_coef * F.mse_loss(value, target)
             - opts.entropy_coef * entropy
         )
-        for p in params:
-            p.grad = None
-        total.backward()
-        nn.utils.clip_grad_norm_(params, opts.max_grad_norm)
+        backward_clipped(total, params, opts.max_grad_norm)
         optimizer.step()
 
     return {
@@ -242,14 +243,12 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     minibatch = collect(env, actor, 256).reshape(-1)
     minibatch["advantage"] = torch.randn(256, 1)
     minibatch["value_target"] = torch.randn(256, 1)
-    optimizer = torch.optim.Adam(model.parameters(), lr=opts.lr)
+    params = list(model.parameters())
+    optimizer = torch.optim.Adam(params, lr=opts.lr)
 
     def step_with(loss: Any) -> Callable[[], None]:
         def step() -> None:
-            out = loss(minibatch)
-            optimizer.zero_grad(set_to_none=True)
-            losses.total(out).backward()
-            nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+            backward_clipped(losses.total(loss(minibatch)), params, opts.max_grad_norm)
             optimizer.step()
 
         return step
@@ -264,10 +263,7 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
 
     def backward() -> None:
-        out = loss(minibatch)
-        optimizer.zero_grad(set_to_none=True)
-        losses.total(out).backward()
-        nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+        backward_clipped(losses.total(loss(minibatch)), params, opts.max_grad_norm)
 
     forward_ms = median_ms(lambda: loss(minibatch), cfg.repeats, cfg.blocks)
     parts = {
@@ -293,9 +289,7 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         total = (
             surrogate + opts.value_coef * F.mse_loss(value, target) - opts.entropy_coef * entropy
         )
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+        backward_clipped(total, params, opts.max_grad_norm)
         optimizer.step()
 
     return {

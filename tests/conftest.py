@@ -38,6 +38,38 @@ def load_recipe(name: str) -> ModuleType:
     return importlib.import_module(f"recipes.{name}")
 
 
+TINY: dict[str, dict[str, Any]] = {
+    "a2c": {"num_envs": 4, "t_max": 8},
+    "ppo": {"num_envs": 4, "steps_per_env": 16, "minibatch_size": 32, "epochs": 2},
+    "reinforce": {"num_envs": 2},
+    "dqn": {"num_envs": 4, "learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
+    "q_learning": {"num_envs": 4},
+    "sarsa": {"num_envs": 4},
+    "td_evaluation": {"num_envs": 4},
+}
+"""Small batches per recipe, for tiny_options."""
+
+
+def tiny_options(name: str, tmp_path: Path, **overrides: Any) -> tuple[ModuleType, Any]:
+    """Recipe ``name`` and its options for a run of a few hundred frames in ``tmp_path/name``:
+    small batches (``TINY``), small networks, few evaluation episodes."""
+    recipe = load_recipe(name)
+    settings = {
+        "total_frames": 256,
+        "eval_every": 128,
+        "eval_episodes": 2,
+        "final_eval_episodes": 4,
+        "log_every": 64,
+        "no_progress": True,
+        "log_dir": tmp_path / name,
+        **TINY[name],
+    }
+    if "hidden" in recipe.Options.__dataclass_fields__:
+        settings["hidden"] = (16,)
+    settings.update(overrides)
+    return recipe, recipe.Options(**settings)
+
+
 @pytest.fixture(scope="session")
 def root() -> Path:
     return ROOT

@@ -244,13 +244,20 @@ def test_composition_weights_and_signs():
     assert set(renamed(td).keys()) >= {"loss_entropy", "loss_entropy_2"}
 
 
-def test_gradients_go_only_where_they_should():
+def _actor_critic_batch():
+    """A small actor and critic on CartPole-v1 and 6 steps of theirs, with random advantages
+    and value targets."""
     torch.manual_seed(0)
     env = envs.make_env("CartPole-v1")
     actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
     td = env.rollout(6, actor)
     td["advantage"] = torch.randn(1, 6, 1)
     td["value_target"] = torch.randn(1, 6, 1)
+    return actor, critic, td
+
+
+def test_gradients_go_only_where_they_should():
+    actor, critic, td = _actor_critic_batch()
     out = losses.a2c(actor, critic)(td)
     policy_only = torch.autograd.grad(
         out["loss_policy"], list(critic.parameters()), allow_unused=True
@@ -268,12 +275,7 @@ def test_gradients_go_only_where_they_should():
 
 
 def test_a_loss_sum_runs_each_actor_once_with_the_gradients_of_separate_terms():
-    torch.manual_seed(0)
-    env = envs.make_env("CartPole-v1")
-    actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
-    td = env.rollout(6, actor)
-    td["advantage"] = torch.randn(1, 6, 1)
-    td["value_target"] = torch.randn(1, 6, 1)
+    actor, critic, td = _actor_critic_batch()
     calls = []
     actor.module[0].register_forward_hook(lambda *_: calls.append(1))
     combined = losses.a2c(actor, critic, entropy_coef=0.01)

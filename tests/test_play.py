@@ -19,7 +19,7 @@ from rlpipe import value_iteration
 from rlpipe.options import OptionError
 from rlpipe.runs import load_run
 from rlpipe.video import VideoUnavailable, write_video
-from tests.conftest import load_recipe, logged
+from tests.conftest import load_recipe, logged, tiny_options
 
 
 @pytest.fixture
@@ -29,18 +29,8 @@ def rendering(monkeypatch):
 
 
 def tiny_run(name, tmp_path, **overrides):
-    recipe = load_recipe(name)
-    settings = {
-        "total_frames": 256,
-        "eval_every": 128,
-        "eval_episodes": 2,
-        "final_eval_episodes": 2,
-        "no_progress": True,
-        "log_dir": tmp_path / name,
-        "num_envs": 4,
-        **overrides,
-    }
-    cfg = recipe.Options(**settings)
+    """A run of ``tests.conftest.tiny_options``; its directory."""
+    recipe, cfg = tiny_options(name, tmp_path, **overrides)
     recipe.main(cfg)
     return cfg.log_dir
 
@@ -125,15 +115,7 @@ def test_mp4_without_imageio_names_the_extra(tmp_path, monkeypatch):
 
 
 def test_play_records_a_tiny_ppo_run_on_the_cart_pole(tmp_path, rendering, capsys):
-    run_dir = tiny_run(
-        "ppo",
-        tmp_path,
-        env="cartpole-swingup",
-        steps_per_env=16,
-        minibatch_size=32,
-        epochs=1,
-        hidden=(16,),
-    )
+    run_dir = tiny_run("ppo", tmp_path, env="cartpole-swingup")
     assert json.loads((run_dir / "env.json").read_text()) == {
         "env_id": "cartpole-swingup",
         "discrete_actions": 5,
@@ -196,16 +178,7 @@ def test_play_help_and_bad_options(capsys, monkeypatch, tmp_path):
 
 
 def test_video_every_records_the_evaluations_and_the_final_policy(tmp_path):
-    run_dir = tiny_run(
-        "ppo",
-        tmp_path,
-        env="CartPole-v1",
-        steps_per_env=16,
-        minibatch_size=32,
-        epochs=1,
-        hidden=(16,),
-        video_every=128,
-    )
+    run_dir = tiny_run("ppo", tmp_path, env="CartPole-v1", video_every=128)
     videos = sorted(p.name for p in (run_dir / "videos").iterdir())
     assert videos == ["eval-128.gif", "eval-256.gif"], "one at 128 frames, one of the final policy"
     frames = gif_frames(run_dir / "videos" / "eval-256.gif")

@@ -13,7 +13,7 @@ import torch
 
 from rlpipe.options import OptionError
 from rlpipe.runs import load_run
-from tests.conftest import load_recipe, logged, spawn
+from tests.conftest import TINY, load_recipe, logged, spawn, tiny_options
 
 CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
 POLICY_ENVS = [
@@ -22,15 +22,6 @@ POLICY_ENVS = [
     CONTINUOUS,
     ("maze", {}),
 ]
-TINY = {
-    "a2c": {"num_envs": 4, "t_max": 8},
-    "ppo": {"num_envs": 4, "steps_per_env": 16, "minibatch_size": 32, "epochs": 2},
-    "reinforce": {"num_envs": 2},
-    "dqn": {"num_envs": 4, "learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
-    "q_learning": {"num_envs": 4},
-    "sarsa": {"num_envs": 4},
-    "td_evaluation": {"num_envs": 4},
-}
 CASES = [
     *[(name, env, extra) for name in ("a2c", "ppo", "reinforce") for env, extra in POLICY_ENVS],
     *[(name, env, {}) for name in ("dqn",) for env in ("CartPole-v1", "cartpole-balance", "maze")],
@@ -53,27 +44,9 @@ SUMMARY_KEYS = {
 """What every learning recipe's summary holds, A3C's included (tests/test_a3c.py)."""
 
 
-def options(name, tmp_path, **overrides):
-    recipe = load_recipe(name)
-    settings = {
-        "total_frames": 256,
-        "eval_every": 128,
-        "eval_episodes": 2,
-        "final_eval_episodes": 4,
-        "log_every": 64,
-        "no_progress": True,
-        "log_dir": tmp_path / name,
-        **TINY[name],
-    }
-    if "hidden" in recipe.Options.__dataclass_fields__:
-        settings["hidden"] = (16,)
-    settings.update(overrides)
-    return recipe, recipe.Options(**settings)
-
-
 @pytest.mark.parametrize(("name", "env", "extra"), CASES)
 def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
-    recipe, cfg = options(name, tmp_path, env=env, **extra)
+    recipe, cfg = tiny_options(name, tmp_path, env=env, **extra)
     summary = recipe.main(cfg)
     assert set(summary) >= SUMMARY_KEYS
     assert summary["algorithm"] == name and summary["env"] == env
@@ -117,7 +90,7 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
-    recipe, cfg = options(name, tmp_path, **overrides)
+    recipe, cfg = tiny_options(name, tmp_path, **overrides)
     with pytest.raises(OptionError, match=message):
         recipe.main(cfg)
     assert not (tmp_path / name).exists()
@@ -126,7 +99,7 @@ def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, mes
 def test_same_seed_same_metrics(tmp_path):
     runs = []
     for i in range(2):
-        recipe, cfg = options("ppo", tmp_path, env="CartPole-v1", log_dir=tmp_path / f"run{i}")
+        recipe, cfg = tiny_options("ppo", tmp_path, env="CartPole-v1", log_dir=tmp_path / f"run{i}")
         recipe.main(cfg)
         runs.append({k: v for k, v in logged(cfg.log_dir).items() if not k.startswith("time/")})
     assert runs[0] == runs[1]
@@ -134,11 +107,11 @@ def test_same_seed_same_metrics(tmp_path):
 
 
 def test_resume_continues_frames_optimizer_and_log(tmp_path):
-    recipe, cfg = options("a2c", tmp_path, env="CartPole-v1", total_frames=256)
+    recipe, cfg = tiny_options("a2c", tmp_path, env="CartPole-v1", total_frames=256)
     first = recipe.main(cfg)
     saved = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)
     assert saved["frames"] == first["frames"] and saved["state"]["optimizer"]["state"]
-    _, more = options(
+    _, more = tiny_options(
         "a2c", tmp_path, env="CartPole-v1", total_frames=512, resume=cfg.log_dir / "checkpoint.pt"
     )
     more.log_dir = None
@@ -154,19 +127,19 @@ def test_resume_continues_frames_optimizer_and_log(tmp_path):
 
 
 def test_checkpoints_of_another_recipe_or_shape_are_refused(tmp_path):
-    recipe, cfg = options("a2c", tmp_path, env="CartPole-v1")
+    recipe, cfg = tiny_options("a2c", tmp_path, env="CartPole-v1")
     recipe.main(cfg)
     checkpoint = cfg.log_dir / "checkpoint.pt"
-    ppo, other = options("ppo", tmp_path, env="CartPole-v1", resume=checkpoint)
+    ppo, other = tiny_options("ppo", tmp_path, env="CartPole-v1", resume=checkpoint)
     with pytest.raises(OptionError, match="written by recipe 'a2c', not 'ppo'"):
         ppo.main(other)
-    _, wider = options("a2c", tmp_path, env="CartPole-v1", resume=checkpoint, hidden=(32,))
+    _, wider = tiny_options("a2c", tmp_path, env="CartPole-v1", resume=checkpoint, hidden=(32,))
     with pytest.raises(OptionError, match="its networks do not match these options"):
         recipe.main(wider)
 
 
 def test_dqn_prioritized_memmap_run_keeps_transitions_small(tmp_path):
-    recipe, cfg = options(
+    recipe, cfg = tiny_options(
         "dqn",
         tmp_path,
         env="cartpole-balance",
@@ -243,7 +216,7 @@ def test_help_lists_the_options(name, root, monkeypatch, capsys):
 
 @pytest.mark.parametrize("checkpoint", ["last", "best"])
 def test_a_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path, checkpoint):
-    ppo, cfg = options("ppo", tmp_path, env="cartpole-swingup")
+    ppo, cfg = tiny_options("ppo", tmp_path, env="cartpole-swingup")
     ppo.main(cfg)
     run = load_run(cfg.log_dir, checkpoint=checkpoint)
     file = "checkpoint.pt" if checkpoint == "last" else "best.pt"
@@ -257,11 +230,11 @@ def test_a_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path, checkpoi
 
 
 def test_ppo_anneals_its_learning_rate_on_cartpole_v1_only_by_default(tmp_path):
-    ppo, cfg = options("ppo", tmp_path / "gym", env="CartPole-v1")
+    ppo, cfg = tiny_options("ppo", tmp_path / "gym", env="CartPole-v1")
     assert ppo.main(cfg)["lr_schedule"] == "linear"
     lrs = [v for _, v in logged(cfg.log_dir)["train/lr"]]
     assert lrs[0] <= cfg.lr and lrs == sorted(lrs, reverse=True) and lrs[-1] < lrs[0]
-    ppo, cfg = options("ppo", tmp_path / "maze", env="maze")
+    ppo, cfg = tiny_options("ppo", tmp_path / "maze", env="maze")
     assert ppo.main(cfg)["lr_schedule"] == "constant"
     assert {v for _, v in logged(cfg.log_dir)["train/lr"]} == {cfg.lr}
     with pytest.raises(OptionError, match="--lr-schedule must be one of auto, constant, linear"):
