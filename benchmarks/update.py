@@ -63,13 +63,18 @@ class Options:
 def load_at(revision: str, name: str) -> ModuleType:
     """``rlpipe/<name>.py`` as it was at git ``revision``, imported as a module of its own
     (``losses`` and ``estimators`` import nothing from rlpipe)."""
-    source = subprocess.run(
+    shown = subprocess.run(
         ["git", "show", f"{revision}:rlpipe/{name}.py"],
         cwd=ROOT,
-        check=True,
         capture_output=True,
         text=True,
-    ).stdout
+    )
+    if shown.returncode != 0:
+        raise SystemExit(
+            f"--baseline {revision}: git has no rlpipe/{name}.py there ({shown.stderr.strip()}); "
+            "give a commit of this repository, e.g. HEAD~3 or a hash from git log"
+        )
+    source = shown.stdout
     path = Path(tempfile.mkdtemp()) / f"baseline_{name}.py"
     path.write_text(source)
     spec = importlib.util.spec_from_file_location(f"baseline_{name}", path)

@@ -33,10 +33,15 @@ def base_env(env: EnvBase) -> EnvBase:
     return env
 
 
-def frame(env: EnvBase, index: int = 0, *, height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:
-    """Environment ``index`` of ``env`` as an RGB image ``[height, width, 3]`` (uint8)."""
+def check_size(height: int, width: int) -> None:
+    """A ValueError unless a frame of ``height`` x ``width`` pixels can be drawn (>= 16 each)."""
     if height < 16 or width < 16:
         raise ValueError(f"frames must be at least 16x16 pixels, got {height}x{width}")
+
+
+def frame(env: EnvBase, index: int = 0, *, height: int = HEIGHT, width: int = WIDTH) -> np.ndarray:
+    """Environment ``index`` of ``env`` as an RGB image ``[height, width, 3]`` (uint8)."""
+    check_size(height, width)
     inner = base_env(env)
     if not 0 <= index < inner.batch_size.numel():
         raise IndexError(f"env index {index} out of range for a batch of {inner.batch_size}")

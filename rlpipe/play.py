@@ -34,7 +34,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 import envs
 from envs.maze import MazeEnv
-from envs.render import HEIGHT, WIDTH, base_env, frame
+from envs.render import HEIGHT, WIDTH, base_env, check_size, frame
 from rlpipe.runs import CHECKPOINTS, LoadedRun, load_run
 from rlpipe.video import check_video_path, write_video
 
@@ -130,6 +130,7 @@ def play(
         raise ValueError(f"--max-steps must be >= 1, got {max_steps}")
     if out is not None:
         check_video_path(out)
+        check_size(height, width)
     run = load_run(run_dir, checkpoint=checkpoint)
     overrides: dict[str, Any] = {} if max_steps is None else {"max_steps": max_steps}
     play_seed = int(run.config.get("seed", 0)) + PLAY_SEED_OFFSET if seed is None else seed

@@ -13,11 +13,22 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_update_benchmark_times_both_steps_against_a_baseline(tmp_path, monkeypatch):
+def load_update(monkeypatch):
     spec = importlib.util.spec_from_file_location("bench_update", ROOT / "benchmarks" / "update.py")
     update = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, "bench_update", update)  # its dataclasses look it up
     spec.loader.exec_module(update)
+    return update
+
+
+def test_a_bad_baseline_revision_is_named(monkeypatch):
+    update = load_update(monkeypatch)
+    with pytest.raises(SystemExit, match=r"--baseline no-such-rev: git has no rlpipe/losses\.py"):
+        update.load_at("no-such-rev", "losses")
+
+
+def test_update_benchmark_times_both_steps_against_a_baseline(tmp_path, monkeypatch):
+    update = load_update(monkeypatch)
     results = update.main(update.Options(baseline="HEAD", repeats=2, blocks=1, out_dir=tmp_path))
     assert [r["what"].split(" ")[0] for r in results] == ["A3C", "PPO"]
     for r in results:

@@ -175,6 +175,12 @@ def test_play_help_and_bad_options(capsys, monkeypatch, tmp_path):
     assert "accepted: .gif, .mp4" in capsys.readouterr().err
     assert play_module.main([str(tmp_path), "--episodes", "0"]) == 2
     assert "--episodes must be an int >= 1, got 0" in capsys.readouterr().err
+    assert play_module.main([str(tmp_path), "--max-steps", "0"]) == 2
+    assert "--max-steps must be >= 1, got 0" in capsys.readouterr().err
+    assert play_module.main([str(tmp_path), "--fps", "0"]) == 2
+    assert "--fps must be > 0, got 0.0" in capsys.readouterr().err
+    assert play_module.main([str(tmp_path), "--out", str(tmp_path / "x.gif"), "--height", "8"]) == 2
+    assert "at least 16x16 pixels, got 8x320" in capsys.readouterr().err
 
 
 def test_video_every_records_the_evaluations_and_the_final_policy(tmp_path):
