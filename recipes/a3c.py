@@ -103,8 +103,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
-    """rmsprop (alpha 0.99, eps 1e-5; the paper's shared RMSProp used eps 0.1, untried here:
-    docs/experiments.md), or adam."""
+    """rmsprop (alpha 0.99), or adam."""
+    eps: float = 1e-5
+    """The optimizer's epsilon, added to the root mean square of the gradients it divides by
+    (the paper's shared RMSProp used 0.1: docs/experiments.md)."""
     value_coef: float = 0.5
     """Weight of the critic's squared error."""
     entropy_coef: float = 0.01
@@ -144,7 +146,7 @@ def check(cfg: Options) -> None:
         )
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
     check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
-    for name in ("lr", "max_grad_norm", "reward_scale"):
+    for name in ("lr", "eps", "max_grad_norm", "reward_scale"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
     for name in ("value_coef", "entropy_coef"):
         check_range(name, getattr(cfg, name), low=0.0)
@@ -210,16 +212,16 @@ def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
 def make_optimizer(
     params: list[nn.Parameter], cfg: Options, shared: list[dict[str, torch.Tensor]] | None = None
 ) -> torch.optim.Optimizer:
-    """RMSProp (alpha 0.99, eps 1e-5) or Adam; ``shared`` state if given.
+    """RMSProp (alpha 0.99) or Adam, with ``--eps``; ``shared`` state if given.
 
     With ``shared`` (from ``shared_optimizer_state``), every process that builds the optimizer
     on the shared parameters updates the same statistics and step count, in shared memory.
     """
     optimizer: torch.optim.Optimizer
     if cfg.optimizer == "rmsprop":
-        optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.99, eps=1e-5, foreach=False)
+        optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.99, eps=cfg.eps, foreach=False)
     else:
-        optimizer = torch.optim.Adam(params, lr=cfg.lr, foreach=False)
+        optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.eps, foreach=False)
     if shared is not None:
         for param, state in zip(params, shared, strict=True):
             optimizer.state[param] = state
