@@ -102,6 +102,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
+    lr_at_goal: float = 0.3
+    """Once an evaluation has reached the env's goal (950 on cartpole-balance), the learning rate
+    is this fraction of what the schedule gives, in (0, 1] (1: no change). Full-size RMSProp
+    steps on a policy that already balances threw some runs off it (docs/experiments.md)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99), or adam."""
     eps: float = 1e-5
@@ -146,6 +150,7 @@ def check(cfg: Options) -> None:
         )
     check_range("gamma", cfg.gamma, low=0.0, high=1.0)
     check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
+    check_range("lr_at_goal", cfg.lr_at_goal, low=0.0, high=1.0, low_open=True)
     for name in ("lr", "eps", "max_grad_norm", "reward_scale"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
     for name in ("value_coef", "entropy_coef"):
@@ -228,15 +233,17 @@ def make_optimizer(
     return optimizer
 
 
-def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int) -> None:
+def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int, goal_reached: bool) -> None:
     """The learning rate after ``frames`` frames: ``lr``, times ``1 - frames / total_frames``
     when annealed linearly (Mnih et al. 2016), or times ``remaining / (cooldown total_frames)``
-    once fewer than that many frames remain."""
+    over the cooldown at the end; times ``--lr-at-goal`` once an evaluation reached the goal."""
     lr, remaining = cfg.lr, max(0.0, 1.0 - frames / cfg.total_frames)
     if cfg.lr_schedule == "linear":
         lr *= remaining
     elif cfg.lr_schedule == "cooldown":
         lr *= min(1.0, remaining / cfg.lr_cooldown)
+    if goal_reached:
+        lr *= cfg.lr_at_goal
     for group in optimizer.param_groups:
         group["lr"] = lr
 
@@ -298,17 +305,20 @@ class HogwildShared:
     """What the hogwild learner and workers share, each slot written by one process only, so a
     worker killed at any instruction leaves nothing locked: per-worker frame and update counts
     (``counts[rank] = (frames, updates)``, the learner sums them) and the mean return of the
-    episodes each worker finished last (``returns[rank]``, NaN until it finishes one)."""
+    episodes each worker finished last (``returns[rank]``, NaN until it finishes one); and,
+    written by the learner, whether an evaluation has reached the goal (``goal_reached``)."""
 
     counts: torch.Tensor
     returns: torch.Tensor
+    goal_reached: torch.Tensor
     start_frames: int
 
     @classmethod
-    def create(cls, workers: int, start_frames: int) -> HogwildShared:
+    def create(cls, workers: int, start_frames: int, goal_reached: bool) -> HogwildShared:
         return cls(
             counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
             returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
+            goal_reached=torch.tensor(goal_reached).share_memory_(),
             start_frames=start_frames,
         )
 
@@ -348,7 +358,7 @@ def hogwild_worker(
         update(local, batch, cfg, estimator, loss)
         for global_param, local_param in zip(global_params, local.parameters(), strict=True):
             global_param.grad = local_param.grad
-        set_lr(optimizer, cfg, shared.frames())
+        set_lr(optimizer, cfg, shared.frames(), bool(shared.goal_reached))
         optimizer.step()
         shared.counts[rank, 1] += 1
         shared.counts[rank, 0] += batch.numel()
@@ -461,7 +471,7 @@ def _collect(
             with trainer.time("update"):
                 versions = batch["policy_version"]
                 out, grad_norm = update(model, batch, cfg, estimator, loss)
-                set_lr(optimizer, cfg, trainer.frames)
+                set_lr(optimizer, cfg, trainer.frames, trainer.goal_frames is not None)
                 optimizer.step()
                 model.version.fill_(trainer.updates + 1)
                 if cfg.weight_sync == "push" and not on_ray:
@@ -547,7 +557,7 @@ def _run_hogwild(
 ) -> None:
     """Run the hogwild workers until the budget is spent, restarting any that dies."""
     ctx = worker_context()
-    shared = HogwildShared.create(cfg.workers, trainer.frames)
+    shared = HogwildShared.create(cfg.workers, trainer.frames, trainer.goal_frames is not None)
     stop = ctx.Event()
 
     def spawn(rank: int) -> Any:
@@ -571,6 +581,7 @@ def _run_hogwild(
         model.version.fill_(trainer.updates + updates)
         metrics = {"train/updates": float(trainer.updates + updates)} if trainer.log_due else None
         trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
+        shared.goal_reached.fill_(trainer.goal_frames is not None)
 
     try:
         while trainer.remaining:

@@ -124,6 +124,9 @@ class Trainer:
         modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
         self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
         self.best_return, self.best_frames = -math.inf, -1
+        self.goal_frames: int | None = None
+        """Frames at the first evaluation that reached the env's goal (None until one has)."""
+        self.time_to_goal: float | None = None
         wall = 0.0
         if cfg.resume is not None:
             payload = load_checkpoint(cfg.resume, recipe=recipe, shapes=self.shapes)
@@ -138,6 +141,7 @@ class Trainer:
             self.frames, self.updates = payload["frames"], payload["updates"]
             self.counters.update(payload["counters"])
             self.best_return, self.best_frames = payload.get("best", (-math.inf, -1))
+            self.goal_frames, self.time_to_goal = payload.get("goal_reached", (None, None))
             wall = payload["wall_time_s"]
             set_rng_state(payload["rng"])
         self.run = Run(
@@ -149,7 +153,6 @@ class Trainer:
         self.final_eval: tuple[float, float] | None = None
         self.eval_frames = -1
         self._warned_save = False
-        self.time_to_goal: float | None = None
         self.last_return = math.nan
         self.timers: dict[str, float] = defaultdict(float)
         self.interrupted = False
@@ -279,8 +282,8 @@ class Trainer:
         self.eval_frames = self.frames
         wall = self.run.elapsed()
         goal_met = self.goal is not None and self.eval[0] >= self.goal
-        if self.time_to_goal is None and goal_met:
-            self.time_to_goal = wall
+        if self.goal_frames is None and goal_met:
+            self.goal_frames, self.time_to_goal = self.frames, wall
         self.run.log(self.frames, {**logged, "time/wall_s": wall})
         if self.eval[0] > self.best_return:
             self.best_return, self.best_frames = self.eval[0], self.frames
@@ -331,6 +334,7 @@ class Trainer:
             "updates": self.updates,
             "counters": self.counters,
             "best": (self.best_return, self.best_frames),
+            "goal_reached": (self.goal_frames, self.time_to_goal),
             "eval_return": self.eval[0],
             "wall_time_s": self.run.elapsed(),
             "rng": rng_state(),
@@ -381,6 +385,7 @@ class Trainer:
             "best_eval_frames": self.best_frames if self.best_frames >= 0 else None,
             "goal": self.goal,
             "time_to_goal_s": self.time_to_goal,
+            "frames_to_goal": self.goal_frames,
             "interrupted": self.interrupted,
             **{f"time_{k}_s": v for k, v in self.timers.items()},
             **extra,

@@ -1,6 +1,7 @@
 """recipes/a3c.py: both modes on a tiny budget, shared optimizer, versions, faults and resume."""
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -11,13 +12,14 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlpipe import losses
+from rlpipe import config, losses
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 from tests.conftest import (
     alive,
     force_second_action,
     load_recipe,
+    logged,
     logged_values,
     start_a3c,
     worker_pids,
@@ -149,9 +151,9 @@ def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
     optimizer = torch.optim.RMSprop(model.parameters(), lr=1.0)
     cfg = a3c.Options(**{**TINY, "lr": 1e-3, "total_frames": 1000, "lr_schedule": "linear"})
     for frames, expected in ((0, 1e-3), (250, 7.5e-4), (1000, 0.0), (1200, 0.0)):
-        a3c.set_lr(optimizer, cfg, frames)
+        a3c.set_lr(optimizer, cfg, frames, False)
         assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
-    a3c.set_lr(optimizer, a3c.Options(**{**TINY, "lr": 1e-3}), 250)
+    a3c.set_lr(optimizer, a3c.Options(**{**TINY, "lr": 1e-3}), 250, False)
     assert optimizer.param_groups[0]["lr"] == 1e-3
     a3c.main(a3c.Options(**{**TINY, "lr_schedule": "linear", "log_dir": tmp_path}))
     logged = logged_values(tmp_path)["train/lr"]
@@ -167,8 +169,26 @@ def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
     changes = {"lr": 1.0, "total_frames": 100, "lr_schedule": "cooldown", "lr_cooldown": 0.4}
     cfg = a3c.Options(**{**TINY, **changes})
     for frames, expected in ((0, 1.0), (60, 1.0), (70, 0.75), (90, 0.25), (100, 0.0)):
-        a3c.set_lr(optimizer, cfg, frames)
+        a3c.set_lr(optimizer, cfg, frames, False)
         assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+
+
+def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(tmp_path, monkeypatch):
+    optimizer = torch.optim.RMSprop(torch.nn.Linear(2, 1).parameters(), lr=1.0)
+    changes = {"lr": 1.0, "total_frames": 100, "lr_cooldown": 0.4, "lr_at_goal": 0.3}
+    cfg = a3c.Options(**{**TINY, **changes})
+    for frames, reached, expected in ((10, False, 1.0), (10, True, 0.3), (90, True, 0.075)):
+        a3c.set_lr(optimizer, cfg, frames, reached)
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+    monkeypatch.setitem(config.GOALS, "cartpole-balance", -math.inf)
+    summary = a3c.main(a3c.Options(**{**TINY, "lr_schedule": "constant", "log_dir": tmp_path}))
+    rows = logged(tmp_path)
+    first_eval = rows["eval/return_mean"][0][0]
+    lrs = rows["train/lr"]
+    assert summary["frames_to_goal"] == first_eval
+    assert all(lr == TINY_LR for frames, lr in lrs if frames <= first_eval)
+    after = [lr for frames, lr in lrs if frames > first_eval]
+    assert after and all(lr == pytest.approx(0.3 * TINY_LR) for lr in after)
 
 
 def test_workers_get_distinct_seeds():
