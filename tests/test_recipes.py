@@ -39,6 +39,7 @@ SUMMARY_KEYS = {
     "best_eval_frames",
     "goal",
     "time_to_goal_s",
+    "frames_to_goal",
     "interrupted",
 }
 """What every learning recipe's summary holds, A3C's included (tests/test_a3c.py)."""

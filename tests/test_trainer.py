@@ -119,15 +119,21 @@ def test_a_failed_checkpoint_write_keeps_the_previous_file_and_warns_once(
     assert capsys.readouterr().err.count("could not write") == 1
 
 
-def test_resume_restores_counters_and_best_and_refuses_other_tags(tmp_path, scripted):
+def test_resume_restores_counters_best_and_goal_and_refuses_other_tags(
+    tmp_path, scripted, monkeypatch
+):
+    monkeypatch.setitem(config.GOALS, "maze", 7.0)
     scripted([5.0, 8.0, 8.0])
     first = make_trainer(options(tmp_path, total_frames=20), tags={"mode": "hogwild"})
     first.step(None, frames=12)
+    assert first.goal_frames is None
     first.step(None, frames=12)
+    assert first.goal_frames == 24 and first.time_to_goal is not None
     first.save()
     path = tmp_path / "checkpoint.pt"
     resumed = make_trainer(options(tmp_path, resume=path), tags={"mode": "hogwild"})
     assert (resumed.frames, resumed.best_return, resumed.best_frames) == (24, 8.0, 24)
+    assert (resumed.goal_frames, resumed.time_to_goal) == (24, first.time_to_goal)
     with pytest.raises(OptionError, match="written with mode 'hogwild', not 'collector'"):
         make_trainer(options(tmp_path, resume=path), tags={"mode": "collector"})
 
