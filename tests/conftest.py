@@ -1,7 +1,5 @@
-import contextlib
 import importlib
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -12,6 +10,12 @@ from typing import Any
 
 import pytest
 import torch
+
+from rlpipe.processes import (
+    group_members,
+    kill_group,
+    start_group,
+)
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -102,36 +106,12 @@ _GROUPS: list[int] = []
 """Process groups started by the tests (each ``spawn`` starts one, led by its process)."""
 
 
-def _default_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
 def spawn(command: list[str], **kwargs: Any) -> subprocess.Popen:
-    """``subprocess.Popen(command)`` in a process group of its own, with SIGINT at its default
-    (a shell that runs pytest in the background leaves it ignored, and then Python installs no
-    KeyboardInterrupt handler). Every test's teardown kills the group, whatever the outcome."""
-    process = subprocess.Popen(
-        command, start_new_session=True, preexec_fn=_default_sigint, **kwargs
-    )
+    """``rlpipe.processes.start_group(command)``, remembered: every test's teardown kills the
+    group, whatever the outcome."""
+    process = start_group(command, **kwargs)
     _GROUPS.append(process.pid)
     return process
-
-
-def _group_members(pgid: int) -> list[int]:
-    members = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError, IndexError):
-            continue
-        if fields[0] != "Z" and int(fields[2]) == pgid:
-            members.append(int(stat.parent.name))
-    return members
-
-
-def _kill_group(pgid: int) -> None:
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(pgid, signal.SIGKILL)
 
 
 @pytest.fixture(autouse=True)
@@ -139,52 +119,19 @@ def _end_started_processes():
     first = len(_GROUPS)
     yield
     for pgid in _GROUPS[first:]:
-        _kill_group(pgid)
+        kill_group(pgid)
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     """Fail the run if a process a test started outlived its test's teardown."""
     time.sleep(0.5)
-    left = {pgid: _group_members(pgid) for pgid in _GROUPS}
+    left = {pgid: group_members(pgid) for pgid in _GROUPS}
     left = {pgid: pids for pgid, pids in left.items() if pids}
     for pgid in left:
-        _kill_group(pgid)
+        kill_group(pgid)
     if left:
         print(f"\nprocesses started by tests were still running: {left}")
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
-
-
-def child_pids(pid: int) -> list[int]:
-    """The direct children of process ``pid`` (none once it has ended)."""
-    try:
-        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except FileNotFoundError:
-        return []
-
-
-def alive(pid: int) -> bool:
-    """Whether process ``pid`` exists and is not a zombie."""
-    stat = Path(f"/proc/{pid}/stat")
-    try:
-        return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-
-
-def worker_pids(pid: int) -> list[int]:
-    """The multiprocessing workers of process ``pid``: its spawned children, or the children of
-    its forkserver (``rlpipe.collectors.worker_context``)."""
-    found = []
-    for child in child_pids(pid):
-        try:
-            cmdline = Path(f"/proc/{child}/cmdline").read_text()
-        except FileNotFoundError:
-            continue
-        if "multiprocessing.forkserver" in cmdline:
-            found.extend(child_pids(child))
-        elif "spawn_main" in cmdline:
-            found.append(child)
-    return found
 
 
 def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -> subprocess.Popen:

@@ -15,14 +15,13 @@ import torch
 from rlpipe import config, losses
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
+from rlpipe.processes import alive, worker_pids
 from tests.conftest import (
-    alive,
     force_second_action,
     load_recipe,
     logged,
     logged_values,
     start_a3c,
-    worker_pids,
 )
 from tests.test_recipes import SUMMARY_KEYS
 

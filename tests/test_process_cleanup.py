@@ -4,7 +4,8 @@ import subprocess
 import sys
 import time
 
-from tests.conftest import alive, child_pids, spawn
+from rlpipe.processes import alive, child_pids
+from tests.conftest import spawn
 
 STARTED: list[int] = []
 
