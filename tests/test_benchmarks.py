@@ -57,3 +57,19 @@ def test_every_benchmark_starts(name, monkeypatch, capsys):
 def test_every_benchmark_is_listed():
     scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py") if not p.stem.startswith("_")}
     assert scripts == set(BENCHMARKS)
+
+
+def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path):
+    spec = importlib.util.spec_from_file_location("bench_faults", ROOT / "benchmarks" / "faults.py")
+    faults = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(faults)
+    path = tmp_path / "metrics.csv"
+    tail = faults.MetricsTail(path)
+    assert tail.update() == (0, float("-inf"))
+    path.write_text("frames,wall_time_s,key,value\n128,1.0,loss/policy,0.5\n256,2.0,eval/ret")
+    assert tail.update() == (128, float("-inf")), "a line still being written is not read"
+    with open(path, "a") as handle:
+        handle.write(
+            "urn_mean,612.5\n512,3.0,eval/return_mean,951.0\n640,4.0,eval/return_mean,3.0\n"
+        )
+    assert tail.update() == (640, 951.0)

@@ -1,0 +1,311 @@
+"""Fault benchmark: the default A3C run while its workers are killed, then stopped by SIGINT.
+
+    python benchmarks/faults.py                       # 10 runs of each mode
+    python benchmarks/faults.py --mode hogwild --runs 3
+    python benchmarks/faults.py --runs 2 -- --workers 4
+
+Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000`` (plus the options
+after ``--``) in a process group of its own, with SIGINT at its default. Every ``--kill-every``
+seconds (5) a killer SIGKILLs one of its worker processes, chosen at random; once an evaluation
+has reached 950 and at least ``--min-kills`` (6) kills are done, it sends SIGINT at a random
+moment within the next ``--kill-every`` seconds. ``--max-restarts`` is raised from its default 3
+so that the kills do not end the run.
+
+A run passes when:
+- it kept going after every kill (frames were logged after the kill's moment),
+- an evaluation reached 950,
+- it exited with status 0 within ``--stop-within`` seconds (10) of the SIGINT,
+- its ``checkpoint.pt`` loads (``rlpipe.runs.load_run``) and its ``summary.json`` says
+  ``interrupted``,
+- no process of its group, worker or forkserver, is left once it has exited.
+
+Writes ``benchmarks/results/faults.md`` and ``.json``, anew after every run. Runs of both modes
+alternate, so a change of the machine's load during the benchmark falls on both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import platform
+import random
+import shlex
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(ROOT))
+
+from rlpipe.config import GOALS  # noqa: E402
+from rlpipe.processes import alive, group_members, kill_group, start_group, worker_pids  # noqa: E402
+from rlpipe.trainer import raise_interrupt  # noqa: E402
+
+GOAL = GOALS["cartpole-balance"]
+MODES = ("collector", "hogwild")
+
+
+class MetricsTail:
+    """A run's ``metrics.csv`` read as it grows: the last logged frame count and the best
+    evaluation so far, from the lines added since the last call (so polling stays cheap)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.offset = path, 0
+        self.frames, self.best = 0, -math.inf
+
+    def update(self) -> tuple[int, float]:
+        try:
+            with open(self.path) as handle:
+                handle.seek(self.offset)
+                chunk = handle.read()
+        except FileNotFoundError:
+            return self.frames, self.best
+        complete = chunk[: chunk.rfind("\n") + 1]
+        self.offset += len(complete.encode())
+        for line in complete.splitlines():
+            fields = line.split(",")
+            if len(fields) != 4 or not fields[0].isdigit():
+                continue
+            self.frames = max(self.frames, int(fields[0]))
+            if fields[2] == "eval/return_mean":
+                self.best = max(self.best, float(fields[3]))
+        return self.frames, self.best
+
+
+def loadable(run_dir: Path) -> str:
+    """ "" if the run's checkpoint loads with ``rlpipe.runs.load_run``, else why not."""
+    from rlpipe.runs import load_run
+
+    try:
+        load_run(run_dir)
+    except Exception as error:  # any failure to load is the finding
+        return f"{type(error).__name__}: {error}"
+    return ""
+
+
+def fault_run(
+    mode: str,
+    seed: int,
+    run_dir: Path,
+    extra: list[str],
+    *,
+    kill_every: float,
+    min_kills: int,
+    stop_within: float,
+    timeout: float,
+    rng: random.Random,
+) -> dict[str, Any]:
+    """One run of ``recipes/a3c.py`` under the killer; what happened, and whether it passed."""
+    command = [
+        sys.executable,
+        str(ROOT / "recipes" / "a3c.py"),
+        *("--mode", mode, "--seed", str(seed), "--max-restarts", "1000"),
+        *("--log-dir", str(run_dir), "--no-progress", *extra),
+    ]
+    log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
+    process = start_group(command, stdout=log, stderr=log)
+    start = time.monotonic()
+    tail = MetricsTail(run_dir / "metrics.csv")
+    kills: list[dict[str, Any]] = []
+    seen: set[int] = set()
+    reached_at: float | None = None
+    sigint_at: float | None = None
+    next_kill = start + kill_every
+    stopped_s: float | None = None
+    failures: list[str] = []
+    try:
+        while process.poll() is None:
+            now = time.monotonic()
+            if now - start > timeout:
+                failures.append(f"still running after {timeout:.0f} s")
+                break
+            workers = worker_pids(process.pid)
+            seen.update(workers)
+            frames, best = tail.update()
+            if reached_at is None and best >= GOAL:
+                reached_at = now
+            if sigint_at is None and reached_at is not None and len(kills) >= min_kills:
+                sigint_at = now + rng.uniform(0.0, kill_every)
+            if sigint_at is not None and now >= sigint_at:
+                process.send_signal(signal.SIGINT)
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    process.wait(timeout=stop_within + 20)
+                if process.poll() is not None:
+                    stopped_s = time.monotonic() - now
+                break
+            if now >= next_kill and workers:
+                victim = rng.choice(workers)
+                os.kill(victim, signal.SIGKILL)
+                kills.append({"at_s": round(now - start, 2), "pid": victim, "frames": frames})
+                next_kill = now + kill_every
+            time.sleep(0.1)
+    finally:
+        code = process.poll()
+        if code is None:
+            kill_group(process.pid)
+            process.wait()
+        log.close()
+    time.sleep(0.5)
+    left = sorted({*group_members(process.pid), *(pid for pid in seen if alive(pid))})
+    kill_group(process.pid)
+    frames, best = tail.update()
+    after = [kill["frames"] for kill in kills[1:]] + [frames]
+    kept_going = all(later > kill["frames"] for kill, later in zip(kills, after, strict=True))
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    checkpoint_error = loadable(run_dir) if (run_dir / "checkpoint.pt").is_file() else "missing"
+    if len(kills) < min_kills:
+        failures.append(f"only {len(kills)} kills")
+    if not kept_going:
+        failures.append("no frames after a kill")
+    if reached_at is None:
+        failures.append(f"never reached {GOAL:.0f}")
+    if sigint_at is None:
+        failures.append(f"ended (exit {code}) before the SIGINT")
+    elif stopped_s is None or stopped_s > stop_within or code != 0:
+        failures.append(f"SIGINT: exit {code} after {stopped_s} s")
+    if checkpoint_error:
+        failures.append(f"checkpoint: {checkpoint_error}")
+    if not summary.get("interrupted"):
+        failures.append("summary.json missing or not interrupted")
+    if left:
+        failures.append(f"processes left: {left}")
+    return {
+        "mode": mode,
+        "seed": seed,
+        "kills": len(kills),
+        "worker_restarts": summary.get("worker_restarts"),
+        "frames": frames,
+        "best_eval_return": best if math.isfinite(best) else None,
+        "time_to_goal_s": None if reached_at is None else round(reached_at - start, 1),
+        "stop_s": None if stopped_s is None else round(stopped_s, 2),
+        "returncode": code,
+        "passed": not failures,
+        "failures": failures,
+    }
+
+
+def markdown(result: dict[str, Any]) -> str:
+    lines = [
+        "# Fault benchmark: A3C under worker kills, then SIGINT",
+        "",
+        f"`{result['command']}` on {result['machine']}, {result['date']}. A worker SIGKILLed "
+        f"every {result['kill_every_s']:g} s, SIGINT once an evaluation reached {GOAL:.0f} "
+        f"and at least {result['min_kills']} kills were done.",
+        "",
+        "| mode | runs | passed |",
+        "| --- | --- | --- |",
+    ]
+    for mode in MODES:
+        runs = [r for r in result["records"] if r["mode"] == mode]
+        if runs:
+            lines.append(
+                f"| {mode} | {len(runs)} | {sum(r['passed'] for r in runs)} / {len(runs)} |"
+            )
+    lines += [
+        "",
+        "| mode | seed | kills | restarts | frames | best eval | goal at s | stopped in s | exit "
+        "| passed | why not |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in result["records"]:
+        best = "-" if r["best_eval_return"] is None else f"{r['best_eval_return']:.1f}"
+        lines.append(
+            f"| {r['mode']} | {r['seed']} | {r['kills']} | {r['worker_restarts']} | "
+            f"{r['frames']:,} | {best} | {r['time_to_goal_s']} | {r['stop_s']} | "
+            f"{r['returncode']} | {'yes' if r['passed'] else 'no'} | {'; '.join(r['failures'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    given = list(argv)
+    extra: list[str] = []
+    if "--" in argv:
+        split = argv.index("--")
+        argv, extra = argv[:split], argv[split + 1 :]
+    parser = argparse.ArgumentParser(
+        prog="python benchmarks/faults.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--mode", choices=(*MODES, "both"), default="both", help="A3C's mode")
+    parser.add_argument("--runs", type=int, default=10, help="runs per mode (default 10)")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
+    parser.add_argument("--kill-every", type=float, default=5.0, help="seconds between kills")
+    parser.add_argument("--min-kills", type=int, default=6, help="kills before the SIGINT")
+    parser.add_argument(
+        "--stop-within", type=float, default=10.0, help="seconds a run may take to stop"
+    )
+    parser.add_argument(
+        "--timeout", type=float, default=900.0, help="seconds before a run is killed as hung"
+    )
+    parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
+    parser.add_argument("--runs-dir", type=Path, default=None, help="keep the run directories here")
+    args = parser.parse_args(argv)
+    for name in ("runs", "min_kills"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    for name in ("kill_every", "stop_within", "timeout"):
+        if getattr(args, name) <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    modes = MODES if args.mode == "both" else (args.mode,)
+    records: list[dict[str, Any]] = []
+    result: dict[str, Any] = {
+        "command": shlex.join(["python", "benchmarks/faults.py", *given]),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "date": time.strftime("%Y-%m-%d"),
+        "kill_every_s": args.kill_every,
+        "min_kills": args.min_kills,
+        "stop_within_s": args.stop_within,
+        "records": records,
+    }
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+
+    def write() -> str:
+        text = markdown(result)
+        (args.out_dir / "faults.md").write_text(text)
+        (args.out_dir / "faults.json").write_text(json.dumps(result, indent=2))
+        return text
+
+    signal.signal(signal.SIGTERM, raise_interrupt)
+    rng = random.Random(0)
+    with tempfile.TemporaryDirectory(prefix="rlpipe-faults-") as scratch:
+        if args.runs_dir is not None:
+            args.runs_dir.mkdir(parents=True, exist_ok=True)
+            scratch = str(args.runs_dir)
+        for seed in range(args.first_seed, args.first_seed + args.runs):
+            for mode in modes:
+                run_dir = Path(scratch) / f"{mode}-seed{seed}"
+                record = fault_run(
+                    mode,
+                    seed,
+                    run_dir,
+                    extra,
+                    kill_every=args.kill_every,
+                    min_kills=args.min_kills,
+                    stop_within=args.stop_within,
+                    timeout=args.timeout,
+                    rng=rng,
+                )
+                records.append(record)
+                write()
+                verdict = (
+                    "passed" if record["passed"] else "failed: " + "; ".join(record["failures"])
+                )
+                print(f"{mode} seed {seed}: {record['kills']} kills, {verdict}", flush=True)
+    print(write())
+    return 0 if all(r["passed"] for r in records) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
