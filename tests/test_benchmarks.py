@@ -41,7 +41,7 @@ def test_update_benchmark_times_both_steps_against_a_baseline(tmp_path, monkeypa
     assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 2
 
 
-BENCHMARKS = ["a3c", "distributed", "learning", "seeds", "throughput", "update"]
+BENCHMARKS = ["a3c", "distributed", "faults", "learning", "seeds", "throughput", "update"]
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
