@@ -10,6 +10,7 @@ turn options into TorchRL envs; ``env_spec`` is what a run writes to ``env.json`
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal, TypeVar
@@ -57,8 +58,10 @@ class CommonOptions:
     final_eval_episodes: int = 20
     """Episodes of the final evaluation of the policy the run ends with (more than the periodic
     ones, so the number a run reports is firm)."""
-    logger: Literal["csv", "tensorboard"] = "csv"
-    """Where metrics go: metrics.csv, or TensorBoard event files (pip install tensorboard)."""
+    logger: Literal["csv", "tensorboard", "wandb", "mlflow"] = "csv"
+    """metrics.csv is always written (python -m rlpipe.plot reads it); tensorboard, wandb and
+    mlflow also send every metric to TorchRL's logger of that name (pip install tensorboard,
+    wandb or mlflow; TensorBoard and MLflow write under the run directory)."""
     no_progress: bool = False
     """Hide the progress bar (it is hidden anyway when stderr is not a terminal)."""
     resume: Path | None = None
@@ -118,13 +121,10 @@ def check_common(cfg: CommonOptions) -> None:
         raise OptionError(f"--device {cfg.device}: CUDA is not available on this machine")
     if cfg.resume is not None and not cfg.resume.is_file():
         raise OptionError(f"--resume {str(cfg.resume)!r}: no such file")
-    if cfg.logger == "tensorboard":
-        try:
-            import tensorboard  # noqa: F401
-        except ImportError:
-            raise OptionError(
-                "--logger tensorboard needs the tensorboard package: pip install tensorboard"
-            ) from None
+    if cfg.logger != "csv" and importlib.util.find_spec(cfg.logger) is None:
+        raise OptionError(
+            f"--logger {cfg.logger} needs the {cfg.logger} package: pip install {cfg.logger}"
+        )
 
 
 @dataclass

@@ -1,9 +1,15 @@
 """A run's directory: ``config.json``, the metrics log, the progress bar and ``summary.json``.
 
 A run directory holds ``config.json`` (the options), ``metrics.csv`` (long format: one row per
-``frames, wall_time_s, key, value``, readable by ``python -m rlpipe.plot``; or TensorBoard event
-files with ``--logger tensorboard``), ``checkpoint.pt`` (the last state), ``best.pt`` (the state
-of the best evaluation) and ``summary.json``.
+``frames, wall_time_s, key, value``, readable by ``python -m rlpipe.plot``), ``checkpoint.pt``
+(the last state), ``best.pt`` (the state of the best evaluation) and ``summary.json``. With
+``--logger tensorboard|wandb|mlflow`` every metric also goes to TorchRL's logger of that name
+(``torchrl.record.loggers``): TensorBoard's event files in ``tensorboard/``, MLflow's store in
+``mlruns/``, a W&B run named after the directory.
+
+metrics.csv is rlpipe's own, not TorchRL's ``CSVLogger``: that one writes a file per metric of
+``step, value`` rows, without the wall time that ``python -m rlpipe.plot --x wall_time_s`` and
+the seed benchmark's time to goal read (``tests/test_plot.py`` shows its layout).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from torchrl.record.loggers import Logger, MLFlowLogger, TensorboardLogger, WandbLogger
 from tqdm import tqdm
 
 from rlpipe.config import CommonOptions
@@ -51,19 +58,13 @@ class Run:
         config = {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()}
         (self.dir / "config.json").write_text(json.dumps({"recipe": recipe, **config}, indent=2))
         self.start = time.perf_counter() - start_wall_s
-        self._csv_file = None
-        self._writer: Any = None
-        if cfg.logger == "csv":
-            path = self.dir / "metrics.csv"
-            fresh = not path.exists() or cfg.resume is None
-            self._csv_file = path.open("w" if fresh else "a", newline="")
-            self._csv = csv.writer(self._csv_file)
-            if fresh:
-                self._csv.writerow(["frames", "wall_time_s", "key", "value"])
-        else:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._writer = SummaryWriter(str(self.dir))
+        path = self.dir / "metrics.csv"
+        fresh = not path.exists() or cfg.resume is None
+        self._csv_file = path.open("w" if fresh else "a", newline="")
+        self._csv = csv.writer(self._csv_file)
+        if fresh:
+            self._csv.writerow(["frames", "wall_time_s", "key", "value"])
+        self.logger = torchrl_logger(cfg.logger, self.dir)
         show = not cfg.no_progress and sys.stderr.isatty()
         self.bar = tqdm(
             total=total, initial=start_frames, unit="frames", disable=not show, dynamic_ncols=True
@@ -78,12 +79,10 @@ class Run:
         for key, value in metrics.items():
             value = float(value)
             self.latest[key] = value
-            if self._csv_file is not None:
-                self._csv.writerow([frames, f"{wall:.3f}", key, repr(value)])
-            else:
-                self._writer.add_scalar(key, value, frames)
-        if self._csv_file is not None:
-            self._csv_file.flush()
+            self._csv.writerow([frames, f"{wall:.3f}", key, repr(value)])
+            if self.logger is not None:
+                self.logger.log_scalar(key, value, step=frames)
+        self._csv_file.flush()
 
     def progress(self, frames: int, **postfix: float) -> None:
         self.bar.update(frames - self.bar.n)
@@ -94,8 +93,22 @@ class Run:
         self.bar.close()
         summary = {"algorithm": self.recipe, **summary, "log_dir": str(self.dir)}
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        if self._csv_file is not None:
-            self._csv_file.close()
-        if self._writer is not None:
-            self._writer.close()
+        self._csv_file.close()
+        if self.logger is not None:
+            self.logger.close()
         return summary
+
+
+def torchrl_logger(kind: str, run_dir: Path) -> Logger | None:
+    """TorchRL's logger of ``kind`` (``tensorboard``, ``wandb``, ``mlflow``) for a run
+    directory, or None for ``csv`` (metrics.csv alone)."""
+    if kind == "csv":
+        return None
+    name = run_dir.resolve().name
+    if kind == "tensorboard":
+        return TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir))
+    if kind == "wandb":
+        return WandbLogger(exp_name=name, save_dir=str(run_dir))
+    if kind == "mlflow":
+        return MLFlowLogger(exp_name=name, tracking_uri=(run_dir / "mlruns").resolve().as_uri())
+    raise ValueError(f"logger must be csv, tensorboard, wandb or mlflow, got {kind!r}")

@@ -310,7 +310,8 @@ def test_sigterm_checkpoints_summarises_and_leaves_no_worker(mode, tmp_path):
     _stop_and_check(_start(tmp_path, "--mode", mode), signal.SIGTERM, tmp_path)
 
 
-def test_tensorboard_logger_without_the_package_is_named(monkeypatch):
-    monkeypatch.setitem(sys.modules, "tensorboard", None)
-    with pytest.raises(OptionError, match="pip install tensorboard"):
-        a3c.main(a3c.Options(logger="tensorboard", **TINY))
+@pytest.mark.parametrize("logger", ["tensorboard", "wandb", "mlflow"])
+def test_a_logger_without_its_package_is_named(logger, monkeypatch):
+    monkeypatch.setitem(sys.modules, logger, None)
+    with pytest.raises(OptionError, match=f"--logger {logger} needs .* pip install {logger}"):
+        a3c.main(a3c.Options(logger=logger, **TINY))

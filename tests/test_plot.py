@@ -41,3 +41,43 @@ def test_the_best_evaluation_is_marked(tmp_path):
     a = _run(tmp_path, "a", rows)
     assert best_evaluation(read_metrics(a)) == (200.0, 2.0, 30.0)
     assert best_evaluation({"train/episode_return": [(1.0, 1.0, 5.0)]}) is None
+
+
+def test_torchrl_csv_logger_keeps_no_wall_time_so_metrics_csv_is_ours(tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    logger = CSVLogger(exp_name="run", log_dir=str(tmp_path))
+    logger.log_scalar("eval/return_mean", 3.5, step=128)
+    logger.close()
+    files = [p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*") if p.is_file()]
+    assert files == ["run/scalars/eval/return_mean.csv"]
+    assert (tmp_path / files[0]).read_text().split() == ["128,3.5"], "step and value only"
+
+
+def test_a_torchrl_logger_gets_every_metric_beside_metrics_csv(tmp_path, monkeypatch):
+    from rlpipe import config, logs
+
+    seen = []
+
+    class Recording:
+        def __init__(self, exp_name, log_dir):
+            seen.append(("created", exp_name, log_dir))
+
+        def log_scalar(self, name, value, step=None):
+            seen.append((name, value, step))
+
+        def close(self):
+            seen.append(("closed",))
+
+    monkeypatch.setattr(logs, "TensorboardLogger", Recording)
+    cfg = config.CommonOptions(env="maze", logger="tensorboard", log_dir=tmp_path)
+    run = logs.Run("test", cfg, total=10)
+    run.log(128, {"loss/policy": 0.5, "eval/return_mean": 3.0})
+    run.finish({})
+    assert seen == [
+        ("created", "tensorboard", str(tmp_path)),
+        ("loss/policy", 0.5, 128),
+        ("eval/return_mean", 3.0, 128),
+        ("closed",),
+    ]
+    assert [v for _, _, v in read_metrics(tmp_path)["eval/return_mean"]] == [3.0]
