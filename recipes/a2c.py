@@ -31,8 +31,10 @@ from rlpipe.collectors import (
     make_collector,
 )
 from rlpipe.config import (
+    ActorCriticOptions,
     EnvOptions,
     budget_help,
+    check_actor_critic,
     check_env_options,
     make_envs,
     whole_batches,
@@ -40,7 +42,7 @@ from rlpipe.config import (
 )
 from rlpipe.estimators import NStepEstimator, gae
 from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.options import check_positive, check_range, cli
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a2c"
@@ -56,7 +58,7 @@ BUDGETS = {
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
+class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     num_envs: int = 16
@@ -65,37 +67,23 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     """Steps per env per update: the n of the n-step targets."""
     targets: Literal["nstep", "gae"] = "nstep"
     """nstep: A3C's n-step returns; gae: generalised advantage estimation (--lmbda)."""
-    gamma: float = 0.99
-    """Discount factor in [0, 1]."""
     lmbda: float = 0.95
     """GAE's lambda in [0, 1] (--targets gae only)."""
     lr: float = 2e-3
     """Learning rate."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99, eps 1e-5, as a3c.py's) or adam."""
-    value_coef: float = 0.5
-    """Weight of the critic's squared error."""
     entropy_coef: float = 0.01
     """Weight of the entropy bonus (0.01, as a3c.py: without it seeds 0 and 2 of
     cartpole-balance stalled at 543 and 575; with it they reached 950: docs/experiments.md)."""
-    max_grad_norm: float = 0.5
-    """Clip each update's gradient to this global norm."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of the actor and of the critic."""
 
 
 def check(cfg: Options) -> None:
     check_backend(cfg)
     check_env_options(cfg)
     check_positive(cfg, "num_envs", "t_max")
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_actor_critic(cfg)
     check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
-    for name in ("lr", "max_grad_norm"):
-        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
-    for name in ("value_coef", "entropy_coef"):
-        check_range(name, getattr(cfg, name), low=0.0)
-    if not cfg.hidden or min(cfg.hidden) < 1:
-        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
 
 
 def make_optimizer(params: Any, kind: str, lr: float) -> torch.optim.Optimizer:

@@ -56,17 +56,25 @@ from rlpipe.collectors import (
     worker_context,
     worker_seed,
 )
-from rlpipe.config import EnvOptions, action_repeat, check_env_options, env_kwargs, whole_batches
+from rlpipe.config import (
+    ActorCriticOptions,
+    EnvOptions,
+    action_repeat,
+    check_actor_critic,
+    check_env_options,
+    env_kwargs,
+    whole_batches,
+)
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_literals, check_range, cli
+from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a3c"
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions):
+class Options(EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     default_action_repeat: ClassVar[int] = 2
     """On the cart-pole tasks each action holds for 2 control steps (20 ms): in sweeps here that
     halved the frames to eval >= 950 (its 10 ms steps make a 100-step horizon of gamma 0.99
@@ -87,8 +95,6 @@ class Options(EnvOptions, CollectorBackendOptions):
     default run stalled or fell back on more seeds, docs/experiments.md)."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
-    gamma: float = 0.99
-    """Discount factor in [0, 1]."""
     reward_scale: float = 0.1
     """The learner multiplies rewards by this before forming returns, so the critic fits values
     of 10-20 instead of 100-200 (cart-pole: up to 1 per control step, 2 per step with the action
@@ -111,16 +117,10 @@ class Options(EnvOptions, CollectorBackendOptions):
     eps: float = 1e-5
     """The optimizer's epsilon, added to the root mean square of the gradients it divides by
     (the paper's shared RMSProp used 0.1: docs/experiments.md)."""
-    value_coef: float = 0.5
-    """Weight of the critic's squared error."""
     entropy_coef: float = 0.01
     """Weight of the entropy bonus (0.01 as in the paper: without it the policy's entropy fell
     to ~0.1 within 25k frames and 1 seed of 10 stalled, 2 of 5 with a core busy;
     docs/experiments.md)."""
-    max_grad_norm: float = 0.5
-    """Clip each update's gradient to this global norm."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of the actor and of the critic."""
     max_restarts: int = 3
     """How many times a dead worker is replaced before the run stops with an error (logged as
     train/worker_restarts; hogwild restarts the worker, collector mode starts a new collector
@@ -148,20 +148,14 @@ def check(cfg: Options) -> None:
             "--collector-backend ray applies to --mode collector: hogwild workers share "
             "memory with the learner, so they run on this machine"
         )
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_actor_critic(cfg)
     check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
     check_range("lr_at_goal", cfg.lr_at_goal, low=0.0, high=1.0, low_open=True)
-    for name in ("lr", "eps", "max_grad_norm", "reward_scale"):
+    for name in ("eps", "reward_scale"):
         check_range(name, getattr(cfg, name), low=0.0, low_open=True)
-    for name in ("value_coef", "entropy_coef"):
-        check_range(name, getattr(cfg, name), low=0.0)
-    for name in ("workers", "envs_per_worker", "t_max"):
-        if getattr(cfg, name) < 1:
-            raise OptionError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    check_positive(cfg, "workers", "envs_per_worker", "t_max")
     if cfg.max_restarts < 0:
         raise OptionError(f"--max-restarts must be >= 0, got {cfg.max_restarts}")
-    if not cfg.hidden or min(cfg.hidden) < 1:
-        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
 
 
 # ---- environment and model ---------------------------------------------------------------------

@@ -49,8 +49,10 @@ from rlpipe.collectors import (
 )
 from rlpipe.config import (
     EnvOptions,
+    LearnerOptions,
     budget_help,
     check_env_options,
+    check_learner,
     make_envs,
     whole_batches,
     with_budget,
@@ -80,7 +82,7 @@ STORED_KEYS = (
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
+class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOptions):
     eval_every: int = 20_000
     """Evaluate the greedy policy every this many frames."""
     num_envs: int = 8
@@ -102,8 +104,6 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     """Importance-weight exponent (1: full correction)."""
     learning_starts: int = 1_000
     """Frames collected before the first gradient step."""
-    gamma: float = 0.99
-    """Discount factor in [0, 1]."""
     lr: float = 2.3e-3
     """Adam's learning rate."""
     target_period: int = 128
@@ -151,15 +151,12 @@ def check(cfg: Options) -> None:
         raise OptionError(
             f"--batch-size {cfg.batch_size} cannot exceed --buffer-size {cfg.buffer_size}"
         )
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
-    for name in ("lr", "max_grad_norm"):
-        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
+    check_learner(cfg)
+    check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
     for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
         check_range(name, getattr(cfg, name), low=0.0, high=1.0)
     if cfg.tau is not None:
         check_range("tau", cfg.tau, low=0.0, high=1.0, low_open=True)
-    if not cfg.hidden or min(cfg.hidden) < 1:
-        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
 
 
 def make_buffer(cfg: Options, run_dir: Path) -> TensorDictReplayBuffer:

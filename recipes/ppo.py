@@ -35,8 +35,10 @@ from rlpipe.collectors import (
     make_collector,
 )
 from rlpipe.config import (
+    ActorCriticOptions,
     EnvOptions,
     budget_help,
+    check_actor_critic,
     check_env_options,
     make_envs,
     whole_batches,
@@ -61,7 +63,7 @@ BUDGETS = {
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
+class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     variant: Literal["clip", "kl"] = "clip"
@@ -74,8 +76,6 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     """Passes over each batch."""
     minibatch_size: int = 256
     """Frames per gradient step; must divide the batch."""
-    gamma: float = 0.99
-    """Discount factor in [0, 1]."""
     lmbda: float = 0.95
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
@@ -90,16 +90,8 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption):
     """Initial KL penalty weight (--variant kl)."""
     target_kl: float = 0.01
     """KL the penalty's weight is adapted towards (--variant kl)."""
-    value_coef: float = 0.5
-    """Weight of the critic's squared error."""
-    entropy_coef: float = 0.0
-    """Weight of the entropy bonus."""
-    max_grad_norm: float = 0.5
-    """Clip each gradient step to this global norm."""
     normalize_advantage: bool = True
     """Standardise the advantages of each batch (mean 0, std 1)."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of the actor and of the critic."""
     discrete_actions: int | None = None
     """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5;
     on cartpole-balance 3 of 3 seeds reached 950 with 5 levels, 1 of 3 with 3); 0: the
@@ -116,15 +108,11 @@ def check(cfg: Options) -> None:
             f"--minibatch-size {cfg.minibatch_size} must divide the batch of --num-envs * "
             f"--steps-per-env = {batch} frames"
         )
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_actor_critic(cfg)
     check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
     check_range("epsilon", cfg.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
-    for name in ("lr", "max_grad_norm", "target_kl"):
-        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
-    for name in ("beta", "value_coef", "entropy_coef"):
-        check_range(name, getattr(cfg, name), low=0.0)
-    if not cfg.hidden or min(cfg.hidden) < 1:
-        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+    check_range("target_kl", cfg.target_kl, low=0.0, low_open=True)
+    check_range("beta", cfg.beta, low=0.0)
     if cfg.lr_schedule not in ("auto", "constant", "linear"):
         raise OptionError(
             f"--lr-schedule must be one of auto, constant, linear, got {cfg.lr_schedule!r}"

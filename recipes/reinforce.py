@@ -28,15 +28,17 @@ from torch import nn
 from rlpipe import losses
 from rlpipe.config import (
     EnvOptions,
+    LearnerOptions,
     budget_help,
     check_env_options,
+    check_learner,
     episode_limit,
     make_envs,
     with_budget,
 )
 from rlpipe.estimators import MonteCarloEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.options import check_positive, check_range, cli
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "reinforce"
@@ -50,7 +52,7 @@ BUDGETS = {
 
 
 @dataclass
-class Options(EnvOptions):
+class Options(EnvOptions, LearnerOptions):
     env: str = "CartPole-v1"
     """Environment id: maze, cartpole-balance, cartpole-balance_sparse, cartpole-swingup,
     cartpole-swingup_sparse or CartPole-v1."""
@@ -60,8 +62,6 @@ class Options(EnvOptions):
     """Episodes per iteration, played side by side."""
     baseline: Literal["none", "mean", "critic"] = "critic"
     """What is subtracted from the return-to-go: nothing, its batch mean, or a learned V(s)."""
-    gamma: float = 0.99
-    """Discount factor in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
     value_coef: float = 0.5
@@ -69,18 +69,13 @@ class Options(EnvOptions):
     normalize_advantage: bool = True
     """Divide each batch's advantages by their standard deviation (a step size, not a
     baseline: the mean is left in)."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer sizes of the policy (and of the critic)."""
 
 
 def check(cfg: Options) -> None:
     check_env_options(cfg)
     check_positive(cfg, "num_envs")
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
-    check_range("lr", cfg.lr, low=0.0, low_open=True)
+    check_learner(cfg)
     check_range("value_coef", cfg.value_coef, low=0.0)
-    if not cfg.hidden or min(cfg.hidden) < 1:
-        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
 
 
 def first_episodes(rollout: TensorDictBase) -> torch.Tensor:

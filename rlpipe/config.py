@@ -226,6 +226,44 @@ def whole_batches(frames: int, batch: int) -> int:
 
 
 @dataclass
+class LearnerOptions:
+    """The options of every recipe that trains a network: discount, learning rate, layers."""
+
+    gamma: float = 0.99
+    """Discount factor in [0, 1]."""
+    lr: float = 1e-3
+    """Learning rate."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the networks."""
+
+
+def check_learner(cfg: LearnerOptions) -> None:
+    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
+    check_range("lr", cfg.lr, low=0.0, low_open=True)
+    if not cfg.hidden or min(cfg.hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+
+
+@dataclass
+class ActorCriticOptions(LearnerOptions):
+    """An actor and a critic trained on one loss: the weights of its terms, gradient clipping."""
+
+    value_coef: float = 0.5
+    """Weight of the critic's squared error."""
+    entropy_coef: float = 0.0
+    """Weight of the entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Clip each update's gradient to this global norm."""
+
+
+def check_actor_critic(cfg: ActorCriticOptions) -> None:
+    check_learner(cfg)
+    check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
+    for name in ("value_coef", "entropy_coef"):
+        check_range(name, getattr(cfg, name), low=0.0)
+
+
+@dataclass
 class MazeOptions(CommonOptions):
     env: str = "maze"
     """Environment id: only maze (tabular methods need a finite state space)."""

@@ -201,14 +201,14 @@ def test_workers_get_distinct_seeds():
 @pytest.mark.parametrize(
     ("options", "message"),
     [
-        ({"workers": 0}, r"--workers must be >= 1, got 0"),
+        ({"workers": 0}, r"--workers must be an int >= 1, got 0"),
         ({"gamma": 2.0}, r"--gamma must be in \[0, 1\], got 2.0"),
         ({"lr": -1e-3}, r"--lr must be in \(0, inf\)"),
         ({"env": "maze", "discrete_actions": 3}, r"--discrete-actions applies to the cartpole"),
         ({"env": "CartPole-v1", "backend": "dm_control"}, r"--backend for CartPole-v1 must be"),
         ({"env": "pendulum"}, r"--env must be one of maze, cartpole-balance"),
         ({"total_frames": 0}, r"--total-frames must be an int >= 1"),
-        ({"t_max": 0}, r"--t-max must be >= 1, got 0"),
+        ({"t_max": 0}, r"--t-max must be an int >= 1, got 0"),
         ({"max_restarts": -1}, r"--max-restarts must be >= 0"),
         ({"hidden": (0,)}, r"--hidden must be positive layer sizes"),
         ({"device": "gpu"}, r"--device must be cpu, cuda or cuda:N, got 'gpu'"),
@@ -220,6 +220,9 @@ def test_workers_get_distinct_seeds():
         ({"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\)"),
         ({"lr_schedule": "cosine"}, r"--lr-schedule must be one of constant, linear, cooldown, "),
         ({"lr_cooldown": 0.0}, r"--lr-cooldown must be in \(0, 1\], got 0.0"),
+        ({"lr_at_goal": 1.5}, r"--lr-at-goal must be in \(0, 1\], got 1.5"),
+        ({"eps": 0.0}, r"--eps must be in \(0, inf\)"),
+        ({"entropy_coef": -0.1}, r"--entropy-coef must be in \[0, inf\)"),
         ({"mode": "sync"}, r"--mode must be one of collector, hogwild, got 'sync'"),
     ],
 )
