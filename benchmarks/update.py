@@ -159,7 +159,7 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     env = a3c.make_worker_env(opts, 0)
     model = a3c.ActorCritic(env, opts.hidden)
     batch = collect(env, model.actor, opts.envs_per_worker * opts.t_max)
-    optimizer = a3c.make_optimizer(list(model.parameters()), opts)
+    optimizer = a3c.shared_optimizer(list(model.parameters()), opts)
     estimator = NStepEstimator(gamma=opts.gamma, critic=model.critic)
 
     def step_with(loss: Any, estimator: Any) -> Callable[[], None]:

@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import torch
 from torch import nn
 
 from rlpipe import losses
@@ -42,6 +41,7 @@ from rlpipe.config import (
 )
 from rlpipe.estimators import NStepEstimator, gae
 from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.optim import make_optimizer
 from rlpipe.options import check_positive, check_range, cli
 from rlpipe.trainer import Trainer, prepare
 
@@ -72,7 +72,7 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     lr: float = 2e-3
     """Learning rate."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
-    """rmsprop (alpha 0.99, eps 1e-5, as a3c.py's) or adam."""
+    """rmsprop (alpha 0.99) or adam, both with eps 1e-5 (rlpipe.optim, as a3c.py's)."""
     entropy_coef: float = 0.01
     """Weight of the entropy bonus (0.01, as a3c.py: without it seeds 0 and 2 of
     cartpole-balance stalled at 543 and 575; with it they reached 950: docs/experiments.md)."""
@@ -86,13 +86,6 @@ def check(cfg: Options) -> None:
     check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
 
 
-def make_optimizer(params: Any, kind: str, lr: float) -> torch.optim.Optimizer:
-    """RMSProp with A3C's settings (alpha 0.99, eps 1e-5), or Adam."""
-    if kind == "rmsprop":
-        return torch.optim.RMSprop(params, lr=lr, alpha=0.99, eps=1e-5)
-    return torch.optim.Adam(params, lr=lr)
-
-
 def main(cfg: Options) -> dict[str, Any]:
     """Train A2C; return the summary (also written to summary.json in the run directory)."""
     cfg = with_budget(cfg, BUDGETS)
@@ -102,7 +95,7 @@ def main(cfg: Options) -> dict[str, Any]:
     actor = make_policy(env, hidden=cfg.hidden)
     critic = make_critic(env, hidden=cfg.hidden)
     model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
-    optimizer = make_optimizer(model.parameters(), cfg.optimizer, cfg.lr)
+    optimizer = make_optimizer(model.parameters(), cfg.optimizer, lr=cfg.lr)
     estimator = (
         NStepEstimator(gamma=cfg.gamma, critic=critic)
         if cfg.targets == "nstep"

@@ -67,6 +67,7 @@ from rlpipe.config import (
 )
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.optim import make_optimizer
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.trainer import Trainer, prepare
 
@@ -208,19 +209,14 @@ def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
     )
 
 
-def make_optimizer(
+def shared_optimizer(
     params: list[nn.Parameter], cfg: Options, shared: list[dict[str, torch.Tensor]] | None = None
 ) -> torch.optim.Optimizer:
-    """RMSProp (alpha 0.99) or Adam, with ``--eps``; ``shared`` state if given.
-
-    With ``shared`` (from ``shared_optimizer_state``), every process that builds the optimizer
-    on the shared parameters updates the same statistics and step count, in shared memory.
-    """
-    optimizer: torch.optim.Optimizer
-    if cfg.optimizer == "rmsprop":
-        optimizer = torch.optim.RMSprop(params, lr=cfg.lr, alpha=0.99, eps=cfg.eps, foreach=False)
-    else:
-        optimizer = torch.optim.Adam(params, lr=cfg.lr, eps=cfg.eps, foreach=False)
+    """``rlpipe.optim.make_optimizer`` with ``--optimizer``, ``--lr`` and ``--eps``; ``shared``
+    state if given: with ``shared`` (from ``shared_optimizer_state``), every process that builds
+    the optimizer on the shared parameters updates the same statistics and step count, in
+    shared memory."""
+    optimizer = make_optimizer(params, cfg.optimizer, lr=cfg.lr, eps=cfg.eps)
     if shared is not None:
         for param, state in zip(params, shared, strict=True):
             optimizer.state[param] = state
@@ -335,7 +331,7 @@ def hogwild_worker(
     env = make_worker_env(cfg, rank)
     local = ActorCritic(env, cfg.hidden)
     global_params = list(global_model.parameters())
-    optimizer = make_optimizer(global_params, cfg, optimizer_state)
+    optimizer = shared_optimizer(global_params, cfg, optimizer_state)
     estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
     loss = make_loss(local, cfg)
     collector = Collector(
@@ -379,7 +375,7 @@ def main(cfg: Options) -> dict[str, Any]:
         model.share_memory()
         optimizer = SharedOptimizerState(params, cfg.optimizer)
     else:
-        optimizer = make_optimizer(params, cfg)
+        optimizer = shared_optimizer(params, cfg)
     trainer = Trainer(
         RECIPE,
         cfg,
