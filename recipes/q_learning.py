@@ -21,16 +21,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions, check_tabular_control, whole_batches
 from rlpipe.options import cli
-from rlpipe.tabular import compare_q, q_table
 from rlpipe.tabular_control import tabular_control, tabular_update
-from rlpipe.trainer import Trainer, prepare
+from rlpipe.trainer import prepare
 
 RECIPE = "q_learning"
 
@@ -48,23 +46,13 @@ def main(cfg: Options) -> dict[str, Any]:
     """Train tabular Q-learning; return the summary (also written to summary.json)."""
     check(cfg)
     prepare(cfg)
-    setup = tabular_control(cfg)
-    env, model, star, qnet = setup.env, setup.model, setup.star, setup.qnet
-    exploration = setup.exploration
-    loss = losses.q_learning(qnet, gamma=cfg.gamma)
-    optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
-    trainer = Trainer(
-        RECIPE,
-        cfg,
-        state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
-        eval_policy=qnet,
-        eval_env=setup.eval_env,
-        extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
-    )
+    setup = tabular_control(cfg, RECIPE)
+    trainer, exploration = setup.trainer, setup.exploration
+    loss = losses.q_learning(setup.qnet, gamma=cfg.gamma)
     if trainer.remaining:
         collector = Collector(
-            env,
-            TensorDictSequential(qnet, exploration),
+            setup.env,
+            TensorDictSequential(setup.qnet, exploration),
             frames_per_batch=cfg.num_envs,
             total_frames=whole_batches(trainer.remaining, cfg.num_envs),
             auto_register_policy_transforms=False,
@@ -73,13 +61,11 @@ def main(cfg: Options) -> dict[str, Any]:
             for batch in trainer.timed(collector, "collect"):
                 with trainer.time("update"):
                     stats = tabular_update(
-                        cfg, batch.reshape(-1), loss, optimizer, exploration, trainer.frames
+                        cfg, batch.reshape(-1), loss, setup.optimizer, exploration, trainer.frames
                     )
                 trainer.step(batch, stats, updates=1)
         collector.shutdown()
-    return trainer.finish(
-        **compare_q(q_table(qnet), star, model.terminal), q_table=q_table(qnet).tolist()
-    )
+    return setup.finish()
 
 
 if __name__ == "__main__":

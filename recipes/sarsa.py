@@ -27,9 +27,8 @@ from tensordict.nn import TensorDictSequential
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions, check_tabular_control
 from rlpipe.options import cli
-from rlpipe.tabular import compare_q, q_table
 from rlpipe.tabular_control import tabular_control, tabular_update
-from rlpipe.trainer import Trainer, prepare
+from rlpipe.trainer import prepare
 
 RECIPE = "sarsa"
 
@@ -50,20 +49,10 @@ def main(cfg: Options) -> dict[str, Any]:
     """Train tabular SARSA; return the summary (also written to summary.json)."""
     check(cfg)
     prepare(cfg)
-    setup = tabular_control(cfg)
-    env, model, star, qnet = setup.env, setup.model, setup.star, setup.qnet
-    exploration = setup.exploration
-    policy = TensorDictSequential(qnet, exploration)
-    loss = losses.sarsa(qnet, gamma=cfg.gamma)
-    optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
-    trainer = Trainer(
-        RECIPE,
-        cfg,
-        state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
-        eval_policy=qnet,
-        eval_env=setup.eval_env,
-        extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
-    )
+    setup = tabular_control(cfg, RECIPE)
+    env, trainer, exploration = setup.env, setup.trainer, setup.exploration
+    policy = TensorDictSequential(setup.qnet, exploration)
+    loss = losses.sarsa(setup.qnet, gamma=cfg.gamma)
     with trainer, torch.no_grad():
         td = policy(env.reset())
         while trainer.remaining:
@@ -77,12 +66,10 @@ def main(cfg: Options) -> dict[str, Any]:
                     next_action[done] = final.get("action")[done]
                 td.set(("next", "action"), next_action)
             with trainer.time("update"):
-                stats = tabular_update(cfg, td, loss, optimizer, exploration, trainer.frames)
+                stats = tabular_update(cfg, td, loss, setup.optimizer, exploration, trainer.frames)
             trainer.step(td, stats, updates=1)
             td = root
-    return trainer.finish(
-        **compare_q(q_table(qnet), star, model.terminal), q_table=q_table(qnet).tolist()
-    )
+    return setup.finish()
 
 
 if __name__ == "__main__":

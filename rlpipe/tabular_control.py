@@ -1,5 +1,6 @@
-"""What tabular Q-learning and SARSA share: the mazes, Q*, the Q-table and its exploration
-(``tabular_control``), and one tabular TD step on a batch (``tabular_update``)."""
+"""What tabular Q-learning and SARSA share: the mazes, Q*, the Q-table, its exploration, its
+SGD optimizer and the run's ``Trainer`` (``tabular_control``), one tabular TD step on a batch
+(``tabular_update``), and the comparison with Q* the summary reports (``TabularControl.finish``)."""
 
 from __future__ import annotations
 
@@ -15,38 +16,54 @@ from rlpipe import losses
 from rlpipe.config import TabularControlOptions, make_maze
 from rlpipe.models import make_q_table
 from rlpipe.schedules import linear
-from rlpipe.tabular import pair_weights, value_iteration
+from rlpipe.tabular import TabularSolution, compare_q, pair_weights, q_table, value_iteration
+from rlpipe.trainer import Trainer
 
 
 @dataclass
 class TabularControl:
-    """What tabular Q-learning and SARSA start from: training and evaluation mazes, the exact
-    model and its Q*, a zero Q-table and the epsilon-greedy exploration module."""
+    """What tabular Q-learning and SARSA start from: the training maze, the exact model and its
+    Q*, a zero Q-table, the epsilon-greedy exploration module, an SGD optimizer (its step size
+    is alpha) and the run's ``Trainer``, which evaluates the greedy policy and logs max
+    |Q - Q*| at each evaluation."""
 
     env: EnvBase
-    eval_env: EnvBase
     model: Any
-    star: Any
+    star: TabularSolution
     qnet: Any
-    exploration: Any
+    exploration: EGreedyModule
+    optimizer: torch.optim.Optimizer
+    trainer: Trainer
+
+    def compare(self) -> dict[str, float]:
+        return compare_q(q_table(self.qnet), self.star, self.model.terminal)
+
+    def finish(self) -> dict[str, Any]:
+        """The trainer's summary, with the final comparison with Q* and the Q-table."""
+        return self.trainer.finish(**self.compare(), q_table=q_table(self.qnet).tolist())
 
 
-def tabular_control(cfg: TabularControlOptions) -> TabularControl:
+def tabular_control(cfg: TabularControlOptions, recipe: str) -> TabularControl:
     env = make_maze(cfg, cfg.num_envs, cfg.seed)
     model = env.base_env.model
-    return TabularControl(
-        env=env,
-        eval_env=make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6),
-        model=model,
-        star=value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma),
-        qnet=make_q_table(env),
-        exploration=EGreedyModule(
-            env.action_spec,
-            eps_init=cfg.eps_start,
-            eps_end=cfg.eps_end,
-            annealing_num_steps=cfg.eps_frames,
-        ),
+    qnet = make_q_table(env)
+    exploration = EGreedyModule(
+        env.action_spec,
+        eps_init=cfg.eps_start,
+        eps_end=cfg.eps_end,
+        annealing_num_steps=cfg.eps_frames,
     )
+    optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
+    star = value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma)
+    trainer = Trainer(
+        recipe,
+        cfg,
+        state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
+        eval_policy=qnet,
+        eval_env=make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6),
+        extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
+    )
+    return TabularControl(env, model, star, qnet, exploration, optimizer, trainer)
 
 
 def tabular_update(
