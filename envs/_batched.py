@@ -1,4 +1,5 @@
-"""Pieces shared by rlpipe's own batched environments (the maze and the MuJoCo cart-pole)."""
+"""Pieces shared by rlpipe's own batched environments (the maze, the MuJoCo cart-pole and the
+batched CartPole-v1)."""
 
 from __future__ import annotations
 
@@ -52,3 +53,10 @@ def reset_ids(tensordict: TensorDictBase | None, num_envs: int) -> np.ndarray:
 def not_done(num_envs: int, device: torch.device) -> torch.Tensor:
     """``[num_envs, 1]`` all-False flags, as a reset returns them."""
     return torch.zeros(num_envs, 1, dtype=torch.bool, device=device)
+
+
+def reset_transition(entries: dict[str, torch.Tensor], device: torch.device) -> TensorDict:
+    """A reset's TensorDict: ``entries`` with every flag False."""
+    num_envs = next(iter(entries.values())).shape[0]
+    flags = not_done(num_envs, device)
+    return transition(entries, terminated=flags, truncated=flags.clone(), device=device)

@@ -24,7 +24,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, not_done, reset_ids, transition
+from envs._batched import done_spec, reset_ids, reset_transition, transition
 
 
 class BatchedCartPoleEnv(EnvBase):
@@ -105,12 +105,7 @@ class BatchedCartPoleEnv(EnvBase):
         self._state[ids] = self._rng.uniform(-0.05, 0.05, size=(len(ids), 4))
         self._steps[ids] = 0
         self._returns[ids] = 0.0
-        return transition(
-            self._observation(),
-            terminated=not_done(self.batch_size[0], self.device),
-            truncated=not_done(self.batch_size[0], self.device),
-            device=self.device,
-        )
+        return reset_transition(self._observation(), self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         p = self.physics

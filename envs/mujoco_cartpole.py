@@ -37,7 +37,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, not_done, reset_ids, transition
+from envs._batched import done_spec, reset_ids, reset_transition, transition
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -193,12 +193,7 @@ class MujocoCartpoleEnv(EnvBase):
             self._batch.forward(ids)
             self._steps[ids] = 0
             self._returns[ids] = 0.0
-        return transition(
-            self._observation(),
-            terminated=not_done(self.batch_size[0], self.device),
-            truncated=not_done(self.batch_size[0], self.device),
-            device=self.device,
-        )
+        return reset_transition(self._observation(), self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().reshape(self.batch_size[0], 1)
