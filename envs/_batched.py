@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Categorical, Composite
+from torchrl.data import Categorical, Composite, Unbounded
 
 
 def done_spec(num_envs: int, device: torch.device) -> Composite:
@@ -18,6 +18,14 @@ def done_spec(num_envs: int, device: torch.device) -> Composite:
         truncated=flag.clone(),
         shape=(num_envs,),
         device=device,
+    )
+
+
+def reward_spec(num_envs: int, device: torch.device) -> Composite:
+    """A float32 ``reward`` of shape ``[num_envs, 1]``."""
+    shape = (num_envs,)
+    return Composite(
+        reward=Unbounded(shape=(*shape, 1), dtype=torch.float32), shape=shape, device=device
     )
 
 

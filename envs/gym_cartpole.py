@@ -24,7 +24,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, reset_ids, reset_transition, transition
+from envs._batched import done_spec, reset_ids, reset_transition, reward_spec, transition
 
 
 class BatchedCartPoleEnv(EnvBase):
@@ -85,11 +85,7 @@ class BatchedCartPoleEnv(EnvBase):
             shape=shape,
             device=self.device,
         )
-        self.full_reward_spec = Composite(
-            reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
-            shape=shape,
-            device=self.device,
-        )
+        self.full_reward_spec = reward_spec(num_envs, self.device)
         self.full_done_spec = done_spec(num_envs, self.device)
 
     def _observation(self) -> dict[str, torch.Tensor]:

@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, transition
+from envs._batched import done_spec, reward_spec, transition
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -444,9 +444,7 @@ class MazeEnv(EnvBase):
             shape=shape,
             device=dev,
         )
-        self.full_reward_spec = Composite(
-            reward=Unbounded(shape=(*shape, 1), dtype=torch.float32), shape=shape, device=dev
-        )
+        self.full_reward_spec = reward_spec(num_envs, dev)
         self.full_done_spec = done_spec(num_envs, dev)
 
     def _observation(self, cell: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -37,7 +37,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, reset_ids, reset_transition, transition
+from envs._batched import done_spec, reset_ids, reset_transition, reward_spec, transition
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -134,11 +134,7 @@ class MujocoCartpoleEnv(EnvBase):
             shape=shape,
             device=self.device,
         )
-        self.full_reward_spec = Composite(
-            reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
-            shape=shape,
-            device=self.device,
-        )
+        self.full_reward_spec = reward_spec(num_envs, self.device)
         self.full_done_spec = done_spec(num_envs, self.device)
 
     def _initial_state(self, count: int) -> tuple[np.ndarray, np.ndarray]:
