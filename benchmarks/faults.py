@@ -25,18 +25,15 @@ alternate, so a change of the machine's load during the benchmark falls on both.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
 import os
-import platform
 import random
 import shlex
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -45,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._runs import machine, runs_folder, split_recipe_options  # noqa: E402
+from benchmarks._runs import parser as make_parser  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
 from rlpipe.processes import alive, group_members, kill_group, start_group, worker_pids  # noqa: E402
 from rlpipe.trainer import raise_interrupt  # noqa: E402
@@ -229,15 +228,8 @@ def markdown(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     given = list(argv)
-    extra: list[str] = []
-    if "--" in argv:
-        split = argv.index("--")
-        argv, extra = argv[:split], argv[split + 1 :]
-    parser = argparse.ArgumentParser(
-        prog="python benchmarks/faults.py",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    argv, extra = split_recipe_options(argv)
+    parser = make_parser("faults", __doc__)
     parser.add_argument("--mode", choices=(*MODES, "both"), default="both", help="A3C's mode")
     parser.add_argument("--runs", type=int, default=10, help="runs per mode (default 10)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
@@ -262,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
     records: list[dict[str, Any]] = []
     result: dict[str, Any] = {
         "command": shlex.join(["python", "benchmarks/faults.py", *given]),
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
         "kill_every_s": args.kill_every,
         "min_kills": args.min_kills,
@@ -279,13 +271,10 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, raise_interrupt)
     rng = random.Random(0)
-    with tempfile.TemporaryDirectory(prefix="rlpipe-faults-") as scratch:
-        if args.runs_dir is not None:
-            args.runs_dir.mkdir(parents=True, exist_ok=True)
-            scratch = str(args.runs_dir)
+    with runs_folder(args.runs_dir, "rlpipe-faults-") as scratch:
         for seed in range(args.first_seed, args.first_seed + args.runs):
             for mode in modes:
-                run_dir = Path(scratch) / f"{mode}-seed{seed}"
+                run_dir = scratch / f"{mode}-seed{seed}"
                 record = fault_run(
                     mode,
                     seed,

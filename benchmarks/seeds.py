@@ -23,16 +23,13 @@ every seed, so a benchmark stopped part-way keeps the seeds it finished.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
-import platform
 import shlex
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -43,6 +40,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._runs import machine, runs_folder, split_recipe_options  # noqa: E402
+from benchmarks._runs import parser as make_parser  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
 from rlpipe.plot import read_metrics  # noqa: E402
 from rlpipe.trainer import raise_interrupt  # noqa: E402
@@ -213,15 +212,8 @@ def markdown(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     given = list(argv)
-    extra: list[str] = []
-    if "--" in argv:
-        split = argv.index("--")
-        argv, extra = argv[:split], argv[split + 1 :]
-    parser = argparse.ArgumentParser(
-        prog="python benchmarks/seeds.py",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    argv, extra = split_recipe_options(argv)
+    parser = make_parser("seeds", __doc__)
     parser.add_argument("--recipe", default="a3c", choices=RECIPES, help="recipe to run")
     parser.add_argument("--env", default="cartpole-balance", choices=sorted(GOALS))
     parser.add_argument("--seeds", type=int, default=10, help="how many seeds (default 10)")
@@ -256,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
         "extra_options": extra,
         "command": shlex.join(["python", "benchmarks/seeds.py", *given]),
         "recipe_command": recipe_command,
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
         "records": records,
     }
@@ -272,16 +264,13 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, raise_interrupt)
     load = busy_core() if args.load else None
     try:
-        with tempfile.TemporaryDirectory(prefix="rlpipe-seeds-") as scratch:
-            if args.runs_dir is not None:
-                args.runs_dir.mkdir(parents=True, exist_ok=True)
-                scratch = str(args.runs_dir)
+        with runs_folder(args.runs_dir, "rlpipe-seeds-") as scratch:
             for seed in range(args.first_seed, args.first_seed + args.seeds):
-                run_dir = Path(scratch) / f"seed{seed}"
+                run_dir = scratch / f"seed{seed}"
                 code = run_seed(args.recipe, args.env, seed, extra, run_dir)
                 record = seed_record(seed, run_dir, goal, code)
                 if code != 0:
-                    tail = (Path(scratch) / f"seed{seed}.log").read_text()[-2000:]
+                    tail = (scratch / f"seed{seed}.log").read_text()[-2000:]
                     print(f"seed {seed} exited with {code}:\n{tail}", file=sys.stderr)
                 records.append(record)
                 write()
