@@ -124,8 +124,8 @@ class Options(EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     docs/experiments.md)."""
     max_restarts: int = 3
     """How many times a dead worker is replaced before the run stops with an error (logged as
-    train/worker_restarts; hogwild restarts the worker, collector mode starts a new collector
-    with the current weights; a dead Ray worker stops the run)."""
+    train/worker_restarts; hogwild restarts the worker, collector mode starts a new collector,
+    with new Ray actors on --collector-backend ray, from the current weights)."""
     weight_sync: Literal["shared", "push"] = "shared"
     """Collector mode: shared: workers act with the learner's parameters, which TorchRL's
     SharedMemWeightSyncScheme puts in shared memory, so every optimizer step reaches them at
@@ -414,14 +414,13 @@ def _run_collector(
     cfg: Options, model: ActorCritic, optimizer: torch.optim.Optimizer, trainer: Trainer
 ) -> None:
     """Train until the budget is spent, replacing the workers when one dies (up to
-    ``--max-restarts`` times: TorchRL's ``MultiAsyncCollector`` cannot restart one worker, so a
-    new collector starts from the learner's current weights and counters)."""
+    ``--max-restarts`` times: neither TorchRL's ``MultiAsyncCollector`` nor its Ray collector
+    can restart one worker, so a new collector, with new processes or Ray actors, starts from
+    the learner's current weights and counters)."""
     while trainer.remaining:
         try:
             _collect(cfg, model, optimizer, trainer)
         except WorkerDied as died:
-            if cfg.collector_backend == "ray":
-                raise
             _replaced_worker(trainer, cfg, str(died))
 
 

@@ -187,23 +187,45 @@ def test_weights_reach_the_ray_actors():
         collector.shutdown()
 
 
-def _start(tmp_path):
-    args = ("--env", "CartPole-v1", "--collector-backend", "ray")
+def _start(tmp_path, *extra):
+    args = ("--env", "CartPole-v1", "--collector-backend", "ray", *extra)
     return start_a3c(tmp_path, *args, workers=lambda _pid: _ray_workers())
 
 
+def _wait_for(condition, seconds, what):
+    deadline = time.time() + seconds
+    while time.time() < deadline:
+        if condition():
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"{what} within {seconds} s")
+
+
 @needs_ray
-def test_killed_ray_worker_is_reported_and_does_not_hang(tmp_path):
-    process = _start(tmp_path)
+def test_a_killed_ray_worker_is_replaced_then_past_max_restarts_the_run_stops(tmp_path):
+    process = _start(tmp_path, "--max-restarts", "1")
+    first = _ray_workers()
+    os.kill(first[0], signal.SIGKILL)
+    metrics = tmp_path / "metrics.csv"
+
+    def replaced():
+        text = metrics.read_text()
+        return "train/worker_restarts" in text and len(set(_ray_workers()) - set(first)) >= 2
+
+    _wait_for(replaced, 120, "no new Ray workers")
+    restarted_at = len(metrics.read_text().splitlines())
+    _wait_for(lambda: len(metrics.read_text().splitlines()) > restarted_at + 5, 60, "no frames")
     os.kill(_ray_workers()[0], signal.SIGKILL)
     try:
-        _, stderr = process.communicate(timeout=90)
+        stdout, stderr = process.communicate(timeout=120)
     except subprocess.TimeoutExpired:
         process.kill()
         raise AssertionError("the run hung after a Ray worker was killed") from None
-    assert process.returncode != 0
-    assert "Ray collector worker died" in stderr
+    assert "a Ray collector worker died" in stdout, "the first death is printed and replaced"
+    assert process.returncode == 1
+    assert "1 of --max-restarts 1 used" in stderr
     assert (tmp_path / "checkpoint.pt").exists()
+    assert logged_values(tmp_path)["train/worker_restarts"] == [1.0]
     time.sleep(1)
     assert not _ray_workers()
 
