@@ -223,7 +223,7 @@ def shared_optimizer(
     return optimizer
 
 
-def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int, goal_reached: bool) -> None:
+def scheduled_lr(cfg: Options, frames: int, goal_reached: bool) -> float:
     """The learning rate after ``frames`` frames: ``lr``, times ``1 - frames / total_frames``
     when annealed linearly (Mnih et al. 2016), or times ``remaining / (cooldown total_frames)``
     over the cooldown at the end; times ``--lr-at-goal`` once an evaluation reached the goal."""
@@ -232,10 +232,12 @@ def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int, goal_rea
         lr *= remaining
     elif cfg.lr_schedule == "cooldown":
         lr *= min(1.0, remaining / cfg.lr_cooldown)
-    if goal_reached:
-        lr *= cfg.lr_at_goal
+    return lr * cfg.lr_at_goal if goal_reached else lr
+
+
+def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int, goal_reached: bool) -> None:
     for group in optimizer.param_groups:
-        group["lr"] = lr
+        group["lr"] = scheduled_lr(cfg, frames, goal_reached)
 
 
 def shared_optimizer_state(params: list[nn.Parameter], kind: str) -> list[dict[str, torch.Tensor]]:
@@ -568,7 +570,12 @@ def _run_hogwild(
         counted = now
         returns = [r for r in shared.returns.tolist() if not math.isnan(r)]
         model.version.fill_(trainer.updates + updates)
-        metrics = {"train/updates": float(trainer.updates + updates)} if trainer.log_due else None
+        metrics = None
+        if trainer.log_due:
+            metrics = {
+                "train/updates": float(trainer.updates + updates),
+                "train/lr": scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)),
+            }
         trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
         shared.goal_reached.fill_(trainer.goal_frames is not None)
 

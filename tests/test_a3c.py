@@ -172,7 +172,8 @@ def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
         assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
 
 
-def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(tmp_path, monkeypatch):
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path, monkeypatch):
     optimizer = torch.optim.RMSprop(torch.nn.Linear(2, 1).parameters(), lr=1.0)
     changes = {"lr": 1.0, "total_frames": 100, "lr_cooldown": 0.4, "lr_at_goal": 0.3}
     cfg = a3c.Options(**{**TINY, **changes})
@@ -180,7 +181,8 @@ def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(tmp_path, monk
         a3c.set_lr(optimizer, cfg, frames, reached)
         assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
     monkeypatch.setitem(config.GOALS, "cartpole-balance", -math.inf)
-    summary = a3c.main(a3c.Options(**{**TINY, "lr_schedule": "constant", "log_dir": tmp_path}))
+    changes = {"mode": mode, "lr_schedule": "constant", "log_dir": tmp_path}
+    summary = a3c.main(a3c.Options(**{**TINY, **changes}))
     rows = logged(tmp_path)
     first_eval = rows["eval/return_mean"][0][0]
     lrs = rows["train/lr"]
