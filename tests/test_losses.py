@@ -407,3 +407,42 @@ def test_bad_term_options():
         losses.TDLoss(make_q_table(envs.make_env("maze")), gamma=0.5, target="expected")
     with pytest.raises(ValueError, match="needs discrete actions"):
         make_q_table(envs.make_env("cartpole-balance"))
+
+
+def test_pair_weights_count_each_key_once():
+    from rlpipe.tabular import pair_weights
+
+    assert pair_weights(torch.tensor([3, 5, 3, 3])).tolist() == pytest.approx(
+        [1 / 3, 1, 1 / 3, 1 / 3]
+    )
+    pairs = torch.tensor([[0, 1], [0, 2], [0, 1]])
+    assert pair_weights(pairs).tolist() == pytest.approx([0.5, 1.0, 0.5])
+
+
+def test_tabular_update_moves_a_pair_once_towards_its_mean_target():
+    """Two envs hit (s=3, a=2) in one step, with rewards -1 and 3 from a terminal s'=4: one
+    update of size alpha towards their mean (1), alpha decayed linearly by the frames, epsilon
+    annealed by the batch's size."""
+    from torchrl.modules import EGreedyModule
+
+    from rlpipe.config import TabularControlOptions
+    from rlpipe.tabular_control import tabular_update
+
+    env = envs.make_env("maze")
+    table = make_q_table(env)
+    weight = table.module[0].module.weight
+    with torch.no_grad():
+        weight.fill_(2.0)
+    batch = torch.cat(
+        [_transition(3, 2, -1.0, 4, 0, terminated=True), _transition(3, 2, 3.0, 4, 0, True)]
+    )
+    cfg = TabularControlOptions(alpha=0.5, alpha_end=0.1, total_frames=100, eps_frames=10)
+    exploration = EGreedyModule(env.action_spec, eps_init=0.5, eps_end=0.1, annealing_num_steps=10)
+    optimizer = torch.optim.SGD(table.parameters(), lr=cfg.alpha)
+    stats = tabular_update(
+        cfg, batch, losses.q_learning(table, gamma=0.9), optimizer, exploration, 50
+    )
+    assert stats["train/alpha"] == pytest.approx(0.3)
+    assert weight[2, 3].item() == pytest.approx(2.0 + 0.3 * (1.0 - 2.0))
+    assert (weight.detach() == 2.0).sum().item() == weight.numel() - 1, "no other pair moved"
+    assert stats["train/epsilon"] == pytest.approx(0.5 - 0.4 * 2 / 10)
