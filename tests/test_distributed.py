@@ -240,3 +240,35 @@ def test_ctrl_c_shuts_the_ray_workers_down(tmp_path):
     assert "summary:" in stdout
     time.sleep(1)
     assert not _ray_workers()
+
+
+@needs_ray
+def test_a3c_joins_a_two_node_cluster_by_its_address_and_uses_both_nodes(tmp_path):
+    """A Ray cluster of two nodes on this machine (one CPU each, on 127.0.0.1): the run joins
+    it by ``--ray-address`` and its two actors, one CPU each, fill both nodes."""
+    import ray
+    from ray._private.state import available_resources_per_node
+    from ray.cluster_utils import Cluster
+
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    try:
+        cluster.add_node(num_cpus=1)
+        ray.init(address=cluster.address)
+        assert sum(node["Alive"] for node in ray.nodes()) == 2
+        process = _start(tmp_path, "--ray-address", cluster.address)
+
+        def full(node_resources):
+            return node_resources.get("CPU", 0.0) == 0.0
+
+        _wait_for(
+            lambda: sum(map(full, available_resources_per_node().values())) == 2,
+            60,
+            "the actors did not fill both nodes",
+        )
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=90)
+        assert process.returncode == 0, stderr
+        assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] is True
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
