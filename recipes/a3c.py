@@ -449,13 +449,20 @@ def _collect(
         )
     else:
         worker_context()
-        collector = MultiAsyncCollector(
-            env_fns,
-            policy,
-            frames_per_batch=frames_per_batch,
-            total_frames=remaining,
-            auto_register_policy_transforms=False,
-        )
+        try:
+            collector = MultiAsyncCollector(
+                env_fns,
+                policy,
+                frames_per_batch=frames_per_batch,
+                total_frames=remaining,
+                auto_register_policy_transforms=False,
+            )
+        except RuntimeError as error:
+            # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
+            # worker dies before it reports ready (it has shut the others down by then).
+            if isinstance(error.__cause__, EOFError):
+                raise WorkerDied("a collector worker died while starting") from error
+            raise
     watchdog = None if on_ray else _Watchdog(collector.procs)
     try:
         for batch in trainer.timed(collector, "wait"):

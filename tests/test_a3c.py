@@ -310,6 +310,29 @@ def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_pat
     assert "died (exit code -9)" in stdout
 
 
+def _failing_start(cause):
+    """A MultiAsyncCollector that fails to start once, as TorchRL does when a worker dies
+    before it reports ready (RuntimeError from the pipe's EOFError), or with another cause."""
+    real, calls = a3c.MultiAsyncCollector, []
+
+    def start(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("Worker 1 failed to initialize") from cause
+        return real(*args, **kwargs)
+
+    return start
+
+
+def test_a_worker_that_dies_while_starting_is_replaced(tmp_path, monkeypatch):
+    monkeypatch.setattr(a3c, "MultiAsyncCollector", _failing_start(EOFError()))
+    summary = a3c.main(a3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path}))
+    assert summary["worker_restarts"] == 1 and summary["frames"] >= TINY["total_frames"]
+    monkeypatch.setattr(a3c, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
+    with pytest.raises(RuntimeError, match="failed to initialize"):
+        a3c.main(a3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path / "other"}))
+
+
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
 def test_sigterm_checkpoints_summarises_and_leaves_no_worker(mode, tmp_path):
     _stop_and_check(_start(tmp_path, "--mode", mode), signal.SIGTERM, tmp_path)
