@@ -512,6 +512,15 @@ def _alive(process: Any) -> bool:
         return False
 
 
+def _exit_code(process: Any) -> int | str:
+    """``process.exitcode``, or "unknown" once TorchRL has closed the process object (it does
+    when its own check finds a dead worker first)."""
+    try:
+        return int(process.exitcode)
+    except (ValueError, TypeError):
+        return "unknown"
+
+
 class _Watchdog:
     """Interrupts the main thread with ``WorkerDied`` when a collector worker process ends.
 
@@ -534,7 +543,7 @@ class _Watchdog:
         """Which worker has ended, and its exit code ("" while all live)."""
         for index, process in enumerate(self.processes):
             if not self.dead and not _alive(process):
-                self.dead = f"collector worker {index} died (exit code {process.exitcode})"
+                self.dead = f"collector worker {index} died (exit code {_exit_code(process)})"
         return self.dead
 
     def _watch(self) -> None:

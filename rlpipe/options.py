@@ -7,9 +7,11 @@ the option (as spelled on the command line), the bad value and what would be acc
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import sys
+import traceback
 import typing
 from collections.abc import Callable
 from typing import Any, Literal, TypeVar
@@ -81,14 +83,25 @@ def cli(main: Callable[[T], Any], options: type[T], description: str | None = No
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     cfg = tyro.cli(options, description=description)
+    status = 0
     try:
         main(cfg)
     except OptionError as error:
         print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
+        status = 2
     except RunError as error:
         print(f"error: {error}", file=sys.stderr)
-        sys.exit(1)
+        status = 1
+    except Exception:
+        traceback.print_exc()
+        status = 1
+    if status:
+        # What the error's traceback kept alive (a TorchRL collector that failed half-way, say)
+        # is finalised here, while threads can still start: TorchRL 0.14.1's weight-sync
+        # schemes put a "stop" on a multiprocessing queue in __del__, which starts a thread,
+        # and at interpreter exit that waits for ever.
+        gc.collect()
+        sys.exit(status)
 
 
 def check_positive(cfg: Any, *names: str) -> None:

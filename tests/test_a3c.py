@@ -343,3 +343,20 @@ def test_a_logger_without_its_package_is_named(logger, monkeypatch):
     monkeypatch.setitem(sys.modules, logger, None)
     with pytest.raises(OptionError, match=f"--logger {logger} needs .* pip install {logger}"):
         a3c.main(a3c.Options(logger=logger, **TINY))
+
+
+def test_the_watchdog_names_a_worker_whose_process_torchrl_has_closed():
+    """TorchRL's own check may find a dead worker first and close its process object; the
+    watchdog still reports that worker, its exit code unknown."""
+    import multiprocessing
+
+    process = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
+    process.start()
+    process.join()
+    assert a3c._exit_code(process) == 0
+    process.close()
+    watchdog = a3c._Watchdog([process])
+    try:
+        assert watchdog.check() == "collector worker 0 died (exit code unknown)"
+    finally:
+        watchdog.stop()

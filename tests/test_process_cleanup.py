@@ -39,3 +39,42 @@ def test_spawned_processes_get_sigint_at_its_default(tmp_path):
     script = "import signal; print(signal.getsignal(signal.SIGINT) is signal.default_int_handler)"
     process = spawn([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     assert process.communicate(timeout=30)[0].strip() == "True"
+
+
+CRASH_HOLDING_A_QUEUE = """
+import multiprocessing
+from dataclasses import dataclass
+from rlpipe.options import cli
+
+class Holder:
+    def __init__(self):
+        self.cycle, self.queue = self, multiprocessing.Queue()
+
+    def __del__(self):
+        self.queue.put("stop")  # as TorchRL 0.14.1's weight-sync schemes do
+
+@dataclass
+class Options:
+    x: int = 0
+
+def main(cfg):
+    holder = Holder()
+    raise ValueError("boom")
+
+cli(main, Options)
+"""
+
+
+def test_a_crashed_recipe_exits_even_when_its_garbage_starts_threads_when_finalised():
+    """A recipe that fails with an unexpected error prints it and exits with status 1; what the
+    error kept alive is finalised before the interpreter's exit, where a ``__del__`` that puts
+    on a multiprocessing queue (it starts a feeder thread) would wait for ever."""
+    process = spawn(
+        [sys.executable, "-c", CRASH_HOLDING_A_QUEUE], stderr=subprocess.PIPE, text=True
+    )
+    try:
+        _, stderr = process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        raise AssertionError("the crashed process hung at exit") from None
+    assert process.returncode == 1
+    assert "ValueError: boom" in stderr
