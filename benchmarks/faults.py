@@ -79,6 +79,15 @@ class MetricsTail:
         return self.frames, self.best
 
 
+def command_line(pid: int) -> str:
+    """``pid`` and the start of its command line, for the report of a process left running."""
+    try:
+        words = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return f"{pid} (gone)"
+    return f"{pid} ({' '.join(w.decode(errors='replace') for w in words)[:120]})"
+
+
 def loadable(run_dir: Path) -> str:
     """ "" if the run's checkpoint loads with ``rlpipe.runs.load_run``, else why not."""
     from rlpipe.runs import load_run
@@ -154,10 +163,14 @@ def fault_run(
         log.close()
     time.sleep(0.5)
     left = sorted({*group_members(process.pid), *(pid for pid in seen if alive(pid))})
+    left_commands = [command_line(pid) for pid in left]
     kill_group(process.pid)
     frames, best = tail.update()
-    after = [kill["frames"] for kill in kills[1:]] + [frames]
-    kept_going = all(later > kill["frames"] for kill, later in zip(kills, after, strict=True))
+    config = run_dir / "config.json"
+    total = json.loads(config.read_text())["total_frames"] if config.is_file() else math.inf
+    during = [kill for kill in kills if kill["frames"] < total]
+    after = [kill["frames"] for kill in during[1:]] + [frames]
+    kept_going = all(later > kill["frames"] for kill, later in zip(during, after, strict=True))
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     checkpoint_error = loadable(run_dir) if (run_dir / "checkpoint.pt").is_file() else "missing"
@@ -176,7 +189,7 @@ def fault_run(
     if not summary.get("interrupted"):
         failures.append("summary.json missing or not interrupted")
     if left:
-        failures.append(f"processes left: {left}")
+        failures.append(f"processes left: {', '.join(left_commands)}")
     return {
         "mode": mode,
         "seed": seed,
