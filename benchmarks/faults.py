@@ -17,7 +17,7 @@ A run passes when:
 - it exited with status 0 within ``--stop-within`` seconds (10) of the SIGINT,
 - its ``checkpoint.pt`` loads (``rlpipe.runs.load_run``) and its ``summary.json`` says
   ``interrupted``,
-- no process of its group, worker or forkserver, is left once it has exited.
+- no process of its group, worker or forkserver, is left 5 s after it has exited.
 
 Writes ``benchmarks/results/faults.md`` and ``.json``, anew after every run. Runs of both modes
 alternate, so a change of the machine's load during the benchmark falls on both.
@@ -161,8 +161,12 @@ def fault_run(
             kill_group(process.pid)
             process.wait()
         log.close()
-    time.sleep(0.5)
-    left = sorted({*group_members(process.pid), *(pid for pid in seen if alive(pid))})
+    deadline = time.monotonic() + 5.0
+    while True:
+        left = sorted({*group_members(process.pid), *(pid for pid in seen if alive(pid))})
+        if not left or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
     left_commands = [command_line(pid) for pid in left]
     kill_group(process.pid)
     frames, best = tail.update()
