@@ -162,10 +162,10 @@ def check(cfg: Options) -> None:
 # ---- environment and model ---------------------------------------------------------------------
 
 
-def make_worker_env(cfg: Options, rank: int) -> Any:
-    return envs.make_env(
-        cfg.env, num_envs=cfg.envs_per_worker, seed=worker_seed(cfg, rank), **env_kwargs(cfg)
-    )
+def make_worker_env(cfg: Options, rank: int, generation: int = 0) -> Any:
+    """Worker ``rank``'s batch of envs; ``generation`` counts the workers replaced before it."""
+    seed = worker_seed(cfg, rank, generation)
+    return envs.make_env(cfg.env, num_envs=cfg.envs_per_worker, seed=seed, **env_kwargs(cfg))
 
 
 class ActorCritic(nn.Module):
@@ -325,12 +325,13 @@ def hogwild_worker(
     optimizer_state: list[dict[str, torch.Tensor]],
     shared: HogwildShared,
     stop: Any,
+    generation: int = 0,
 ) -> None:
     """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
-    seed_everything(worker_seed(cfg, rank))
-    env = make_worker_env(cfg, rank)
+    seed_everything(worker_seed(cfg, rank, generation))
+    env = make_worker_env(cfg, rank, generation)
     local = ActorCritic(env, cfg.hidden)
     global_params = list(global_model.parameters())
     optimizer = shared_optimizer(global_params, cfg, optimizer_state)
@@ -433,7 +434,10 @@ def _collect(
     estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     loss = make_loss(model, cfg)
     policy = VersionedPolicy(model)
-    env_fns = [functools.partial(make_worker_env, cfg, rank) for rank in range(cfg.workers)]
+    generation = int(trainer.counters["worker_restarts"])
+    env_fns = [
+        functools.partial(make_worker_env, cfg, rank, generation) for rank in range(cfg.workers)
+    ]
     frames_per_batch = cfg.envs_per_worker * cfg.t_max
     remaining = whole_batches(trainer.remaining, frames_per_batch)
     on_ray = cfg.collector_backend == "ray"
@@ -568,9 +572,10 @@ def _run_hogwild(
     stop = ctx.Event()
 
     def spawn(rank: int) -> Any:
+        generation = int(trainer.counters["worker_restarts"])
         process = ctx.Process(
             target=hogwild_worker,
-            args=(rank, cfg, model, optimizer.tensors, shared, stop),
+            args=(rank, cfg, model, optimizer.tensors, shared, stop, generation),
             daemon=True,
         )
         process.start()

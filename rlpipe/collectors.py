@@ -81,9 +81,11 @@ def worker_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context(chosen)
 
 
-def worker_seed(cfg: Any, rank: int) -> int:
-    """The seed of collector worker ``rank``'s envs: ``--seed + 1000 (rank + 1)``."""
-    return int(cfg.seed) + 1000 * (rank + 1)
+def worker_seed(cfg: Any, rank: int, generation: int = 0) -> int:
+    """The seed of collector worker ``rank``'s envs: ``--seed + 1000 (rank + 1)``, plus
+    ``1_000_003 generation`` for the ``generation``-th replacement of the workers, so that a
+    replaced worker does not replay the episodes its predecessor began with."""
+    return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
 
 
 def have_ray() -> bool:

@@ -192,10 +192,13 @@ def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path
     assert after and all(lr == pytest.approx(0.3 * TINY_LR) for lr in after)
 
 
-def test_workers_get_distinct_seeds():
+def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
     cfg = a3c.Options(**TINY)
-    seeds = {a3c.worker_seed(cfg, rank) for rank in range(4)}
-    assert len(seeds) == 4
+    seeds = {a3c.worker_seed(cfg, rank, generation) for rank in range(4) for generation in range(3)}
+    assert len(seeds) == 12
+    assert a3c.worker_seed(cfg, 1) == cfg.seed + 2000, "the first workers' seeds are unchanged"
+    replaced = a3c.make_worker_env(cfg, 0, 1).reset()["observation"]
+    assert not torch.equal(replaced, a3c.make_worker_env(cfg, 0).reset()["observation"])
     first = [a3c.make_worker_env(cfg, rank).reset()["observation"] for rank in range(2)]
     assert not torch.equal(first[0], first[1])
 
