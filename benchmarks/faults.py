@@ -7,8 +7,9 @@
 Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000`` (plus the options
 after ``--``) in a process group of its own, with SIGINT at its default. Every ``--kill-every``
 seconds (5) a killer SIGKILLs one of its worker processes, chosen at random; once an evaluation
-has reached 950 and at least ``--min-kills`` (6) kills are done, it sends SIGINT at a random
-moment within the next ``--kill-every`` seconds. ``--max-restarts`` is raised from its default 3
+has reached 950 and at least ``--min-kills`` (6) kills are done, the kills stop and it sends
+SIGINT at a random moment within the next ``--kill-every`` seconds, once the run has logged
+frames past its last kill. ``--max-restarts`` is raised from its default 3
 so that the kills do not end the run.
 
 A run passes when:
@@ -140,16 +141,17 @@ def fault_run(
             frames, best = tail.update()
             if reached_at is None and best >= GOAL:
                 reached_at = now
+            went_on = not kills or frames > kills[-1]["frames"]
             if sigint_at is None and reached_at is not None and len(kills) >= min_kills:
                 sigint_at = now + rng.uniform(0.0, kill_every)
-            if sigint_at is not None and now >= sigint_at:
+            if sigint_at is not None and now >= sigint_at and went_on:
                 process.send_signal(signal.SIGINT)
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     process.wait(timeout=stop_within + 20)
                 if process.poll() is not None:
                     stopped_s = time.monotonic() - now
                 break
-            if now >= next_kill and workers:
+            if sigint_at is None and now >= next_kill and workers:
                 victim = rng.choice(workers)
                 os.kill(victim, signal.SIGKILL)
                 kills.append({"at_s": round(now - start, 2), "pid": victim, "frames": frames})
