@@ -4,7 +4,7 @@ SGD optimizer and the run's ``Trainer`` (``tabular_control``), one tabular TD st
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -33,7 +33,7 @@ class TabularControl:
     qnet: Any
     exploration: EGreedyModule
     optimizer: torch.optim.Optimizer
-    trainer: Trainer
+    trainer: Trainer = field(init=False)
 
     def compare(self) -> dict[str, float]:
         return compare_q(q_table(self.qnet), self.star, self.model.terminal)
@@ -55,15 +55,16 @@ def tabular_control(cfg: TabularControlOptions, recipe: str) -> TabularControl:
     )
     optimizer = torch.optim.SGD(qnet.parameters(), lr=cfg.alpha)
     star = value_iteration(model.P, model.R, model.terminal, gamma=cfg.gamma)
-    trainer = Trainer(
+    setup = TabularControl(env, model, star, qnet, exploration, optimizer)
+    setup.trainer = Trainer(
         recipe,
         cfg,
         state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
         eval_policy=qnet,
         eval_env=make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6),
-        extra_eval=lambda: compare_q(q_table(qnet), star, model.terminal),
+        extra_eval=setup.compare,
     )
-    return TabularControl(env, model, star, qnet, exploration, optimizer, trainer)
+    return setup
 
 
 def tabular_update(
