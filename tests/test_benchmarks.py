@@ -59,10 +59,15 @@ def test_every_benchmark_is_listed():
     assert scripts == set(BENCHMARKS)
 
 
-def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path):
+def load_faults():
     spec = importlib.util.spec_from_file_location("bench_faults", ROOT / "benchmarks" / "faults.py")
     faults = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(faults)
+    return faults
+
+
+def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path):
+    faults = load_faults()
     path = tmp_path / "metrics.csv"
     tail = faults.MetricsTail(path)
     assert tail.update() == (0, float("-inf"))
@@ -73,3 +78,19 @@ def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path):
             "urn_mean,612.5\n512,3.0,eval/return_mean,951.0\n640,4.0,eval/return_mean,3.0\n"
         )
     assert tail.update() == (640, 951.0)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--runs", "0"], "--runs must be >= 1, got 0"),
+        (["--min-kills", "0"], "--min-kills must be >= 1, got 0"),
+        (["--kill-every", "0"], "--kill-every must be > 0, got 0.0"),
+    ],
+)
+def test_fault_benchmark_names_a_bad_argument_before_any_run(argv, message, capsys):
+    faults = load_faults()
+    with pytest.raises(SystemExit) as exited:
+        faults.main(argv)
+    assert exited.value.code == 2
+    assert message in capsys.readouterr().err
