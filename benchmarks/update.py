@@ -7,9 +7,13 @@ clipping, optimizer step), and a floor: the same arithmetic written as plain tor
 plumbing. With ``--baseline REV`` the whole step is also timed with ``rlpipe/losses.py`` and
 ``rlpipe/estimators.py`` as they were at git revision REV (the same actor, critic, batch and
 optimizer), interleaved with the current code in the same process, and the ratio is reported.
+The floor is also timed with its loss and optimizer step under ``torch.compile`` (inductor, on
+this machine's C++ compiler), with the seconds its first call spends compiling and how far its
+gradients are from eager ones: what compilation could give a plain-tensor hot path
+(``--no-compile`` skips it).
 
     python benchmarks/update.py
-    python benchmarks/update.py --baseline b6206a2
+    python benchmarks/update.py --baseline b6206a2 --no-compile
 
 Writes ``results/update.md`` and ``results/update.json``.
 """
@@ -58,6 +62,9 @@ class Options:
     """Timed blocks per measurement; the median block is reported."""
     out_dir: Path = RESULTS
     """Where update.md and update.json go."""
+    compile: bool = True
+    """Also time the plain-torch step with its loss and optimizer step under torch.compile
+    (inductor; about 30 s of compilation per case on a 2-core machine)."""
 
 
 def load_at(revision: str, name: str) -> ModuleType:
@@ -154,6 +161,53 @@ def backward_clipped(total: torch.Tensor, params: list[nn.Parameter], max_norm: 
     nn.utils.clip_grad_norm_(params, max_norm)
 
 
+def plain_floor(
+    cfg: Options,
+    plain_loss: Callable[[], torch.Tensor],
+    params: list[nn.Parameter],
+    optimizer: torch.optim.Optimizer,
+    max_norm: float,
+) -> dict[str, Any]:
+    """The plain-torch step (``plain_loss``, backward with clipping, ``optimizer``) timed eager
+    and, with ``cfg.compile``, with the loss and the optimizer step under ``torch.compile``: its
+    first call's seconds (the compilation), its step time, and how far its gradients are from
+    eager ones at the same weights (largest absolute difference)."""
+
+    def step_with(loss_fn: Callable[[], torch.Tensor], step: Callable[[], Any]) -> None:
+        backward_clipped(loss_fn(), params, max_norm)
+        step()
+
+    floor: dict[str, Any] = {
+        "plain_torch_ms": median_ms(
+            lambda: step_with(plain_loss, optimizer.step), cfg.repeats, cfg.blocks
+        )
+    }
+    if not cfg.compile:
+        return floor
+    compiled_loss = torch.compile(plain_loss)
+    compiled_step = torch.compile(optimizer.step)
+    tick = time.perf_counter()
+    try:
+        step_with(compiled_loss, compiled_step)
+    except Exception as error:  # an unusable compiler (no C++ toolchain) is a result to report
+        floor["compile_error"] = f"{type(error).__name__}: {error}".splitlines()[0]
+        return floor
+    floor["compile_s"] = time.perf_counter() - tick
+
+    def grads(loss_fn: Callable[[], torch.Tensor]) -> list[torch.Tensor]:
+        backward_clipped(loss_fn(), params, max_norm)
+        return [p.grad.clone() for p in params if p.grad is not None]
+
+    eager, compiled = grads(plain_loss), grads(compiled_loss)
+    floor["compiled_grad_max_diff"] = max(
+        float((a - b).abs().max()) for a, b in zip(eager, compiled, strict=True)
+    )
+    floor["plain_compiled_ms"] = median_ms(
+        lambda: step_with(compiled_loss, compiled_step), cfg.repeats, cfg.blocks
+    )
+    return floor
+
+
 def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     opts = a3c.Options()
     env = a3c.make_worker_env(opts, 0)
@@ -208,7 +262,7 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     reward = batch["next", "reward"].reshape(opts.envs_per_worker, opts.t_max) * opts.reward_scale
     done = batch["next", "done"].reshape(opts.envs_per_worker, opts.t_max)
 
-    def plain_step() -> None:
+    def plain_loss() -> torch.Tensor:
         with torch.no_grad():
             bootstrap = plain_forward(critic_layers, next_obs).reshape(reward.shape)
             returns = torch.empty_like(reward)
@@ -223,19 +277,17 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         log_probs = F.log_softmax(plain_forward(actor_layers, obs), -1)
         chosen = log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-        total = (
+        return (
             -(chosen * advantage).mean()
             + opts.value_coef * F.mse_loss(value, target)
             - opts.entropy_coef * entropy
         )
-        backward_clipped(total, params, opts.max_grad_norm)
-        optimizer.step()
 
     return {
         "what": "A3C learner update (16 envs x 8 steps = 128 frames)",
         "whole_ms": whole,
         "parts_ms": parts,
-        "plain_torch_ms": median_ms(plain_step, cfg.repeats, cfg.blocks),
+        **plain_floor(cfg, plain_loss, params, optimizer, opts.max_grad_norm),
     }
 
 
@@ -284,24 +336,20 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     advantage = minibatch["advantage"].reshape(-1)
     target = minibatch["value_target"].reshape(-1)
 
-    def plain_step() -> None:
+    def plain_loss() -> torch.Tensor:
         log_probs = F.log_softmax(plain_forward(actor_layers, obs), -1)
         ratio = (log_probs.gather(-1, action.unsqueeze(-1)).squeeze(-1) - old_log_prob).exp()
         clipped = ratio.clamp(1 - opts.epsilon, 1 + opts.epsilon)
         surrogate = -torch.min(ratio * advantage, clipped * advantage).mean()
         value = plain_forward(critic_layers, obs).reshape(-1)
         entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-        total = (
-            surrogate + opts.value_coef * F.mse_loss(value, target) - opts.entropy_coef * entropy
-        )
-        backward_clipped(total, params, opts.max_grad_norm)
-        optimizer.step()
+        return surrogate + opts.value_coef * F.mse_loss(value, target) - opts.entropy_coef * entropy
 
     return {
         "what": "PPO minibatch step (256 frames)",
         "whole_ms": whole,
         "parts_ms": parts,
-        "plain_torch_ms": median_ms(plain_step, cfg.repeats, cfg.blocks),
+        **plain_floor(cfg, plain_loss, params, optimizer, opts.max_grad_norm),
     }
 
 
@@ -311,8 +359,14 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
     if baseline is not None:
         head += f" losses.py, estimators.py at {baseline} ms | speed-up |"
         rule += " --- | --- |"
-    head += " plain torch ms | parts (ms) |"
-    rule += " --- | --- |"
+    head += " plain torch ms |"
+    rule += " --- |"
+    compiled = any("plain_compiled_ms" in r or "compile_error" in r for r in results)
+    if compiled:
+        head += " plain torch, torch.compile ms | compilation s |"
+        rule += " --- | --- |"
+    head += " parts (ms) |"
+    rule += " --- |"
     rows = [head, rule]
     for r in results:
         new = r["whole_ms"]["rlpipe"]
@@ -320,8 +374,14 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
         if baseline is not None:
             old = r["whole_ms"]["baseline"]
             row += f" {old:.2f} | {old / new:.2f}x |"
+        row += f" {r['plain_torch_ms']:.2f} |"
+        if compiled:
+            if "plain_compiled_ms" in r:
+                row += f" {r['plain_compiled_ms']:.2f} | {r['compile_s']:.1f} |"
+            else:
+                row += f" failed: {r.get('compile_error', 'not run')} | - |"
         parts = "; ".join(f"{k} {v:.2f}" for k, v in r["parts_ms"].items())
-        row += f" {r['plain_torch_ms']:.2f} | {parts} |"
+        row += f" {parts} |"
         rows.append(row)
     return "\n".join(rows)
 
@@ -337,8 +397,10 @@ def main(cfg: Options) -> list[dict[str, Any]]:
     results = [a3c_case(cfg, baseline), ppo_case(cfg, baseline)]
     text = table(results, cfg.baseline)
     machine = f"{platform.machine()}, {torch.get_num_threads()} torch thread"
-    command = "python benchmarks/update.py" + (
-        f" --baseline {cfg.baseline}" if cfg.baseline else ""
+    command = (
+        "python benchmarks/update.py"
+        + (f" --baseline {cfg.baseline}" if cfg.baseline else "")
+        + ("" if cfg.compile else " --no-compile")
     )
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     (cfg.out_dir / "update.md").write_text(

@@ -34,7 +34,6 @@ import math
 import multiprocessing.connection
 import os
 import signal
-import threading
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -42,14 +41,16 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.collectors import Collector, MultiAsyncCollector
+from torchrl.collectors import Collector
 
 import envs
 from rlpipe import losses
 from rlpipe.checkpoint import seed_everything
 from rlpipe.collectors import (
     CollectorBackendOptions,
+    Watchdog,
     WorkerDied,
+    async_collector,
     check_backend,
     is_ray_worker_death,
     ray_collector,
@@ -452,22 +453,10 @@ def _collect(
             sync=False,
         )
     else:
-        worker_context()
-        try:
-            collector = MultiAsyncCollector(
-                env_fns,
-                policy,
-                frames_per_batch=frames_per_batch,
-                total_frames=remaining,
-                auto_register_policy_transforms=False,
-            )
-        except RuntimeError as error:
-            # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
-            # worker dies before it reports ready (it has shut the others down by then).
-            if isinstance(error.__cause__, EOFError):
-                raise WorkerDied("a collector worker died while starting") from error
-            raise
-    watchdog = None if on_ray else _Watchdog(collector.procs)
+        collector = async_collector(
+            env_fns, policy, frames_per_batch=frames_per_batch, total_frames=remaining
+        )
+    watchdog = None if on_ray else Watchdog(collector.procs)
     try:
         for batch in trainer.timed(collector, "wait"):
             with trainer.time("update"):
@@ -502,65 +491,8 @@ def _collect(
             assert watchdog is not None
             watchdog.stop()
             if watchdog.dead:
-                for process in collector.procs:
-                    if _alive(process):
-                        process.kill()
+                watchdog.kill_survivors()
             collector.shutdown(timeout=10, raise_on_error=False)
-
-
-def _alive(process: Any) -> bool:
-    """``process.is_alive()``, False for a process object TorchRL has already closed."""
-    try:
-        return bool(process.is_alive())
-    except ValueError:
-        return False
-
-
-def _exit_code(process: Any) -> int | str:
-    """``process.exitcode``, or "unknown" once TorchRL has closed the process object (it does
-    when its own check finds a dead worker first)."""
-    try:
-        return int(process.exitcode)
-    except (ValueError, TypeError):
-        return "unknown"
-
-
-class _Watchdog:
-    """Interrupts the main thread with ``WorkerDied`` when a collector worker process ends.
-
-    TorchRL 0.14.1's weight push waits for every worker's acknowledgement without a timeout,
-    so a dead worker would hang the learner; a signal to the main thread breaks that wait.
-    """
-
-    def __init__(self, processes: list[Any]) -> None:
-        self.processes, self.dead = processes, ""
-        self._stopping = threading.Event()
-        self._main = threading.main_thread().ident
-        self._previous = signal.signal(signal.SIGUSR1, self._raise)
-        self._thread = threading.Thread(target=self._watch, daemon=True)
-        self._thread.start()
-
-    def _raise(self, signum: int, frame: object) -> None:
-        raise WorkerDied(self.dead or "a collector worker died")
-
-    def check(self) -> str:
-        """Which worker has ended, and its exit code ("" while all live)."""
-        for index, process in enumerate(self.processes):
-            if not self.dead and not _alive(process):
-                self.dead = f"collector worker {index} died (exit code {_exit_code(process)})"
-        return self.dead
-
-    def _watch(self) -> None:
-        while not self._stopping.wait(0.5):
-            if self.check():
-                assert self._main is not None
-                signal.pthread_kill(self._main, signal.SIGUSR1)
-                return
-
-    def stop(self) -> None:
-        self._stopping.set()
-        self._thread.join()
-        signal.signal(signal.SIGUSR1, self._previous)
 
 
 def _run_hogwild(

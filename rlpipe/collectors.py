@@ -16,13 +16,15 @@ import dataclasses
 import functools
 import multiprocessing
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
 from tensordict import TensorDictBase
-from torchrl.collectors import BaseCollector, Collector
+from torchrl.collectors import BaseCollector, Collector, MultiAsyncCollector
 
 import envs
 from rlpipe.config import env_kwargs
@@ -191,6 +193,91 @@ def ray_collector(
 
 class WorkerDied(RunError):
     """A collector worker (process or Ray actor) ended unexpectedly and the run cannot go on."""
+
+
+def async_collector(
+    env_fns: Sequence[Callable[[], Any]], policy: Any, *, frames_per_batch: int, total_frames: int
+) -> MultiAsyncCollector:
+    """TorchRL's ``MultiAsyncCollector``, one worker process per env constructor, started the
+    ``worker_context`` way; a worker that dies before it reports ready raises ``WorkerDied``."""
+    worker_context()
+    try:
+        return MultiAsyncCollector(
+            list(env_fns),
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            auto_register_policy_transforms=False,
+        )
+    except RuntimeError as error:
+        # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
+        # worker dies before it reports ready (it has shut the others down by then).
+        if isinstance(error.__cause__, EOFError):
+            raise WorkerDied("a collector worker died while starting") from error
+        raise
+
+
+def process_alive(process: Any) -> bool:
+    """``process.is_alive()``, False for a process object TorchRL has already closed."""
+    try:
+        return bool(process.is_alive())
+    except ValueError:
+        return False
+
+
+def exit_code(process: Any) -> int | str:
+    """``process.exitcode``, or "unknown" once TorchRL has closed the process object (it does
+    when its own check finds a dead worker first)."""
+    try:
+        return int(process.exitcode)
+    except (ValueError, TypeError):
+        return "unknown"
+
+
+class Watchdog:
+    """Interrupts the main thread with ``WorkerDied`` when a collector worker process ends.
+
+    TorchRL 0.14.1's weight push waits for every worker's acknowledgement without a timeout,
+    so a dead worker would hang the learner; a signal (SIGUSR1) to the main thread breaks that
+    wait. Build it in the main thread; ``stop()`` restores SIGUSR1's previous handler.
+    """
+
+    def __init__(self, processes: Sequence[Any]) -> None:
+        self.processes, self.dead = list(processes), ""
+        self._stopping = threading.Event()
+        self._main = threading.main_thread().ident
+        self._previous = signal.signal(signal.SIGUSR1, self._raise)
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+
+    def _raise(self, signum: int, frame: object) -> None:
+        raise WorkerDied(self.dead or "a collector worker died")
+
+    def check(self) -> str:
+        """Which worker has ended, and its exit code ("" while all live)."""
+        for index, process in enumerate(self.processes):
+            if not self.dead and not process_alive(process):
+                self.dead = f"collector worker {index} died (exit code {exit_code(process)})"
+        return self.dead
+
+    def _watch(self) -> None:
+        while not self._stopping.wait(0.5):
+            if self.check():
+                assert self._main is not None
+                signal.pthread_kill(self._main, signal.SIGUSR1)
+                return
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._thread.join()
+        signal.signal(signal.SIGUSR1, self._previous)
+
+    def kill_survivors(self) -> None:
+        """SIGKILL the workers still alive (after one died, TorchRL's shutdown would wait on
+        the dead one's pipe for each of them)."""
+        for process in self.processes:
+            if process_alive(process):
+                process.kill()
 
 
 def ray_worker_envs(cfg: Any, num_envs: int, workers: int) -> list[Callable[[], Any]]:

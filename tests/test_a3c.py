@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlpipe import config, losses
+from rlpipe import collectors, config, losses
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 from rlpipe.processes import alive, worker_pids
@@ -356,9 +356,9 @@ def test_the_watchdog_names_a_worker_whose_process_torchrl_has_closed():
     process = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
     process.start()
     process.join()
-    assert a3c._exit_code(process) == 0
+    assert collectors.exit_code(process) == 0
     process.close()
-    watchdog = a3c._Watchdog([process])
+    watchdog = collectors.Watchdog([process])
     try:
         assert watchdog.check() == "collector worker 0 died (exit code unknown)"
     finally:

@@ -29,7 +29,9 @@ def test_a_bad_baseline_revision_is_named(monkeypatch):
 
 def test_update_benchmark_times_both_steps_against_a_baseline(tmp_path, monkeypatch):
     update = load_update(monkeypatch)
-    results = update.main(update.Options(baseline="HEAD", repeats=2, blocks=1, out_dir=tmp_path))
+    results = update.main(
+        update.Options(baseline="HEAD", repeats=2, blocks=1, out_dir=tmp_path, compile=False)
+    )
     assert [r["what"].split(" ")[0] for r in results] == ["A3C", "PPO"]
     for r in results:
         assert set(r["whole_ms"]) == {"rlpipe", "baseline"}
