@@ -39,7 +39,7 @@ from rlpipe.config import (
     whole_batches,
     with_budget,
 )
-from rlpipe.estimators import NStepEstimator, gae
+from rlpipe.estimators import NStepEstimator, gae, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
 from rlpipe.options import check_positive, check_range, cli
@@ -120,7 +120,7 @@ def main(cfg: Options) -> dict[str, Any]:
         with trainer:
             for batch in trainer.timed(env_batches(collector), "collect"):
                 with trainer.time("update"):
-                    estimator(batch)
+                    estimator(scale_rewards(batch, cfg.reward_scale))
                     out = loss(batch)
                     optimizer.zero_grad(set_to_none=True)
                     losses.total(out).backward()

@@ -66,7 +66,7 @@ from rlpipe.config import (
     env_kwargs,
     whole_batches,
 )
-from rlpipe.estimators import NStepEstimator
+from rlpipe.estimators import NStepEstimator, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
@@ -153,8 +153,7 @@ def check(cfg: Options) -> None:
     check_actor_critic(cfg)
     check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
     check_range("lr_at_goal", cfg.lr_at_goal, low=0.0, high=1.0, low_open=True)
-    for name in ("eps", "reward_scale"):
-        check_range(name, getattr(cfg, name), low=0.0, low_open=True)
+    check_range("eps", cfg.eps, low=0.0, low_open=True)
     check_positive(cfg, "workers", "envs_per_worker", "t_max")
     if cfg.max_restarts < 0:
         raise OptionError(f"--max-restarts must be >= 0, got {cfg.max_restarts}")
@@ -261,8 +260,7 @@ def update(
 ) -> tuple[TensorDictBase, torch.Tensor]:
     """n-step targets and the A2C loss on one batch (rewards times ``reward_scale``); fills the
     model's gradients."""
-    batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.reward_scale)
-    estimator(batch)
+    estimator(scale_rewards(batch, cfg.reward_scale))
     out = loss(batch)
     model.zero_grad(set_to_none=True)
     losses.total(out).backward()

@@ -44,7 +44,7 @@ from rlpipe.config import (
     whole_batches,
     with_budget,
 )
-from rlpipe.estimators import gae
+from rlpipe.estimators import gae, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_positive, check_range, cli
 from rlpipe.schedules import linear
@@ -92,9 +92,6 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     """KL the penalty's weight is adapted towards (--variant kl)."""
     normalize_advantage: bool = True
     """Standardise the advantages of each batch (mean 0, std 1)."""
-    reward_scale: float = 1.0
-    """Multiply rewards by this before GAE, so the critic fits smaller values (as a3c.py's
-    --reward-scale); logged returns are unscaled."""
     discrete_actions: int | None = None
     """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5;
     on cartpole-balance 3 of 3 seeds reached 950 with 5 levels, 1 of 3 with 3); 0: the
@@ -116,7 +113,6 @@ def check(cfg: Options) -> None:
     check_range("epsilon", cfg.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
     check_range("target_kl", cfg.target_kl, low=0.0, low_open=True)
     check_range("beta", cfg.beta, low=0.0)
-    check_range("reward_scale", cfg.reward_scale, low=0.0, low_open=True)
     if cfg.lr_schedule not in ("auto", "constant", "linear"):
         raise OptionError(
             f"--lr-schedule must be one of auto, constant, linear, got {cfg.lr_schedule!r}"
@@ -194,8 +190,7 @@ def update(
     cfg: Options,
 ) -> dict[str, float]:
     """GAE on the batch, then ``epochs`` passes of minibatch steps; the last step's metrics."""
-    if cfg.reward_scale != 1.0:
-        batch.set(("next", "reward"), batch.get(("next", "reward")) * cfg.reward_scale)
+    scale_rewards(batch, cfg.reward_scale)
     with torch.no_grad():
         advantage(batch)
     flat = batch.reshape(-1)

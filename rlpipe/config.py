@@ -254,11 +254,15 @@ class ActorCriticOptions(LearnerOptions):
     """Weight of the entropy bonus."""
     max_grad_norm: float = 0.5
     """Clip each update's gradient to this global norm."""
+    reward_scale: float = 1.0
+    """Multiply rewards by this before forming returns and advantages, so the critic fits
+    smaller values; logged returns are unscaled."""
 
 
 def check_actor_critic(cfg: ActorCriticOptions) -> None:
     check_learner(cfg)
     check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
+    check_range("reward_scale", cfg.reward_scale, low=0.0, low_open=True)
     for name in ("value_coef", "entropy_coef"):
         check_range(name, getattr(cfg, name), low=0.0)
 

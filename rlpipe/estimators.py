@@ -139,3 +139,11 @@ def gae(*, gamma: float, lmbda: float, critic: TensorDictModuleBase) -> GAE:
     if not 0.0 <= lmbda <= 1.0:
         raise ValueError(f"lmbda must be in [0, 1], got {lmbda}")
     return GAE(gamma=gamma, lmbda=lmbda, value_network=critic, average_gae=False)
+
+
+def scale_rewards(batch: TensorDictBase, scale: float) -> TensorDictBase:
+    """``batch`` with ``("next", "reward")`` multiplied by ``scale`` (``--reward-scale``), in
+    place, before the targets are formed; ``episode_reward`` keeps the unscaled return."""
+    if scale != 1.0:
+        batch.set(("next", "reward"), batch.get(("next", "reward")) * scale)
+    return batch

@@ -15,7 +15,14 @@ from torchrl.modules import ProbabilisticActor, QValueActor
 
 import envs
 from rlpipe import losses
-from rlpipe.estimators import MonteCarloEstimator, NStepEstimator, gae, returns_to_go, td0
+from rlpipe.estimators import (
+    MonteCarloEstimator,
+    NStepEstimator,
+    gae,
+    returns_to_go,
+    scale_rewards,
+    td0,
+)
 from rlpipe.models import make_critic, make_policy, make_q_table
 
 LN_P = (math.log(0.25), math.log(0.75))
@@ -116,6 +123,18 @@ def test_n_step_bootstraps_on_truncation_not_termination(terminated):
     R0 = 1.0 + 0.5 * R1
     assert td["value_target"].flatten().tolist() == [R0, R1, R2]
     assert td["advantage"].flatten().tolist() == [R0 - 1.0, R1 - 2.0, R2 - 3.0]
+
+
+def test_scaled_rewards_scale_the_targets_and_leave_the_logged_return():
+    td = _episode(terminated_last=True)
+    td["next", "episode_reward"] = torch.full_like(td["next", "reward"], 3.0)
+    scaled = scale_rewards(td.clone(), 0.1)
+    assert scaled["next", "reward"].flatten().tolist() == pytest.approx([0.1, 0.0, 0.2])
+    assert scaled["next", "episode_reward"].flatten().tolist() == [3.0, 3.0, 3.0]
+    NStepEstimator(gamma=0.5, critic=value_of_first_feature())(scaled)
+    # terminated at the end: R2 = 0.2, R1 = 0 + 0.5 R2, R0 = 0.1 + 0.5 R1
+    assert scaled["value_target"].flatten().tolist() == pytest.approx([0.15, 0.1, 0.2])
+    assert scale_rewards(td, 1.0)["next", "reward"].flatten().tolist() == [1.0, 0.0, 2.0]
 
 
 def test_n_step_truncation_inside_the_segment_bootstraps():
