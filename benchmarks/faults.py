@@ -4,13 +4,16 @@
     python benchmarks/faults.py --mode hogwild --runs 3
     python benchmarks/faults.py --runs 2 -- --workers 4
 
-Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000`` (plus the options
-after ``--``) in a process group of its own, with SIGINT at its default. Every ``--kill-every``
-seconds (5) a killer SIGKILLs one of its worker processes, chosen at random; once an evaluation
-has reached 950 and at least ``--min-kills`` (6) kills are done, the kills stop and it sends
-SIGINT at a random moment within the next ``--kill-every`` seconds, once the run has logged
-frames past its last kill. ``--max-restarts`` is raised from its default 3
-so that the kills do not end the run.
+Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000 --total-frames
+2000000`` (plus the options after ``--``) in a process group of its own, with SIGINT at its
+default. Every ``--kill-every`` seconds (5) a killer SIGKILLs one of its worker processes, chosen
+at random; once an evaluation has reached 950 and at least ``--min-kills`` (6) kills are done, the
+kills stop and it sends SIGINT at a random moment within the next ``--kill-every`` seconds, once
+the run has logged frames past its last kill. ``--max-restarts`` is raised from its default 3 so
+that the kills do not end the run, and the budget from its default 400k frames so that the run
+lasts until the SIGINT (a run on a 2-core machine spends its 400k frames in about 50 s, before 6
+kills and a SIGINT after 950 are sure to have come; the budget only moves the learning-rate
+cooldown of its last 25% later).
 
 A run passes when:
 - it kept going after every kill (frames were logged after the kill's moment),
@@ -51,6 +54,7 @@ from rlpipe.trainer import raise_interrupt  # noqa: E402
 
 GOAL = GOALS["cartpole-balance"]
 MODES = ("collector", "hogwild")
+FAULT_BUDGET = 2_000_000
 
 
 class MetricsTail:
@@ -117,6 +121,7 @@ def fault_run(
         sys.executable,
         str(ROOT / "recipes" / "a3c.py"),
         *("--mode", mode, "--seed", str(seed), "--max-restarts", "1000"),
+        *("--total-frames", str(FAULT_BUDGET)),
         *("--log-dir", str(run_dir), "--no-progress", *extra),
     ]
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
