@@ -163,10 +163,11 @@ def fault_run(
                 next_kill = now + kill_every
             time.sleep(0.1)
     finally:
-        code = process.poll()
+        code: int | str | None = process.poll()
         if code is None:
             kill_group(process.pid)
             process.wait()
+            code = "none (killed by the benchmark)"
         log.close()
     deadline = time.monotonic() + 5.0
     while True:
