@@ -53,13 +53,14 @@ from rlpipe.trainer import Trainer, prepare
 RECIPE = "ppo"
 
 BUDGETS = {
-    "cartpole-balance": 300_000,
+    "cartpole-balance": 500_000,
     "cartpole-swingup": 1_000_000,
     "cartpole": 1_000_000,
     "CartPole-v1": 150_000,
     "maze": 50_000,
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks). On cartpole-balance
+every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k (docs/experiments.md)."""
 
 
 @dataclass
@@ -92,6 +93,11 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     """KL the penalty's weight is adapted towards (--variant kl)."""
     normalize_advantage: bool = True
     """Standardise the advantages of each batch (mean 0, std 1)."""
+    reward_scale: float = 0.1
+    """Multiply rewards by this before GAE, so the critic fits values of 5-10 rather than
+    50-100 (cartpole-balance: 10 of 10 seeds reached 950 with 0.1 or 1, at a median 260k
+    frames with 0.1 and 281k with 1; CartPole-v1: 10 of 10 reached 475 within 7 s with 0.1,
+    5 of 10 with 1: docs/experiments.md); logged returns are unscaled."""
     discrete_actions: int | None = None
     """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5;
     on cartpole-balance 3 of 3 seeds reached 950 with 5 levels, 1 of 3 with 3); 0: the

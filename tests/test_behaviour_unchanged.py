@@ -31,6 +31,7 @@ def test_ppo_logs_what_it_logged_before_the_split(root, tmp_path):
         log_every=64,
         hidden=(16,),
         lr_schedule="constant",  # recorded before CartPole-v1's default became linear
+        reward_scale=1.0,  # and before PPO's default became 0.1
         no_progress=True,
         log_dir=tmp_path,
     )
