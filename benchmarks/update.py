@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import platform
 import statistics
 import subprocess
@@ -170,19 +171,20 @@ def plain_floor(
 ) -> dict[str, Any]:
     """The plain-torch step (``plain_loss``, backward with clipping, ``optimizer``) timed eager
     and, with ``cfg.compile``, with the loss and the optimizer step under ``torch.compile``: its
-    first call's seconds (the compilation), its step time, and how far its gradients are from
-    eager ones at the same weights (largest absolute difference)."""
+    first call's seconds (the compilation), its step time (blocks taking turns with the eager
+    step's), and how far its gradients are from eager ones at the same weights (largest
+    absolute difference)."""
 
     def step_with(loss_fn: Callable[[], torch.Tensor], step: Callable[[], Any]) -> None:
         backward_clipped(loss_fn(), params, max_norm)
         step()
 
-    floor: dict[str, Any] = {
-        "plain_torch_ms": median_ms(
-            lambda: step_with(plain_loss, optimizer.step), cfg.repeats, cfg.blocks
-        )
-    }
+    def eager() -> None:
+        step_with(plain_loss, optimizer.step)
+
+    floor: dict[str, Any] = {}
     if not cfg.compile:
+        floor["plain_torch_ms"] = median_ms(eager, cfg.repeats, cfg.blocks)
         return floor
     compiled_loss = torch.compile(plain_loss)
     compiled_step = torch.compile(optimizer.step)
@@ -191,6 +193,7 @@ def plain_floor(
         step_with(compiled_loss, compiled_step)
     except Exception as error:  # an unusable compiler (no C++ toolchain) is a result to report
         floor["compile_error"] = f"{type(error).__name__}: {error}".splitlines()[0]
+        floor["plain_torch_ms"] = median_ms(eager, cfg.repeats, cfg.blocks)
         return floor
     floor["compile_s"] = time.perf_counter() - tick
 
@@ -198,13 +201,16 @@ def plain_floor(
         backward_clipped(loss_fn(), params, max_norm)
         return [p.grad.clone() for p in params if p.grad is not None]
 
-    eager, compiled = grads(plain_loss), grads(compiled_loss)
+    eager_grads, compiled_grads = grads(plain_loss), grads(compiled_loss)
     floor["compiled_grad_max_diff"] = max(
-        float((a - b).abs().max()) for a, b in zip(eager, compiled, strict=True)
+        float((a - b).abs().max()) for a, b in zip(eager_grads, compiled_grads, strict=True)
     )
-    floor["plain_compiled_ms"] = median_ms(
-        lambda: step_with(compiled_loss, compiled_step), cfg.repeats, cfg.blocks
+    times = interleaved_ms(
+        {"eager": eager, "compiled": lambda: step_with(compiled_loss, compiled_step)},
+        cfg.repeats,
+        cfg.blocks,
     )
+    floor["plain_torch_ms"], floor["plain_compiled_ms"] = times["eager"], times["compiled"]
     return floor
 
 
@@ -387,6 +393,8 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
 
 
 def main(cfg: Options) -> list[dict[str, Any]]:
+    # An empty inductor cache, so that the compilation time is a first run's, not a cached one.
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="update-inductor-")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     baseline = None
