@@ -17,7 +17,7 @@ collected with the new weights.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from torch import nn
 
@@ -75,7 +75,15 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     """rmsprop (alpha 0.99) or adam, both with eps 1e-5 (rlpipe.optim, as a3c.py's)."""
     entropy_coef: float = 0.01
     """Weight of the entropy bonus (0.01, as a3c.py: without it seeds 0 and 2 of
-    cartpole-balance stalled at 543 and 575; with it they reached 950: docs/experiments.md)."""
+    cartpole-balance stalled at 543 and 575; with it they reached 950; 0.02 ended lower,
+    960-975 instead of 985-992: docs/experiments.md)."""
+    reward_scale: float = 0.1
+    """Multiply rewards by this before forming the targets, so the critic fits values of 10-20
+    rather than 100-200 (as a3c.py's; with it and the action repeat of 2, 9 of 10 seeds of
+    cartpole-balance reached 950 within 30 s, where 7 of 10 reached it at all before; on
+    CartPole-v1 10 of 10 reached 475 within 7 s, 7 of 10 before: docs/experiments.md); logged
+    returns are unscaled."""
+    default_action_repeat: ClassVar[int] = 2
 
 
 def check(cfg: Options) -> None:
