@@ -6,8 +6,9 @@
 
 Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000 --total-frames
 2000000`` (plus the options after ``--``) in a process group of its own, with SIGINT at its
-default. Every ``--kill-every`` seconds (5) a killer SIGKILLs one of its worker processes, chosen
-at random; once an evaluation has reached 950 and at least ``--min-kills`` (6) kills are done, the
+default. Once the run has logged its first frames, every ``--kill-every`` seconds (5) a killer
+SIGKILLs one of its worker processes, chosen at random (each kill's moment and frame count go into
+the JSON); once an evaluation has reached 950 and at least ``--min-kills`` (6) kills are done, the
 kills stop and it sends SIGINT at a random moment within the next ``--kill-every`` seconds, once
 the run has logged frames past its last kill. ``--max-restarts`` is raised from its default 3 so
 that the kills do not end the run, and the budget from its default 400k frames so that the run
@@ -132,7 +133,7 @@ def fault_run(
     seen: set[int] = set()
     reached_at: float | None = None
     sigint_at: float | None = None
-    next_kill = start + kill_every
+    next_kill: float | None = None
     stopped_s: float | None = None
     failures: list[str] = []
     try:
@@ -147,6 +148,8 @@ def fault_run(
             if reached_at is None and best >= GOAL:
                 reached_at = now
             went_on = not kills or frames > kills[-1]["frames"]
+            if next_kill is None and frames > 0:
+                next_kill = now + kill_every
             if sigint_at is None and reached_at is not None and len(kills) >= min_kills:
                 sigint_at = now + rng.uniform(0.0, kill_every)
             if sigint_at is not None and now >= sigint_at and went_on:
@@ -156,7 +159,7 @@ def fault_run(
                 if process.poll() is not None:
                     stopped_s = time.monotonic() - now
                 break
-            if sigint_at is None and now >= next_kill and workers:
+            if sigint_at is None and next_kill is not None and now >= next_kill and workers:
                 victim = rng.choice(workers)
                 os.kill(victim, signal.SIGKILL)
                 kills.append({"at_s": round(now - start, 2), "pid": victim, "frames": frames})
@@ -206,6 +209,7 @@ def fault_run(
         "mode": mode,
         "seed": seed,
         "kills": len(kills),
+        "kill_log": kills,
         "worker_restarts": summary.get("worker_restarts"),
         "frames": frames,
         "best_eval_return": best if math.isfinite(best) else None,
