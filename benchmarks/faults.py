@@ -226,8 +226,8 @@ def markdown(result: dict[str, Any]) -> str:
         "# Fault benchmark: A3C under worker kills, then SIGINT",
         "",
         f"`{result['command']}` on {result['machine']}, {result['date']}. A worker SIGKILLed "
-        f"every {result['kill_every_s']:g} s, SIGINT once an evaluation reached {GOAL:.0f} "
-        f"and at least {result['min_kills']} kills were done.",
+        f"every {result['kill_every_s']:g} s from the run's first logged frames, SIGINT once an "
+        f"evaluation reached {GOAL:.0f} and at least {result['min_kills']} kills were done.",
         "",
         "| mode | runs | passed |",
         "| --- | --- | --- |",
