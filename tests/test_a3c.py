@@ -316,7 +316,7 @@ def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_pat
 def _failing_start(cause):
     """A MultiAsyncCollector that fails to start once, as TorchRL does when a worker dies
     before it reports ready (RuntimeError from the pipe's EOFError), or with another cause."""
-    real, calls = a3c.MultiAsyncCollector, []
+    real, calls = collectors.MultiAsyncCollector, []
 
     def start(*args, **kwargs):
         calls.append(1)
@@ -328,10 +328,10 @@ def _failing_start(cause):
 
 
 def test_a_worker_that_dies_while_starting_is_replaced(tmp_path, monkeypatch):
-    monkeypatch.setattr(a3c, "MultiAsyncCollector", _failing_start(EOFError()))
+    monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(EOFError()))
     summary = a3c.main(a3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path}))
     assert summary["worker_restarts"] == 1 and summary["frames"] >= TINY["total_frames"]
-    monkeypatch.setattr(a3c, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
+    monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
     with pytest.raises(RuntimeError, match="failed to initialize"):
         a3c.main(a3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path / "other"}))
 
