@@ -88,6 +88,8 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("td_evaluation", {"mc_power": 0.3}, r"--mc-power must be in \(0.5, 1\], got 0.3"),
         ("td_evaluation", {"max_steps": 0}, r"--max-steps must be an int >= 1, got 0"),
         ("ppo", {"final_eval_episodes": 0}, r"--final-eval-episodes must be an int >= 1, got 0"),
+        ("ppo", {"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\), got 0.0"),
+        ("a2c", {"reward_scale": -0.1}, r"--reward-scale must be in \(0, inf\), got -0.1"),
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
