@@ -49,12 +49,14 @@ RECIPE = "a2c"
 
 BUDGETS = {
     "cartpole-balance": 400_000,
+    "cartpole-balance_sparse": 400_000,
     "cartpole-swingup": 2_000_000,
     "cartpole": 1_000_000,
     "CartPole-v1": 200_000,
     "maze": 50_000,
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks). On
+cartpole-balance_sparse seed 0 held 1000 from 100k frames to 540k (docs/experiments.md)."""
 
 
 @dataclass
