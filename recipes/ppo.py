@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import nn
@@ -54,7 +54,7 @@ RECIPE = "ppo"
 
 BUDGETS = {
     "cartpole-balance": 500_000,
-    "cartpole-swingup": 1_000_000,
+    "cartpole-swingup": 600_000,
     "cartpole": 1_000_000,
     "CartPole-v1": 150_000,
     "maze": 50_000,
@@ -65,6 +65,11 @@ every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k (docs/experi
 
 @dataclass
 class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions):
+    env_action_repeat: ClassVar[dict[str, int]] = {"cartpole-swingup": 4}
+    """On cartpole-swingup each action holds for 4 control steps (40 ms): seed 0 reached 850
+    at 380k frames and held 852-859 to 1M; with 2 it was at 482 after 400k frames, with 1 at
+    205 after 440k (docs/experiments.md)."""
+
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     variant: Literal["clip", "kl"] = "clip"

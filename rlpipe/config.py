@@ -140,10 +140,13 @@ class EnvOptions(CommonOptions):
     action_repeat: int | None = None
     """cartpole-* only: apply each action for K of dm-control's 10 ms control steps, their
     rewards summed, so an episode is 1000 / K steps and its return stays in [0, 1000]; K must
-    divide 1000 (default: the recipe's: 2 in a3c.py and a2c.py, 1 elsewhere)."""
+    divide 1000 (default: the recipe's: 2 in a3c.py and a2c.py, 4 in ppo.py on
+    cartpole-swingup, 1 elsewhere)."""
 
     default_action_repeat: ClassVar[int] = 1
     """What ``action_repeat=None`` means on the cart-pole tasks; a recipe may raise it."""
+    env_action_repeat: ClassVar[dict[str, int]] = {}
+    """Env ids whose default action repeat differs from ``default_action_repeat``."""
 
 
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
@@ -187,11 +190,13 @@ def check_env_options(cfg: EnvOptions) -> None:
 
 
 def action_repeat(cfg: EnvOptions) -> int:
-    """Control steps per agent step: ``--action-repeat``, else the recipe's default on the
-    cart-pole tasks, else 1."""
+    """Control steps per agent step: ``--action-repeat``, else the recipe's default for the
+    cart-pole task (``env_action_repeat``, then ``default_action_repeat``), else 1."""
     if cfg.action_repeat is not None:
         return cfg.action_repeat
-    return cfg.default_action_repeat if _family(cfg.env) == "cartpole" else 1
+    if _family(cfg.env) != "cartpole":
+        return 1
+    return cfg.env_action_repeat.get(cfg.env, cfg.default_action_repeat)
 
 
 def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
