@@ -70,6 +70,7 @@ from rlpipe.estimators import NStepEstimator, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
+from rlpipe.schedules import cooldown
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a3c"
@@ -227,11 +228,11 @@ def scheduled_lr(cfg: Options, frames: int, goal_reached: bool) -> float:
     """The learning rate after ``frames`` frames: ``lr``, times ``1 - frames / total_frames``
     when annealed linearly (Mnih et al. 2016), or times ``remaining / (cooldown total_frames)``
     over the cooldown at the end; times ``--lr-at-goal`` once an evaluation reached the goal."""
-    lr, remaining = cfg.lr, max(0.0, 1.0 - frames / cfg.total_frames)
+    lr, fraction = cfg.lr, frames / cfg.total_frames
     if cfg.lr_schedule == "linear":
-        lr *= remaining
+        lr *= max(0.0, 1.0 - fraction)
     elif cfg.lr_schedule == "cooldown":
-        lr *= min(1.0, remaining / cfg.lr_cooldown)
+        lr = cooldown(lr, fraction, cfg.lr_cooldown)
     return lr * cfg.lr_at_goal if goal_reached else lr
 
 

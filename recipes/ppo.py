@@ -47,20 +47,22 @@ from rlpipe.config import (
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_positive, check_range, cli
-from rlpipe.schedules import linear
+from rlpipe.schedules import cooldown, linear
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "ppo"
 
 BUDGETS = {
     "cartpole-balance": 500_000,
-    "cartpole-swingup": 600_000,
+    "cartpole-swingup": 800_000,
     "cartpole": 1_000_000,
     "CartPole-v1": 150_000,
     "maze": 50_000,
 }
 """Default --total-frames per env ("cartpole": the other cart-pole tasks). On cartpole-balance
-every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k (docs/experiments.md)."""
+every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k; on cartpole-swingup 9 of
+10 reached 850 within 560k, and the cooldown of the learning rate starts at 600k
+(docs/experiments.md)."""
 
 
 @dataclass
@@ -86,10 +88,15 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
-    lr_schedule: Literal["auto", "constant", "linear"] = "auto"
-    """linear: decay the learning rate to 0 over --total-frames; constant; auto: linear on
-    CartPole-v1 (10 of 10 seeds held 475 with it, 9 of 10 constant), constant elsewhere (on
-    cartpole-balance 0 of 3 seeds reached 950 with it, 3 of 3 constant: docs/experiments.md)."""
+    lr_schedule: Literal["auto", "constant", "linear", "cooldown"] = "auto"
+    """linear: decay the learning rate to 0 over --total-frames; cooldown: constant, then
+    linearly to 0 over the last --lr-cooldown of the run; constant; auto: linear on CartPole-v1
+    (10 of 10 seeds held 475 with it, 9 of 10 constant), cooldown on cartpole-swingup (with a constant
+    rate 9 of 10 seeds reached 850 there, 5 of 10 final policies held it), constant elsewhere (on cartpole-balance
+    0 of 3 seeds reached 950 with linear, 3 of 3 constant: docs/experiments.md)."""
+    lr_cooldown: float = 0.25
+    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
+    rate decays to 0, in (0, 1]."""
     epsilon: float = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
     beta: float = 1.0
@@ -124,17 +131,29 @@ def check(cfg: Options) -> None:
     check_range("epsilon", cfg.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
     check_range("target_kl", cfg.target_kl, low=0.0, low_open=True)
     check_range("beta", cfg.beta, low=0.0)
-    if cfg.lr_schedule not in ("auto", "constant", "linear"):
+    if cfg.lr_schedule not in ("auto", "constant", "linear", "cooldown"):
         raise OptionError(
-            f"--lr-schedule must be one of auto, constant, linear, got {cfg.lr_schedule!r}"
+            "--lr-schedule must be one of auto, constant, linear, cooldown, got "
+            f"{cfg.lr_schedule!r}"
         )
+    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
 
 
-def anneals_lr(cfg: Options) -> bool:
-    """Whether the learning rate decays linearly to 0 (``--lr-schedule``, ``auto`` resolved)."""
-    if cfg.lr_schedule == "auto":
-        return cfg.env == "CartPole-v1"
-    return cfg.lr_schedule == "linear"
+def lr_schedule(cfg: Options) -> str:
+    """``--lr-schedule`` with ``auto`` resolved for ``--env``."""
+    if cfg.lr_schedule != "auto":
+        return cfg.lr_schedule
+    return {"CartPole-v1": "linear", "cartpole-swingup": "cooldown"}.get(cfg.env, "constant")
+
+
+def scheduled_lr(cfg: Options, fraction: float) -> float:
+    """The learning rate with ``fraction`` of the run's frames done."""
+    schedule = lr_schedule(cfg)
+    if schedule == "linear":
+        return linear(cfg.lr, 0.0, fraction)
+    if schedule == "cooldown":
+        return cooldown(cfg.lr, fraction, cfg.lr_cooldown)
+    return cfg.lr
 
 
 def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:
@@ -176,15 +195,14 @@ def main(cfg: Options) -> dict[str, Any]:
         )
         with trainer:
             for batch in trainer.timed(env_batches(collector), "collect"):
-                if anneals_lr(cfg):
-                    fraction = trainer.frames / trainer.total_frames
-                    optimizer.param_groups[0]["lr"] = linear(cfg.lr, 0.0, fraction)
+                fraction = trainer.frames / trainer.total_frames
+                optimizer.param_groups[0]["lr"] = scheduled_lr(cfg, fraction)
                 with trainer.time("update"):
                     stats = update(batch, advantage, loss, model, optimizer, cfg)
                 stats["train/lr"] = optimizer.param_groups[0]["lr"]
                 trainer.step(batch, stats, updates=steps(cfg))
         collector.shutdown()
-    return trainer.finish(lr_schedule="linear" if anneals_lr(cfg) else "constant")
+    return trainer.finish(lr_schedule=lr_schedule(cfg))
 
 
 def steps(cfg: Options) -> int:

@@ -232,7 +232,7 @@ def test_a_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path, checkpoi
     assert td["state_value"].shape == (1, 1) and td["action"].shape == (1,)
 
 
-def test_ppo_anneals_its_learning_rate_on_cartpole_v1_only_by_default(tmp_path):
+def test_ppo_schedules_its_learning_rate_by_env(tmp_path):
     ppo, cfg = tiny_options("ppo", tmp_path / "gym", env="CartPole-v1")
     assert ppo.main(cfg)["lr_schedule"] == "linear"
     lrs = [v for _, v in logged(cfg.log_dir)["train/lr"]]
@@ -240,5 +240,14 @@ def test_ppo_anneals_its_learning_rate_on_cartpole_v1_only_by_default(tmp_path):
     ppo, cfg = tiny_options("ppo", tmp_path / "maze", env="maze")
     assert ppo.main(cfg)["lr_schedule"] == "constant"
     assert {v for _, v in logged(cfg.log_dir)["train/lr"]} == {cfg.lr}
-    with pytest.raises(OptionError, match="--lr-schedule must be one of auto, constant, linear"):
+    swingup = ppo.Options(env="cartpole-swingup", lr=1.0, lr_cooldown=0.4)
+    assert ppo.lr_schedule(swingup) == "cooldown"
+    for fraction, expected in ((0.0, 1.0), (0.6, 1.0), (0.7, 0.75), (0.9, 0.25), (1.0, 0.0)):
+        assert ppo.scheduled_lr(swingup, fraction) == pytest.approx(expected)
+    constant = ppo.Options(env="cartpole-swingup", lr_schedule="constant")
+    assert ppo.lr_schedule(constant) == "constant"
+    match = "--lr-schedule must be one of auto, constant, linear, cooldown, got 'cosine'"
+    with pytest.raises(OptionError, match=match):
         ppo.main(ppo.Options(lr_schedule="cosine"))
+    with pytest.raises(OptionError, match=r"--lr-cooldown must be in \(0, 1\], got 0.0"):
+        ppo.main(ppo.Options(lr_cooldown=0.0))
