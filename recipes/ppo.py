@@ -91,9 +91,10 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     lr_schedule: Literal["auto", "constant", "linear", "cooldown"] = "auto"
     """linear: decay the learning rate to 0 over --total-frames; cooldown: constant, then
     linearly to 0 over the last --lr-cooldown of the run; constant; auto: linear on CartPole-v1
-    (10 of 10 seeds held 475 with it, 9 of 10 constant), cooldown on cartpole-swingup (with a constant
-    rate 9 of 10 seeds reached 850 there, 5 of 10 final policies held it), constant elsewhere (on cartpole-balance
-    0 of 3 seeds reached 950 with linear, 3 of 3 constant: docs/experiments.md)."""
+    (10 of 10 seeds held 475 with it, 9 of 10 constant), cooldown on cartpole-swingup (with a
+    constant rate 9 of 10 seeds reached 850 there, 5 of 10 final policies held it), constant
+    elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant:
+    docs/experiments.md)."""
     lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
