@@ -102,8 +102,8 @@ def main(cfg: Options) -> dict[str, Any]:
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
-    actor = make_policy(env, hidden=cfg.hidden)
-    critic = make_critic(env, hidden=cfg.hidden)
+    actor = make_policy(env, hidden=cfg.hidden, init=cfg.init)
+    critic = make_critic(env, hidden=cfg.hidden, init=cfg.init)
     model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
     optimizer = make_optimizer(model.parameters(), cfg.optimizer, lr=cfg.lr)
     estimator = (

@@ -67,7 +67,7 @@ from rlpipe.config import (
     whole_batches,
 )
 from rlpipe.estimators import NStepEstimator, scale_rewards
-from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.models import Init, fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import cooldown
@@ -174,10 +174,10 @@ class ActorCritic(nn.Module):
 
     version: torch.Tensor
 
-    def __init__(self, env: Any, hidden: tuple[int, ...]) -> None:
+    def __init__(self, env: Any, hidden: tuple[int, ...], init: Init = "default") -> None:
         super().__init__()
-        self.actor = make_policy(env, hidden=hidden)
-        self.critic = make_critic(env, hidden=hidden)
+        self.actor = make_policy(env, hidden=hidden, init=init)
+        self.critic = make_critic(env, hidden=hidden, init=init)
         self.register_buffer("version", torch.zeros((), dtype=torch.int64))
 
 
@@ -371,7 +371,7 @@ def main(cfg: Options) -> dict[str, Any]:
     eval_env = envs.make_env(
         cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
     )
-    model = ActorCritic(eval_env, cfg.hidden)
+    model = ActorCritic(eval_env, cfg.hidden, cfg.init)
     params = list(model.parameters())
     optimizer: torch.optim.Optimizer | SharedOptimizerState
     if cfg.mode == "hogwild":

@@ -20,7 +20,7 @@ from torchrl.envs import EnvBase
 
 import envs
 from envs.gl import RenderingUnavailable, require_backend
-from rlpipe.options import OptionError, check_positive, check_range, flag
+from rlpipe.options import OptionError, check_literals, check_positive, check_range, flag
 
 C = TypeVar("C", bound="CommonOptions")
 
@@ -262,10 +262,15 @@ class ActorCriticOptions(LearnerOptions):
     reward_scale: float = 1.0
     """Multiply rewards by this before forming returns and advantages, so the critic fits
     smaller values; logged returns are unscaled."""
+    init: Literal["default", "orthogonal"] = "default"
+    """How the actor's and critic's weights start: default (PyTorch's) or orthogonal (gain
+    sqrt(2), the policy's last layer 0.01 so it starts near uniform, the critic's 1; zero
+    biases)."""
 
 
 def check_actor_critic(cfg: ActorCriticOptions) -> None:
     check_learner(cfg)
+    check_literals(cfg, ("init",))
     check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
     check_range("reward_scale", cfg.reward_scale, low=0.0, low_open=True)
     for name in ("value_coef", "entropy_coef"):

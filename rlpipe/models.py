@@ -9,7 +9,9 @@ parameters (``logits``, or ``loc`` and ``scale``); critics ``state_value``; Q-ne
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -30,6 +32,8 @@ from torchrl.modules import (
 )
 
 Hidden = Sequence[int]
+Init = Literal["default", "orthogonal"]
+INITS = ("default", "orthogonal")
 
 
 def observation_size(env: EnvBase) -> int:
@@ -60,6 +64,26 @@ def _mlp(in_features: int, out_features: int, hidden: Hidden) -> MLP:
         num_cells=list(hidden),
         activation_class=nn.Tanh,
     )
+
+
+def orthogonal_init(module: nn.Module, *, last_gain: float) -> nn.Module:
+    """Re-initialise ``module``'s linear layers: orthogonal weights of gain sqrt(2), the last
+    layer's of ``last_gain``, and zero biases (the PPO implementations' initialisation,
+    Andrychowicz et al. 2021: a policy head of gain 0.01 starts near uniform)."""
+    layers = [layer for layer in module.modules() if isinstance(layer, nn.Linear)]
+    for i, layer in enumerate(layers):
+        gain = last_gain if i == len(layers) - 1 else math.sqrt(2)
+        nn.init.orthogonal_(layer.weight, gain=gain)
+        nn.init.zeros_(layer.bias)
+    return module
+
+
+def _initialised(module: nn.Module, init: str, last_gain: float) -> nn.Module:
+    if init == "orthogonal":
+        return orthogonal_init(module, last_gain=last_gain)
+    if init != "default":
+        raise ValueError(f"init must be one of {', '.join(INITS)}, got {init!r}")
+    return module
 
 
 def _policy_head(
@@ -102,16 +126,23 @@ def _policy_head(
 
 
 def make_policy(
-    env: EnvBase, *, hidden: Hidden = (64, 64), continuous: str = "tanh_normal"
+    env: EnvBase,
+    *,
+    hidden: Hidden = (64, 64),
+    continuous: str = "tanh_normal",
+    init: Init = "default",
 ) -> ProbabilisticActor:
     """A stochastic policy pi(a|s): categorical over discrete actions, else a (tanh-)normal.
 
     ``continuous="tanh_normal"`` squashes a normal into the action bounds; ``"normal"`` leaves it
     unsquashed (closed-form entropy and KL, as the PPO/A2C equivalence tests use).
+    ``init="orthogonal"``: ``orthogonal_init`` with a last layer of gain 0.01; ``"default"``:
+    PyTorch's.
     """
     spec = env.action_spec_unbatched
     out = int(spec.n) if isinstance(spec, Categorical) else 2 * int(spec.shape[-1])
-    return _policy_head(env, _mlp(observation_size(env), out, hidden), "observation", continuous)
+    net = _initialised(_mlp(observation_size(env), out, hidden), init, 0.01)
+    return _policy_head(env, net, "observation", continuous)
 
 
 class CategoricalSampler(TensorDictModuleBase):
@@ -156,9 +187,13 @@ def fast_policy(actor: ProbabilisticActor) -> TensorDictModuleBase:
     return actor
 
 
-def make_critic(env: EnvBase, *, hidden: Hidden = (64, 64)) -> ValueOperator:
-    """A state-value critic V(s), writing ``state_value`` (``[..., 1]``)."""
-    return ValueOperator(_mlp(observation_size(env), 1, hidden), in_keys=["observation"])
+def make_critic(
+    env: EnvBase, *, hidden: Hidden = (64, 64), init: Init = "default"
+) -> ValueOperator:
+    """A state-value critic V(s), writing ``state_value`` (``[..., 1]``); ``init="orthogonal"``:
+    ``orthogonal_init`` with a last layer of gain 1."""
+    net = _initialised(_mlp(observation_size(env), 1, hidden), init, 1.0)
+    return ValueOperator(net, in_keys=["observation"])
 
 
 def make_actor_critic(

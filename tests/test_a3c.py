@@ -223,6 +223,7 @@ def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
         ({"action_repeat": 3}, r"--action-repeat must divide the cart-pole's 1000-step episode"),
         ({"env": "CartPole-v1", "action_repeat": 2}, r"--action-repeat applies to the cartpole"),
         ({"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\)"),
+        ({"init": "kaiming"}, "--init must be one of default, orthogonal, got 'kaiming'"),
         ({"lr_schedule": "cosine"}, r"--lr-schedule must be one of constant, linear, cooldown, "),
         ({"lr_cooldown": 0.0}, r"--lr-cooldown must be in \(0, 1\], got 0.0"),
         ({"lr_at_goal": 1.5}, r"--lr-at-goal must be in \(0, 1\], got 1.5"),

@@ -99,3 +99,22 @@ def test_fast_policy_keeps_a_continuous_actor():
     env = envs.make_env("cartpole-balance")
     actor = make_policy(env, hidden=(8,))
     assert fast_policy(actor) is actor
+
+
+def test_orthogonal_init_starts_the_policy_near_uniform_with_orthogonal_weights():
+    env = envs.make_env("cartpole-balance", num_envs=64, seed=0, discrete_actions=3)
+    torch.manual_seed(0)
+    policy = make_policy(env, hidden=(64, 64), init="orthogonal")
+    critic = make_critic(env, hidden=(64, 64), init="orthogonal")
+    layers = [m for m in policy.modules() if isinstance(m, torch.nn.Linear)]
+    first, last = layers[0].weight, layers[-1].weight
+    torch.testing.assert_close(first.T @ first, 2.0 * torch.eye(5), atol=1e-5, rtol=0)
+    torch.testing.assert_close(last @ last.T, 1e-4 * torch.eye(3), atol=1e-8, rtol=0)
+    assert all(not layer.bias.any() for layer in layers)
+    critic_last = [m for m in critic.modules() if isinstance(m, torch.nn.Linear)][-1].weight
+    torch.testing.assert_close(critic_last @ critic_last.T, torch.eye(1), atol=1e-5, rtol=0)
+    probs = policy(env.reset())["logits"].softmax(-1)
+    default_probs = make_policy(env, hidden=(64, 64))(env.reset())["logits"].softmax(-1)
+    assert (probs - 1 / 3).abs().max() < 0.02 < (default_probs - 1 / 3).abs().max()
+    with pytest.raises(ValueError, match="init must be one of default, orthogonal, got 'xavier'"):
+        make_policy(env, init="xavier")

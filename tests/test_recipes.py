@@ -90,6 +90,8 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("ppo", {"final_eval_episodes": 0}, r"--final-eval-episodes must be an int >= 1, got 0"),
         ("ppo", {"reward_scale": 0.0}, r"--reward-scale must be in \(0, inf\), got 0.0"),
         ("a2c", {"reward_scale": -0.1}, r"--reward-scale must be in \(0, inf\), got -0.1"),
+        ("a2c", {"init": "xavier"}, "--init must be one of default, orthogonal, got 'xavier'"),
+        ("ppo", {"init": "zeros"}, "--init must be one of default, orthogonal, got 'zeros'"),
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
