@@ -1,5 +1,6 @@
-"""One learner update, timed: A3C's (the default batch of 16 envs x 8 steps = 128 frames) and one
-PPO minibatch step (256 frames), both with the default 64x64 actor and critic, on one thread.
+"""One learner update, timed: A3C's (the default batch of 16 envs x 8 steps = 128 frames), one
+PPO minibatch step (256 frames), both with the default 64x64 actor and critic, and one DQN
+gradient step (64 transitions, the default 256x256 Q-network and its frozen copy), on one thread.
 
 For each it reports the whole step and its parts (targets, loss forward, backward with gradient
 clipping, optimizer step), and a floor: the same arithmetic written as plain torch on tensors
@@ -45,10 +46,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import envs  # noqa: E402
-from recipes import a3c, ppo  # noqa: E402
+from recipes import a3c, dqn, ppo  # noqa: E402
 from rlpipe import losses  # noqa: E402
 from rlpipe.estimators import NStepEstimator  # noqa: E402
-from rlpipe.models import fast_policy, make_critic, make_policy  # noqa: E402
+from rlpipe.models import fast_policy, make_critic, make_policy, make_q_network  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -359,6 +360,65 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     }
 
 
+def dqn_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
+    opts = dqn.Options(env="cartpole-balance")
+    env = envs.make_env("cartpole-balance", num_envs=opts.num_envs, seed=0, discrete_actions=3)
+    qnet = make_q_network(env, hidden=opts.hidden)
+    buffer = dqn.make_buffer(opts, Path(tempfile.mkdtemp()))
+    buffer.extend(dqn.transitions(env.rollout(256, break_when_any_done=False)))
+    params = list(qnet.parameters())
+    optimizer = torch.optim.Adam(params, lr=opts.lr)
+
+    def step_with(loss: Any) -> Callable[[], None]:
+        def step() -> None:
+            dqn.gradient_step(buffer, loss, qnet, optimizer, opts)
+
+        return step
+
+    target = losses.TargetNetwork(qnet, period=opts.target_period)
+    loss = losses.dqn(qnet, target, gamma=opts.gamma, loss=opts.loss)
+    steps = {"rlpipe": step_with(loss)}
+    if baseline is not None:
+        old_target = baseline.losses.TargetNetwork(qnet, period=opts.target_period)
+        steps["baseline"] = step_with(
+            baseline.losses.dqn(qnet, old_target, gamma=opts.gamma, loss=opts.loss)
+        )
+    whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
+
+    sample = buffer.sample()
+
+    def backward() -> None:
+        backward_clipped(losses.total(loss(sample)), params, opts.max_grad_norm)
+
+    forward_ms = median_ms(lambda: loss(sample), cfg.repeats, cfg.blocks)
+    parts = {
+        "replay sample": median_ms(buffer.sample, cfg.repeats, cfg.blocks),
+        "loss forward": forward_ms,
+        "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
+        "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
+    }
+
+    online, frozen = plain_mlp(qnet), plain_mlp(target.network)
+    obs, action = sample["observation"], sample["action"].long()
+    next_obs = sample["next", "observation"]
+    reward = sample["next", "reward"].reshape(-1)
+    not_terminated = 1.0 - sample["next", "terminated"].reshape(-1).float()
+
+    def plain_loss() -> torch.Tensor:
+        q = plain_forward(online, obs).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+        with torch.no_grad():
+            bootstrap = plain_forward(frozen, next_obs).max(-1).values
+            y = reward + opts.gamma * not_terminated * bootstrap
+        return F.smooth_l1_loss(q, y)
+
+    return {
+        "what": "DQN gradient step (64 transitions)",
+        "whole_ms": whole,
+        "parts_ms": parts,
+        **plain_floor(cfg, plain_loss, params, optimizer, opts.max_grad_norm),
+    }
+
+
 def table(results: list[dict[str, Any]], baseline: str | None) -> str:
     head = "| step | rlpipe ms |"
     rule = "| --- | --- |"
@@ -402,7 +462,7 @@ def main(cfg: Options) -> list[dict[str, Any]]:
         baseline = Baseline(
             cfg.baseline, load_at(cfg.baseline, "losses"), load_at(cfg.baseline, "estimators")
         )
-    results = [a3c_case(cfg, baseline), ppo_case(cfg, baseline)]
+    results = [a3c_case(cfg, baseline), ppo_case(cfg, baseline), dqn_case(cfg, baseline)]
     text = table(results, cfg.baseline)
     machine = f"{platform.machine()}, {torch.get_num_threads()} torch thread"
     command = (

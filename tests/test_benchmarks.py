@@ -1,5 +1,5 @@
 """Every benchmark script starts (its imports are current: --help runs it as __main__), and
-benchmarks/update.py on a few steps: both cases, the baseline ratio, the floor, the files.
+benchmarks/update.py on a few steps: every case, the baseline ratio, the floor, the files.
 benchmarks/seeds.py's statistics: tests/test_seeds_benchmark.py."""
 
 import importlib.util
@@ -27,20 +27,20 @@ def test_a_bad_baseline_revision_is_named(monkeypatch):
         update.load_at("no-such-rev", "losses")
 
 
-def test_update_benchmark_times_both_steps_against_a_baseline(tmp_path, monkeypatch):
+def test_update_benchmark_times_every_step_against_a_baseline(tmp_path, monkeypatch):
     update = load_update(monkeypatch)
     results = update.main(
         update.Options(baseline="HEAD", repeats=2, blocks=1, out_dir=tmp_path, compile=False)
     )
-    assert [r["what"].split(" ")[0] for r in results] == ["A3C", "PPO"]
+    assert [r["what"].split(" ")[0] for r in results] == ["A3C", "PPO", "DQN"]
     for r in results:
         assert set(r["whole_ms"]) == {"rlpipe", "baseline"}
         assert all(v > 0 for v in [*r["whole_ms"].values(), *r["parts_ms"].values()])
         assert r["plain_torch_ms"] > 0
     text = (tmp_path / "update.md").read_text()
-    assert "losses.py, estimators.py at HEAD ms" in text and text.count("x |") == 2
+    assert "losses.py, estimators.py at HEAD ms" in text and text.count("x |") == 3
     saved = json.loads((tmp_path / "update.json").read_text())
-    assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 2
+    assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 3
 
 
 BENCHMARKS = ["a3c", "distributed", "faults", "learning", "seeds", "throughput", "update"]
