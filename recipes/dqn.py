@@ -58,7 +58,8 @@ from rlpipe.config import (
     with_budget,
 )
 from rlpipe.models import is_discrete, make_q_network
-from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
+from rlpipe.schedules import cooldown
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "dqn"
@@ -106,6 +107,11 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOpti
     """Frames collected before the first gradient step."""
     lr: float = 2.3e-3
     """Adam's learning rate."""
+    lr_schedule: Literal["constant", "cooldown"] = "constant"
+    """constant; cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run."""
+    lr_cooldown: float = 0.25
+    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
+    rate decays to 0, in (0, 1]."""
     target_period: int = 128
     """Copy the online network into the target every this many updates."""
     tau: float | None = None
@@ -152,6 +158,8 @@ def check(cfg: Options) -> None:
             f"--batch-size {cfg.batch_size} cannot exceed --buffer-size {cfg.buffer_size}"
         )
     check_learner(cfg)
+    check_literals(cfg, ("lr_schedule",))
+    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
     check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
     for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
         check_range(name, getattr(cfg, name), low=0.0, high=1.0)
@@ -223,13 +231,20 @@ def main(cfg: Options) -> dict[str, Any]:
                     buffer.extend(transitions(batch))
                 exploration.step(batch.numel())
                 updates = 0
+                if cfg.lr_schedule == "cooldown":
+                    fraction = trainer.frames / trainer.total_frames
+                    optimizer.param_groups[0]["lr"] = cooldown(cfg.lr, fraction, cfg.lr_cooldown)
                 if trainer.frames + batch.numel() >= learning_starts:
                     with trainer.time("update"):
                         for _ in range(cfg.updates_per_batch):
                             out = gradient_step(buffer, loss, qnet, optimizer, cfg)
                             target.update()
                             updates += 1
-                stats = {"train/epsilon": exploration.eps.item(), "train/buffer": len(buffer)}
+                stats = {
+                    "train/epsilon": exploration.eps.item(),
+                    "train/buffer": len(buffer),
+                    "train/lr": optimizer.param_groups[0]["lr"],
+                }
                 if out is not None:
                     stats.update(losses.metrics(out))
                 trainer.step(batch, stats, updates=updates)

@@ -84,6 +84,8 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("a2c", {"threads": 0}, r"--threads must be an int >= 1"),
         ("ppo", {"target_kl": 0.0}, r"--target-kl must be in \(0, inf\), got 0.0"),
         ("dqn", {"tau": 0.0}, r"--tau must be in \(0, 1\], got 0.0"),
+        ("dqn", {"lr_schedule": "linear"}, "--lr-schedule must be one of constant, cooldown"),
+        ("dqn", {"lr_cooldown": 1.5}, r"--lr-cooldown must be in \(0, 1\], got 1.5"),
         ("q_learning", {"eps_end": 2.0}, r"--eps-end must be in \[0, 1\], got 2.0"),
         ("td_evaluation", {"mc_power": 0.3}, r"--mc-power must be in \(0.5, 1\], got 0.3"),
         ("td_evaluation", {"max_steps": 0}, r"--max-steps must be an int >= 1, got 0"),
@@ -232,6 +234,18 @@ def test_a_ppo_run_directory_loads_back_into_actor_and_critic(tmp_path, checkpoi
     env = run.make_env()
     td = run.critic(run.policy(env.reset()))
     assert td["state_value"].shape == (1, 1) and td["action"].shape == (1,)
+
+
+def test_dqn_cools_its_learning_rate_down_when_asked(tmp_path):
+    dqn, cfg = tiny_options(
+        "dqn", tmp_path, env="CartPole-v1", lr_schedule="cooldown", lr_cooldown=0.5
+    )
+    dqn.main(cfg)
+    lrs = logged(cfg.log_dir)["train/lr"]
+    early = [v for frames, v in lrs if frames < cfg.total_frames * 0.5]
+    late = [v for frames, v in lrs if frames > cfg.total_frames * 0.5]
+    assert early and set(early) == {cfg.lr}
+    assert late and late == sorted(late, reverse=True) and late[-1] < 0.5 * cfg.lr
 
 
 def test_ppo_schedules_its_learning_rate_by_env(tmp_path):
