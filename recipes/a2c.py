@@ -79,6 +79,12 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     """Weight of the entropy bonus (0.01, as a3c.py: without it seeds 0 and 2 of
     cartpole-balance stalled at 543 and 575; with it they reached 950; 0.02 ended lower,
     960-975 instead of 985-992: docs/experiments.md)."""
+    init: Literal["default", "orthogonal"] = "orthogonal"
+    """How the actor's and critic's weights start: orthogonal (gain sqrt(2), the policy's last
+    layer 0.01 so that it starts near uniform, the critic's 1; zero biases) or default
+    (PyTorch's). On cartpole-balance the seed that stalled with default weights reached 950
+    with orthogonal ones, and the median frames to 950 fell from 180k to 120k
+    (docs/experiments.md)."""
     reward_scale: float = 0.1
     """Multiply rewards by this before forming the targets, so the critic fits values of 10-20
     rather than 100-200 (as a3c.py's; with it and the action repeat of 2, 9 of 10 seeds of
