@@ -107,8 +107,11 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOpti
     """Frames collected before the first gradient step."""
     lr: float = 2.3e-3
     """Adam's learning rate."""
-    lr_schedule: Literal["constant", "cooldown"] = "constant"
-    """constant; cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run."""
+    lr_schedule: Literal["constant", "cooldown"] = "cooldown"
+    """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run; constant.
+    On cartpole-balance 3 of 10 final policies held 900 at a constant rate: the others fell
+    from 930-986 in the last 20-40k frames; each of the seeds counted with the cooldown held it
+    (docs/experiments.md)."""
     lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
