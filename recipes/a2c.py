@@ -82,9 +82,8 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     init: Literal["default", "orthogonal"] = "orthogonal"
     """How the actor's and critic's weights start: orthogonal (gain sqrt(2), the policy's last
     layer 0.01 so that it starts near uniform, the critic's 1; zero biases) or default
-    (PyTorch's). On cartpole-balance the seed that stalled with default weights reached 950
-    with orthogonal ones, and the median frames to 950 fell from 180k to 120k
-    (docs/experiments.md)."""
+    (PyTorch's). On cartpole-balance 10 of 10 seeds reached 950 within 30 s with orthogonal
+    weights (median 140k frames), 9 of 10 with default ones (180k): docs/experiments.md."""
     reward_scale: float = 0.1
     """Multiply rewards by this before forming the targets, so the critic fits values of 10-20
     rather than 100-200 (as a3c.py's; with it and the action repeat of 2, 9 of 10 seeds of
