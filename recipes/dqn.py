@@ -110,7 +110,7 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOpti
     lr_schedule: Literal["constant", "cooldown"] = "cooldown"
     """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run; constant.
     On cartpole-balance 3 of 10 final policies held 900 at a constant rate: the others fell
-    from 930-986 in the last 20-40k frames; each of the seeds counted with the cooldown held it
+    from 930-986 in the last 20-40k frames; with the cooldown 10 of 10 held it
     (docs/experiments.md)."""
     lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
