@@ -115,7 +115,7 @@ def test_mp4_without_imageio_names_the_extra(tmp_path, monkeypatch):
 
 
 def test_play_records_a_tiny_ppo_run_on_the_cart_pole(tmp_path, rendering, capsys):
-    run_dir = tiny_run("ppo", tmp_path, env="cartpole-swingup")
+    run_dir = tiny_run("ppo", tmp_path, env="cartpole-swingup", action_repeat=1)
     assert json.loads((run_dir / "env.json").read_text()) == {
         "env_id": "cartpole-swingup",
         "discrete_actions": 5,
