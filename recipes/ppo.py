@@ -46,7 +46,7 @@ from rlpipe.config import (
 )
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.options import OptionError, check_positive, check_range, cli
+from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import cooldown, linear
 from rlpipe.trainer import Trainer, prepare
 
@@ -132,11 +132,7 @@ def check(cfg: Options) -> None:
     check_range("epsilon", cfg.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
     check_range("target_kl", cfg.target_kl, low=0.0, low_open=True)
     check_range("beta", cfg.beta, low=0.0)
-    if cfg.lr_schedule not in ("auto", "constant", "linear", "cooldown"):
-        raise OptionError(
-            "--lr-schedule must be one of auto, constant, linear, cooldown, got "
-            f"{cfg.lr_schedule!r}"
-        )
+    check_literals(cfg, ("lr_schedule",))
     check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
 
 

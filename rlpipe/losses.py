@@ -27,7 +27,7 @@ from contextvars import ContextVar
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, TensorDictModuleBase
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBase
 from torch import nn
 from torchrl.modules import QValueActor
 
@@ -369,21 +369,6 @@ class TargetNetwork(nn.Module):
             self.network.load_state_dict(online)
 
 
-def action_values(qnet: TensorDictModuleBase, batch: TensorDictBase) -> torch.Tensor:
-    """``qnet``'s ``action_value`` for ``batch``, ``[..., actions]``.
-
-    A ``QValueActor`` whose network reads one key (every ``rlpipe.models`` Q-network) has that
-    network called on the entry directly: the same arithmetic, without the TensorDict module
-    calls around it, which cost several times the forward pass of a 256x256 MLP on 64 rows
-    (``benchmarks/update.py``). Any other module is called on a copy of its inputs.
-    """
-    if isinstance(qnet, QValueActor) and len(qnet.in_keys) == 1:
-        head = qnet.module[0]
-        if isinstance(head, TensorDictModule) and list(head.out_keys) == ["action_value"]:
-            return head.module(batch.get(qnet.in_keys[0]))
-    return qnet(batch.select(*qnet.in_keys).copy())["action_value"]
-
-
 _TD_TARGETS = ("q_learning", "double", "sarsa")
 
 
@@ -427,13 +412,11 @@ class TDLoss(LossTerm):
         self.target_network = target_network
 
     def _q_values(self, batch: TensorDictBase, frozen: bool) -> torch.Tensor:
+        keys = list(self.qnet.in_keys)
         if frozen and self.target_network is not None:
-            network = self.target_network.network
-            assert isinstance(network, TensorDictModuleBase)
-            with torch.no_grad():
-                return action_values(network, batch)
+            return self.target_network(batch.select(*keys).copy())["action_value"]
         with torch.set_grad_enabled(not frozen):
-            return action_values(self.qnet, batch)
+            return self.qnet(batch.select(*keys).copy())["action_value"]
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         q = self._q_values(batch, frozen=False)
@@ -446,7 +429,8 @@ class TDLoss(LossTerm):
                 bootstrap = q_next.max(-1).values
             else:
                 if self.target == "double":
-                    next_action = action_values(self.qnet, nxt).argmax(-1)
+                    next_action = self.qnet(nxt.select(*self.qnet.in_keys).copy())["action_value"]
+                    next_action = next_action.argmax(-1)
                 else:
                     next_action = nxt.get("action").long().reshape(q_next.shape[:-1])
                 bootstrap = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)

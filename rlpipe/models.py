@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -33,7 +33,7 @@ from torchrl.modules import (
 
 Hidden = Sequence[int]
 Init = Literal["default", "orthogonal"]
-INITS = ("default", "orthogonal")
+INITS: tuple[str, ...] = get_args(Init)
 
 
 def observation_size(env: EnvBase) -> int:

@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import ProbabilisticActor, QValueActor
 
@@ -23,7 +23,7 @@ from rlpipe.estimators import (
     scale_rewards,
     td0,
 )
-from rlpipe.models import make_critic, make_policy, make_q_network, make_q_table
+from rlpipe.models import make_critic, make_policy, make_q_table
 
 LN_P = (math.log(0.25), math.log(0.75))
 
@@ -465,15 +465,3 @@ def test_tabular_update_moves_a_pair_once_towards_its_mean_target():
     assert weight[2, 3].item() == pytest.approx(2.0 + 0.3 * (1.0 - 2.0))
     assert (weight.detach() == 2.0).sum().item() == weight.numel() - 1, "no other pair moved"
     assert stats["train/epsilon"] == pytest.approx(0.5 - 0.4 * 2 / 10)
-
-
-@pytest.mark.parametrize("dueling", [False, True])
-def test_action_values_reads_the_q_network_directly_with_the_same_numbers(dueling):
-    env = envs.make_env("cartpole-balance", num_envs=4, seed=0, discrete_actions=3)
-    qnet = make_q_network(env, hidden=(16, 16), dueling=dueling)
-    rollout = env.rollout(5, qnet, break_when_any_done=False)
-    through_module = qnet(rollout.select("observation").copy())["action_value"]
-    assert torch.equal(losses.action_values(qnet, rollout), through_module)
-    assert losses.action_values(qnet, rollout).requires_grad
-    wrapped = TensorDictSequential(qnet)
-    assert torch.equal(losses.action_values(wrapped, rollout), through_module)
