@@ -101,8 +101,9 @@ def make_dmc_cartpole(
 
     Args:
         backend: ``"mujoco"`` steps all envs in one ``mujoco.batch.Batch`` (``MujocoCartpoleEnv``,
-            the same physics, much faster); ``"dm_control"`` runs TorchRL's ``DMControlEnv``
-            per env in a ``SerialEnv``.
+            the same physics, much faster; it also maps ``discrete_actions`` itself);
+            ``"dm_control"`` runs TorchRL's ``DMControlEnv`` per env in a ``SerialEnv``, with
+            ``DiscreteActions`` for ``discrete_actions``.
         threads: MuJoCo threads for the ``mujoco`` backend (default 1; 0: one per CPU).
         action_repeat: apply each action for this many 10 ms control steps and sum their
             rewards (it must divide the 1000-step episode); ``max_steps`` counts these longer
@@ -111,33 +112,33 @@ def make_dmc_cartpole(
     if task not in DMC_TASKS:
         raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(DMC_TASKS)}")
     if backend == "mujoco":
-        env = TransformedEnv(
+        return TransformedEnv(
             MujocoCartpoleEnv(
                 task,
                 num_envs=num_envs,
                 threads=1 if threads is None else threads,
                 max_steps=max_steps,
                 action_repeat=action_repeat,
+                discrete_actions=discrete_actions,
                 device=device,
             )
         )
-    elif backend == "dm_control":
-        if threads is not None:
-            raise ValueError("threads applies to backend='mujoco' only, not 'dm_control'")
-        check_action_repeat(action_repeat)
-        make_one = functools.partial(DMControlEnv, "cartpole", task, device=device)
-        env = TransformedEnv(
-            SerialEnv(num_envs, make_one),
-            Compose(
-                CatTensors(["position", "velocity"], "observation", del_keys=False),
-                DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
-            ),
-        )
-        if action_repeat > 1:
-            env.append_transform(FrameSkipTransform(action_repeat))
-        add_episode_counters(env, max_steps)
-    else:
+    if backend != "dm_control":
         raise ValueError(f"backend must be 'mujoco' or 'dm_control', got {backend!r}")
+    if threads is not None:
+        raise ValueError("threads applies to backend='mujoco' only, not 'dm_control'")
+    check_action_repeat(action_repeat)
+    make_one = functools.partial(DMControlEnv, "cartpole", task, device=device)
+    env = TransformedEnv(
+        SerialEnv(num_envs, make_one),
+        Compose(
+            CatTensors(["position", "velocity"], "observation", del_keys=False),
+            DoubleToFloat(in_keys=["observation", "reward"], in_keys_inv=["action"]),
+        ),
+    )
+    if action_repeat > 1:
+        env.append_transform(FrameSkipTransform(action_repeat))
+    add_episode_counters(env, max_steps)
     if discrete_actions is not None:
         env.append_transform(DiscreteActions(discrete_actions))
     return env

@@ -14,10 +14,13 @@ bit-identical to a loop over one ``MjData`` each. Everything else is dm-control'
 - episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps;
 - ``action_repeat=K``: each step applies the action for K of those control steps and returns
   the sum of their rewards, so an episode is 1000 / K steps and its return is still in
-  [0, 1000] (the "action repeat" of PlaNet and DrQ on the Control Suite).
+  [0, 1000] (the "action repeat" of PlaNet and DrQ on the Control Suite);
+- ``discrete_actions=K``: the action is an index into K evenly spaced force levels, as
+  ``envs.DiscreteActions`` gives on the dm-control backend.
 
-It also counts steps and sums the episode's reward itself (``step_count``, ``episode_reward``),
-so ``envs.make_env`` adds no transform to it: TorchRL transforms cost 70-200 us a step each.
+It also counts steps, sums the episode's reward and maps discrete actions itself
+(``step_count``, ``episode_reward``), so ``envs.make_env`` adds no transform to it: TorchRL
+transforms cost 70-200 us a step each (``benchmarks/throughput.py`` measures one).
 
 ``tests/test_mujoco_cartpole.py`` checks observations and rewards against ``dm_control.suite``
 for 1000 steps of every task.
@@ -34,7 +37,7 @@ from dm_control.suite import cartpole
 from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from envs._batched import done_spec, reset_ids, reset_transition, reward_spec, transition
@@ -49,6 +52,15 @@ _XMAT_ZZ, _XMAT_XZ = 8, 2
 
 CONTROL_STEPS = 1000
 """Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
+
+
+_GAUSSIAN_SCALE = np.sqrt(-2 * np.log(0.1))
+"""dm-control's gaussian ``tolerance`` scale for its default value 0.1 at the margin."""
+
+
+def _gaussian_tolerance(x: np.ndarray, margin: float) -> np.ndarray:
+    """``rewards.tolerance(x, margin=margin)``: 1 at x = 0, 0.1 at |x| = margin."""
+    return np.exp(-0.5 * (np.abs(x) / margin * _GAUSSIAN_SCALE) ** 2)
 
 
 def check_action_repeat(action_repeat: object) -> None:
@@ -77,6 +89,9 @@ class MujocoCartpoleEnv(EnvBase):
             limit (None: the time limit, 1000 / ``action_repeat`` steps).
         action_repeat: control steps (10 ms each) per step, with the same action; their
             rewards are summed. It must divide the 1000-step time limit.
+        discrete_actions: if given (>= 2), the action is an int64 index ``k`` with a
+            ``Categorical`` spec, applying force ``low + k (high - low) / (K - 1)``; the same
+            float32 levels as ``envs.DiscreteActions``.
         device: where the returned tensors live (the physics runs on the CPU).
     """
 
@@ -88,6 +103,7 @@ class MujocoCartpoleEnv(EnvBase):
         threads: int = 1,
         max_steps: int | None = None,
         action_repeat: int = 1,
+        discrete_actions: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
         if task not in _TASKS:
@@ -98,6 +114,10 @@ class MujocoCartpoleEnv(EnvBase):
             raise ValueError(f"threads must be an int >= 0 (0: one per CPU), got {threads!r}")
         if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
             raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+        if discrete_actions is not None and (
+            not isinstance(discrete_actions, int) or discrete_actions < 2
+        ):
+            raise ValueError(f"discrete_actions must be an int >= 2, got {discrete_actions!r}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
         self._swing_up, self._sparse = _TASKS[task]
@@ -129,11 +149,15 @@ class MujocoCartpoleEnv(EnvBase):
             shape=shape,
             device=self.device,
         )
-        self.full_action_spec = Composite(
-            action=Bounded(float(low), float(high), shape=(*shape, 1), dtype=torch.float32),
-            shape=shape,
-            device=self.device,
-        )
+        self._levels: np.ndarray | None = None
+        action: Bounded | Categorical
+        if discrete_actions is None:
+            action = Bounded(float(low), float(high), shape=(*shape, 1), dtype=torch.float32)
+        else:
+            levels = torch.linspace(float(low), float(high), discrete_actions, dtype=torch.float32)
+            self._levels = levels.numpy()
+            action = Categorical(discrete_actions, shape=shape, dtype=torch.int64)
+        self.full_action_spec = Composite(action=action, shape=shape, device=self.device)
         self.full_reward_spec = reward_spec(num_envs, self.device)
         self.full_done_spec = done_spec(num_envs, self.device)
 
@@ -151,7 +175,9 @@ class MujocoCartpoleEnv(EnvBase):
         return qpos, qvel
 
     def _reward(self) -> np.ndarray:
-        """``Balance._get_reward`` for every env at once, ``[N]`` float64."""
+        """``Balance._get_reward`` for every env at once, ``[N]`` float64: dm-control's
+        ``rewards.tolerance`` calls written out for bounds (0, 0), the same operations on the
+        same values (bit-identical, tested), without its per-call argument checks."""
         cart = self._qpos[:, 0]
         cosine = self._xmat[:, self._pole, _XMAT_ZZ]
         if self._sparse:
@@ -159,12 +185,11 @@ class MujocoCartpoleEnv(EnvBase):
             angle_in_bounds = rewards.tolerance(cosine, cartpole.Balance._ANGLE_COSINE_RANGE)
             return np.asarray(cart_in_bounds * angle_in_bounds)
         upright = (cosine + 1) / 2
-        centered = (1 + rewards.tolerance(cart, margin=2)) / 2
-        control = rewards.tolerance(
-            self._ctrl[:, 0], margin=1, value_at_margin=0, sigmoid="quadratic"
-        )
+        centered = (1 + _gaussian_tolerance(cart, margin=2)) / 2
+        force = np.abs(self._ctrl[:, 0])
+        control = np.where(force < 1, 1 - force**2, 0.0)
         small_control = (4 + control) / 5
-        small_velocity = (1 + rewards.tolerance(self._qvel[:, 1], margin=5)) / 2
+        small_velocity = (1 + _gaussian_tolerance(self._qvel[:, 1], margin=5)) / 2
         return np.asarray(upright * small_control * small_velocity * centered)
 
     def _observation(self) -> dict[str, torch.Tensor]:
@@ -192,8 +217,8 @@ class MujocoCartpoleEnv(EnvBase):
         return reset_transition(self._observation(), self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().reshape(self.batch_size[0], 1)
-        self._ctrl[:] = action.cpu().numpy()
+        action = tensordict.get("action").detach().reshape(self.batch_size[0], 1).cpu().numpy()
+        self._ctrl[:] = action if self._levels is None else self._levels[action]
         reward = np.zeros(self.batch_size[0])
         for _ in range(self.action_repeat):
             self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)

@@ -342,6 +342,9 @@ def hogwild_worker(
         fast_policy(local.actor),
         frames_per_batch=env.batch_size[0] * cfg.t_max,
         total_frames=-1,
+        env_device="cpu",
+        policy_device="cpu",
+        storing_device="cpu",
         auto_register_policy_transforms=False,
     )
     batches = iter(collector)

@@ -199,7 +199,10 @@ def async_collector(
     env_fns: Sequence[Callable[[], Any]], policy: Any, *, frames_per_batch: int, total_frames: int
 ) -> MultiAsyncCollector:
     """TorchRL's ``MultiAsyncCollector``, one worker process per env constructor, started the
-    ``worker_context`` way; a worker that dies before it reports ready raises ``WorkerDied``."""
+    ``worker_context`` way; a worker that dies before it reports ready raises ``WorkerDied``.
+
+    Env, policy and storage are all on the CPU: named, so that TorchRL's collector does not
+    cast each step's TensorDict to a device it is already on."""
     worker_context()
     try:
         return MultiAsyncCollector(
@@ -207,6 +210,9 @@ def async_collector(
             policy,
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
+            env_device="cpu",
+            policy_device="cpu",
+            storing_device="cpu",
             auto_register_policy_transforms=False,
         )
     except RuntimeError as error:

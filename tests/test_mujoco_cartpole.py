@@ -6,6 +6,7 @@ import torch
 from dm_control import suite
 from tensordict import TensorDict
 from torchrl.collectors import Collector
+from torchrl.data import Categorical
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 import envs
@@ -115,6 +116,28 @@ def test_make_env_default_backend_is_mujoco_and_passes_specs():
     assert isinstance(env.base_env, MujocoCartpoleEnv)
     check_env_specs(env)
     check_env_specs(envs.make_env("cartpole-swingup", num_envs=3, discrete_actions=3, seed=0))
+
+
+@pytest.mark.parametrize(("task", "levels"), [("balance", 3), ("swingup", 5)])
+def test_native_discrete_actions_match_the_discrete_actions_transform(task, levels):
+    """The env maps discrete actions itself (no TorchRL transform in the step): the same
+    rollout, to the bit, as the continuous env under ``envs.DiscreteActions``."""
+
+    def rollout(env):
+        env.set_seed(7)
+        torch.manual_seed(0)
+        return env.rollout(300, break_when_any_done=False)
+
+    native = envs.make_env(f"cartpole-{task}", num_envs=4, action_repeat=2, discrete_actions=levels)
+    assert list(native.transform) == []
+    assert isinstance(native.action_spec_unbatched, Categorical)
+    assert native.action_spec_unbatched.n == levels
+    transformed = envs.make_env(f"cartpole-{task}", num_envs=4, action_repeat=2)
+    transformed.append_transform(envs.DiscreteActions(levels))
+    ours, theirs = rollout(native), rollout(transformed)
+    assert set(ours.keys(True, True)) == set(theirs.keys(True, True))
+    for key in theirs.keys(True, True):
+        assert torch.equal(ours[key], theirs[key]), key
 
 
 def test_runs_in_a_torchrl_collector():
