@@ -8,25 +8,35 @@ For each number of environments N and MuJoCo/torch thread count it measures:
 - ``DMControlEnv rollout``: TorchRL's ``DMControlEnv`` in a ``SerialEnv(N)``, ``env.rollout``;
 - ``DMControlEnv Collector``: the same env in a TorchRL ``Collector`` with an MLP policy;
 - ``mujoco backend rollout`` / ``mujoco backend Collector``: ``envs.make_env("cartpole-balance")``
-  (``MujocoCartpoleEnv`` and make_env's transforms), the same two ways.
+  (``MujocoCartpoleEnv`` and make_env's transforms), the same two ways;
+- ``A3C worker Collector``: what one of ``recipes/a3c.py``'s workers runs: the env with 3
+  discrete actions and action repeat 2 (each step is 2 control steps), the categorical policy's
+  ``fast_policy`` (``CategoricalSampler``), batches of 8 steps, every device named ``cpu`` as
+  ``rlpipe.collectors.async_collector`` names them (``..., devices unnamed``: TorchRL's defaults).
 
-Every rollout and Collector runs a small MLP policy (5 -> 64 -> 64 -> 1, tanh). The Python loops
-apply a constant action. Writes ``results/throughput.md`` and ``results/throughput.json``.
+Every rollout and Collector of the first five runs a small MLP policy (5 -> 64 -> 64 -> 1, tanh).
+The Python loops apply a constant action. ``--baseline REV`` also measures the rlpipe methods
+with the code of revision ``REV`` (a git worktree on ``PYTHONPATH``), each right after the
+current code's, for a ratio from one run. A second table splits one step of the A3C worker's
+Collector (N = 16) into its layers. Writes ``results/throughput.md`` and ``throughput.json``.
 
     python benchmarks/throughput.py
+    python benchmarks/throughput.py --baseline f72988a
     python benchmarks/throughput.py --sizes 1 16 --min-time 0.5
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,10 +68,18 @@ class Options:
     """Seconds each measurement runs at least (after one warm-up call)."""
     dm_control_max_envs: int = 1024
     """Skip the dm-control and DMControlEnv methods above this N (they take seconds per step)."""
+    methods: list[str] | None = None
+    """Measure only these methods (default: all of them; see above)."""
+    baseline: str | None = None
+    """A git revision whose envs/ and rlpipe/ are measured too, for the rlpipe methods."""
+    layer_envs: int = 16
+    """N for the table of the A3C worker step's layers (0: skip it)."""
     out_dir: Path = RESULTS
     """Where throughput.md and throughput.json are written."""
     only: tuple[str, str, str] | None = None
     """Internal: measure one METHOD N THREADS in this process and print its rate as JSON."""
+    layers_only: bool = False
+    """Internal: time the layers of the A3C worker step in this process, print them as JSON."""
 
 
 def _policy() -> TensorDictModule:
@@ -147,6 +165,97 @@ def _mujoco_env(n: int, threads: int) -> TransformedEnv:
     return envs.make_env("cartpole-balance", num_envs=n, threads=threads, seed=0)
 
 
+A3C_WORKER_STEPS = 8
+"""``recipes/a3c.py``'s ``--t-max``: steps per worker batch."""
+CPU = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
+
+
+def _a3c_worker_env(n: int, threads: int) -> TransformedEnv:
+    return envs.make_env(
+        "cartpole-balance",
+        num_envs=n,
+        threads=threads,
+        seed=0,
+        discrete_actions=3,
+        action_repeat=2,
+    )
+
+
+def _a3c_worker_policy(env: TransformedEnv) -> Any:
+    from rlpipe.models import fast_policy, make_policy
+
+    torch.manual_seed(0)
+    return fast_policy(make_policy(env))
+
+
+def _a3c_worker(n: int, threads: int, devices: dict[str, str]) -> Callable[[], int]:
+    env = _a3c_worker_env(n, threads)
+    collector = Collector(
+        env,
+        _a3c_worker_policy(env),
+        frames_per_batch=n * A3C_WORKER_STEPS,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+        **devices,
+    )
+    batches = iter(collector)
+
+    def run() -> int:
+        return next(batches).numel()
+
+    return run
+
+
+def _microseconds(call: Callable[[], object], min_time: float) -> float:
+    call()
+    calls, start = 0, time.perf_counter()
+    while (elapsed := time.perf_counter() - start) < min_time or calls == 0:
+        call()
+        calls += 1
+    return elapsed / calls * 1e6
+
+
+def layers(n: int, min_time: float) -> dict[str, float]:
+    """Microseconds of each layer of one A3C worker step of ``n`` envs, cumulative from the
+    physics out (each env entry includes the ones before it); the policy's call, and the
+    Collector's whole step per env step."""
+    env = _a3c_worker_env(n, 1)
+    policy = _a3c_worker_policy(env)
+    base = env.base_env
+    state = env.reset()
+    policy(state)
+    repeat = base.action_repeat
+
+    def physics() -> None:
+        for _ in range(repeat):
+            base._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
+
+    collector = Collector(
+        env,
+        policy,
+        frames_per_batch=n * A3C_WORKER_STEPS,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+        **CPU,
+    )
+    batches = iter(collector)
+    timings = {
+        "MuJoCo physics (mujoco.batch steps)": _microseconds(physics, min_time),
+        "+ rewards, observations, flags (MujocoCartpoleEnv._step)": _microseconds(
+            lambda: base._step(state), min_time
+        ),
+        "+ TorchRL EnvBase.step": _microseconds(lambda: base.step(state.clone(False)), min_time),
+        "+ TransformedEnv around it": _microseconds(lambda: env.step(state.clone(False)), min_time),
+        "+ step_and_maybe_reset": _microseconds(
+            lambda: env.step_and_maybe_reset(state.clone(False)), min_time
+        ),
+        "policy (CategoricalSampler)": _microseconds(lambda: policy(state), min_time),
+        "Collector, per step": _microseconds(lambda: next(batches), min_time) / A3C_WORKER_STEPS,
+    }
+    collector.shutdown()
+    return timings
+
+
 def _slow(n: int) -> int:
     return max(2, 256 // n)
 
@@ -162,7 +271,15 @@ METHODS: dict[str, Callable[[int, int], Callable[[], int]]] = {
     "DMControlEnv Collector": lambda n, _: _collector(_dmcontrol_env(n), _slow(n)),
     "mujoco backend rollout": lambda n, t: _rollout(_mujoco_env(n, t), _fast(n)),
     "mujoco backend Collector": lambda n, t: _collector(_mujoco_env(n, t), _fast(n)),
+    "A3C worker Collector": lambda n, t: _a3c_worker(n, t, CPU),
+    "A3C worker Collector, devices unnamed": lambda n, t: _a3c_worker(n, t, {}),
 }
+RLPIPE_METHODS = (
+    "mujoco backend rollout",
+    "mujoco backend Collector",
+    "A3C worker Collector",
+)
+"""The methods whose speed comes from envs/ and rlpipe/, measured at ``--baseline`` too."""
 SINGLE_THREAD = {
     "mj_step loop",
     "dm_control env.step",
@@ -171,27 +288,50 @@ SINGLE_THREAD = {
 }
 
 
-def measure(method: str, n: int, threads: int, min_time: float) -> float:
-    """Steps per second of one method, measured in a fresh process.
+def _fresh(arguments: list[str], code: Path | None) -> Any:
+    """Run this script with ``arguments`` in a fresh interpreter, ``envs`` and ``rlpipe``
+    imported from ``code`` if given; its last line of output, parsed as JSON."""
+    environment = dict(os.environ)
+    if code is not None:
+        environment["PYTHONPATH"] = os.pathsep.join(
+            [str(code), *filter(None, [environment.get("PYTHONPATH")])]
+        )
+    command = [sys.executable, __file__, *arguments]
+    out = subprocess.run(command, capture_output=True, text=True, check=False, env=environment)
+    if out.returncode != 0:
+        raise RuntimeError(f"{' '.join(arguments)} failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def measure(method: str, n: int, threads: int, min_time: float, code: Path | None = None) -> float:
+    """Steps per second of one method, measured in a fresh process (with the rlpipe code of
+    the ``code`` tree if given).
 
     Measured in one process, the mujoco backend's 2-thread rates after the DMControlEnv runs
     were about 30% below those of a fresh process (104k against 143k steps/s at N = 256), so
     every measurement gets its own interpreter.
     """
-    command = [
-        sys.executable,
-        __file__,
-        "--only",
-        method,
-        str(n),
-        str(threads),
-        "--min-time",
-        str(min_time),
-    ]
-    out = subprocess.run(command, capture_output=True, text=True, check=False)
-    if out.returncode != 0:
-        raise RuntimeError(f"{method} N={n} threads={threads} failed:\n{out.stderr}")
-    return float(json.loads(out.stdout.strip().splitlines()[-1])["steps_per_s"])
+    arguments = ["--only", method, str(n), str(threads), "--min-time", str(min_time)]
+    return float(_fresh(arguments, code)["steps_per_s"])
+
+
+@contextlib.contextmanager
+def baseline_tree(revision: str | None) -> Iterator[Path | None]:
+    """A temporary git worktree of ``revision`` (None: no tree), removed afterwards."""
+    if revision is None:
+        yield None
+        return
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory(prefix="rlpipe-baseline-") as parent:
+        tree = Path(parent) / "tree"
+        add = ["git", "-C", str(root), "worktree", "add", "--detach", str(tree), revision]
+        if subprocess.run(add, capture_output=True, text=True, check=False).returncode != 0:
+            raise SystemExit(f"error: --baseline {revision!r} is not a revision of {root}")
+        try:
+            yield tree
+        finally:
+            remove = ["git", "-C", str(root), "worktree", "remove", "--force", str(tree)]
+            subprocess.run(remove, capture_output=True, check=False)
 
 
 def main(cfg: Options) -> list[dict[str, Any]]:
@@ -207,25 +347,69 @@ def main(cfg: Options) -> list[dict[str, Any]]:
         torch.set_num_threads(1)
         print(json.dumps({"steps_per_s": _rate(METHODS[method](n, threads), cfg.min_time)}))
         return []
+    if cfg.layers_only:
+        torch.set_num_threads(1)
+        print(json.dumps(layers(cfg.layer_envs, cfg.min_time)))
+        return []
+    unknown = [method for method in cfg.methods or [] if method not in METHODS]
+    if unknown:
+        raise SystemExit(f"error: unknown --methods {unknown}; known: {list(METHODS)}")
     records: list[dict[str, Any]] = []
-    for n in cfg.sizes:
-        for method in METHODS:
-            if method.startswith(("dm_control", "DMControlEnv")) and n > cfg.dm_control_max_envs:
-                continue
-            for threads in [1] if method in SINGLE_THREAD else cfg.threads:
-                rate = measure(method, n, threads, cfg.min_time)
-                records.append(
-                    {"method": method, "num_envs": n, "threads": threads, "steps_per_s": rate}
-                )
-                print(
-                    f"{method:<26} N={n:<5} threads={threads}: {rate:>12,.0f} steps/s", flush=True
-                )
-    write(records, cfg)
+    step_layers: dict[str, Any] = {}
+    with baseline_tree(cfg.baseline) as tree:
+        for n in cfg.sizes:
+            for method in METHODS:
+                if (
+                    method.startswith(("dm_control", "DMControlEnv"))
+                    and n > cfg.dm_control_max_envs
+                ):
+                    continue
+                for threads in [1] if method in SINGLE_THREAD else cfg.threads:
+                    codes = [(method, None)]
+                    if tree is not None and method in RLPIPE_METHODS:
+                        codes.append((f"{method} @ {cfg.baseline}", tree))
+                    for label, code in codes:
+                        rate = measure(method, n, threads, cfg.min_time, code)
+                        records.append(
+                            {
+                                "method": label,
+                                "num_envs": n,
+                                "threads": threads,
+                                "steps_per_s": rate,
+                            }
+                        )
+                        print(
+                            f"{label:<40} N={n:<5} threads={threads}: {rate:>12,.0f} steps/s",
+                            flush=True,
+                        )
+        if cfg.layer_envs:
+            arguments = ["--layers-only", "--layer-envs", str(cfg.layer_envs)]
+            arguments += ["--min-time", str(cfg.min_time)]
+            step_layers["current"] = _fresh(arguments, None)
+            if tree is not None:
+                step_layers[str(cfg.baseline)] = _fresh(arguments, tree)
+    write(records, step_layers, cfg)
     return records
 
 
 def _row(label: str, cells: list[str]) -> str:
     return f"| {label} | " + " | ".join(cells) + " |"
+
+
+def _layer_table(step_layers: dict[str, dict[str, float]], n: int) -> str:
+    versions = list(step_layers)
+    lines = [
+        f"Where one step of the A3C worker's Collector goes, N = {n} (2 control steps each), in "
+        "us: each env row includes the env rows above it; the Collector's step includes the "
+        "whole env step and the policy.",
+        "",
+        _row("layer", [f"{version} us" for version in versions]),
+        _row("---", ["---"] * len(versions)),
+    ]
+    for layer in step_layers[versions[0]]:
+        cells = [f"{step_layers[version].get(layer, float('nan')):.0f}" for version in versions]
+        lines.append(_row(layer, cells))
+    return "\n".join(lines)
 
 
 def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
@@ -235,7 +419,7 @@ def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
     lines = [_row("method | threads", columns), _row("---", rule)]
     rows = sorted(
         {(str(r["method"]), int(r["threads"])) for r in records},
-        key=lambda key: (key[1], _ORDER.index(key[0])),
+        key=lambda key: (key[1], _ORDER.index(key[0].split(" @ ")[0]), key[0]),
     )
     for method, threads in rows:
         cells = [
@@ -252,6 +436,15 @@ def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
                 cells.append(f"{top / bottom:.1f}x" if top and bottom else "-")
             if any(c != "-" for c in cells):
                 lines.append(_row(f"{numerator} / {denominator} | {threads}", cells))
+    for method, threads in rows:
+        if " @ " not in method:
+            continue
+        current = method.split(" @ ")[0]
+        cells = []
+        for n in sizes:
+            top, bottom = rates.get((current, n, threads)), rates.get((method, n, threads))
+            cells.append(f"{top / bottom:.2f}x" if top and bottom else "-")
+        lines.append(_row(f"{current} / {method} | {threads}", cells))
     return "\n".join(lines)
 
 
@@ -263,7 +456,9 @@ _RATIOS = [
 ]
 
 
-def write(records: list[dict[str, Any]], cfg: Options) -> None:
+def write(
+    records: list[dict[str, Any]], step_layers: dict[str, dict[str, float]], cfg: Options
+) -> None:
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     meta = {
         "torch": torch.__version__,
@@ -273,13 +468,18 @@ def write(records: list[dict[str, Any]], cfg: Options) -> None:
         "options": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
     }
     (cfg.out_dir / "throughput.json").write_text(
-        json.dumps({"meta": meta, "results": records}, indent=2)
+        json.dumps({"meta": meta, "results": records, "layers": step_layers}, indent=2)
     )
     table = _table(records, cfg.sizes)
+    if step_layers:
+        table += "\n\n" + _layer_table(step_layers, cfg.layer_envs)
+    command = f" --baseline {cfg.baseline}" if cfg.baseline else ""
     header = (
         "# Cart-pole throughput (env steps per second)\n\n"
-        f"`python benchmarks/throughput.py`; {meta['cpus']} CPUs, torch {meta['torch']}, "
-        f"mujoco {meta['mujoco']}. Ratios divide by the single-thread baseline at the same N.\n\n"
+        f"`python benchmarks/throughput.py{command}`; {meta['cpus']} CPUs, torch {meta['torch']}, "
+        f"mujoco {meta['mujoco']}. Ratios divide by the single-thread baseline at the same N; "
+        "`X / X @ REV` divides the current code's rate by revision REV's, measured right after "
+        "it. Steps are env steps of the batch times N.\n\n"
     )
     (cfg.out_dir / "throughput.md").write_text(header + table + "\n")
     print()

@@ -43,6 +43,32 @@ def test_update_benchmark_times_every_step_against_a_baseline(tmp_path, monkeypa
     assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 3
 
 
+def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(tmp_path):
+    spec = importlib.util.spec_from_file_location("bench_tp", ROOT / "benchmarks" / "throughput.py")
+    throughput = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(throughput)
+    options = throughput.Options(
+        sizes=[4],
+        threads=[1],
+        min_time=0.05,
+        methods=["A3C worker Collector"],
+        baseline="HEAD",
+        layer_envs=4,
+        out_dir=tmp_path,
+    )
+    records = throughput.main(options)
+    assert [r["method"] for r in records] == ["A3C worker Collector", "A3C worker Collector @ HEAD"]
+    assert all(r["steps_per_s"] > 0 for r in records)
+    text = (tmp_path / "throughput.md").read_text()
+    assert "| A3C worker Collector / A3C worker Collector @ HEAD | 1 |" in text
+    assert "| + TorchRL EnvBase.step |" in text and "| current us | HEAD us |" in text
+    saved = json.loads((tmp_path / "throughput.json").read_text())
+    assert set(saved["layers"]) == {"current", "HEAD"}
+    assert all(value > 0 for value in saved["layers"]["current"].values())
+    with pytest.raises(SystemExit, match=r"unknown --methods \['nope'\]"):
+        throughput.main(throughput.Options(methods=["nope"], out_dir=tmp_path))
+
+
 BENCHMARKS = ["a3c", "distributed", "faults", "learning", "seeds", "throughput", "update"]
 
 
