@@ -45,14 +45,16 @@ import mujoco
 import numpy as np
 import torch
 import tyro
-from dm_control import suite
-from dm_control.suite import cartpole
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import CatTensors, DMControlEnv, DoubleToFloat, SerialEnv, TransformedEnv
 
 import envs
+
+# dm-control is imported where it is used, after torch's compiler stack (tensordict, torchrl):
+# a child process inherits MUJOCO_GL=egl from envs.choose_backend, and importing triton after
+# dm-control has loaded EGL crashes the interpreter (segmentation fault, nothing on stderr).
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -98,6 +100,8 @@ def _rate(call: Callable[[], int], min_time: float) -> float:
 
 
 def _mj_step_loop(n: int) -> Callable[[], int]:
+    from dm_control.suite import cartpole
+
     xml, assets = cartpole.get_model_and_assets()
     model = mujoco.MjModel.from_xml_string(xml, assets)
     datas = [mujoco.MjData(model) for _ in range(n)]
@@ -115,6 +119,8 @@ def _mj_step_loop(n: int) -> Callable[[], int]:
 
 
 def _dm_control_loop(n: int) -> Callable[[], int]:
+    from dm_control import suite
+
     suite_envs = [suite.load("cartpole", "balance", task_kwargs={"random": i}) for i in range(n)]
     for env in suite_envs:
         env.reset()
@@ -299,7 +305,9 @@ def _fresh(arguments: list[str], code: Path | None) -> Any:
     command = [sys.executable, __file__, *arguments]
     out = subprocess.run(command, capture_output=True, text=True, check=False, env=environment)
     if out.returncode != 0:
-        raise RuntimeError(f"{' '.join(arguments)} failed:\n{out.stderr}")
+        raise RuntimeError(
+            f"{' '.join(arguments)} failed with exit code {out.returncode}:\n{out.stderr}"
+        )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

@@ -120,6 +120,12 @@ class Options(EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     eps: float = 1e-5
     """The optimizer's epsilon, added to the root mean square of the gradients it divides by
     (the paper's shared RMSProp used 0.1: docs/experiments.md)."""
+    init: Literal["default", "orthogonal"] = "orthogonal"
+    """How the actor's and critic's weights start: orthogonal (gain sqrt(2), the policy's last
+    layer 0.01 so that it starts near uniform, the critic's 1; zero biases) or default
+    (PyTorch's). Idle on cartpole-balance, 20 of 20 seeds reached 950 and held it with
+    orthogonal weights (median 19.7 s, 163k frames), 19 of 20 with default ones (26.0 s,
+    200k): docs/experiments.md."""
     entropy_coef: float = 0.01
     """Weight of the entropy bonus (0.01 as in the paper: without it the policy's entropy fell
     to ~0.1 within 25k frames and 1 seed of 10 stalled, 2 of 5 with a core busy;
