@@ -43,9 +43,12 @@ def test_update_benchmark_times_every_step_against_a_baseline(tmp_path, monkeypa
     assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 3
 
 
-def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(tmp_path):
+def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(
+    tmp_path, monkeypatch
+):
     spec = importlib.util.spec_from_file_location("bench_tp", ROOT / "benchmarks" / "throughput.py")
     throughput = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_tp", throughput)
     spec.loader.exec_module(throughput)
     options = throughput.Options(
         sizes=[4],
