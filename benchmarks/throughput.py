@@ -32,6 +32,8 @@ import functools
 import json
 import os
 import platform
+import shlex
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -68,6 +70,10 @@ class Options:
     one thread: a second one competes with MuJoCo's (measured: 92k against 116k steps/s)."""
     min_time: float = 2.0
     """Seconds each measurement runs at least (after one warm-up call)."""
+    repeats: int = 1
+    """Measure each method this many times, each in a fresh process, the current code and
+    ``--baseline`` in turn, and report the median (this machine's rates vary by +-30% between
+    single measurements)."""
     dm_control_max_envs: int = 1024
     """Skip the dm-control and DMControlEnv methods above this N (they take seconds per step)."""
     methods: list[str] | None = None
@@ -348,6 +354,8 @@ def main(cfg: Options) -> list[dict[str, Any]]:
             raise SystemExit(f"error: --{name} must be integers >= 1, got {values}")
     if cfg.min_time <= 0:
         raise SystemExit(f"error: --min-time must be > 0, got {cfg.min_time}")
+    if cfg.repeats < 1:
+        raise SystemExit(f"error: --repeats must be >= 1, got {cfg.repeats}")
     if cfg.only is not None:
         method, n, threads = cfg.only[0], int(cfg.only[1]), int(cfg.only[2])
         if method not in METHODS:
@@ -366,36 +374,51 @@ def main(cfg: Options) -> list[dict[str, Any]]:
     step_layers: dict[str, Any] = {}
     with baseline_tree(cfg.baseline) as tree:
         for n in cfg.sizes:
-            for method in METHODS:
+            for method in cfg.methods or METHODS:
                 if (
                     method.startswith(("dm_control", "DMControlEnv"))
                     and n > cfg.dm_control_max_envs
                 ):
                     continue
                 for threads in [1] if method in SINGLE_THREAD else cfg.threads:
-                    codes = [(method, None)]
+                    codes: list[tuple[str, Path | None]] = [(method, None)]
                     if tree is not None and method in RLPIPE_METHODS:
                         codes.append((f"{method} @ {cfg.baseline}", tree))
-                    for label, code in codes:
-                        rate = measure(method, n, threads, cfg.min_time, code)
+                    rates: dict[str, list[float]] = {label: [] for label, _ in codes}
+                    for _ in range(cfg.repeats):
+                        for label, code in codes:
+                            rates[label].append(measure(method, n, threads, cfg.min_time, code))
+                    for label, measured in rates.items():
+                        rate = statistics.median(measured)
                         records.append(
                             {
                                 "method": label,
                                 "num_envs": n,
                                 "threads": threads,
                                 "steps_per_s": rate,
+                                "repeats_steps_per_s": measured,
                             }
                         )
+                        spread = f" [{min(measured):,.0f}, {max(measured):,.0f}]"
                         print(
-                            f"{label:<40} N={n:<5} threads={threads}: {rate:>12,.0f} steps/s",
+                            f"{label:<40} N={n:<5} threads={threads}: {rate:>12,.0f} steps/s"
+                            + (spread if len(measured) > 1 else ""),
                             flush=True,
                         )
         if cfg.layer_envs:
             arguments = ["--layers-only", "--layer-envs", str(cfg.layer_envs)]
             arguments += ["--min-time", str(cfg.min_time)]
-            step_layers["current"] = _fresh(arguments, None)
+            versions: list[tuple[str, Path | None]] = [("current", None)]
             if tree is not None:
-                step_layers[str(cfg.baseline)] = _fresh(arguments, tree)
+                versions.append((str(cfg.baseline), tree))
+            timings: dict[str, list[dict[str, float]]] = {version: [] for version, _ in versions}
+            for _ in range(cfg.repeats):
+                for version, code in versions:
+                    timings[version].append(_fresh(arguments, code))
+            for version, runs in timings.items():
+                step_layers[version] = {
+                    layer: statistics.median(run[layer] for run in runs) for layer in runs[0]
+                }
     write(records, step_layers, cfg)
     return records
 
@@ -481,7 +504,7 @@ def write(
     table = _table(records, cfg.sizes)
     if step_layers:
         table += "\n\n" + _layer_table(step_layers, cfg.layer_envs)
-    command = f" --baseline {cfg.baseline}" if cfg.baseline else ""
+    command = "".join(f" {shlex.quote(argument)}" for argument in sys.argv[1:])
     header = (
         "# Cart-pole throughput (env steps per second)\n\n"
         f"`python benchmarks/throughput.py{command}`; {meta['cpus']} CPUs, torch {meta['torch']}, "

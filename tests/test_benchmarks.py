@@ -61,7 +61,7 @@ def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(
     )
     records = throughput.main(options)
     assert [r["method"] for r in records] == ["A3C worker Collector", "A3C worker Collector @ HEAD"]
-    assert all(r["steps_per_s"] > 0 for r in records)
+    assert all(r["steps_per_s"] > 0 and len(r["repeats_steps_per_s"]) == 1 for r in records)
     text = (tmp_path / "throughput.md").read_text()
     assert "| A3C worker Collector / A3C worker Collector @ HEAD | 1 |" in text
     assert "| + TorchRL EnvBase.step |" in text and "| current us | HEAD us |" in text
