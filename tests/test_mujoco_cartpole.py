@@ -118,6 +118,34 @@ def test_make_env_default_backend_is_mujoco_and_passes_specs():
     check_env_specs(envs.make_env("cartpole-swingup", num_envs=3, discrete_actions=3, seed=0))
 
 
+@pytest.mark.parametrize("task", ["balance", "swingup"])
+def test_written_out_reward_is_dm_controls_to_the_bit(task):
+    """``_reward`` writes dm-control's ``rewards.tolerance`` out; on the same state it gives
+    the same float64 values as the calls themselves (zeros and out-of-margin values included)."""
+    from dm_control.utils import rewards
+
+    n = 512
+    env = MujocoCartpoleEnv(task, num_envs=n)
+    env.reset()
+    rng = np.random.default_rng(0)
+    env._qpos[:] = rng.normal(0, 1.5, (n, 2))
+    env._qvel[:] = rng.normal(0, 6, (n, 2))
+    env._ctrl[:, 0] = rng.uniform(-1.5, 1.5, n)
+    env._qpos[:8] = env._qvel[:8] = env._ctrl[:8] = 0.0
+    env._ctrl[8:11, 0] = [-1.0, 1.0, -0.0]
+    env._batch.forward(np.arange(n))
+    cart, cosine = env._qpos[:, 0], env._xmat[:, env._pole, 8]
+    control = rewards.tolerance(env._ctrl[:, 0], margin=1, value_at_margin=0, sigmoid="quadratic")
+    reference = (
+        (cosine + 1)
+        / 2
+        * ((4 + control) / 5)
+        * ((1 + rewards.tolerance(env._qvel[:, 1], margin=5)) / 2)
+        * ((1 + rewards.tolerance(cart, margin=2)) / 2)
+    )
+    np.testing.assert_array_equal(env._reward(), reference)
+
+
 @pytest.mark.parametrize(("task", "levels"), [("balance", 3), ("swingup", 5)])
 def test_native_discrete_actions_match_the_discrete_actions_transform(task, levels):
     """The env maps discrete actions itself (no TorchRL transform in the step): the same
