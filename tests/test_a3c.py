@@ -181,7 +181,15 @@ def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path
         a3c.set_lr(optimizer, cfg, frames, reached)
         assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
     monkeypatch.setitem(config.GOALS, "cartpole-balance", -math.inf)
-    changes = {"mode": mode, "lr_schedule": "constant", "log_dir": tmp_path}
+    # hogwild's learner counts frames every 0.2 s: a budget of a few polls after the first
+    # evaluation, so that some are logged after it however fast the workers are
+    changes = {
+        "mode": mode,
+        "lr_schedule": "constant",
+        "log_dir": tmp_path,
+        "total_frames": 16384,
+        "eval_every": 4096,
+    }
     summary = a3c.main(a3c.Options(**{**TINY, **changes}))
     rows = logged(tmp_path)
     first_eval = rows["eval/return_mean"][0][0]
