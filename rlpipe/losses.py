@@ -411,26 +411,24 @@ class TDLoss(LossTerm):
         self.qnet, self.gamma, self.target, self.loss, self.name = qnet, gamma, target, loss, name
         self.target_network = target_network
 
-    def _q_values(self, batch: TensorDictBase, frozen: bool) -> torch.Tensor:
-        keys = list(self.qnet.in_keys)
-        if frozen and self.target_network is not None:
-            return self.target_network(batch.select(*keys).copy())["action_value"]
-        with torch.set_grad_enabled(not frozen):
-            return self.qnet(batch.select(*keys).copy())["action_value"]
+    def _action_values(self, network: nn.Module, batch: TensorDictBase) -> torch.Tensor:
+        """``network``'s ``action_value`` on a copy of ``batch``'s Q-network inputs."""
+        return network(batch.select(*self.qnet.in_keys).copy())["action_value"]
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
-        q = self._q_values(batch, frozen=False)
+        with torch.enable_grad():
+            q = self._action_values(self.qnet, batch)
         action = batch.get("action").long().reshape(q.shape[:-1])
         q_sa = q.gather(-1, action.unsqueeze(-1)).squeeze(-1)
         nxt = batch.get("next")
+        frozen = self.qnet if self.target_network is None else self.target_network
         with torch.no_grad():
-            q_next = self._q_values(nxt, frozen=True)
+            q_next = self._action_values(frozen, nxt)
             if self.target == "q_learning":
                 bootstrap = q_next.max(-1).values
             else:
                 if self.target == "double":
-                    next_action = self.qnet(nxt.select(*self.qnet.in_keys).copy())["action_value"]
-                    next_action = next_action.argmax(-1)
+                    next_action = self._action_values(self.qnet, nxt).argmax(-1)
                 else:
                     next_action = nxt.get("action").long().reshape(q_next.shape[:-1])
                 bootstrap = q_next.gather(-1, next_action.unsqueeze(-1)).squeeze(-1)
