@@ -180,6 +180,8 @@ def _mujoco_env(n: int, threads: int) -> TransformedEnv:
 A3C_WORKER_STEPS = 8
 """``recipes/a3c.py``'s ``--t-max``: steps per worker batch."""
 CPU = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
+"""``rlpipe.collectors.ON_CPU``, written here because ``--baseline`` runs this script with older
+revisions of rlpipe, which do not have it."""
 
 
 def _a3c_worker_env(n: int, threads: int) -> TransformedEnv:

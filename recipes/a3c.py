@@ -47,6 +47,7 @@ import envs
 from rlpipe import losses
 from rlpipe.checkpoint import seed_everything
 from rlpipe.collectors import (
+    ON_CPU,
     CollectorBackendOptions,
     Watchdog,
     WorkerDied,
@@ -348,10 +349,8 @@ def hogwild_worker(
         fast_policy(local.actor),
         frames_per_batch=env.batch_size[0] * cfg.t_max,
         total_frames=-1,
-        env_device="cpu",
-        policy_device="cpu",
-        storing_device="cpu",
         auto_register_policy_transforms=False,
+        **ON_CPU,
     )
     batches = iter(collector)
     while not stop.is_set():

@@ -195,14 +195,17 @@ class WorkerDied(RunError):
     """A collector worker (process or Ray actor) ended unexpectedly and the run cannot go on."""
 
 
+ON_CPU: dict[str, str] = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
+"""A TorchRL collector's devices, all named: left unnamed, the collector casts each step's
+TensorDict to the device it is already on."""
+
+
 def async_collector(
     env_fns: Sequence[Callable[[], Any]], policy: Any, *, frames_per_batch: int, total_frames: int
 ) -> MultiAsyncCollector:
     """TorchRL's ``MultiAsyncCollector``, one worker process per env constructor, started the
-    ``worker_context`` way; a worker that dies before it reports ready raises ``WorkerDied``.
-
-    Env, policy and storage are all on the CPU: named, so that TorchRL's collector does not
-    cast each step's TensorDict to a device it is already on."""
+    ``worker_context`` way, its devices ``ON_CPU``; a worker that dies before it reports ready
+    raises ``WorkerDied``."""
     worker_context()
     try:
         return MultiAsyncCollector(
@@ -210,10 +213,8 @@ def async_collector(
             policy,
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
-            env_device="cpu",
-            policy_device="cpu",
-            storing_device="cpu",
             auto_register_policy_transforms=False,
+            **ON_CPU,
         )
     except RuntimeError as error:
         # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
