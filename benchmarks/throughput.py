@@ -358,6 +358,10 @@ def main(cfg: Options) -> list[dict[str, Any]]:
         raise SystemExit(f"error: --min-time must be > 0, got {cfg.min_time}")
     if cfg.repeats < 1:
         raise SystemExit(f"error: --repeats must be >= 1, got {cfg.repeats}")
+    if cfg.layer_envs < 0:
+        raise SystemExit(
+            f"error: --layer-envs must be >= 0 (0: no layer table), got {cfg.layer_envs}"
+        )
     if cfg.only is not None:
         method, n, threads = cfg.only[0], int(cfg.only[1]), int(cfg.only[2])
         if method not in METHODS:

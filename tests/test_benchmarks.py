@@ -70,6 +70,14 @@ def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(
     assert all(value > 0 for value in saved["layers"]["current"].values())
     with pytest.raises(SystemExit, match=r"unknown --methods \['nope'\]"):
         throughput.main(throughput.Options(methods=["nope"], out_dir=tmp_path))
+    with pytest.raises(SystemExit, match=r"--repeats must be >= 1, got 0"):
+        throughput.main(throughput.Options(repeats=0, out_dir=tmp_path))
+    with pytest.raises(
+        SystemExit, match=r"--layer-envs must be >= 0 \(0: no layer table\), got -1"
+    ):
+        throughput.main(throughput.Options(layer_envs=-1, out_dir=tmp_path))
+    with pytest.raises(SystemExit, match=r"--baseline 'no-such-rev' is not a revision of"):
+        throughput.main(throughput.Options(baseline="no-such-rev", sizes=[1], out_dir=tmp_path))
 
 
 BENCHMARKS = ["a3c", "distributed", "faults", "learning", "seeds", "throughput", "update"]
