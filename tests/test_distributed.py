@@ -4,6 +4,7 @@ the run, weights reaching the actors, the missing-extra message, a killed actor,
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -112,8 +113,11 @@ def test_a3c_collector_mode_on_ray(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
     versions = logged_values(tmp_path)["train/batch_policy_version"]
     assert versions[-1] >= 50 > versions[0]  # the actors act with weights pushed after updates
+    # a batch is as stale as the updates made from the other worker's batches while it was
+    # collected: 1 when the two alternate, unbounded when the machine starves one actor (7 was
+    # seen in CI), so the median is checked; without the weight pushes it would grow to ~100
     staleness = logged_values(tmp_path)["train/staleness"]
-    assert max(staleness) <= 5
+    assert statistics.median(staleness) <= 2
     assert not _ray_workers()
 
 
