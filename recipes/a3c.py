@@ -60,9 +60,11 @@ from rlpipe.collectors import (
 )
 from rlpipe.config import (
     ActorCriticOptions,
+    CooldownOption,
     EnvOptions,
     action_repeat,
     check_actor_critic,
+    check_cooldown,
     check_env_options,
     env_kwargs,
     whole_batches,
@@ -78,7 +80,7 @@ RECIPE = "a3c"
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, ActorCriticOptions):
+class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     default_action_repeat: ClassVar[int] = 2
     """On the cart-pole tasks each action holds for 2 control steps (20 ms): in sweeps here that
     halved the frames to eval >= 950 (its 10 ms steps make a 100-step horizon of gamma 0.99
@@ -109,9 +111,6 @@ class Options(EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run (the final
     policy then holds what the run reached); linear: anneal to 0 over the whole run, as the
     paper does (slower: more seeds stalled); constant."""
-    lr_cooldown: float = 0.25
-    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
-    rate decays to 0, in (0, 1]."""
     lr_at_goal: float = 0.3
     """Once an evaluation has reached the env's goal (950 on cartpole-balance), the learning rate
     is this fraction of what the schedule gives, in (0, 1] (1: no change). Full-size RMSProp
@@ -159,7 +158,7 @@ def check(cfg: Options) -> None:
             "memory with the learner, so they run on this machine"
         )
     check_actor_critic(cfg)
-    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
+    check_cooldown(cfg)
     check_range("lr_at_goal", cfg.lr_at_goal, low=0.0, high=1.0, low_open=True)
     check_range("eps", cfg.eps, low=0.0, low_open=True)
     check_positive(cfg, "workers", "envs_per_worker", "t_max")

@@ -48,9 +48,11 @@ from rlpipe.collectors import (
     make_collector,
 )
 from rlpipe.config import (
+    CooldownOption,
     EnvOptions,
     LearnerOptions,
     budget_help,
+    check_cooldown,
     check_env_options,
     check_learner,
     make_envs,
@@ -83,7 +85,9 @@ STORED_KEYS = (
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOptions):
+class Options(
+    CooldownOption, EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOptions
+):
     eval_every: int = 20_000
     """Evaluate the greedy policy every this many frames."""
     num_envs: int = 8
@@ -112,9 +116,6 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOpti
     On cartpole-balance 3 of 10 final policies held 900 at a constant rate: the others fell
     from 930-986 in the last 20-40k frames; with the cooldown 10 of 10 held it
     (docs/experiments.md)."""
-    lr_cooldown: float = 0.25
-    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
-    rate decays to 0, in (0, 1]."""
     target_period: int = 128
     """Copy the online network into the target every this many updates."""
     tau: float | None = None
@@ -162,7 +163,7 @@ def check(cfg: Options) -> None:
         )
     check_learner(cfg)
     check_literals(cfg, ("lr_schedule",))
-    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
+    check_cooldown(cfg)
     check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
     for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
         check_range(name, getattr(cfg, name), low=0.0, high=1.0)

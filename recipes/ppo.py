@@ -36,9 +36,11 @@ from rlpipe.collectors import (
 )
 from rlpipe.config import (
     ActorCriticOptions,
+    CooldownOption,
     EnvOptions,
     budget_help,
     check_actor_critic,
+    check_cooldown,
     check_env_options,
     make_envs,
     whole_batches,
@@ -66,7 +68,9 @@ every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k; on cartpole
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions):
+class Options(
+    CooldownOption, EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions
+):
     env_action_repeat: ClassVar[dict[str, int]] = {"cartpole-swingup": 4}
     """On cartpole-swingup each action holds for 4 control steps (40 ms): seed 0 reached 850
     at 380k frames and held 852-859 to 1M; with 2 it was at 482 after 400k frames, with 1 at
@@ -95,9 +99,6 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     constant rate 9 of 10 seeds reached 850 there, 5 of 10 final policies held it), constant
     elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant:
     docs/experiments.md)."""
-    lr_cooldown: float = 0.25
-    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
-    rate decays to 0, in (0, 1]."""
     epsilon: float = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
     beta: float = 1.0
@@ -133,7 +134,7 @@ def check(cfg: Options) -> None:
     check_range("target_kl", cfg.target_kl, low=0.0, low_open=True)
     check_range("beta", cfg.beta, low=0.0)
     check_literals(cfg, ("lr_schedule",))
-    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
+    check_cooldown(cfg)
 
 
 def lr_schedule(cfg: Options) -> str:

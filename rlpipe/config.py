@@ -250,6 +250,19 @@ def check_learner(cfg: LearnerOptions) -> None:
 
 
 @dataclass
+class CooldownOption:
+    """The length of the learning-rate cooldown, for recipes with ``--lr-schedule cooldown``."""
+
+    lr_cooldown: float = 0.25
+    """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
+    rate decays to 0, in (0, 1]."""
+
+
+def check_cooldown(cfg: CooldownOption) -> None:
+    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
+
+
+@dataclass
 class ActorCriticOptions(LearnerOptions):
     """An actor and a critic trained on one loss: the weights of its terms, gradient clipping."""
 
