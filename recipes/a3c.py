@@ -157,6 +157,12 @@ def check(cfg: Options) -> None:
             "--collector-backend ray applies to --mode collector: hogwild workers share "
             "memory with the learner, so they run on this machine"
         )
+    if cfg.weight_sync == "push" and (cfg.mode != "collector" or cfg.collector_backend == "ray"):
+        raise OptionError(
+            f"--weight-sync push applies to --mode collector on the process backend, got --mode "
+            f"{cfg.mode} --collector-backend {cfg.collector_backend} (hogwild workers pull the "
+            "global weights before every batch; Ray actors get them by TorchRL's Ray sync)"
+        )
     check_actor_critic(cfg)
     check_cooldown(cfg)
     check_range("lr_at_goal", cfg.lr_at_goal, low=0.0, high=1.0, low_open=True)
@@ -471,7 +477,7 @@ def _collect(
                 set_lr(optimizer, cfg, trainer.frames, trainer.goal_frames is not None)
                 optimizer.step()
                 model.version.fill_(trainer.updates + 1)
-                if cfg.weight_sync == "push" and not on_ray:
+                if cfg.weight_sync == "push":
                     collector.update_policy_weights_()
             metrics = None
             if trainer.log_due:

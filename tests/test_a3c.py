@@ -238,6 +238,11 @@ def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
         ({"eps": 0.0}, r"--eps must be in \(0, inf\)"),
         ({"entropy_coef": -0.1}, r"--entropy-coef must be in \[0, inf\)"),
         ({"mode": "sync"}, r"--mode must be one of collector, hogwild, got 'sync'"),
+        (
+            {"mode": "hogwild", "weight_sync": "push"},
+            r"--weight-sync push applies to --mode collector on the process backend, got --mode "
+            r"hogwild --collector-backend process",
+        ),
     ],
 )
 def test_bad_options_are_named(options, message):

@@ -48,6 +48,11 @@ RAY = {"collector_backend": "ray"}
     ("recipe", "options", "message"),
     [
         ("a3c", {**RAY, "mode": "hogwild"}, "applies to --mode collector"),
+        (
+            "a3c",
+            {**RAY, "weight_sync": "push"},
+            "--weight-sync push applies to --mode collector on the process backend",
+        ),
         ("ppo", {**RAY, "device": "cuda"}, "--device cuda with --collector-backend ray"),
         (
             "ppo",
