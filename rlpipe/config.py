@@ -278,7 +278,9 @@ class ActorCriticOptions(LearnerOptions):
     init: Literal["default", "orthogonal"] = "default"
     """How the actor's and critic's weights start: default (PyTorch's) or orthogonal (gain
     sqrt(2), the policy's last layer 0.01 so it starts near uniform, the critic's 1; zero
-    biases)."""
+    biases). PPO's default: with orthogonal weights 9 of 10 seeds reached 850 on
+    cartpole-swingup and 8 held it, 10 and 10 with PyTorch's (faster on cartpole-balance, equal
+    on CartPole-v1: docs/experiments.md)."""
 
 
 def check_actor_critic(cfg: ActorCriticOptions) -> None:
