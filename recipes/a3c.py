@@ -10,24 +10,31 @@ The learner scales rewards by ``--reward-scale`` before forming R_t; on the cart
 action holds for ``--action-repeat`` (default 2) control steps.
 
 Two modes share the model, estimator and loss:
-- ``collector`` (default): TorchRL's ``MultiAsyncCollector`` runs the workers; the learner
-  consumes each batch as soon as any worker delivers it and steps. The workers act with the
-  learner's parameters in shared memory, so each step reaches them at once (``--weight-sync
-  push`` also waits for every worker's acknowledgement). With ``--collector-backend ray`` the
-  workers are Ray actors (TorchRL's Ray collector, on this machine or a cluster) and each gets
-  the weights by TorchRL's Ray weight sync before its next batch. Every batch carries the
-  policy version it was collected with (``train/staleness``).
-- ``hogwild``: the chapter's algorithm as written. Workers pull the global weights, collect with
-  a TorchRL ``Collector``, compute gradients locally and step a shared optimizer (statistics and
-  step count in shared memory) on the shared global network, without a lock.
+- ``hogwild`` (default): the chapter's algorithm as written. Workers pull the global weights,
+  collect with a TorchRL ``Collector``, compute gradients locally and step a shared optimizer
+  (statistics and step count in shared memory) on the shared global network, without a lock.
+- ``collector``: TorchRL's ``MultiAsyncCollector`` runs the workers; the learner consumes each
+  batch as soon as any worker delivers it and steps. The workers act with the learner's
+  parameters in shared memory, so each step reaches them at once (``--weight-sync push`` also
+  waits for every worker's acknowledgement). With ``--collector-backend ray`` the workers are
+  Ray actors (TorchRL's Ray collector, on this machine or a cluster) and each gets the weights
+  by TorchRL's Ray weight sync before its next batch. Every batch carries the policy version it
+  was collected with (``train/staleness``).
 
     python recipes/a3c.py
-    python recipes/a3c.py --mode hogwild --workers 2 --optimizer rmsprop
-    python recipes/a3c.py --collector-backend ray --ray-address auto --workers 8
+    python recipes/a3c.py --mode collector --workers 2
+    python recipes/a3c.py --mode collector --collector-backend ray --ray-address auto --workers 8
     python recipes/a3c.py --env CartPole-v1 --total-frames 300000
 """
 
 from __future__ import annotations
+
+import sys
+
+from rlpipe.workerserver import start_worker_server
+
+if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
+    start_worker_server()
 
 import functools
 import math
@@ -91,9 +98,13 @@ class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOp
     two control steps of the simulator)."""
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
-    mode: Literal["collector", "hogwild"] = "collector"
-    """collector: TorchRL MultiAsyncCollector workers, one learner; hogwild: workers that each
-    compute gradients and step a shared optimizer on shared weights."""
+    mode: Literal["collector", "hogwild"] = "hogwild"
+    """hogwild: workers that each compute gradients and step a shared optimizer on shared
+    weights (the paper's); collector: TorchRL MultiAsyncCollector workers, one learner (and the
+    one that runs on Ray). Idle on cartpole-balance hogwild ran at 12.0k frames/s (median of 20
+    seeds, all 20 reached 950 and held it, median 19.4 s), collector mode at 7.3k the next hour
+    (10 of 10, 29.2 s): its workers wait for the learner to take each batch
+    (docs/experiments.md, A3C round 6)."""
     workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
     """Worker processes (default: one per CPU core, at least 2)."""
     envs_per_worker: int = 16
@@ -154,8 +165,9 @@ def check(cfg: Options) -> None:
     check_env_options(cfg)
     if cfg.collector_backend == "ray" and cfg.mode == "hogwild":
         raise OptionError(
-            "--collector-backend ray applies to --mode collector: hogwild workers share "
-            "memory with the learner, so they run on this machine"
+            "--collector-backend ray applies to --mode collector, got --mode hogwild (the "
+            "default; add --mode collector): hogwild workers share memory with the learner, so "
+            "they run on this machine"
         )
     if cfg.weight_sync == "push" and (cfg.mode != "collector" or cfg.collector_backend == "ray"):
         raise OptionError(

@@ -14,10 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import multiprocessing
 import os
 import signal
-import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -29,6 +27,7 @@ from torchrl.collectors import BaseCollector, Collector, MultiAsyncCollector
 import envs
 from rlpipe.config import env_kwargs
 from rlpipe.options import OptionError, RunError, check_range, flag
+from rlpipe.workerserver import worker_context
 
 RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
 
@@ -57,30 +56,6 @@ _RAY_DEFAULTS = {
     if field.name.startswith("ray_")
 }
 """The ``--ray-*`` options' defaults: any other value is refused with the process backend."""
-
-
-WORKER_PRELOAD = ("torch", "tensordict", "torchrl", "envs", "rlpipe.losses", "rlpipe.models")
-"""What the forkserver imports once, so that a worker it forks starts with them loaded."""
-
-
-def worker_context() -> multiprocessing.context.BaseContext:
-    """The start method of worker processes (A3C's workers, TorchRL's multiprocess collectors).
-
-    On Linux: a forkserver that has imported ``WORKER_PRELOAD``. A spawned worker imports torch,
-    torchrl and dm-control itself, about 8 s of CPU on a 2-core machine, so a replaced worker or
-    a short run waits for it; a forked one starts at once, and from a process that has run no
-    torch code, so none of the parent's threads or CUDA state is copied. It becomes the global
-    start method, which TorchRL's collectors read: importing torchrl sets spawn there, and that
-    is replaced (fork, chosen on purpose, is kept). Elsewhere: spawn.
-    """
-    if sys.platform != "linux":
-        return multiprocessing.get_context("spawn")
-    chosen = multiprocessing.get_start_method(allow_none=True)
-    if chosen in (None, "spawn"):
-        multiprocessing.set_forkserver_preload(list(WORKER_PRELOAD))
-        multiprocessing.set_start_method("forkserver", force=True)
-        chosen = "forkserver"
-    return multiprocessing.get_context(chosen)
 
 
 def worker_seed(cfg: Any, rank: int, generation: int = 0) -> int:

@@ -1,5 +1,6 @@
 """recipes/a3c.py: both modes on a tiny budget, shared optimizer, versions, faults and resume."""
 
+import dataclasses
 import json
 import math
 import os
@@ -343,11 +344,12 @@ def _failing_start(cause):
 
 def test_a_worker_that_dies_while_starting_is_replaced(tmp_path, monkeypatch):
     monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(EOFError()))
-    summary = a3c.main(a3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path}))
+    cfg = a3c.Options(**{**TINY, "mode": "collector", "max_restarts": 1, "log_dir": tmp_path})
+    summary = a3c.main(cfg)
     assert summary["worker_restarts"] == 1 and summary["frames"] >= TINY["total_frames"]
     monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
     with pytest.raises(RuntimeError, match="failed to initialize"):
-        a3c.main(a3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path / "other"}))
+        a3c.main(dataclasses.replace(cfg, log_dir=tmp_path / "other"))
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])

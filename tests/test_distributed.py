@@ -47,10 +47,15 @@ RAY = {"collector_backend": "ray"}
 @pytest.mark.parametrize(
     ("recipe", "options", "message"),
     [
-        ("a3c", {**RAY, "mode": "hogwild"}, "applies to --mode collector"),
         (
             "a3c",
-            {**RAY, "weight_sync": "push"},
+            RAY,
+            r"--collector-backend ray applies to --mode collector, got --mode hogwild \(the "
+            r"default; add --mode collector\)",
+        ),
+        (
+            "a3c",
+            {**RAY, "mode": "collector", "weight_sync": "push"},
             "--weight-sync push applies to --mode collector on the process backend",
         ),
         ("ppo", {**RAY, "device": "cuda"}, "--device cuda with --collector-backend ray"),
@@ -101,6 +106,7 @@ def test_missing_ray_names_the_extra(monkeypatch, tmp_path):
 def test_a3c_collector_mode_on_ray(tmp_path):
     cfg = a3c.Options(
         env="CartPole-v1",
+        mode="collector",
         collector_backend="ray",
         total_frames=4096,
         workers=2,
@@ -197,7 +203,7 @@ def test_weights_reach_the_ray_actors():
 
 
 def _start(tmp_path, *extra):
-    args = ("--env", "CartPole-v1", "--collector-backend", "ray", *extra)
+    args = ("--env", "CartPole-v1", "--mode", "collector", "--collector-backend", "ray", *extra)
     return start_a3c(tmp_path, *args, workers=lambda _pid: _ray_workers())
 
 
