@@ -265,10 +265,11 @@ def test_foreign_and_corrupt_checkpoints_are_refused(tmp_path):
 def test_resume_continues_frames_and_log(tmp_path):
     first = a3c.main(a3c.Options(log_dir=tmp_path, **TINY))
     rows_before = len((tmp_path / "metrics.csv").read_text().splitlines())
+    budget = first["frames"] + 1024  # hogwild's workers can run past a budget between polls
     second = a3c.main(
-        a3c.Options(resume=tmp_path / "checkpoint.pt", **{**TINY, "total_frames": 2048})
+        a3c.Options(resume=tmp_path / "checkpoint.pt", **{**TINY, "total_frames": budget})
     )
-    assert second["frames"] >= 2048 > first["frames"]
+    assert second["frames"] >= budget > first["frames"]
     assert second["updates"] > first["updates"]
     assert len((tmp_path / "metrics.csv").read_text().splitlines()) > rows_before
 
