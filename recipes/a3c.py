@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import sys
 
-from rlpipe.workerserver import start_worker_server
+from rlpipe.workerserver import start_worker_server, worker_context
 
 if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     start_worker_server()
@@ -62,7 +62,6 @@ from rlpipe.collectors import (
     check_backend,
     is_ray_worker_death,
     ray_collector,
-    worker_context,
     worker_seed,
 )
 from rlpipe.config import (

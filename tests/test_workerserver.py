@@ -7,16 +7,19 @@ CHECK = """
 import os, sys
 from pathlib import Path
 import rlpipe.workerserver as server
+from rlpipe.processes import child_pids
 assert "torch" not in sys.modules, "importing rlpipe.workerserver imported torch"
 server.start_worker_server()
 assert "torch" not in sys.modules, "starting the server imported torch in this process"
-children = [
-    stat.parent for stat in Path("/proc").glob("[0-9]*/stat")
-    if stat.read_text().rsplit(")", 1)[1].split()[1] == str(os.getpid())
-]
-servers = [c for c in children if b"forkserver" in (c / "cmdline").read_bytes()]
-print(len(servers))
-import multiprocessing
+import time
+deadline = time.monotonic() + 10  # the child shows the parent's command line until its exec
+while True:
+    cmdlines = [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in child_pids(os.getpid())]
+    servers = sum(b"forkserver" in cmdline for cmdline in cmdlines)
+    if servers or time.monotonic() > deadline:
+        break
+    time.sleep(0.05)
+print(servers)
 ctx = server.worker_context()
 worker = ctx.Process(target=print, args=("worker ran",))
 worker.start()
