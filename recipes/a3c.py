@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import sys
 
-from rlpipe.workerserver import start_worker_server, worker_context
+from rlpipe.workerserver import exit_with, start_worker_server, worker_context
 
 if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     start_worker_server()
@@ -348,9 +348,12 @@ def hogwild_worker(
     optimizer_state: list[dict[str, torch.Tensor]],
     shared: HogwildShared,
     stop: Any,
+    learner: int,
     generation: int = 0,
 ) -> None:
-    """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer."""
+    """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer;
+    end when ``stop`` is set or the ``learner`` process has ended."""
+    exit_with(learner)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     seed_everything(worker_seed(cfg, rank, generation))
@@ -530,7 +533,7 @@ def _run_hogwild(
         generation = int(trainer.counters["worker_restarts"])
         process = ctx.Process(
             target=hogwild_worker,
-            args=(rank, cfg, model, optimizer.tensors, shared, stop, generation),
+            args=(rank, cfg, model, optimizer.tensors, shared, stop, os.getpid(), generation),
             daemon=True,
         )
         process.start()

@@ -38,14 +38,35 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """Write ``payload`` atomically: to a temporary file, then rename over ``path``, so a write
-    that fails part-way leaves the previous file as it was."""
+    """Write ``payload`` atomically and durably: to a temporary file, flushed and fsynced, then
+    renamed over ``path``, then the directory fsynced. A write that fails part-way leaves the
+    previous file as it was; after a power loss ``path`` holds the old file or the new one,
+    whole (without the fsyncs the rename can reach the disk before the data, leaving an empty
+    file under the new name)."""
     tmp = path.with_suffix(".pt.tmp")
     try:
-        torch.save(payload, tmp)
+        with open(tmp, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
         os.replace(tmp, path)
+        fsync_directory(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def fsync_directory(directory: Path) -> None:
+    """Make a rename or a new file in ``directory`` durable (where the system allows it)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[str, Any]:

@@ -16,7 +16,7 @@ import torch
 from rlpipe import collectors, config, losses
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
-from rlpipe.processes import alive, worker_pids
+from rlpipe.processes import alive, group_members, worker_pids
 from tests.conftest import (
     force_second_action,
     load_recipe,
@@ -293,10 +293,14 @@ def test_killed_worker_is_reported_and_does_not_hang(mode, tmp_path):
 
 
 def _stop_and_check(process, stop, tmp_path):
-    """Send ``stop``; the run must checkpoint, write an interrupted summary and leave no worker."""
+    """Send ``stop``; the run must checkpoint, write an interrupted summary and leave no
+    process of its own, not even for a moment after its exit: workers, forkserver and resource
+    tracker have ended before it."""
     workers = worker_pids(process.pid)
     process.send_signal(stop)
     stdout, stderr = process.communicate(timeout=60)
+    left = group_members(process.pid)
+    assert not left, f"still running when the learner exited: {left}"
     assert process.returncode == 0 and "summary:" in stdout, stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["interrupted"] is True
@@ -327,6 +331,21 @@ def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_pat
     stdout, summary = _stop_and_check(process, signal.SIGINT, tmp_path)
     assert summary["worker_restarts"] == 1
     assert "died (exit code -9)" in stdout
+
+
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_nothing_outlives_a_learner_killed_with_sigkill(mode, tmp_path):
+    """A SIGKILLed learner runs no cleanup: its workers must notice on their own (hogwild: a
+    pidfd of the learner; TorchRL's workers: their pipe), and the forkserver and resource
+    tracker then end with their last worker."""
+    process = _start(tmp_path, "--mode", mode)
+    assert len(group_members(process.pid)) >= 4  # learner, 2 workers, forkserver
+    process.kill()
+    process.wait(timeout=10)
+    deadline = time.monotonic() + 5
+    while group_members(process.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not group_members(process.pid), "processes of the run outlived its learner by 5 s"
 
 
 def _failing_start(cause):

@@ -3,6 +3,14 @@
 ``data/ppo-CartPole-v1-seed3-41b05e6.json`` holds every non-time metric a tiny PPO run logged
 at commit 41b05e6, before the split; the same run now must log the same values. A change that
 alters PPO's numbers on purpose regenerates the file from this test's options and says why.
+
+The file was written on one CPU; another one sums float32 vectors in another order (its SIMD
+width and kernels differ), so each operation may differ in its last bit (float32's epsilon is
+1.2e-7), and 32 Adam steps later, where Adam's normalised step turns a last-bit difference of a
+near-zero gradient into a visible one, logged values differed by up to 2e-5 (relative) on an
+AMD EPYC. ``RTOL`` allows 50x that; a real change of behaviour (another loss, target, schedule
+or seed) moves these values by percents. Values that are 0 on one CPU may be 1e-9 on another,
+hence ``ATOL``.
 """
 
 import json
@@ -13,6 +21,7 @@ from rlpipe.plot import read_metrics
 from tests.conftest import load_recipe
 
 REFERENCE = "ppo-CartPole-v1-seed3-41b05e6.json"
+RTOL, ATOL = 1e-3, 1e-6
 
 
 def test_ppo_logs_what_it_logged_before_the_split(root, tmp_path):
@@ -45,6 +54,8 @@ def test_ppo_logs_what_it_logged_before_the_split(root, tmp_path):
     assert sorted(logged) == sorted(reference["metrics"])
     for key, rows in reference["metrics"].items():
         assert [f for f, _ in logged[key]] == [f for f, _ in rows], key
-        assert [v for _, v in logged[key]] == pytest.approx([v for _, v in rows], rel=1e-6), key
+        assert [v for _, v in logged[key]] == pytest.approx(
+            [v for _, v in rows], rel=RTOL, abs=ATOL
+        ), key
     assert summary["final_eval_return"] == pytest.approx(reference["final"])
     assert summary["eval_return_mean"] == pytest.approx(reference["eval"])

@@ -3,13 +3,14 @@ resume."""
 
 import errno
 import json
+import os
 
 import pytest
 import torch
 from torch import nn
 
 import envs
-from rlpipe import config
+from rlpipe import checkpoint, config
 from rlpipe import trainer as training
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
@@ -106,9 +107,8 @@ def test_a_failed_checkpoint_write_keeps_the_previous_file_and_warns_once(
     trainer.step(None, frames=20)
     before = (tmp_path / "checkpoint.pt").read_bytes()
 
-    def full_disk(obj, path, *args, **kwargs):
-        with open(path, "wb") as handle:
-            handle.write(b"partial")
+    def full_disk(obj, handle, *args, **kwargs):
+        handle.write(b"partial")
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(torch, "save", full_disk)
@@ -117,6 +117,34 @@ def test_a_failed_checkpoint_write_keeps_the_previous_file_and_warns_once(
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
     assert not list(tmp_path.glob("*.tmp"))
     assert capsys.readouterr().err.count("could not write") == 1
+
+
+def test_a_checkpoint_reaches_the_disk_before_its_rename_and_the_rename_after(
+    tmp_path, monkeypatch
+):
+    """The order that survives a power loss: the data fsynced, then the rename, then the
+    directory fsynced (an fsync of a descriptor whose file is the temporary one, before the
+    rename; then one of the directory)."""
+    events = []
+    real_fsync, real_replace = checkpoint.os.fsync, checkpoint.os.replace
+
+    def fsync(fd):
+        target = os.readlink(f"/proc/self/fd/{fd}")
+        events.append(("fsync", os.path.basename(target), os.path.getsize(target)))
+        real_fsync(fd)
+
+    def replace(source, destination):
+        events.append(("rename", os.path.basename(source), os.path.basename(destination)))
+        real_replace(source, destination)
+
+    monkeypatch.setattr(checkpoint.os, "fsync", fsync)
+    monkeypatch.setattr(checkpoint.os, "replace", replace)
+    checkpoint.save_checkpoint(tmp_path / "checkpoint.pt", {"weights": torch.ones(1000)})
+    fsync_file, rename, fsync_dir = events
+    assert fsync_file[:2] == ("fsync", "checkpoint.pt.tmp") and fsync_file[2] > 4000
+    assert rename == ("rename", "checkpoint.pt.tmp", "checkpoint.pt")
+    assert fsync_dir[:2] == ("fsync", tmp_path.name)
+    assert torch.load(tmp_path / "checkpoint.pt")["weights"].sum() == 1000
 
 
 def test_resume_restores_counters_best_and_goal_and_refuses_other_tags(
