@@ -1,8 +1,10 @@
-"""Fault benchmark: the default A3C run while its workers are killed, then stopped by SIGINT.
+"""Fault benchmark: the default A3C run while its workers are killed, then stopped by SIGINT;
+or (``--fault learner``) its learner SIGKILLed, then the run resumed from its checkpoint.
 
     python benchmarks/faults.py                       # 10 runs of each mode
     python benchmarks/faults.py --mode hogwild --runs 3
     python benchmarks/faults.py --runs 2 -- --workers 4
+    python benchmarks/faults.py --fault learner       # 10 learner kills of each mode
 
 Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000 --total-frames
 2000000`` (plus the options after ``--``) in a process group of its own, with SIGINT at its
@@ -24,8 +26,20 @@ A run passes when:
   ``interrupted``,
 - no process of its group, worker or forkserver, is left 5 s after it has exited.
 
-Writes ``benchmarks/results/faults.md`` and ``.json``, anew after every run. Runs of both modes
-alternate, so a change of the machine's load during the benchmark falls on both.
+With ``--fault learner`` each run starts the same command with ``--checkpoint-every 25000``;
+at a random moment within ``--kill-every`` seconds of its first checkpoint the learner's own
+process (not its group) is SIGKILLed, as the kernel's OOM killer would end it, and the run's
+processes still alive 0, 1, 2 and 5 s later are counted. Then ``--resume`` from its
+``checkpoint.pt`` starts it again, in the same directory; once the resumed run has logged an
+evaluation >= 950 it gets SIGINT. A learner run passes when:
+- no process of the killed run is left 5 s after the kill,
+- the resumed run went on from the checkpoint's frames and an evaluation reached 950,
+- it exited with status 0 within ``--stop-within`` seconds of the SIGINT, and no process of it
+  was left at that moment.
+
+Writes ``benchmarks/results/faults.md`` and ``.json`` (``faults-learner.*`` for the learner
+fault), anew after every run. Runs of both modes alternate, so a change of the machine's load
+during the benchmark falls on both.
 """
 
 from __future__ import annotations
@@ -221,6 +235,201 @@ def fault_run(
     }
 
 
+CENSUS_AT_S = (0.0, 1.0, 2.0, 5.0)
+"""When the processes left after a learner's death or exit are counted, in seconds."""
+
+
+def census(pgid: int, since: float, pids: set[int]) -> dict[str, int]:
+    """How many processes of group ``pgid`` (or of ``pids``, which may have left the group)
+    are alive ``CENSUS_AT_S`` seconds after the monotonic moment ``since``."""
+    counts = {}
+    for at in CENSUS_AT_S:
+        time.sleep(max(0.0, since + at - time.monotonic()))
+        counts[f"{at:g}"] = len({*group_members(pgid), *(pid for pid in pids if alive(pid))})
+    return counts
+
+
+def learner_fault_run(
+    mode: str,
+    seed: int,
+    run_dir: Path,
+    extra: list[str],
+    *,
+    kill_every: float,
+    stop_within: float,
+    timeout: float,
+    rng: random.Random,
+) -> dict[str, Any]:
+    """One run of ``recipes/a3c.py`` whose learner is SIGKILLed, then resumed to 950."""
+    options = [
+        *("--mode", mode, "--seed", str(seed)),
+        *("--total-frames", str(FAULT_BUDGET), "--checkpoint-every", "25000"),
+        *("--log-dir", str(run_dir), "--no-progress", *extra),
+    ]
+    script = str(ROOT / "recipes" / "a3c.py")
+    failures: list[str] = []
+    tail = MetricsTail(run_dir / "metrics.csv")
+    log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
+    first = start_group([sys.executable, script, *options], stdout=log, stderr=log)
+    start = time.monotonic()
+    killed_at_frames: int | None = None
+    after_kill: dict[str, int] = {}
+    try:
+        kill_at: float | None = None
+        seen: set[int] = set()
+        while first.poll() is None and time.monotonic() - start < timeout:
+            seen.update(worker_pids(first.pid))
+            if kill_at is None and (run_dir / "checkpoint.pt").is_file():
+                kill_at = time.monotonic() + rng.uniform(0.0, kill_every)
+            if kill_at is not None and time.monotonic() >= kill_at:
+                killed_at_frames = tail.update()[0]
+                first.kill()
+                first.wait()
+                after_kill = census(first.pid, time.monotonic(), seen)
+                break
+            time.sleep(0.1)
+    finally:
+        if first.poll() is None:
+            kill_group(first.pid)
+            first.wait()
+        kill_group(first.pid)
+        log.close()
+    if killed_at_frames is None:
+        failures.append("the learner was not killed (no checkpoint, or it ended first)")
+    elif after_kill.get("5", 1):
+        failures.append(f"processes left after the learner's SIGKILL: {after_kill}")
+    resumed = _resume_to_goal(
+        script, options, run_dir, failures, stop_within=stop_within, timeout=timeout
+    )
+    return {
+        "fault": "learner",
+        "mode": mode,
+        "seed": seed,
+        "killed_at_frames": killed_at_frames,
+        "alive_after_kill": after_kill,
+        **resumed,
+        "passed": not failures,
+        "failures": failures,
+    }
+
+
+def _resume_to_goal(
+    script: str,
+    options: list[str],
+    run_dir: Path,
+    failures: list[str],
+    *,
+    stop_within: float,
+    timeout: float,
+) -> dict[str, Any]:
+    """``--resume`` the run in ``run_dir`` until it logs an evaluation >= the goal, then SIGINT
+    it; what it did (its failures appended to ``failures``)."""
+    checkpoint = run_dir / "checkpoint.pt"
+    if not checkpoint.is_file():
+        failures.append("no checkpoint to resume from")
+        return {}
+    import torch
+
+    checkpoint_frames = int(torch.load(checkpoint, weights_only=True)["frames"])
+    tail = MetricsTail(run_dir / "metrics.csv")
+    tail.update()
+    tail.best, tail.frames = -math.inf, 0
+    with open(run_dir.with_suffix(".resumed.log"), "w") as log:
+        process = start_group(
+            [sys.executable, script, *options, "--resume", str(checkpoint)], stdout=log, stderr=log
+        )
+        start = time.monotonic()
+        first_frames: int | None = None
+        code: int | str | None = None
+        stopped_s: float | None = None
+        at_exit: dict[str, int] = {}
+        try:
+            while process.poll() is None and time.monotonic() - start < timeout:
+                frames, best = tail.update()
+                if first_frames is None and frames:
+                    first_frames = frames
+                if best >= GOAL:
+                    sent = time.monotonic()
+                    process.send_signal(signal.SIGINT)
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        process.wait(timeout=stop_within + 20)
+                    if process.poll() is not None:
+                        stopped_s = time.monotonic() - sent
+                        at_exit = census(process.pid, time.monotonic(), set())
+                    break
+                time.sleep(0.1)
+        finally:
+            code = process.poll()
+            if code is None:
+                kill_group(process.pid)
+                process.wait()
+                code = "none (killed by the benchmark)"
+            kill_group(process.pid)
+    frames, best = tail.update()
+    if first_frames is None or first_frames <= checkpoint_frames:
+        failures.append(
+            f"the resumed run logged no frames past the checkpoint's {checkpoint_frames}"
+        )
+    if best < GOAL:
+        failures.append(f"the resumed run never reached {GOAL:.0f}")
+    if stopped_s is None or stopped_s > stop_within or code != 0:
+        failures.append(f"SIGINT to the resumed run: exit {code} after {stopped_s} s")
+    if at_exit.get("0", 0):
+        failures.append(f"processes left when the resumed run exited: {at_exit}")
+    return {
+        "checkpoint_frames": checkpoint_frames,
+        "resumed_first_frames": first_frames,
+        "resumed_frames": frames,
+        "resumed_best_eval_return": best if math.isfinite(best) else None,
+        "resumed_stop_s": None if stopped_s is None else round(stopped_s, 2),
+        "resumed_returncode": code,
+        "alive_after_exit": at_exit,
+    }
+
+
+def learner_markdown(result: dict[str, Any]) -> str:
+    lines = [
+        "# Fault benchmark: A3C's learner SIGKILLed, then resumed from its checkpoint",
+        "",
+        f"`{result['command']}` on {result['machine']}, {result['date']}. The learner's process "
+        f"SIGKILLed within {result['kill_every_s']:g} s of its first checkpoint; processes of "
+        "the run alive 0, 1, 2 and 5 s after; then `--resume` until an evaluation reached "
+        f"{GOAL:.0f}, SIGINT, and the processes alive 0, 1, 2 and 5 s after its exit.",
+        "",
+        "| mode | runs | passed | alive 0 / 1 / 2 / 5 s after the kill (max over runs) "
+        "| alive 0 / 1 / 2 / 5 s after the resumed run's exit (max) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for mode in MODES:
+        runs = [r for r in result["records"] if r["mode"] == mode]
+        if not runs:
+            continue
+        kills, exits = (
+            " / ".join(str(max(r[key].get(f"{at:g}", -1) for r in runs)) for at in CENSUS_AT_S)
+            for key in ("alive_after_kill", "alive_after_exit")
+        )
+        passed = sum(r["passed"] for r in runs)
+        lines.append(f"| {mode} | {len(runs)} | {passed} / {len(runs)} | {kills} | {exits} |")
+    lines += [
+        "",
+        "| mode | seed | killed at frames | alive after kill | checkpoint frames "
+        "| resumed run's first logged frames | resumed best eval | stopped in s | exit "
+        "| alive after exit | passed | why not |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in result["records"]:
+        best = r.get("resumed_best_eval_return")
+        lines.append(
+            f"| {r['mode']} | {r['seed']} | {r['killed_at_frames']} | "
+            f"{r['alive_after_kill']} | {r.get('checkpoint_frames')} | "
+            f"{r.get('resumed_first_frames')} | "
+            f"{'-' if best is None else f'{best:.1f}'} | {r.get('resumed_stop_s')} | "
+            f"{r.get('resumed_returncode')} | {r.get('alive_after_exit')} | "
+            f"{'yes' if r['passed'] else 'no'} | {'; '.join(r['failures'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def markdown(result: dict[str, Any]) -> str:
     lines = [
         "# Fault benchmark: A3C under worker kills, then SIGINT",
@@ -259,6 +468,13 @@ def main(argv: list[str] | None = None) -> int:
     given = list(argv)
     argv, extra = split_recipe_options(argv)
     parser = make_parser("faults", __doc__)
+    parser.add_argument(
+        "--fault",
+        choices=("workers", "learner"),
+        default="workers",
+        help="workers: SIGKILL a worker every --kill-every s, then SIGINT (default); learner: "
+        "SIGKILL the learner, then resume",
+    )
     parser.add_argument("--mode", choices=(*MODES, "both"), default="both", help="A3C's mode")
     parser.add_argument("--runs", type=int, default=10, help="runs per mode (default 10)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
@@ -292,10 +508,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     args.out_dir.mkdir(parents=True, exist_ok=True)
 
+    name = "faults" if args.fault == "workers" else "faults-learner"
+
     def write() -> str:
-        text = markdown(result)
-        (args.out_dir / "faults.md").write_text(text)
-        (args.out_dir / "faults.json").write_text(json.dumps(result, indent=2))
+        text = markdown(result) if args.fault == "workers" else learner_markdown(result)
+        (args.out_dir / f"{name}.md").write_text(text)
+        (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
         return text
 
     signal.signal(signal.SIGTERM, raise_interrupt)
@@ -303,24 +521,38 @@ def main(argv: list[str] | None = None) -> int:
     with runs_folder(args.runs_dir, "rlpipe-faults-") as scratch:
         for seed in range(args.first_seed, args.first_seed + args.runs):
             for mode in modes:
-                run_dir = scratch / f"{mode}-seed{seed}"
-                record = fault_run(
-                    mode,
-                    seed,
-                    run_dir,
-                    extra,
-                    kill_every=args.kill_every,
-                    min_kills=args.min_kills,
-                    stop_within=args.stop_within,
-                    timeout=args.timeout,
-                    rng=rng,
-                )
+                run_dir = scratch / f"{args.fault}-{mode}-seed{seed}"
+                if args.fault == "workers":
+                    record = fault_run(
+                        mode,
+                        seed,
+                        run_dir,
+                        extra,
+                        kill_every=args.kill_every,
+                        min_kills=args.min_kills,
+                        stop_within=args.stop_within,
+                        timeout=args.timeout,
+                        rng=rng,
+                    )
+                    what = f"{record['kills']} kills"
+                else:
+                    record = learner_fault_run(
+                        mode,
+                        seed,
+                        run_dir,
+                        extra,
+                        kill_every=args.kill_every,
+                        stop_within=args.stop_within,
+                        timeout=args.timeout,
+                        rng=rng,
+                    )
+                    what = f"learner killed at {record['killed_at_frames']} frames"
                 records.append(record)
                 write()
                 verdict = (
                     "passed" if record["passed"] else "failed: " + "; ".join(record["failures"])
                 )
-                print(f"{mode} seed {seed}: {record['kills']} kills, {verdict}", flush=True)
+                print(f"{mode} seed {seed}: {what}, {verdict}", flush=True)
     print(write())
     return 0 if all(r["passed"] for r in records) else 1
 
