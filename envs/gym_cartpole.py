@@ -14,20 +14,16 @@ U(-0.05, 0.05), reward is 1 on every step (the terminating one included), termin
 
 from __future__ import annotations
 
-from typing import Any
-
 import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, reset_ids, reset_transition, reward_spec, transition
+from envs._batched import TensorStepEnv, done_spec, reward_spec, step_entries
 
 
-class BatchedCartPoleEnv(EnvBase):
+class BatchedCartPoleEnv(TensorStepEnv):
     """``num_envs`` CartPole-v1 instances; batch size ``[num_envs]``.
 
     Keys as ``envs.make_env("CartPole-v1", backend="gymnasium")`` gives: float32
@@ -96,18 +92,17 @@ class BatchedCartPoleEnv(EnvBase):
         }
         return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        ids = reset_ids(tensordict, self.batch_size[0])
+    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         self._state[ids] = self._rng.uniform(-0.05, 0.05, size=(len(ids), 4))
         self._steps[ids] = 0
         self._returns[ids] = 0.0
-        return reset_transition(self._observation(), self.device)
+        return self._observation()
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _advance(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         p = self.physics
-        action = tensordict.get("action").reshape(-1).cpu().numpy()
+        actions = action.reshape(-1).cpu().numpy()
         x, x_dot, theta, theta_dot = self._state.T
-        force = np.where(action == 1, p["force_mag"], -p["force_mag"])
+        force = np.where(actions == 1, p["force_mag"], -p["force_mag"])
         costheta, sintheta = np.cos(theta), np.sin(theta)
         temp = (force + p["polemass_length"] * np.square(theta_dot) * sintheta) / p["total_mass"]
         thetaacc = (p["gravity"] * sintheta - costheta * temp) / (
@@ -130,11 +125,10 @@ class BatchedCartPoleEnv(EnvBase):
         self._returns += 1.0
         truncated = self._steps >= self.time_limit_steps
         reward = torch.ones(*self.batch_size, 1, dtype=torch.float32, device=self.device)
-        return transition(
+        return step_entries(
             {**self._observation(), "reward": reward},
             terminated=torch.from_numpy(terminated).to(self.device).unsqueeze(-1),
             truncated=torch.from_numpy(truncated).to(self.device).unsqueeze(-1),
-            device=self.device,
         )
 
     def _set_seed(self, seed: int | None) -> None:

@@ -28,19 +28,15 @@ for 1000 steps of every task.
 
 from __future__ import annotations
 
-from typing import Any
-
 import mujoco
 import numpy as np
 import torch
 from dm_control.suite import cartpole
 from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
-from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
-from envs._batched import done_spec, reset_ids, reset_transition, reward_spec, transition
+from envs._batched import TensorStepEnv, done_spec, reward_spec, step_entries
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -72,14 +68,15 @@ def check_action_repeat(action_repeat: object) -> None:
         )
 
 
-class MujocoCartpoleEnv(EnvBase):
+class MujocoCartpoleEnv(TensorStepEnv):
     """``num_envs`` dm-control cart-poles stepped together by MuJoCo; batch size ``[num_envs]``.
 
     Keys as ``envs.make_env`` gives on the ``dm_control`` backend: dm-control's float64
     ``position`` (3) and ``velocity`` (2), float32 ``observation`` (the two concatenated),
     float32 ``action`` in [-1, 1] (``[1]``), float32 ``reward`` (``[1]``), int64 ``step_count``
     and float32 ``episode_reward`` (``[1]`` each). Environments whose episode ended reset on
-    their own through TorchRL's ``_reset`` mask.
+    their own through TorchRL's ``_reset`` mask. ``step_tensors`` and ``reset_tensors`` do the
+    same on plain tensors (``envs._batched.TensorStepEnv``).
 
     Args:
         task: balance, balance_sparse, swingup or swingup_sparse.
@@ -206,19 +203,18 @@ class MujocoCartpoleEnv(EnvBase):
         }
         return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        ids = reset_ids(tensordict, self.batch_size[0])
+    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         if len(ids):
             self._batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
             self._qpos[ids], self._qvel[ids] = self._initial_state(len(ids))
             self._batch.forward(ids)
             self._steps[ids] = 0
             self._returns[ids] = 0.0
-        return reset_transition(self._observation(), self.device)
+        return self._observation()
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().reshape(self.batch_size[0], 1).cpu().numpy()
-        self._ctrl[:] = action if self._levels is None else self._levels[action]
+    def _advance(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        action_array = action.detach().reshape(self.batch_size[0], 1).cpu().numpy()
+        self._ctrl[:] = action_array if self._levels is None else self._levels[action_array]
         reward = np.zeros(self.batch_size[0])
         for _ in range(self.action_repeat):
             self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
@@ -228,11 +224,10 @@ class MujocoCartpoleEnv(EnvBase):
         truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)
         truncated = truncated.unsqueeze(-1)
         reward_tensor = torch.from_numpy(reward.astype(np.float32)).to(self.device)
-        return transition(
+        return step_entries(
             {**self._observation(), "reward": reward_tensor.unsqueeze(-1)},
             terminated=torch.zeros_like(truncated),
             truncated=truncated,
-            device=self.device,
         )
 
     def _set_seed(self, seed: int | None) -> None:

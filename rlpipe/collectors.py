@@ -1,4 +1,11 @@
-"""Where collection runs: on this machine, or in Ray actors through TorchRL's Ray backend.
+"""Where collection runs: in this process on plain tensors (``RolloutCollector``), in worker
+processes, or in Ray actors through TorchRL's Ray backend.
+
+``RolloutCollector`` gives the batches TorchRL's ``Collector`` gives over an env that steps on
+plain tensors (``envs._batched.TensorStepEnv``: the MuJoCo cart-pole, the batched CartPole-v1),
+to the bit, without TorchRL's per-step layers (a TensorDict built, specs checked and keys moved
+by ``step_mdp`` every step): on the A3C worker's 16 cart-poles those layers cost more than the
+physics (``benchmarks/throughput.py``). ``make_collector`` picks it wherever the env allows.
 
 ``--collector-backend ray`` builds ``Collector(..., backend="ray")`` (TorchRL's ``RayCollector``):
 each collector worker is a Ray actor with its own environments and a copy of the policy, the
@@ -21,11 +28,18 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from tensordict import TensorDictBase
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import BaseCollector, Collector, MultiAsyncCollector
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import envs
+from envs._batched import TensorStepEnv
 from rlpipe.config import env_kwargs
+from rlpipe.models import CategoricalSampler
 from rlpipe.options import OptionError, RunError, check_range, flag
 from rlpipe.workerserver import worker_context
 
@@ -277,13 +291,128 @@ def ray_worker_envs(cfg: Any, num_envs: int, workers: int) -> list[Callable[[], 
     ]
 
 
+def tensor_env(env: EnvBase) -> TensorStepEnv | None:
+    """The ``TensorStepEnv`` that ``env`` is, or wraps with no transform (as ``envs.make_env``
+    gives the MuJoCo cart-pole and CartPole-v1); None where a transform shapes its steps."""
+    if isinstance(env, TransformedEnv):
+        if len(env.transform) > 0:
+            return None
+        env = env.base_env
+    return env if isinstance(env, TensorStepEnv) else None
+
+
+class RolloutCollector:
+    """The batches of TorchRL's ``Collector(env, policy, frames_per_batch=...)``, collected on
+    plain tensors.
+
+    Each step runs the policy on the observation (``CategoricalSampler.act`` on the tensor, or
+    the policy module on a TensorDict of the current entries), ``env.step_tensors(action)`` and,
+    for the envs whose episode ended, ``env.reset_tensors(ids)``; the steps are stacked once per
+    batch into a ``[num_envs, T]`` TensorDict with the keys, dtypes and values the ``Collector``
+    writes on the same seeds: the current entries, the policy's outputs, ``next`` (the step's
+    entries and reward) and ``("collector", "traj_ids")``, autoresets included
+    (``tests/test_collectors.py``). Its interface is the ``Collector``'s: iterate it (up to
+    ``total_frames``, -1: for ever), ``update_policy_weights_()`` (nothing to do: the policy
+    acts with its own parameters), ``shutdown()``. ``device``: where the policy runs and the
+    batch is stored (the env steps on the CPU).
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        policy: TensorDictModuleBase,
+        *,
+        frames_per_batch: int,
+        total_frames: int = -1,
+        device: torch.device | str = "cpu",
+        exploration_type: ExplorationType = ExplorationType.RANDOM,
+    ) -> None:
+        base = tensor_env(env)
+        if base is None:
+            raise ValueError(
+                f"RolloutCollector needs an env that steps on plain tensors (the MuJoCo "
+                f"cart-pole, CartPole-v1), got {type(env).__name__}; use TorchRL's Collector"
+            )
+        num_envs = int(env.batch_size.numel())
+        if len(env.batch_size) != 1 or frames_per_batch % num_envs:
+            raise ValueError(
+                f"frames_per_batch {frames_per_batch} must be a multiple of the env's batch "
+                f"{tuple(env.batch_size)}"
+            )
+        self.env, self.policy, self.device = base, policy, torch.device(device)
+        self.steps, self.total_frames = frames_per_batch // num_envs, total_frames
+        self.exploration_type = exploration_type
+        self.frames = 0
+        self._act = policy.act if isinstance(policy, CategoricalSampler) else None
+        self._carried = [*base.full_observation_spec.keys(), *base.full_done_spec.keys()]
+        self._traj_ids = torch.arange(num_envs)
+        self._root = base.reset_tensors(np.arange(num_envs))
+
+    def _policy(self, root: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if self._act is not None:
+            return self._act(root["observation"].to(self.device))
+        tensordict = TensorDict(root, batch_size=self.env.batch_size).to(self.device)
+        tensordict = self.policy(tensordict)
+        return {key: tensordict.get(key) for key in self.policy.out_keys}
+
+    def rollout(self) -> TensorDictBase:
+        """One batch: ``T`` steps of every env, ``[num_envs, T]``."""
+        root, env = self._root, self.env
+        steps: list[dict[str, torch.Tensor]] = []
+        nexts: list[dict[str, torch.Tensor]] = []
+        traj_ids: list[torch.Tensor] = []
+        with torch.no_grad(), set_exploration_type(self.exploration_type):
+            for _ in range(self.steps):
+                out = self._policy(root)
+                step = env.step_tensors(out["action"].to(env.device))
+                steps.append({**root, **out})
+                nexts.append(step)
+                traj_ids.append(self._traj_ids)
+                done = step["done"].reshape(-1)
+                if bool(done.any()):
+                    ids = done.nonzero().reshape(-1).cpu()
+                    root = env.reset_tensors(ids.numpy())
+                    self._traj_ids = self._traj_ids.clone()
+                    first = int(self._traj_ids.max()) + 1
+                    self._traj_ids[ids] = torch.arange(first, first + len(ids))
+                else:
+                    root = {key: step[key] for key in self._carried}
+        self._root = root
+
+        def stacked(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+            return {key: torch.stack([item[key] for item in items], 1) for key in items[0]}
+
+        batch = TensorDict(
+            {
+                **stacked(steps),
+                "next": stacked(nexts),
+                "collector": {"traj_ids": torch.stack(traj_ids, 1)},
+            },
+            batch_size=[self._traj_ids.numel(), self.steps],
+        )
+        return batch.to(self.device)
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        while self.total_frames < 0 or self.frames < self.total_frames:
+            batch = self.rollout()
+            self.frames += batch.numel()
+            yield batch
+
+    def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
+        """Nothing to send: the policy acts with its own parameters, in this process."""
+
+    def shutdown(self, *args: Any, **kwargs: Any) -> None:
+        """Nothing to stop: no process or thread was started."""
+
+
 def make_collector(
     cfg: Any, env: Any, policy: Any, *, frames_per_batch: int, total_frames: int
-) -> BaseCollector:
-    """A recipe's collector: TorchRL's ``Collector`` on ``env`` in this process, or
-    (``--collector-backend ray``) a synchronous Ray collector whose ``--ray-workers`` actors each
-    step ``--num-envs / --ray-workers`` envs and receive the weights before every batch.
-    Iterate it through ``env_batches``."""
+) -> BaseCollector | RolloutCollector:
+    """A recipe's collector: a ``RolloutCollector`` on ``env`` in this process where the env
+    steps on plain tensors, else TorchRL's ``Collector``; or (``--collector-backend ray``) a
+    synchronous Ray collector whose ``--ray-workers`` actors each step ``--num-envs /
+    --ray-workers`` envs and receive the weights before every batch. Iterate it through
+    ``env_batches``."""
     if cfg.collector_backend == "ray":
         return ray_collector(
             cfg,
@@ -292,6 +421,14 @@ def make_collector(
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
             sync=True,
+        )
+    if tensor_env(env) is not None:
+        return RolloutCollector(
+            env,
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            device=cfg.device,
         )
     return Collector(
         env,

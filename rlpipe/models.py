@@ -164,8 +164,9 @@ class CategoricalSampler(TensorDictModuleBase):
         self.in_keys = list(head.in_keys)
         self.out_keys = ["logits", "action", "action_log_prob"]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        logits = self.net(tensordict.get(self.in_keys[0]))
+    def act(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The out_keys' values for an ``observation`` tensor, on plain tensors."""
+        logits = self.net(observation)
         if exploration_type() == ExplorationType.DETERMINISTIC:
             action = logits.argmax(-1)
         else:
@@ -173,9 +174,11 @@ class CategoricalSampler(TensorDictModuleBase):
             flat = torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1)
             action = flat.reshape(probs.shape[:-1])
         log_prob = F.log_softmax(logits, -1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
-        tensordict.set("logits", logits)
-        tensordict.set("action", action)
-        tensordict.set("action_log_prob", log_prob)
+        return {"logits": logits, "action": action, "action_log_prob": log_prob}
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for key, value in self.act(tensordict.get(self.in_keys[0])).items():
+            tensordict.set(key, value)
         return tensordict
 
 

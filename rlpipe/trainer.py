@@ -31,6 +31,7 @@ from rlpipe.checkpoint import (
     seed_everything,
     set_rng_state,
 )
+from rlpipe.collectors import RolloutCollector, tensor_env
 from rlpipe.config import GOALS, CommonOptions, env_spec, episode_limit, make_eval_env
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
@@ -45,21 +46,38 @@ def prepare(cfg: CommonOptions) -> None:
 
 
 def evaluate(
-    policy: TensorDictModuleBase, env: EnvBase, *, max_steps: int, episodes: int | None = None
+    policy: TensorDictModuleBase,
+    env: EnvBase,
+    *,
+    max_steps: int,
+    episodes: int | None = None,
+    tensor_path: bool = True,
 ) -> tuple[float, float]:
     """Mean and standard deviation of the deterministic policy's episode returns.
 
     ``env`` holds a batch of envs, and each rollout counts each env's first episode; rollouts
     are repeated until ``episodes`` returns are in (default: one rollout, one episode per env).
-    Episodes still running after ``max_steps`` count with their return so far.
+    Episodes still running after ``max_steps`` count with their return so far. Where the env
+    steps on plain tensors the rollout is a ``RolloutCollector``'s (the same values as TorchRL's
+    ``env.rollout``, several times faster); ``tensor_path=False`` takes TorchRL's.
     """
     wanted = env.batch_size.numel() if episodes is None else episodes
     found: list[torch.Tensor] = []
+    fast = tensor_path and tensor_env(env) is not None
     while sum(len(e) for e in found) < wanted:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(
-                max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
-            )
+            if fast:
+                rollout = RolloutCollector(
+                    env,
+                    policy,
+                    frames_per_batch=env.batch_size.numel() * max_steps,
+                    exploration_type=ExplorationType.DETERMINISTIC,
+                    device=_device_of(policy),
+                ).rollout()
+            else:
+                rollout = env.rollout(
+                    max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
+                )
         done = rollout["next", "done"].squeeze(-1)
         returns = rollout["next", "episode_reward"].squeeze(-1)
         first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
@@ -67,6 +85,12 @@ def evaluate(
     episode = torch.cat(found)[:wanted]
     std = episode.std(unbiased=False).item() if episode.numel() > 1 else 0.0
     return episode.mean().item(), std
+
+
+def _device_of(module: TensorDictModuleBase) -> torch.device:
+    """Where ``module``'s parameters are (the CPU for a module without any)."""
+    parameter = next(iter(module.parameters()), None)
+    return torch.device("cpu") if parameter is None else parameter.device
 
 
 class NonFiniteError(RunError):

@@ -1,0 +1,95 @@
+"""rlpipe.collectors.RolloutCollector: TorchRL's Collector's batches, to the bit, on plain tensors."""
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+
+import envs
+from rlpipe.collectors import ON_CPU, RolloutCollector, make_collector, tensor_env
+from rlpipe.models import fast_policy, make_policy
+from rlpipe.trainer import evaluate
+
+CASES = {
+    # (env id, make_env options, policy: fast (CategoricalSampler) or the actor as it is)
+    "cart-pole, discrete, action repeat 2": (
+        "cartpole-balance",
+        dict(discrete_actions=3, action_repeat=2),
+        "fast",
+    ),
+    "cart-pole swing-up, continuous": ("cartpole-swingup", {}, "actor"),
+    "CartPole-v1 (terminations)": ("CartPole-v1", {}, "fast"),
+}
+
+
+def _batches(case, collector_class, batches=3, seed=7):
+    env_id, options, kind = CASES[case]
+    torch.manual_seed(seed)
+    env = envs.make_env(env_id, num_envs=5, seed=seed, max_steps=9, **options)
+    actor = make_policy(env, hidden=(8,))
+    policy = fast_policy(actor) if kind == "fast" else actor
+    kwargs = dict(frames_per_batch=5 * 7, total_frames=batches * 5 * 7)
+    if collector_class is Collector:
+        kwargs.update(auto_register_policy_transforms=False, **ON_CPU)
+    collector = collector_class(env, policy, **kwargs)
+    # TorchRL's Collector runs a policy without an output spec once on a fake step, to learn
+    # its keys, which draws from torch's RNG: seeding after it lines up the sampled actions.
+    torch.manual_seed(seed)
+    out = [batch.clone() for batch in collector]
+    collector.shutdown()
+    return out
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_rollout_collector_writes_the_collectors_batches_to_the_bit(case):
+    """Episodes of 9 steps over batches of 7: every batch holds an autoreset, and the trajectory
+    ids, the reset envs' first states and the sampled actions must all line up."""
+    theirs = _batches(case, Collector)
+    ours = _batches(case, RolloutCollector)
+    assert len(ours) == len(theirs) == 3
+    for mine, reference in zip(ours, theirs, strict=True):
+        assert mine.batch_size == reference.batch_size
+        keys = set(reference.keys(True, True))
+        assert set(mine.keys(True, True)) == keys
+        for key in keys:
+            assert mine[key].dtype == reference[key].dtype, key
+            torch.testing.assert_close(mine[key], reference[key], rtol=0, atol=0, msg=str(key))
+    done = torch.cat([b["next", "done"] for b in ours]).sum()
+    assert done >= 5, "no autoreset was exercised"
+
+
+def test_make_collector_picks_the_tensor_path_only_for_tensor_step_envs():
+    cart = envs.make_env("cartpole-balance", num_envs=2)
+    maze = envs.make_env("maze", num_envs=2)
+    assert tensor_env(cart) is not None and tensor_env(maze) is None
+
+    class Options:
+        collector_backend, device = "process", "cpu"
+
+    policy = make_policy(maze)
+    assert isinstance(
+        make_collector(Options(), cart, make_policy(cart), frames_per_batch=4, total_frames=8),
+        RolloutCollector,
+    )
+    other = make_collector(Options(), maze, policy, frames_per_batch=4, total_frames=8)
+    assert isinstance(other, Collector)
+    other.shutdown()
+    with pytest.raises(ValueError, match="steps on plain tensors"):
+        RolloutCollector(maze, policy, frames_per_batch=4)
+    with pytest.raises(ValueError, match="frames_per_batch 5 must be a multiple"):
+        RolloutCollector(cart, make_policy(cart), frames_per_batch=5)
+
+
+def test_evaluation_on_the_tensor_path_matches_torchrls_rollout():
+    torch.manual_seed(0)
+    env = envs.make_env("CartPole-v1", num_envs=6, seed=3)
+    policy = fast_policy(make_policy(env, hidden=(8,)))
+    fast = evaluate(policy, env, max_steps=500)
+    env = envs.make_env("CartPole-v1", num_envs=6, seed=3)
+    slow = evaluate(policy, env, max_steps=500, tensor_path=False)
+    assert fast == slow
+    batch = RolloutCollector(
+        env, policy, frames_per_batch=6, exploration_type=ExplorationType.DETERMINISTIC
+    ).rollout()
+    logits = policy.net(batch["observation"])
+    assert torch.equal(batch["action"], logits.argmax(-1))
