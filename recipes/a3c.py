@@ -11,7 +11,8 @@ action holds for ``--action-repeat`` (default 2) control steps.
 
 Two modes share the model, estimator and loss:
 - ``hogwild`` (default): the chapter's algorithm as written. Workers pull the global weights,
-  collect with a TorchRL ``Collector``, compute gradients locally and step a shared optimizer
+  collect (``rlpipe.collectors.local_collector``: TorchRL's ``Collector``'s batches on plain
+  tensors), compute gradients locally and step a shared optimizer
   (statistics and step count in shared memory) on the shared global network, without a lock.
 - ``collector``: TorchRL's ``MultiAsyncCollector`` runs the workers; the learner consumes each
   batch as soon as any worker delivers it and steps. The workers act with the learner's
@@ -48,19 +49,18 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.collectors import Collector
 
 import envs
 from rlpipe import losses
 from rlpipe.checkpoint import seed_everything
 from rlpipe.collectors import (
-    ON_CPU,
     CollectorBackendOptions,
     Watchdog,
     WorkerDied,
     async_collector,
     check_backend,
     is_ray_worker_death,
+    local_collector,
     ray_collector,
     worker_seed,
 )
@@ -363,13 +363,8 @@ def hogwild_worker(
     optimizer = shared_optimizer(global_params, cfg, optimizer_state)
     estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
     loss = make_loss(local, cfg)
-    collector = Collector(
-        env,
-        fast_policy(local.actor),
-        frames_per_batch=env.batch_size[0] * cfg.t_max,
-        total_frames=-1,
-        auto_register_policy_transforms=False,
-        **ON_CPU,
+    collector = local_collector(
+        env, fast_policy(local.actor), frames_per_batch=env.batch_size[0] * cfg.t_max
     )
     batches = iter(collector)
     while not stop.is_set():

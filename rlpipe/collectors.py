@@ -347,6 +347,15 @@ class RolloutCollector:
         self._carried = [*base.full_observation_spec.keys(), *base.full_done_spec.keys()]
         self._traj_ids = torch.arange(num_envs)
         self._root = base.reset_tensors(np.arange(num_envs))
+        spec = getattr(policy, "spec", None)
+        known = set(spec.keys(True, True)) if spec is not None else set()
+        if any(key not in known for key in policy.out_keys):
+            # As TorchRL's Collector does to learn the outputs its spec lacks: one call on the
+            # first state, which draws from torch's RNG, so both collectors' actions line up.
+            with torch.no_grad(), set_exploration_type(exploration_type):
+                outputs = self._policy(self._root)
+            if "action" not in outputs:
+                raise ValueError(f"the policy writes {sorted(outputs)}, and no 'action'")
 
     def _policy(self, root: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         if self._act is not None:
@@ -422,13 +431,29 @@ def make_collector(
             total_frames=total_frames,
             sync=True,
         )
+    return local_collector(
+        env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames, device=cfg.device
+    )
+
+
+def local_collector(
+    env: EnvBase,
+    policy: Any,
+    *,
+    frames_per_batch: int,
+    total_frames: int = -1,
+    device: torch.device | str = "cpu",
+) -> BaseCollector | RolloutCollector:
+    """A collector in this process: a ``RolloutCollector`` where ``env`` steps on plain
+    tensors, else TorchRL's ``Collector`` (the env on the CPU, the policy and the batches on
+    ``device``)."""
     if tensor_env(env) is not None:
         return RolloutCollector(
             env,
             policy,
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
-            device=cfg.device,
+            device=device,
         )
     return Collector(
         env,
@@ -436,8 +461,8 @@ def make_collector(
         frames_per_batch=frames_per_batch,
         total_frames=total_frames,
         env_device="cpu",
-        policy_device=cfg.device,
-        storing_device=cfg.device,
+        policy_device=device,
+        storing_device=device,
         auto_register_policy_transforms=False,
     )
 

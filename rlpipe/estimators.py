@@ -16,6 +16,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.objectives.value import GAE, TD0Estimator
 
+from rlpipe.models import tensor_network
+
 
 def returns_to_go(
     reward: torch.Tensor,
@@ -111,10 +113,16 @@ class NStepEstimator(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = list(self.critic.in_keys)
+        network = tensor_network(self.critic)
         with torch.no_grad():
             # V(s_t) and V(s_{t+1}) in one critic call, on the two stacked along the batch dim
-            both = torch.cat([tensordict.select(*keys), tensordict.get("next").select(*keys)])
-            value, next_value = self.critic(both)["state_value"].chunk(2)
+            if network is not None:
+                net, key = network
+                both = torch.cat([tensordict.get(key), tensordict.get(("next", key))])
+                value, next_value = net(both).chunk(2)
+            else:
+                both = torch.cat([tensordict.select(*keys), tensordict.get("next").select(*keys)])
+                value, next_value = self.critic(both)["state_value"].chunk(2)
         terminated = tensordict.get(("next", "terminated")).to(next_value.dtype)
         R = returns_to_go(
             tensordict.get(("next", "reward")),

@@ -31,6 +31,8 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBas
 from torch import nn
 from torchrl.modules import QValueActor
 
+from rlpipe.models import categorical_network, tensor_network
+
 
 def total(out: TensorDictBase) -> torch.Tensor:
     """The sum of every ``loss_*`` entry of a loss output: what the optimizer minimises."""
@@ -85,11 +87,34 @@ def _distribution(
     """
     shared = _SHARED_DISTRIBUTIONS.get()
     if shared is None:
-        return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+        return _current_distribution(actor, batch)
     key = (id(actor), id(batch))
     if key not in shared:
-        shared[key] = actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+        shared[key] = _current_distribution(actor, batch)
     return shared[key]
+
+
+def _current_distribution(
+    actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
+) -> torch.distributions.Distribution:
+    """``actor.get_dist`` on the batch's inputs; for a categorical ``make_policy`` actor, the
+    same ``Categorical(logits=net(observation))`` built on the tensor directly (half the cost
+    of the TensorDict path on A3C's 128-frame batches)."""
+    network = categorical_network(actor)
+    if network is not None:
+        net, key = network
+        return torch.distributions.Categorical(logits=net(batch.get(key)))
+    return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+
+
+def state_values(critic: TensorDictModuleBase, batch: TensorDictBase) -> torch.Tensor:
+    """V(s) of the critic on the batch's inputs, ``[..., 1]``, without writing into ``batch``;
+    on the tensor directly for a ``make_critic`` critic."""
+    network = tensor_network(critic)
+    if network is not None:
+        net, key = network
+        return net(batch.get(key))
+    return critic(batch.select(*critic.in_keys).copy())["state_value"]
 
 
 def _entropy(dist: torch.distributions.Distribution) -> torch.Tensor:
@@ -325,8 +350,7 @@ class ValueLoss(LossTerm):
         self.critic, self.loss, self.name = critic, loss, name
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
-        keys = list(self.critic.in_keys)
-        value = self.critic(batch.select(*keys).copy())["state_value"]
+        value = state_values(self.critic, batch)
         target = batch.get("value_target").detach().reshape(value.shape)
         return self._out(_regression(value, target, self.loss, batch), value=value.mean())
 

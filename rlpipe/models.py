@@ -145,6 +145,31 @@ def make_policy(
     return _policy_head(env, net, "observation", continuous)
 
 
+def tensor_network(module: TensorDictModuleBase) -> tuple[nn.Module, str] | None:
+    """The network inside ``module`` and the key it reads, where ``module`` only calls that
+    network on one entry and writes one (a ``make_critic`` critic; a categorical
+    ``make_policy`` actor's logits head): calling the network on the tensor gives what the
+    module writes, with no TensorDict built. None for any other module."""
+    if type(module) not in (TensorDictModule, ValueOperator):
+        return None
+    assert isinstance(module, TensorDictModule)
+    if len(module.in_keys) != 1 or len(module.out_keys) != 1:
+        return None
+    key = module.in_keys[0]
+    return (module.module, key) if isinstance(key, str) else None
+
+
+def categorical_network(actor: TensorDictModuleBase) -> tuple[nn.Module, str] | None:
+    """``tensor_network`` of a categorical ``make_policy`` actor's head (the network that
+    writes its ``logits``); None for any other actor."""
+    if not isinstance(actor, ProbabilisticActor) or actor.out_keys[-1] != "action_log_prob":
+        return None
+    if actor.module[-1].distribution_class is not torch.distributions.Categorical:
+        return None
+    head = actor.module[0]
+    return tensor_network(head) if list(head.out_keys) == ["logits"] else None
+
+
 class CategoricalSampler(TensorDictModuleBase):
     """What a categorical ``make_policy`` actor writes (``logits``, ``action``,
     ``action_log_prob``), computed directly from its network: about 5x cheaper per call than
@@ -157,11 +182,11 @@ class CategoricalSampler(TensorDictModuleBase):
 
     def __init__(self, actor: ProbabilisticActor) -> None:
         super().__init__()
-        head = actor.module[0]
-        if actor.out_keys[-1] != "action_log_prob" or "logits" not in head.out_keys:
+        network = categorical_network(actor)
+        if network is None:
             raise ValueError("CategoricalSampler needs a categorical make_policy actor")
-        self.net = head.module
-        self.in_keys = list(head.in_keys)
+        self.net, key = network
+        self.in_keys = [key]
         self.out_keys = ["logits", "action", "action_log_prob"]
 
     def act(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -185,7 +210,7 @@ class CategoricalSampler(TensorDictModuleBase):
 def fast_policy(actor: ProbabilisticActor) -> TensorDictModuleBase:
     """The cheapest module that acts as ``actor`` does: ``CategoricalSampler`` for a categorical
     policy, the actor itself otherwise."""
-    if actor.module[-1].distribution_class is torch.distributions.Categorical:
+    if categorical_network(actor) is not None:
         return CategoricalSampler(actor)
     return actor
 

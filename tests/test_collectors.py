@@ -32,9 +32,6 @@ def _batches(case, collector_class, batches=3, seed=7):
     if collector_class is Collector:
         kwargs.update(auto_register_policy_transforms=False, **ON_CPU)
     collector = collector_class(env, policy, **kwargs)
-    # TorchRL's Collector runs a policy without an output spec once on a fake step, to learn
-    # its keys, which draws from torch's RNG: seeding after it lines up the sampled actions.
-    torch.manual_seed(seed)
     out = [batch.clone() for batch in collector]
     collector.shutdown()
     return out

@@ -296,7 +296,7 @@ def test_gradients_go_only_where_they_should():
 def test_a_loss_sum_runs_each_actor_once_with_the_gradients_of_separate_terms():
     actor, critic, td = _actor_critic_batch()
     calls = []
-    actor.module[0].register_forward_hook(lambda *_: calls.append(1))
+    actor.module[0].module.register_forward_hook(lambda *_: calls.append(1))
     combined = losses.a2c(actor, critic, entropy_coef=0.01)
     total = losses.total(combined(td))
     assert len(calls) == 1, "policy gradient and entropy share one actor forward"
