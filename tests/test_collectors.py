@@ -1,4 +1,4 @@
-"""rlpipe.collectors.RolloutCollector: TorchRL's Collector's batches, to the bit, on plain tensors."""
+"""rlpipe.collectors.RolloutCollector: TorchRL Collector's batches, to the bit, on tensors."""
 
 import pytest
 import torch
