@@ -2,17 +2,24 @@
 batched MuJoCo backend, side by side, each measurement in a fresh process (see ``measure``).
 
 For each number of environments N and MuJoCo/torch thread count it measures:
+- ``physics limit (mujoco.rollout)``: ``mujoco.rollout.rollout`` of N copies of dm-control's
+  cart-pole model for 256 steps a call from random states and controls, one thread: the
+  physics with no Python per step, what every other row is divided by;
 - ``mj_step loop``: a Python loop of ``mujoco.mj_step`` over N ``MjData`` with random actions
-  in [-1, 1] (the physics alone);
+  in [-1, 1];
 - ``dm_control env.step``: a Python loop over N ``dm_control.suite`` environments;
 - ``DMControlEnv rollout``: TorchRL's ``DMControlEnv`` in a ``SerialEnv(N)``, ``env.rollout``;
 - ``DMControlEnv Collector``: the same env in a TorchRL ``Collector`` with an MLP policy;
 - ``mujoco backend rollout`` / ``mujoco backend Collector``: ``envs.make_env("cartpole-balance")``
   (``MujocoCartpoleEnv`` and make_env's transforms), the same two ways;
+- ``mujoco backend RolloutCollector``: the same env and policy in
+  ``rlpipe.collectors.RolloutCollector`` (the Collector's batches, stepped on plain tensors);
 - ``A3C worker Collector``: what one of ``recipes/a3c.py``'s workers runs: the env with 3
   discrete actions and action repeat 2 (each step is 2 control steps), the categorical policy's
   ``fast_policy`` (``CategoricalSampler``), batches of 8 steps, every device named ``cpu`` as
-  ``rlpipe.collectors.async_collector`` names them (``..., devices unnamed``: TorchRL's defaults).
+  ``rlpipe.collectors.async_collector`` names them (``..., devices unnamed``: TorchRL's defaults);
+- ``A3C worker RolloutCollector``: what a hogwild worker runs since the fast loop
+  (``rlpipe.collectors.local_collector``): the same env, policy and batches, on plain tensors.
 
 Every rollout and Collector of the first five runs a small MLP policy (5 -> 64 -> 64 -> 1, tanh).
 The Python loops apply a constant action. ``--baseline REV`` also measures the rlpipe methods
@@ -105,6 +112,36 @@ def _rate(call: Callable[[], int], min_time: float) -> float:
     return steps / elapsed
 
 
+PHYSICS_STEPS = 256
+"""Steps per ``mujoco.rollout`` call of the physics limit."""
+
+
+def _physics_limit(n: int) -> Callable[[], int]:
+    from dm_control.suite import cartpole
+    from mujoco import rollout
+
+    xml, assets = cartpole.get_model_and_assets()
+    model = mujoco.MjModel.from_xml_string(xml, assets)
+    data = mujoco.MjData(model)
+    size = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    rng = np.random.default_rng(0)
+    state = np.zeros((n, size))
+    initial = mujoco.MjData(model)
+    for i in range(n):
+        initial.qpos[:] = rng.uniform(-0.1, 0.1, model.nq)
+        state_row = np.empty(size)
+        mujoco.mj_getState(model, initial, state_row, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+        state[i] = state_row
+    control = rng.uniform(-1, 1, size=(n, PHYSICS_STEPS, model.nu))
+    models = [model] * n
+
+    def run() -> int:
+        rollout.rollout(models, data, state, control, nstep=PHYSICS_STEPS)
+        return PHYSICS_STEPS * n
+
+    return run
+
+
 def _mj_step_loop(n: int) -> Callable[[], int]:
     from dm_control.suite import cartpole
 
@@ -166,6 +203,18 @@ def _collector(env: TransformedEnv, steps: int) -> Callable[[], int]:
     n = env.batch_size[0]
     collector = Collector(env, _policy(), frames_per_batch=n * steps, total_frames=-1)
     batches = iter(collector)
+
+    def run() -> int:
+        return next(batches).numel()
+
+    return run
+
+
+def _rollout_collector(env: TransformedEnv, steps: int, policy: Any) -> Callable[[], int]:
+    from rlpipe.collectors import RolloutCollector
+
+    n = env.batch_size[0]
+    batches = iter(RolloutCollector(env, policy, frames_per_batch=n * steps))
 
     def run() -> int:
         return next(batches).numel()
@@ -253,6 +302,22 @@ def layers(n: int, min_time: float) -> dict[str, float]:
         **CPU,
     )
     batches = iter(collector)
+    timings: dict[str, float] = {}
+    step_tensors = getattr(base, "step_tensors", None)
+    if step_tensors is not None:
+        from rlpipe.collectors import RolloutCollector
+
+        action = state["action"]
+        fast_batches = iter(RolloutCollector(env, policy, frames_per_batch=n * A3C_WORKER_STEPS))
+        timings.update(
+            {
+                "step_tensors (physics, rewards, observations; no TensorDict)": _microseconds(
+                    lambda: step_tensors(action), min_time
+                ),
+                "RolloutCollector, per step": _microseconds(lambda: next(fast_batches), min_time)
+                / A3C_WORKER_STEPS,
+            }
+        )
     timings = {
         "MuJoCo physics (mujoco.batch steps)": _microseconds(physics, min_time),
         "+ rewards, observations, flags (MujocoCartpoleEnv._step)": _microseconds(
@@ -265,6 +330,7 @@ def layers(n: int, min_time: float) -> dict[str, float]:
         ),
         "policy (CategoricalSampler)": _microseconds(lambda: policy(state), min_time),
         "Collector, per step": _microseconds(lambda: next(batches), min_time) / A3C_WORKER_STEPS,
+        **timings,
     }
     collector.shutdown()
     return timings
@@ -278,23 +344,35 @@ def _fast(n: int) -> int:
     return max(4, 4096 // n)
 
 
+def _a3c_worker_rollout_collector(n: int, threads: int) -> Callable[[], int]:
+    env = _a3c_worker_env(n, threads)
+    return _rollout_collector(env, A3C_WORKER_STEPS, _a3c_worker_policy(env))
+
+
 METHODS: dict[str, Callable[[int, int], Callable[[], int]]] = {
+    "physics limit (mujoco.rollout)": lambda n, _: _physics_limit(n),
     "mj_step loop": lambda n, _: _mj_step_loop(n),
     "dm_control env.step": lambda n, _: _dm_control_loop(n),
     "DMControlEnv rollout": lambda n, _: _rollout(_dmcontrol_env(n), _slow(n)),
     "DMControlEnv Collector": lambda n, _: _collector(_dmcontrol_env(n), _slow(n)),
     "mujoco backend rollout": lambda n, t: _rollout(_mujoco_env(n, t), _fast(n)),
     "mujoco backend Collector": lambda n, t: _collector(_mujoco_env(n, t), _fast(n)),
+    "mujoco backend RolloutCollector": lambda n, t: _rollout_collector(
+        _mujoco_env(n, t), _fast(n), _policy()
+    ),
     "A3C worker Collector": lambda n, t: _a3c_worker(n, t, CPU),
     "A3C worker Collector, devices unnamed": lambda n, t: _a3c_worker(n, t, {}),
+    "A3C worker RolloutCollector": _a3c_worker_rollout_collector,
 }
 RLPIPE_METHODS = (
     "mujoco backend rollout",
     "mujoco backend Collector",
     "A3C worker Collector",
 )
-"""The methods whose speed comes from envs/ and rlpipe/, measured at ``--baseline`` too."""
+"""The methods whose speed comes from envs/ and rlpipe/, measured at ``--baseline`` too
+(the RolloutCollector rows are new, so a baseline revision has none)."""
 SINGLE_THREAD = {
+    "physics limit (mujoco.rollout)",
     "mj_step loop",
     "dm_control env.step",
     "DMControlEnv rollout",
@@ -470,9 +548,17 @@ def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
             cells = []
             for n in sizes:
                 top, bottom = rates.get((numerator, n, threads)), rates.get((denominator, n, 1))
-                cells.append(f"{top / bottom:.1f}x" if top and bottom else "-")
+                cells.append(f"{top / bottom:.2f}x" if top and bottom else "-")
             if any(c != "-" for c in cells):
                 lines.append(_row(f"{numerator} / {denominator} | {threads}", cells))
+    for threads in sorted({threads for _, threads in rows}):
+        cells = []
+        for n in sizes:
+            top, bottom = rates.get((A3C_FAST, n, threads)), rates.get((PHYSICS, n, 1))
+            cells.append(f"{2 * top / bottom:.2f}x" if top and bottom else "-")
+        if any(c != "-" for c in cells):
+            label = f"{A3C_FAST}, control steps (2 a step) / {PHYSICS}"
+            lines.append(_row(f"{label} | {threads}", cells))
     for method, threads in rows:
         if " @ " not in method:
             continue
@@ -486,7 +572,13 @@ def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
 
 
 _ORDER = list(METHODS)
+PHYSICS = "physics limit (mujoco.rollout)"
+A3C_FAST = "A3C worker RolloutCollector"
 _RATIOS = [
+    ("mujoco backend Collector", PHYSICS),
+    ("mujoco backend RolloutCollector", PHYSICS),
+    ("mujoco backend RolloutCollector", "mujoco backend Collector"),
+    ("A3C worker RolloutCollector", "A3C worker Collector"),
     ("mujoco backend Collector", "DMControlEnv Collector"),
     ("mujoco backend Collector", "mj_step loop"),
     ("mujoco backend rollout", "DMControlEnv rollout"),
