@@ -3,11 +3,7 @@
 TorchRL's ``DMControlEnv`` spends nearly all of its time outside the physics. This env steps N
 copies of dm-control's own cart-pole model (``dm_control.suite.cartpole.get_model_and_assets``)
 with ``mujoco.batch.Batch``, which runs a thread pool over one state row per simulation and is
-bit-identical to a loop over one ``MjData`` each. The batch is persistent (one ``MjData`` per
-simulation, kept between calls), so each step starts from the position and velocity stages the
-last one computed, as dm-control's ``mj_step2``-then-``mj_step1`` step does, instead of
-computing them again: 1.4x faster per control step at 16 envs, and still dm-control's numbers
-to the bit. Everything else is dm-control's, vectorised:
+bit-identical to a loop over one ``MjData`` each. Everything else is dm-control's, vectorised:
 
 - reset: ``mj_resetData``, the task's initial-state distribution, then ``mj_forward``
   (``Physics.reset_context``);
@@ -130,9 +126,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
         if max_steps is not None:
             self.time_limit_steps = min(self.time_limit_steps, max_steps)
         self._pole = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole_1")
-        self._batch = mujoco_batch.Batch(
-            self.mj_model, nsim=num_envs, nthread=threads, persistent=True
-        )
+        self._batch = mujoco_batch.Batch(self.mj_model, nsim=num_envs, nthread=threads)
         self._qpos = self._batch.bind("qpos")
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
