@@ -364,19 +364,23 @@ class RolloutCollector:
         tensordict = self.policy(tensordict)
         return {key: tensordict.get(key) for key in self.policy.out_keys}
 
-    def rollout(self) -> TensorDictBase:
-        """One batch: ``T`` steps of every env, ``[num_envs, T]``."""
+    def rollout(self, *, last: bool = False) -> TensorDictBase:
+        """One batch: ``T`` steps of every env, ``[num_envs, T]``. ``last``: no batch follows,
+        so the envs that end on its final step are not reset (TorchRL's ``env.rollout`` does
+        not reset them either, and a reset draws from the env's RNG); the collector is spent."""
         root, env = self._root, self.env
         steps: list[dict[str, torch.Tensor]] = []
         nexts: list[dict[str, torch.Tensor]] = []
         traj_ids: list[torch.Tensor] = []
         with torch.no_grad(), set_exploration_type(self.exploration_type):
-            for _ in range(self.steps):
+            for t in range(self.steps):
                 out = self._policy(root)
                 step = env.step_tensors(out["action"].to(env.device))
                 steps.append({**root, **out})
                 nexts.append(step)
                 traj_ids.append(self._traj_ids)
+                if last and t == self.steps - 1:
+                    break
                 done = step["done"].reshape(-1)
                 if bool(done.any()):
                     ids = done.nonzero().reshape(-1).cpu()

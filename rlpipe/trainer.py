@@ -73,7 +73,7 @@ def evaluate(
                     frames_per_batch=env.batch_size.numel() * max_steps,
                     exploration_type=ExplorationType.DETERMINISTIC,
                     device=_device_of(policy),
-                ).rollout()
+                ).rollout(last=True)
             else:
                 rollout = env.rollout(
                     max_steps, policy, break_when_any_done=False, auto_cast_to_device=True

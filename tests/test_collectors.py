@@ -77,14 +77,23 @@ def test_make_collector_picks_the_tensor_path_only_for_tensor_step_envs():
         RolloutCollector(cart, make_policy(cart), frames_per_batch=5)
 
 
-def test_evaluation_on_the_tensor_path_matches_torchrls_rollout():
+@pytest.mark.parametrize(
+    ("env_id", "kind"), [("CartPole-v1", "fast"), ("cartpole-balance", "actor")]
+)
+def test_evaluations_on_the_tensor_path_match_torchrls_rollout(env_id, kind):
+    """Three evaluations in a row on one env: each must draw its resets from the env's RNG as
+    TorchRL's rollout does (not after the final step), or the later ones start elsewhere."""
     torch.manual_seed(0)
+    env = envs.make_env(env_id, num_envs=6, seed=3)
+    actor = make_policy(env, hidden=(8,))
+    policy = fast_policy(actor) if kind == "fast" else actor
+    fast = [evaluate(policy, env, max_steps=120) for _ in range(3)]
+    env = envs.make_env(env_id, num_envs=6, seed=3)
+    slow = [evaluate(policy, env, max_steps=120, tensor_path=False) for _ in range(3)]
+    assert fast == slow
+    assert len(set(fast)) == 3, "the evaluations did not differ: the test shows nothing"
     env = envs.make_env("CartPole-v1", num_envs=6, seed=3)
     policy = fast_policy(make_policy(env, hidden=(8,)))
-    fast = evaluate(policy, env, max_steps=500)
-    env = envs.make_env("CartPole-v1", num_envs=6, seed=3)
-    slow = evaluate(policy, env, max_steps=500, tensor_path=False)
-    assert fast == slow
     batch = RolloutCollector(
         env, policy, frames_per_batch=6, exploration_type=ExplorationType.DETERMINISTIC
     ).rollout()
