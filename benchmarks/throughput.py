@@ -18,6 +18,9 @@ For each number of environments N and MuJoCo/torch thread count it measures:
   discrete actions and action repeat 2 (each step is 2 control steps), the categorical policy's
   ``fast_policy`` (``CategoricalSampler``), batches of 8 steps, every device named ``cpu`` as
   ``rlpipe.collectors.async_collector`` names them (``..., devices unnamed``: TorchRL's defaults);
+- ``gymnasium make_vec``: ``gymnasium.make_vec("rlpipe/cartpole-balance-v0", num_envs=N,
+  vectorization_mode="vector_entry_point")`` (``envs.CartpoleVectorEnv``), stepped with a
+  constant action, as a gymnasium user's loop would;
 - ``A3C worker RolloutCollector``: what a hogwild worker runs since the fast loop
   (``rlpipe.collectors.local_collector``): the same env, policy and batches, on plain tensors.
 
@@ -175,6 +178,27 @@ def _dm_control_loop(n: int) -> Callable[[], int]:
             for env in suite_envs:
                 if env.step(action).last():
                     env.reset()
+        return calls * n
+
+    return run
+
+
+def _gymnasium_vector(n: int, threads: int) -> Callable[[], int]:
+    import gymnasium
+
+    vector = gymnasium.make_vec(
+        envs.GYM_IDS["balance"],
+        num_envs=n,
+        vectorization_mode="vector_entry_point",
+        threads=threads,
+    )
+    vector.reset(seed=0)
+    action = np.full((n, 1), 0.1, dtype=np.float32)
+    calls = max(4, 4096 // n)
+
+    def run() -> int:
+        for _ in range(calls):
+            vector.step(action)
         return calls * n
 
     return run
@@ -363,6 +387,7 @@ METHODS: dict[str, Callable[[int, int], Callable[[], int]]] = {
     "A3C worker Collector": lambda n, t: _a3c_worker(n, t, CPU),
     "A3C worker Collector, devices unnamed": lambda n, t: _a3c_worker(n, t, {}),
     "A3C worker RolloutCollector": _a3c_worker_rollout_collector,
+    "gymnasium make_vec": _gymnasium_vector,
 }
 RLPIPE_METHODS = (
     "mujoco backend rollout",
@@ -579,6 +604,8 @@ _RATIOS = [
     ("mujoco backend RolloutCollector", PHYSICS),
     ("mujoco backend RolloutCollector", "mujoco backend Collector"),
     ("A3C worker RolloutCollector", "A3C worker Collector"),
+    ("gymnasium make_vec", PHYSICS),
+    ("gymnasium make_vec", "dm_control env.step"),
     ("mujoco backend Collector", "DMControlEnv Collector"),
     ("mujoco backend Collector", "mj_step loop"),
     ("mujoco backend rollout", "DMControlEnv rollout"),

@@ -20,6 +20,8 @@ from envs.cartpole import (
     make_dmc_cartpole,
     make_gym_cartpole,
 )
+from envs.cartpole_gym import GYM_IDS, CartpoleGymEnv, CartpoleVectorEnv
+from envs.cartpole_gym import register as register_cartpoles
 from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
 from envs.maze_gym import GYM_ID, MazeGymEnv, register
@@ -117,6 +119,7 @@ def make_env(
 
 
 register()
+register_cartpoles()
 
 __all__ = [
     "CONTROL_STEPS",
@@ -124,7 +127,10 @@ __all__ = [
     "DMC_TASKS",
     "ENV_IDS",
     "GYM_ID",
+    "GYM_IDS",
     "BatchedCartPoleEnv",
+    "CartpoleGymEnv",
+    "CartpoleVectorEnv",
     "DiscreteActions",
     "MazeEnv",
     "MazeGymEnv",

@@ -1,0 +1,94 @@
+"""The gymnasium ids rlpipe/cartpole-<task>-v0: same physics as envs.make_env, gymnasium's API."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from tensordict import TensorDict
+
+import envs
+from tests.test_play import rendering  # noqa: F401 - the fixture, used by name below
+
+TASKS = list(envs.GYM_IDS)
+
+
+@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.usefixtures("rendering")
+def test_every_id_passes_gymnasiums_checker(task):
+    env = gym.make(envs.GYM_IDS[task], render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    env.reset(seed=0)
+    image = env.render()
+    assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[-1] == 3
+    assert image.std() > 0, "a blank frame"
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_a_seeded_episode_equals_make_env_step_for_step(task):
+    """1000 steps from reset(seed=s): the same observations, rewards and truncation as
+    envs.make_env("cartpole-<task>", seed=s) given the same actions."""
+    ours = gym.make(envs.GYM_IDS[task])
+    reference = envs.make_env(f"cartpole-{task}", seed=11)
+    observation, _ = ours.reset(seed=11)
+    td = reference.reset()
+    np.testing.assert_array_equal(observation, td["observation"][0].numpy())
+    actions = np.random.default_rng(2).uniform(-1, 1, size=(1000, 1)).astype(np.float32)
+    for t, action in enumerate(actions):
+        observation, reward, terminated, truncated, _ = ours.step(action)
+        td["action"] = torch.from_numpy(action).reshape(1, 1)
+        step = reference.step(td)["next"]
+        td = step
+        np.testing.assert_array_equal(observation, step["observation"][0].numpy())
+        assert reward == step["reward"].item(), t
+        assert not terminated
+        assert truncated == (t == 999), t
+    assert observation.dtype == np.float32 and observation.shape == (5,)
+
+
+@pytest.mark.usefixtures("rendering")
+def test_discrete_actions_and_action_repeat_pass_through_make():
+    env = gym.make(envs.GYM_IDS["balance"], discrete_actions=5, action_repeat=4)
+    assert env.action_space == gym.spaces.Discrete(5)
+    env.reset(seed=0)
+    steps = 0
+    while True:
+        _, reward, _, truncated, _ = env.step(4)
+        steps += 1
+        assert 0.0 <= reward <= 4.0
+        if truncated:
+            break
+    assert steps == 250
+    check_env(env.unwrapped)
+
+
+def test_the_vector_env_steps_the_batch_and_resets_on_the_next_step():
+    n = 4
+    vector = gym.make_vec(
+        envs.GYM_IDS["balance"],
+        num_envs=n,
+        vectorization_mode="vector_entry_point",
+        action_repeat=100,
+    )
+    assert isinstance(vector.unwrapped, envs.CartpoleVectorEnv)
+    assert vector.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    reference = envs.make_env("cartpole-balance", num_envs=n, seed=5, action_repeat=100)
+    observation, _ = vector.reset(seed=5)
+    td = reference.reset()
+    np.testing.assert_array_equal(observation, td["observation"].numpy())
+    actions = np.zeros((n, 1), dtype=np.float32)
+    for _ in range(10):
+        observation, reward, terminated, truncated, _ = vector.step(actions)
+        td["action"] = torch.from_numpy(actions)
+        td = reference.step(td)["next"]
+        np.testing.assert_array_equal(observation, td["observation"].numpy())
+        np.testing.assert_array_equal(reward, td["reward"][:, 0].numpy())
+    assert truncated.all() and not terminated.any()
+    observation, reward, terminated, truncated, _ = vector.step(np.ones((n, 1), np.float32))
+    assert (reward == 0).all() and not truncated.any() and not terminated.any()
+    assert np.abs(observation[:, 0]).max() <= 0.1, "balance starts within 0.1 of the centre"
+    restart = reference.reset(TensorDict({"_reset": torch.ones(n, 1, dtype=torch.bool)}, [n]))
+    np.testing.assert_array_equal(observation, restart["observation"].numpy())
+    assert vector.observation_space.shape == (n, 5)
+    vector.close()
