@@ -366,9 +366,10 @@ def _resume_to_goal(
                 code = "none (killed by the benchmark)"
             kill_group(process.pid)
     frames, best = tail.update()
-    if first_frames is None or first_frames <= checkpoint_frames:
+    if first_frames is None or first_frames < checkpoint_frames or frames <= checkpoint_frames:
         failures.append(
-            f"the resumed run logged no frames past the checkpoint's {checkpoint_frames}"
+            f"the resumed run did not go on from its checkpoint's {checkpoint_frames} frames "
+            f"(it logged {first_frames} to {frames})"
         )
     if best < GOAL:
         failures.append(f"the resumed run never reached {GOAL:.0f}")
