@@ -252,6 +252,8 @@ def _mujoco_env(n: int, threads: int) -> TransformedEnv:
 
 A3C_WORKER_STEPS = 8
 """``recipes/a3c.py``'s ``--t-max``: steps per worker batch."""
+A3C_CONTROL_STEPS = 2
+"""``recipes/a3c.py``'s action repeat on the cart-pole: control steps per worker step."""
 CPU = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
 """``rlpipe.collectors.ON_CPU``, written here because ``--baseline`` runs this script with older
 revisions of rlpipe, which do not have it."""
@@ -264,7 +266,7 @@ def _a3c_worker_env(n: int, threads: int) -> TransformedEnv:
         threads=threads,
         seed=0,
         discrete_actions=3,
-        action_repeat=2,
+        action_repeat=A3C_CONTROL_STEPS,
     )
 
 
@@ -568,22 +570,15 @@ def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
         ]
         lines.append(_row(f"{method} | {threads}", cells))
     lines += ["", _row("ratio | threads", columns), _row("---", rule)]
-    for numerator, denominator in _RATIOS:
+    for numerator, denominator, per_step in _RATIOS:
         for threads in sorted({threads for _, threads in rows}):
             cells = []
             for n in sizes:
                 top, bottom = rates.get((numerator, n, threads)), rates.get((denominator, n, 1))
-                cells.append(f"{top / bottom:.2f}x" if top and bottom else "-")
+                cells.append(f"{per_step * top / bottom:.2f}x" if top and bottom else "-")
             if any(c != "-" for c in cells):
-                lines.append(_row(f"{numerator} / {denominator} | {threads}", cells))
-    for threads in sorted({threads for _, threads in rows}):
-        cells = []
-        for n in sizes:
-            top, bottom = rates.get((A3C_FAST, n, threads)), rates.get((PHYSICS, n, 1))
-            cells.append(f"{2 * top / bottom:.2f}x" if top and bottom else "-")
-        if any(c != "-" for c in cells):
-            label = f"{A3C_FAST}, control steps (2 a step) / {PHYSICS}"
-            lines.append(_row(f"{label} | {threads}", cells))
+                steps = f", control steps ({per_step} a step)" if per_step != 1 else ""
+                lines.append(_row(f"{numerator}{steps} / {denominator} | {threads}", cells))
     for method, threads in rows:
         if " @ " not in method:
             continue
@@ -598,18 +593,20 @@ def _table(records: list[dict[str, Any]], sizes: list[int]) -> str:
 
 _ORDER = list(METHODS)
 PHYSICS = "physics limit (mujoco.rollout)"
-A3C_FAST = "A3C worker RolloutCollector"
-_RATIOS = [
-    ("mujoco backend Collector", PHYSICS),
-    ("mujoco backend RolloutCollector", PHYSICS),
-    ("mujoco backend RolloutCollector", "mujoco backend Collector"),
-    ("A3C worker RolloutCollector", "A3C worker Collector"),
-    ("gymnasium make_vec", PHYSICS),
-    ("gymnasium make_vec", "dm_control env.step"),
-    ("mujoco backend Collector", "DMControlEnv Collector"),
-    ("mujoco backend Collector", "mj_step loop"),
-    ("mujoco backend rollout", "DMControlEnv rollout"),
+_RATIOS: list[tuple[str, str, int]] = [
+    ("mujoco backend Collector", PHYSICS, 1),
+    ("mujoco backend RolloutCollector", PHYSICS, 1),
+    ("mujoco backend RolloutCollector", "mujoco backend Collector", 1),
+    ("A3C worker RolloutCollector", "A3C worker Collector", 1),
+    ("A3C worker RolloutCollector", PHYSICS, A3C_CONTROL_STEPS),
+    ("gymnasium make_vec", PHYSICS, 1),
+    ("gymnasium make_vec", "dm_control env.step", 1),
+    ("mujoco backend Collector", "DMControlEnv Collector", 1),
+    ("mujoco backend Collector", "mj_step loop", 1),
+    ("mujoco backend rollout", "DMControlEnv rollout", 1),
 ]
+"""Rows of the ratio table: numerator, denominator (its 1-thread rate), and the control steps in
+one of the numerator's steps (the A3C worker's env repeats each action twice)."""
 
 
 def write(
