@@ -32,6 +32,18 @@ def reward_spec(num_envs: int, device: torch.device) -> Composite:
     )
 
 
+def step_entries(
+    entries: dict[str, torch.Tensor], *, terminated: torch.Tensor, truncated: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """``entries`` plus the three flags (``[N, 1]`` each), ``done = terminated | truncated``."""
+    return {
+        **entries,
+        "done": terminated | truncated,
+        "terminated": terminated,
+        "truncated": truncated,
+    }
+
+
 def transition(
     entries: dict[str, torch.Tensor],
     *,
@@ -39,15 +51,9 @@ def transition(
     truncated: torch.Tensor,
     device: torch.device,
 ) -> TensorDict:
-    """A step's (or reset's) TensorDict: ``entries`` plus the three flags (``[N, 1]`` each),
-    with ``done = terminated | truncated``."""
+    """A step's (or reset's) TensorDict: ``step_entries`` of the arguments."""
     return TensorDict(
-        {
-            **entries,
-            "done": terminated | truncated,
-            "terminated": terminated,
-            "truncated": truncated,
-        },
+        step_entries(entries, terminated=terminated, truncated=truncated),
         batch_size=[terminated.shape[0]],
         device=device,
     )
@@ -66,45 +72,22 @@ def not_done(num_envs: int, device: torch.device) -> torch.Tensor:
     return torch.zeros(num_envs, 1, dtype=torch.bool, device=device)
 
 
-def reset_transition(entries: dict[str, torch.Tensor], device: torch.device) -> TensorDict:
-    """A reset's TensorDict: ``entries`` with every flag False."""
-    num_envs = next(iter(entries.values())).shape[0]
-    flags = not_done(num_envs, device)
-    return transition(entries, terminated=flags, truncated=flags.clone(), device=device)
-
-
-def step_entries(
-    entries: dict[str, torch.Tensor], *, terminated: torch.Tensor, truncated: torch.Tensor
-) -> dict[str, torch.Tensor]:
-    """``entries`` plus the three flags (``[N, 1]`` each), ``done = terminated | truncated``."""
-    return {
-        **entries,
-        "done": terminated | truncated,
-        "terminated": terminated,
-        "truncated": truncated,
-    }
-
-
 class TensorStepEnv(EnvBase):
     """A batched env that also steps and resets on plain tensors, with no TensorDict built.
 
-    A subclass writes ``_advance(action)`` (one step of every env: the next observation entries,
-    ``reward``, ``terminated`` and ``truncated``) and ``_restart(ids)`` (reset envs ``ids``; the
-    observation entries of every env). TorchRL's ``step`` and ``reset`` call the same two
-    methods, so ``step_tensors`` and ``reset_tensors`` give the values TorchRL gives, to the
-    bit; ``rlpipe.collectors.RolloutCollector`` uses them to skip TorchRL's per-step layers.
+    A subclass writes ``step_tensors(action)`` (one step of every env for ``action``, ``[N,
+    ...]`` as the action spec: the keys of ``env.step(td)["next"]``, ``done`` included, as
+    ``step_entries`` gives them) and ``_restart(ids)`` (reset envs ``ids``; the observation
+    entries of every env). TorchRL's ``step`` and ``reset`` call the same two methods, so
+    ``step_tensors`` and ``reset_tensors`` give the values TorchRL gives, to the bit;
+    ``rlpipe.collectors.RolloutCollector`` uses them to skip TorchRL's per-step layers.
     """
 
-    def _advance(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
     def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         raise NotImplementedError
-
-    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        """One step of every env for ``action`` (``[N, ...]`` as the action spec): the keys of
-        ``env.step(td)["next"]``, ``done`` included."""
-        return self._advance(action)
 
     def reset_tensors(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         """Reset envs ``ids``: the keys of ``env.reset(td)`` for every env (the others' current
@@ -113,7 +96,7 @@ class TensorStepEnv(EnvBase):
         return step_entries(self._restart(ids), terminated=flags, truncated=flags.clone())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        entries = self._advance(tensordict.get("action"))
+        entries = self.step_tensors(tensordict.get("action"))
         return TensorDict(entries, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:

@@ -98,7 +98,7 @@ class BatchedCartPoleEnv(TensorStepEnv):
         self._returns[ids] = 0.0
         return self._observation()
 
-    def _advance(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         p = self.physics
         actions = action.reshape(-1).cpu().numpy()
         x, x_dot, theta, theta_dot = self._state.T

@@ -212,7 +212,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
             self._returns[ids] = 0.0
         return self._observation()
 
-    def _advance(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         action_array = action.detach().reshape(self.batch_size[0], 1).cpu().numpy()
         self._ctrl[:] = action_array if self._levels is None else self._levels[action_array]
         reward = np.zeros(self.batch_size[0])
