@@ -45,6 +45,7 @@ during the benchmark falls on both.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import math
 import os
@@ -54,6 +55,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +121,26 @@ def loadable(run_dir: Path) -> str:
     return ""
 
 
+def interrupt(process: subprocess.Popen[Any], stop_within: float) -> float | None:
+    """SIGINT ``process`` and wait up to ``stop_within`` + 20 s: the seconds it took to exit, or
+    None if it is still running."""
+    sent = time.monotonic()
+    process.send_signal(signal.SIGINT)
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        process.wait(timeout=stop_within + 20)
+    return None if process.poll() is None else time.monotonic() - sent
+
+
+def exit_status(process: subprocess.Popen[Any]) -> int | str:
+    """``process``'s exit status, once its group is SIGKILLed if it is still running."""
+    code = process.poll()
+    if code is None:
+        kill_group(process.pid)
+        process.wait()
+        return "none (killed by the benchmark)"
+    return code
+
+
 def fault_run(
     mode: str,
     seed: int,
@@ -167,11 +189,7 @@ def fault_run(
             if sigint_at is None and reached_at is not None and len(kills) >= min_kills:
                 sigint_at = now + rng.uniform(0.0, kill_every)
             if sigint_at is not None and now >= sigint_at and went_on:
-                process.send_signal(signal.SIGINT)
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    process.wait(timeout=stop_within + 20)
-                if process.poll() is not None:
-                    stopped_s = time.monotonic() - now
+                stopped_s = interrupt(process, stop_within)
                 break
             if sigint_at is None and next_kill is not None and now >= next_kill and workers:
                 victim = rng.choice(workers)
@@ -180,11 +198,7 @@ def fault_run(
                 next_kill = now + kill_every
             time.sleep(0.1)
     finally:
-        code: int | str | None = process.poll()
-        if code is None:
-            kill_group(process.pid)
-            process.wait()
-            code = "none (killed by the benchmark)"
+        code = exit_status(process)
         log.close()
     deadline = time.monotonic() + 5.0
     while True:
@@ -289,9 +303,7 @@ def learner_fault_run(
                 break
             time.sleep(0.1)
     finally:
-        if first.poll() is None:
-            kill_group(first.pid)
-            first.wait()
+        exit_status(first)
         kill_group(first.pid)
         log.close()
     if killed_at_frames is None:
@@ -340,7 +352,6 @@ def _resume_to_goal(
         )
         start = time.monotonic()
         first_frames: int | None = None
-        code: int | str | None = None
         stopped_s: float | None = None
         at_exit: dict[str, int] = {}
         try:
@@ -349,21 +360,13 @@ def _resume_to_goal(
                 if first_frames is None and frames:
                     first_frames = frames
                 if best >= GOAL:
-                    sent = time.monotonic()
-                    process.send_signal(signal.SIGINT)
-                    with contextlib.suppress(subprocess.TimeoutExpired):
-                        process.wait(timeout=stop_within + 20)
-                    if process.poll() is not None:
-                        stopped_s = time.monotonic() - sent
+                    stopped_s = interrupt(process, stop_within)
+                    if stopped_s is not None:
                         at_exit = census(process.pid, time.monotonic(), set())
                     break
                 time.sleep(0.1)
         finally:
-            code = process.poll()
-            if code is None:
-                kill_group(process.pid)
-                process.wait()
-                code = "none (killed by the benchmark)"
+            code = exit_status(process)
             kill_group(process.pid)
     frames, best = tail.update()
     if first_frames is None or first_frames < checkpoint_frames or frames <= checkpoint_frames:
@@ -519,35 +522,30 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, raise_interrupt)
     rng = random.Random(0)
+    run: Callable[..., dict[str, Any]] = (
+        functools.partial(fault_run, min_kills=args.min_kills)
+        if args.fault == "workers"
+        else learner_fault_run
+    )
     with runs_folder(args.runs_dir, "rlpipe-faults-") as scratch:
         for seed in range(args.first_seed, args.first_seed + args.runs):
             for mode in modes:
                 run_dir = scratch / f"{args.fault}-{mode}-seed{seed}"
-                if args.fault == "workers":
-                    record = fault_run(
-                        mode,
-                        seed,
-                        run_dir,
-                        extra,
-                        kill_every=args.kill_every,
-                        min_kills=args.min_kills,
-                        stop_within=args.stop_within,
-                        timeout=args.timeout,
-                        rng=rng,
-                    )
-                    what = f"{record['kills']} kills"
-                else:
-                    record = learner_fault_run(
-                        mode,
-                        seed,
-                        run_dir,
-                        extra,
-                        kill_every=args.kill_every,
-                        stop_within=args.stop_within,
-                        timeout=args.timeout,
-                        rng=rng,
-                    )
-                    what = f"learner killed at {record['killed_at_frames']} frames"
+                record = run(
+                    mode,
+                    seed,
+                    run_dir,
+                    extra,
+                    kill_every=args.kill_every,
+                    stop_within=args.stop_within,
+                    timeout=args.timeout,
+                    rng=rng,
+                )
+                what = (
+                    f"{record['kills']} kills"
+                    if args.fault == "workers"
+                    else f"learner killed at {record['killed_at_frames']} frames"
+                )
                 records.append(record)
                 write()
                 verdict = (
