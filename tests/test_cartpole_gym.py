@@ -92,3 +92,23 @@ def test_the_vector_env_steps_the_batch_and_resets_on_the_next_step():
     np.testing.assert_array_equal(observation, restart["observation"].numpy())
     assert vector.observation_space.shape == (n, 5)
     vector.close()
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_bad_options_are_named(vector):
+    def build(**options):
+        if vector:
+            return gym.make_vec(
+                envs.GYM_IDS["balance"],
+                num_envs=2,
+                vectorization_mode="vector_entry_point",
+                **options,
+            )
+        return gym.make(envs.GYM_IDS["balance"], **options)
+
+    with pytest.raises(ValueError, match="render_mode must be None or 'rgb_array', got 'rgb'"):
+        build(render_mode="rgb")
+    with pytest.raises(ValueError, match=r"action_repeat must be an int >= 1 that .* got 3"):
+        build(action_repeat=3)
+    with pytest.raises(ValueError, match="discrete_actions must be an int >= 2, got 1"):
+        build(discrete_actions=1)
