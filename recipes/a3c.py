@@ -59,9 +59,9 @@ from rlpipe.collectors import (
     WorkerDied,
     async_collector,
     check_backend,
-    is_ray_worker_death,
     local_collector,
     ray_collector,
+    ray_worker_death,
     worker_seed,
 )
 from rlpipe.config import (
@@ -499,9 +499,7 @@ def _collect(
                 }
             trainer.step(batch, metrics, updates=1)
     except Exception as error:
-        if is_ray_worker_death(error):
-            raise WorkerDied(f"a Ray collector worker died: {error}") from error
-        dead = watchdog.check() if watchdog is not None else ""
+        dead = watchdog.check() if watchdog is not None else ray_worker_death(error, collector)
         if dead:
             raise WorkerDied(dead) from error
         raise

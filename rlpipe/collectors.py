@@ -478,8 +478,9 @@ def env_batches(collector: Any) -> Iterator[TensorDictBase]:
         for batch in collector:
             yield batch.reshape(-1, batch.shape[-1]) if batch.ndim > 2 else batch
     except Exception as error:
-        if is_ray_worker_death(error):
-            raise WorkerDied(f"a Ray collector worker died: {error}") from error
+        died = ray_worker_death(error, collector)
+        if died:
+            raise WorkerDied(died) from error
         raise
 
 
@@ -490,3 +491,27 @@ def is_ray_worker_death(error: BaseException) -> bool:
     from ray import exceptions
 
     return isinstance(error, exceptions.RayActorError | exceptions.WorkerCrashedError)
+
+
+def ray_worker_death(error: BaseException, collector: Any, timeout: float = 10.0) -> str:
+    """Why ``error``, raised by a Ray ``collector``, means one of its actors died ("" if it
+    does not): Ray's own report, or any error while an actor no longer answers. A weight push
+    to a killed actor fails first in torch.distributed ("Connection closed by peer"), before
+    Ray has noticed the death; an actor still busy with a batch after ``timeout`` s counts as
+    alive."""
+    if is_ray_worker_death(error):
+        return f"a Ray collector worker died: {error}"
+    if not have_ray() or not hasattr(collector, "remote_collectors"):
+        return ""
+    import ray
+    from ray import exceptions
+
+    for rank, actor in enumerate(collector.remote_collectors):
+        try:
+            ray.get(actor.__ray_ready__.remote(), timeout=timeout)
+        except exceptions.GetTimeoutError:
+            continue
+        except Exception as ping_error:
+            if is_ray_worker_death(ping_error):
+                return f"a Ray collector worker died (actor {rank}: {ping_error}) and {error}"
+    return ""

@@ -1,6 +1,7 @@
 """--collector-backend ray: TorchRL's Ray collectors on a local Ray instance (2 CPUs) started by
 the run, weights reaching the actors, the missing-extra message, a killed actor, Ctrl-C."""
 
+import functools
 import json
 import os
 import signal
@@ -198,6 +199,35 @@ def test_weights_reach_the_ray_actors():
             batch = next(batches)
         assert (batch["policy_version"] == 7).all()
         assert (batch["action"] == 1).all()
+    finally:
+        collector.shutdown()
+
+
+@needs_ray
+def test_any_error_while_a_ray_actor_is_dead_is_a_worker_death():
+    """A weight push to a killed actor fails in torch.distributed ("Connection closed by peer")
+    before Ray reports the death; that error, too, must end as WorkerDied (CI saw it escape)."""
+    cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
+    model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
+    collector = collectors.ray_collector(
+        cfg,
+        [functools.partial(a3c.make_worker_env, cfg, rank) for rank in range(2)],
+        a3c.VersionedPolicy(model),
+        frames_per_batch=32,
+        total_frames=10**9,
+        sync=False,
+    )
+    gloo_error = RuntimeError("[gloo] Connection closed by peer [127.0.0.1]:40000")
+    try:
+        next(iter(collector))
+        assert collectors.ray_worker_death(gloo_error, collector) == ""
+        os.kill(_ray_workers()[0], signal.SIGKILL)
+        deadline = time.time() + 30
+        died = ""
+        while not died and time.time() < deadline:
+            died = collectors.ray_worker_death(gloo_error, collector)
+        assert died.startswith("a Ray collector worker died (actor ")
+        assert died.endswith("Connection closed by peer [127.0.0.1]:40000")
     finally:
         collector.shutdown()
 
