@@ -10,7 +10,7 @@ parameters (``logits``, or ``loc`` and ``scale``); critics ``state_value``; Q-ne
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal, get_args
 
 import torch
@@ -145,21 +145,49 @@ def make_policy(
     return _policy_head(env, net, "observation", continuous)
 
 
-def tensor_network(module: TensorDictModuleBase) -> tuple[nn.Module, str] | None:
-    """The network inside ``module`` and the key it reads, where ``module`` only calls that
-    network on one entry and writes one (a ``make_critic`` critic; a categorical
-    ``make_policy`` actor's logits head): calling the network on the tensor gives what the
-    module writes, with no TensorDict built. None for any other module."""
+class PlainMLP:
+    """``net``'s forward as plain torch calls, where ``net`` is a stack of ``nn.Linear`` and
+    ``nn.Tanh`` layers (every ``make_policy`` and ``make_critic`` network): the same operations
+    on the same parameters, without ``nn.Module.__call__`` around each layer (about 8 us a
+    layer on this project's CPUs, a third of a 3-layer MLP's call on A3C's 16-row batches).
+    It holds ``net`` itself, so it follows ``load_state_dict``, ``to`` and shared memory."""
+
+    def __init__(self, net: nn.Sequential) -> None:
+        self.net = net
+
+    @staticmethod
+    def applies(net: nn.Module) -> bool:
+        if type(net) not in (nn.Sequential, MLP) or getattr(net, "_reshape_out", False):
+            return False
+        return all(type(layer) in (nn.Linear, nn.Tanh) for layer in net)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.net:
+            x = F.linear(x, layer.weight, layer.bias) if type(layer) is nn.Linear else x.tanh()
+        return x
+
+
+Network = Callable[[torch.Tensor], torch.Tensor]
+
+
+def tensor_network(module: TensorDictModuleBase) -> tuple[Network, str] | None:
+    """The network inside ``module`` (as a ``PlainMLP`` where it is one) and the key it reads,
+    where ``module`` only calls that network on one entry and writes one (a ``make_critic``
+    critic; a categorical ``make_policy`` actor's logits head): calling it on the tensor gives
+    what the module writes, with no TensorDict built. None for any other module."""
     if type(module) not in (TensorDictModule, ValueOperator):
         return None
     assert isinstance(module, TensorDictModule)
     if len(module.in_keys) != 1 or len(module.out_keys) != 1:
         return None
     key = module.in_keys[0]
-    return (module.module, key) if isinstance(key, str) else None
+    if not isinstance(key, str):
+        return None
+    net = module.module
+    return (PlainMLP(net) if PlainMLP.applies(net) else net), key
 
 
-def categorical_network(actor: TensorDictModuleBase) -> tuple[nn.Module, str] | None:
+def categorical_network(actor: TensorDictModuleBase) -> tuple[Network, str] | None:
     """``tensor_network`` of a categorical ``make_policy`` actor's head (the network that
     writes its ``logits``); None for any other actor."""
     if not isinstance(actor, ProbabilisticActor) or actor.out_keys[-1] != "action_log_prob":
@@ -186,6 +214,7 @@ class CategoricalSampler(TensorDictModuleBase):
         if network is None:
             raise ValueError("CategoricalSampler needs a categorical make_policy actor")
         self.net, key = network
+        self.actor = actor
         self.in_keys = [key]
         self.out_keys = ["logits", "action", "action_log_prob"]
 

@@ -293,18 +293,35 @@ def test_gradients_go_only_where_they_should():
     )
 
 
+class LayerCalls(torch.overrides.TorchFunctionMode):
+    """Counts the linear ops that use ``weight``, however the network is called (module or
+    ``rlpipe.models.PlainMLP``)."""
+
+    def __init__(self, weight: torch.Tensor) -> None:
+        super().__init__()
+        self.weight, self.count = weight, 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if func is nn.functional.linear and len(args) > 1 and args[1] is self.weight:
+            self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
 def test_a_loss_sum_runs_each_actor_once_with_the_gradients_of_separate_terms():
     actor, critic, td = _actor_critic_batch()
-    calls = []
-    actor.module[0].module.register_forward_hook(lambda *_: calls.append(1))
+    calls = LayerCalls(next(actor.parameters()))
     combined = losses.a2c(actor, critic, entropy_coef=0.01)
-    total = losses.total(combined(td))
-    assert len(calls) == 1, "policy gradient and entropy share one actor forward"
+    with calls:
+        total = losses.total(combined(td))
+    assert calls.count == 1, "policy gradient and entropy share one actor forward"
     shared = torch.autograd.grad(total, list(actor.parameters()))
-    separate = sum(
-        weight * term(td)[f"loss_{term.name}"] for weight, term in combined if term.name != "value"
-    )
-    assert len(calls) == 3, "outside a LossSum each term runs the actor"
+    with calls:
+        separate = sum(
+            weight * term(td)[f"loss_{term.name}"]
+            for weight, term in combined
+            if term.name != "value"
+        )
+    assert calls.count == 3, "outside a LossSum each term runs the actor"
     for a, b in zip(shared, torch.autograd.grad(separate, list(actor.parameters())), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-7)
 
