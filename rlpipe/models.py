@@ -159,7 +159,7 @@ class PlainMLP:
     def applies(net: nn.Module) -> bool:
         if type(net) not in (nn.Sequential, MLP) or getattr(net, "_reshape_out", False):
             return False
-        return all(type(layer) in (nn.Linear, nn.Tanh) for layer in net)
+        return all(type(layer) in (nn.Linear, nn.Tanh) for layer in net.children())
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         for layer in self.net:
