@@ -45,6 +45,8 @@ _TASKS: dict[str, tuple[bool, bool]] = {
     "swingup_sparse": (True, True),
 }
 _XMAT_ZZ, _XMAT_XZ = 8, 2
+_XMAT_POLE = [_XMAT_ZZ, _XMAT_XZ]
+"""The pole's xmat entries the observation holds: its angle's cosine, then its sine."""
 
 CONTROL_STEPS = 1000
 """Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
@@ -131,6 +133,9 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
         self._xmat = self._batch.bind("xmat")
+        self._substeps = np.zeros((3, action_repeat, num_envs))
+        """After each control step of the current step: cart position, pole cosine, pole
+        angular velocity (what the reward reads)."""
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._returns = np.zeros(num_envs, dtype=np.float64)
         self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
@@ -171,12 +176,13 @@ class MujocoCartpoleEnv(TensorStepEnv):
         qvel = 0.01 * rng.standard_normal((count, nv))
         return qpos, qvel
 
-    def _reward(self) -> np.ndarray:
-        """``Balance._get_reward`` for every env at once, ``[N]`` float64: dm-control's
-        ``rewards.tolerance`` calls written out for bounds (0, 0), the same operations on the
-        same values (bit-identical, tested), without its per-call argument checks."""
-        cart = self._qpos[:, 0]
-        cosine = self._xmat[:, self._pole, _XMAT_ZZ]
+    def _reward(
+        self, cart: np.ndarray, cosine: np.ndarray, pole_velocity: np.ndarray
+    ) -> np.ndarray:
+        """``Balance._get_reward`` for every env and control step at once (``[K, N]`` float64
+        from ``[K, N]`` states): dm-control's ``rewards.tolerance`` calls written out for bounds
+        (0, 0), the same operations on the same values (bit-identical, tested), without its
+        per-call argument checks."""
         if self._sparse:
             cart_in_bounds = rewards.tolerance(cart, cartpole.Balance._CART_RANGE)
             angle_in_bounds = rewards.tolerance(cosine, cartpole.Balance._ANGLE_COSINE_RANGE)
@@ -186,18 +192,18 @@ class MujocoCartpoleEnv(TensorStepEnv):
         force = np.abs(self._ctrl[:, 0])
         control = np.where(force < 1, 1 - force**2, 0.0)
         small_control = (4 + control) / 5
-        small_velocity = (1 + _gaussian_tolerance(self._qvel[:, 1], margin=5)) / 2
+        small_velocity = (1 + _gaussian_tolerance(pole_velocity, margin=5)) / 2
         return np.asarray(upright * small_control * small_velocity * centered)
 
     def _observation(self) -> dict[str, torch.Tensor]:
-        pole = self._xmat[:, self._pole]
-        position = np.stack([self._qpos[:, 0], pole[:, _XMAT_ZZ], pole[:, _XMAT_XZ]], axis=-1)
-        velocity = self._qvel.copy()
-        observation = np.concatenate([position, velocity], axis=-1).astype(np.float32)
+        state = np.empty((self.batch_size[0], 5))
+        state[:, 0] = self._qpos[:, 0]
+        state[:, 1:3] = self._xmat[:, self._pole, _XMAT_POLE]
+        state[:, 3:] = self._qvel
         arrays = {
-            "position": position,
-            "velocity": velocity,
-            "observation": observation,
+            "position": state[:, :3],
+            "velocity": state[:, 3:],
+            "observation": state.astype(np.float32),
             "step_count": self._steps[:, None].copy(),
             "episode_reward": self._returns[:, None].astype(np.float32),
         }
@@ -215,10 +221,13 @@ class MujocoCartpoleEnv(TensorStepEnv):
     def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
         action_array = action.detach().reshape(self.batch_size[0], 1).cpu().numpy()
         self._ctrl[:] = action_array if self._levels is None else self._levels[action_array]
-        reward = np.zeros(self.batch_size[0])
-        for _ in range(self.action_repeat):
+        substeps = self._substeps
+        for k in range(self.action_repeat):
             self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
-            reward += self._reward()
+            substeps[0, k] = self._qpos[:, 0]
+            substeps[1, k] = self._xmat[:, self._pole, _XMAT_ZZ]
+            substeps[2, k] = self._qvel[:, 1]
+        reward = self._reward(*substeps).sum(0)
         self._steps += 1
         self._returns += reward
         truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)

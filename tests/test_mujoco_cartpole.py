@@ -17,6 +17,11 @@ def _suite_envs(task, n):
     return [suite.load("cartpole", task, task_kwargs={"random": i}) for i in range(n)]
 
 
+def _current_reward(env):
+    """The float64 reward of every env's current state (before the cast to float32)."""
+    return env._reward(env._qpos[:, 0], env._xmat[:, env._pole, 8], env._qvel[:, 1])
+
+
 @pytest.mark.parametrize("task", envs.DMC_TASKS)
 def test_thousand_steps_equal_dm_control(task):
     n = 3
@@ -30,7 +35,7 @@ def test_thousand_steps_equal_dm_control(task):
     worst = 0.0
     for t, action in enumerate(actions):
         out = ours.step(TensorDict(action=torch.from_numpy(action), batch_size=[n]))["next"]
-        reward64 = ours._reward()
+        reward64 = _current_reward(ours)
         for i, reference in enumerate(references):
             step = reference.step(action[i])
             worst = max(
@@ -143,7 +148,7 @@ def test_written_out_reward_is_dm_controls_to_the_bit(task):
         * ((1 + rewards.tolerance(env._qvel[:, 1], margin=5)) / 2)
         * ((1 + rewards.tolerance(cart, margin=2)) / 2)
     )
-    np.testing.assert_array_equal(env._reward(), reference)
+    np.testing.assert_array_equal(_current_reward(env), reference)
 
 
 @pytest.mark.parametrize(("task", "levels"), [("balance", 3), ("swingup", 5)])
