@@ -50,6 +50,7 @@ from recipes import a3c, dqn, ppo  # noqa: E402
 from rlpipe import losses  # noqa: E402
 from rlpipe.estimators import NStepEstimator  # noqa: E402
 from rlpipe.models import fast_policy, make_critic, make_policy, make_q_network  # noqa: E402
+from rlpipe.optim import make_optimizer  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -220,7 +221,7 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     env = a3c.make_worker_env(opts, 0)
     model = a3c.ActorCritic(env, opts.hidden)
     batch = collect(env, model.actor, opts.envs_per_worker * opts.t_max)
-    optimizer = a3c.shared_optimizer(list(model.parameters()), opts)
+    optimizer = make_optimizer(model.parameters(), opts.optimizer, lr=opts.lr, eps=opts.eps)
     estimator = NStepEstimator(gamma=opts.gamma, critic=model.critic)
 
     def step_with(loss: Any, estimator: Any) -> Callable[[], None]:

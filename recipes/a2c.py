@@ -39,7 +39,7 @@ from rlpipe.config import (
     whole_batches,
     with_budget,
 )
-from rlpipe.estimators import NStepEstimator, gae, scale_rewards
+from rlpipe.estimators import NStepEstimator, gae
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
 from rlpipe.options import check_positive, check_range, cli
@@ -135,11 +135,14 @@ def main(cfg: Options) -> dict[str, Any]:
         with trainer:
             for batch in trainer.timed(env_batches(collector), "collect"):
                 with trainer.time("update"):
-                    estimator(scale_rewards(batch, cfg.reward_scale))
-                    out = loss(batch)
-                    optimizer.zero_grad(set_to_none=True)
-                    losses.total(out).backward()
-                    grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+                    out, grad_norm = losses.actor_critic_gradients(
+                        model,
+                        batch,
+                        estimator,
+                        loss,
+                        reward_scale=cfg.reward_scale,
+                        max_grad_norm=cfg.max_grad_norm,
+                    )
                     optimizer.step()
                 stats = {**losses.metrics(out), "train/grad_norm": float(grad_norm)}
                 trainer.step(batch, stats, updates=1)

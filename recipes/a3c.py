@@ -32,14 +32,13 @@ from __future__ import annotations
 
 import sys
 
-from rlpipe.workerserver import exit_with, start_worker_server, worker_context
+from rlpipe.workerserver import exit_with, start_worker_server
 
 if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     start_worker_server()
 
 import functools
 import math
-import multiprocessing.connection
 import os
 import signal
 from dataclasses import dataclass, field
@@ -47,22 +46,16 @@ from typing import Any, ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from torch import nn
 
-import envs
 from rlpipe import losses
 from rlpipe.checkpoint import seed_everything
 from rlpipe.collectors import (
     CollectorBackendOptions,
-    Watchdog,
     WorkerDied,
-    async_collector,
+    WorkerPool,
+    async_workers,
     check_backend,
     local_collector,
-    ray_collector,
-    ray_worker_death,
-    worker_seed,
 )
 from rlpipe.config import (
     ActorCriticOptions,
@@ -72,14 +65,16 @@ from rlpipe.config import (
     check_actor_critic,
     check_cooldown,
     check_env_options,
-    env_kwargs,
+    env_seed,
+    make_eval_env,
+    make_run_env,
     whole_batches,
 )
-from rlpipe.estimators import NStepEstimator, scale_rewards
-from rlpipe.models import Init, fast_policy, make_critic, make_policy
-from rlpipe.optim import make_optimizer
+from rlpipe.estimators import NStepEstimator
+from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
+from rlpipe.optim import SharedOptimizerState, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
-from rlpipe.schedules import cooldown
+from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a3c"
@@ -88,69 +83,51 @@ RECIPE = "a3c"
 @dataclass
 class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     default_action_repeat: ClassVar[int] = 2
-    """On the cart-pole tasks each action holds for 2 control steps (20 ms): in sweeps here that
-    halved the frames to eval >= 950 (its 10 ms steps make a 100-step horizon of gamma 0.99
-    only 1 s of physics); 4 was too coarse to keep the cart centred."""
+    """On the cart-pole tasks each action holds for 2 control steps (20 ms)."""
 
     total_frames: int = 400_000
-    """Environment steps to train for, all workers together (with the action repeat, each is
-    two control steps of the simulator)."""
+    """Environment steps to train for, all workers together (each is --action-repeat control
+    steps of the simulator)."""
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
     mode: Literal["collector", "hogwild"] = "hogwild"
-    """hogwild: workers that each compute gradients and step a shared optimizer on shared
-    weights (the paper's); collector: TorchRL MultiAsyncCollector workers, one learner (and the
-    one that runs on Ray). Idle on cartpole-balance hogwild ran at 12.0k frames/s (median of 20
-    seeds, all 20 reached 950 and held it, median 19.4 s), collector mode at 7.3k the next hour
-    (10 of 10, 29.2 s): its workers wait for the learner to take each batch
-    (docs/experiments.md, A3C round 6)."""
+    """hogwild: workers compute gradients and step a shared optimizer on the shared weights
+    (the paper's); collector: TorchRL collector workers (processes or Ray actors) send batches
+    to one learner."""
     workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
     """Worker processes (default: one per CPU core, at least 2)."""
     envs_per_worker: int = 16
-    """Environments each worker steps as one batch (16: an update sees 128 frames; with 8 the
-    default run stalled or fell back on more seeds, docs/experiments.md)."""
+    """Environments each worker steps as one batch (an update sees envs_per_worker * t_max
+    frames)."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
     reward_scale: float = 0.1
-    """The learner multiplies rewards by this before forming returns, so the critic fits values
-    of 10-20 instead of 100-200 (cart-pole: up to 1 per control step, 2 per step with the action
-    repeat, discounted by gamma 0.99); logged returns are unscaled."""
+    """Rewards are multiplied by this before the returns are formed (logged returns are
+    unscaled)."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
     lr_schedule: Literal["constant", "linear", "cooldown"] = "cooldown"
-    """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run (the final
-    policy then holds what the run reached); linear: anneal to 0 over the whole run, as the
-    paper does (slower: more seeds stalled); constant."""
+    """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run; linear:
+    to 0 over the whole run (the paper's); constant."""
     lr_at_goal: float = 0.3
-    """Once an evaluation has reached the env's goal (950 on cartpole-balance), the learning rate
-    is this fraction of what the schedule gives, in (0, 1] (1: no change). Full-size RMSProp
-    steps on a policy that already balances threw some runs off it (docs/experiments.md)."""
+    """Once an evaluation has reached the env's goal, the learning rate is this fraction of
+    what the schedule gives, in (0, 1] (1: no change)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99), or adam."""
     eps: float = 1e-5
-    """The optimizer's epsilon, added to the root mean square of the gradients it divides by
-    (the paper's shared RMSProp used 0.1: docs/experiments.md)."""
+    """The optimizer's epsilon, added to the root mean square it divides by."""
     init: Literal["default", "orthogonal"] = "orthogonal"
-    """How the actor's and critic's weights start: orthogonal (gain sqrt(2), the policy's last
-    layer 0.01 so that it starts near uniform, the critic's 1; zero biases) or default
-    (PyTorch's). Idle on cartpole-balance, 20 of 20 seeds reached 950 and held it with
-    orthogonal weights (median 19.7 s, 163k frames), 19 of 20 with default ones (26.0 s,
-    200k): docs/experiments.md."""
+    """orthogonal: weights of gain sqrt(2), the policy's last layer 0.01 and the critic's 1,
+    zero biases; default: PyTorch's."""
     entropy_coef: float = 0.01
-    """Weight of the entropy bonus (0.01 as in the paper: without it the policy's entropy fell
-    to ~0.1 within 25k frames and 1 seed of 10 stalled, 2 of 5 with a core busy;
-    docs/experiments.md)."""
+    """Weight of the entropy bonus."""
     max_restarts: int = 3
-    """How many times a dead worker is replaced before the run stops with an error (logged as
-    train/worker_restarts; hogwild restarts the worker, collector mode starts a new collector,
-    with new Ray actors on --collector-backend ray, from the current weights)."""
+    """How many times a dead worker is replaced (from the current weights) before the run
+    stops with an error; logged as train/worker_restarts."""
     weight_sync: Literal["shared", "push"] = "shared"
-    """Collector mode: shared: workers act with the learner's parameters, which TorchRL's
-    SharedMemWeightSyncScheme puts in shared memory, so every optimizer step reaches them at
-    once; push: also call update_policy_weights_() after every update, a round trip to each
-    worker that waits for its acknowledgement (about 5 ms per update with 2 workers here).
-    With --collector-backend ray, the worker that delivered a batch always gets the weights by
-    TorchRL's Ray weight sync before its next one."""
+    """Collector mode on processes: shared: workers act with the learner's parameters in
+    shared memory; push: also send the weights after every update and wait for each worker's
+    acknowledgement. Ray actors get the weights before each batch either way."""
 
 
 def check(cfg: Options) -> None:
@@ -188,43 +165,7 @@ def check(cfg: Options) -> None:
 
 def make_worker_env(cfg: Options, rank: int, generation: int = 0) -> Any:
     """Worker ``rank``'s batch of envs; ``generation`` counts the workers replaced before it."""
-    seed = worker_seed(cfg, rank, generation)
-    return envs.make_env(cfg.env, num_envs=cfg.envs_per_worker, seed=seed, **env_kwargs(cfg))
-
-
-class ActorCritic(nn.Module):
-    """The global network: an actor, a critic, and the update count their weights come from."""
-
-    version: torch.Tensor
-
-    def __init__(self, env: Any, hidden: tuple[int, ...], init: Init = "default") -> None:
-        super().__init__()
-        self.actor = make_policy(env, hidden=hidden, init=init)
-        self.critic = make_critic(env, hidden=hidden, init=init)
-        self.register_buffer("version", torch.zeros((), dtype=torch.int64))
-
-
-class VersionedPolicy(TensorDictModuleBase):
-    """The actor, writing the version of its weights into every step as ``policy_version``.
-
-    It acts through ``fast_policy(actor)`` (the same parameters, a cheaper call per step), kept
-    out of the module tree so the weights pushed to workers are the model's alone. The version
-    is read before acting: workers' weights live in shared memory and can change during a step,
-    so the tag is the oldest version the action may come from.
-    """
-
-    def __init__(self, model: ActorCritic) -> None:
-        super().__init__()
-        self.model = model
-        self.__dict__["act"] = fast_policy(model.actor)
-        self.in_keys = list(model.actor.in_keys)
-        self.out_keys = [*model.actor.out_keys, "policy_version"]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        version = self.model.version.expand(tensordict.batch_size).clone()
-        self.act(tensordict)
-        tensordict.set("policy_version", version)
-        return tensordict
+    return make_run_env(cfg, "worker", cfg.envs_per_worker, rank=rank, generation=generation)
 
 
 def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
@@ -233,46 +174,11 @@ def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
     )
 
 
-def shared_optimizer(
-    params: list[nn.Parameter], cfg: Options, shared: list[dict[str, torch.Tensor]] | None = None
-) -> torch.optim.Optimizer:
-    """``rlpipe.optim.make_optimizer`` with ``--optimizer``, ``--lr`` and ``--eps``; ``shared``
-    state if given: with ``shared`` (from ``shared_optimizer_state``), every process that builds
-    the optimizer on the shared parameters updates the same statistics and step count, in
-    shared memory."""
-    optimizer = make_optimizer(params, cfg.optimizer, lr=cfg.lr, eps=cfg.eps)
-    if shared is not None:
-        for param, state in zip(params, shared, strict=True):
-            optimizer.state[param] = state
-    return optimizer
-
-
 def scheduled_lr(cfg: Options, frames: int, goal_reached: bool) -> float:
-    """The learning rate after ``frames`` frames: ``lr``, times ``1 - frames / total_frames``
-    when annealed linearly (Mnih et al. 2016), or times ``remaining / (cooldown total_frames)``
-    over the cooldown at the end; times ``--lr-at-goal`` once an evaluation reached the goal."""
-    lr, fraction = cfg.lr, frames / cfg.total_frames
-    if cfg.lr_schedule == "linear":
-        lr *= max(0.0, 1.0 - fraction)
-    elif cfg.lr_schedule == "cooldown":
-        lr = cooldown(lr, fraction, cfg.lr_cooldown)
+    """``--lr`` on ``--lr-schedule`` after ``frames`` frames, times ``--lr-at-goal`` once an
+    evaluation reached the goal."""
+    lr = learning_rate(cfg.lr_schedule, cfg.lr, frames / cfg.total_frames, cfg.lr_cooldown)
     return lr * cfg.lr_at_goal if goal_reached else lr
-
-
-def set_lr(optimizer: torch.optim.Optimizer, cfg: Options, frames: int, goal_reached: bool) -> None:
-    for group in optimizer.param_groups:
-        group["lr"] = scheduled_lr(cfg, frames, goal_reached)
-
-
-def shared_optimizer_state(params: list[nn.Parameter], kind: str) -> list[dict[str, torch.Tensor]]:
-    """Optimizer statistics in shared memory: one step count and moment tensors per parameter."""
-    names = ("square_avg",) if kind == "rmsprop" else ("exp_avg", "exp_avg_sq")
-    states = []
-    for p in params:
-        state = {"step": torch.zeros(())}
-        state.update({name: torch.zeros_like(p.data) for name in names})
-        states.append({key: value.share_memory_() for key, value in state.items()})
-    return states
 
 
 def update(
@@ -282,14 +188,16 @@ def update(
     estimator: NStepEstimator,
     loss: losses.LossSum,
 ) -> tuple[TensorDictBase, torch.Tensor]:
-    """n-step targets and the A2C loss on one batch (rewards times ``reward_scale``); fills the
-    model's gradients."""
-    estimator(scale_rewards(batch, cfg.reward_scale))
-    out = loss(batch)
-    model.zero_grad(set_to_none=True)
-    losses.total(out).backward()
-    grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-    return out, grad_norm
+    """n-step targets and the A2C loss on one batch (rewards times ``--reward-scale``): fills
+    the model's gradients, clipped to ``--max-grad-norm`` (a2c.py's update, too)."""
+    return losses.actor_critic_gradients(
+        model,
+        batch,
+        estimator,
+        loss,
+        reward_scale=cfg.reward_scale,
+        max_grad_norm=cfg.max_grad_norm,
+    )
 
 
 def finished_returns(batch: TensorDictBase) -> list[float]:
@@ -298,21 +206,6 @@ def finished_returns(batch: TensorDictBase) -> list[float]:
 
 
 # ---- hogwild workers ---------------------------------------------------------------------------
-
-
-class SharedOptimizerState:
-    """Hogwild's optimizer statistics in shared memory, as a ``Stateful`` for the checkpoints."""
-
-    def __init__(self, params: list[nn.Parameter], kind: str) -> None:
-        self.tensors = shared_optimizer_state(params, kind)
-
-    def state_dict(self) -> list[dict[str, torch.Tensor]]:
-        return [{k: v.clone() for k, v in s.items()} for s in self.tensors]
-
-    def load_state_dict(self, state: list[dict[str, torch.Tensor]]) -> None:
-        for target, saved in zip(self.tensors, state, strict=True):
-            for key, value in saved.items():
-                target[key].copy_(value)
 
 
 @dataclass
@@ -342,25 +235,28 @@ class HogwildShared:
 
 
 def hogwild_worker(
-    rank: int,
     cfg: Options,
     global_model: ActorCritic,
-    optimizer_state: list[dict[str, torch.Tensor]],
+    optimizer_state: SharedOptimizerState,
     shared: HogwildShared,
+    *,
+    rank: int,
+    generation: int,
     stop: Any,
     learner: int,
-    generation: int = 0,
 ) -> None:
     """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer;
     end when ``stop`` is set or the ``learner`` process has ended."""
     exit_with(learner)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
-    seed_everything(worker_seed(cfg, rank, generation))
+    seed_everything(env_seed(cfg, "worker", rank, generation))
     env = make_worker_env(cfg, rank, generation)
     local = ActorCritic(env, cfg.hidden)
     global_params = list(global_model.parameters())
-    optimizer = shared_optimizer(global_params, cfg, optimizer_state)
+    optimizer = make_optimizer(
+        global_params, cfg.optimizer, lr=cfg.lr, eps=cfg.eps, shared=optimizer_state
+    )
     estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
     loss = make_loss(local, cfg)
     collector = local_collector(
@@ -373,7 +269,7 @@ def hogwild_worker(
         update(local, batch, cfg, estimator, loss)
         for global_param, local_param in zip(global_params, local.parameters(), strict=True):
             global_param.grad = local_param.grad
-        set_lr(optimizer, cfg, shared.frames(), bool(shared.goal_reached))
+        set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)))
         optimizer.step()
         shared.counts[rank, 1] += 1
         shared.counts[rank, 0] += batch.numel()
@@ -390,9 +286,7 @@ def main(cfg: Options) -> dict[str, Any]:
     """Train A3C; return the summary (also written to summary.json in the run directory)."""
     check(cfg)
     prepare(cfg)
-    eval_env = envs.make_env(
-        cfg.env, num_envs=cfg.eval_episodes, seed=cfg.seed + 10**6, **env_kwargs(cfg)
-    )
+    eval_env = make_eval_env(cfg, cfg.eval_episodes)
     model = ActorCritic(eval_env, cfg.hidden, cfg.init)
     params = list(model.parameters())
     optimizer: torch.optim.Optimizer | SharedOptimizerState
@@ -400,7 +294,7 @@ def main(cfg: Options) -> dict[str, Any]:
         model.share_memory()
         optimizer = SharedOptimizerState(params, cfg.optimizer)
     else:
-        optimizer = shared_optimizer(params, cfg)
+        optimizer = make_optimizer(params, cfg.optimizer, lr=cfg.lr, eps=cfg.eps)
     trainer = Trainer(
         RECIPE,
         cfg,
@@ -418,21 +312,11 @@ def main(cfg: Options) -> dict[str, Any]:
                 _run_collector(cfg, model, optimizer, trainer)
     return trainer.finish(
         mode=cfg.mode,
+        lr_schedule=cfg.lr_schedule,
         workers=cfg.workers,
         action_repeat=action_repeat(cfg),
         worker_restarts=int(trainer.counters["worker_restarts"]),
     )
-
-
-def _replaced_worker(trainer: Trainer, cfg: Options, died: str) -> None:
-    """Count and log a dead worker's replacement, or raise ``WorkerDied`` once
-    ``--max-restarts`` are used up."""
-    restarts = int(trainer.counters["worker_restarts"])
-    if restarts >= cfg.max_restarts:
-        raise WorkerDied(f"{died}; {restarts} of --max-restarts {cfg.max_restarts} used")
-    trainer.counters["worker_restarts"] = restarts + 1
-    trainer.run.log(trainer.frames, {"train/worker_restarts": restarts + 1})
-    print(f"{died}; replacing it ({restarts + 1} of --max-restarts {cfg.max_restarts})", flush=True)
 
 
 def _run_collector(
@@ -446,7 +330,7 @@ def _run_collector(
         try:
             _collect(cfg, model, optimizer, trainer)
         except WorkerDied as died:
-            _replaced_worker(trainer, cfg, str(died))
+            trainer.record_restart(str(died), cfg.max_restarts)
 
 
 def _collect(
@@ -461,29 +345,19 @@ def _collect(
         functools.partial(make_worker_env, cfg, rank, generation) for rank in range(cfg.workers)
     ]
     frames_per_batch = cfg.envs_per_worker * cfg.t_max
-    remaining = whole_batches(trainer.remaining, frames_per_batch)
-    on_ray = cfg.collector_backend == "ray"
-    collector: Any
-    if on_ray:
-        collector = ray_collector(
-            cfg,
-            env_fns,
-            policy,
-            frames_per_batch=frames_per_batch,
-            total_frames=remaining,
-            sync=False,
-        )
-    else:
-        collector = async_collector(
-            env_fns, policy, frames_per_batch=frames_per_batch, total_frames=remaining
-        )
-    watchdog = None if on_ray else Watchdog(collector.procs)
-    try:
+    with async_workers(
+        cfg,
+        env_fns,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=whole_batches(trainer.remaining, frames_per_batch),
+    ) as collector:
         for batch in trainer.timed(collector, "wait"):
             with trainer.time("update"):
                 versions = batch["policy_version"]
                 out, grad_norm = update(model, batch, cfg, estimator, loss)
-                set_lr(optimizer, cfg, trainer.frames, trainer.goal_frames is not None)
+                reached = trainer.goal_frames is not None
+                set_lr(optimizer, scheduled_lr(cfg, trainer.frames, reached))
                 optimizer.step()
                 model.version.fill_(trainer.updates + 1)
                 if cfg.weight_sync == "push":
@@ -498,42 +372,14 @@ def _collect(
                     "train/lr": optimizer.param_groups[0]["lr"],
                 }
             trainer.step(batch, metrics, updates=1)
-    except Exception as error:
-        dead = watchdog.check() if watchdog is not None else ray_worker_death(error, collector)
-        if dead:
-            raise WorkerDied(dead) from error
-        raise
-    finally:
-        if on_ray:
-            collector.shutdown(timeout=10)
-        else:
-            assert watchdog is not None
-            watchdog.stop()
-            if watchdog.dead:
-                watchdog.kill_survivors()
-            collector.shutdown(timeout=10, raise_on_error=False)
 
 
 def _run_hogwild(
     cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
 ) -> None:
-    """Run the hogwild workers until the budget is spent, restarting any that dies."""
-    ctx = worker_context()
+    """Run the hogwild workers until the budget is spent, replacing any that dies."""
     shared = HogwildShared.create(cfg.workers, trainer.frames, trainer.goal_frames is not None)
-    stop = ctx.Event()
-
-    def spawn(rank: int) -> Any:
-        generation = int(trainer.counters["worker_restarts"])
-        process = ctx.Process(
-            target=hogwild_worker,
-            args=(rank, cfg, model, optimizer.tensors, shared, stop, os.getpid(), generation),
-            daemon=True,
-        )
-        process.start()
-        return process
-
     counted = torch.zeros(2, dtype=torch.int64)
-    workers = [spawn(rank) for rank in range(cfg.workers)]
 
     def count() -> None:
         nonlocal counted
@@ -551,22 +397,20 @@ def _run_hogwild(
         trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
         shared.goal_reached.fill_(trainer.goal_frames is not None)
 
+    pool = WorkerPool(
+        hogwild_worker,
+        (cfg, model, optimizer, shared),
+        workers=cfg.workers,
+        generation=int(trainer.counters["worker_restarts"]),
+    )
     try:
         while trainer.remaining:
-            multiprocessing.connection.wait([w.sentinel for w in workers], timeout=0.2)
-            for rank, worker in enumerate(workers):
-                if worker.exitcode is None:
-                    continue
-                died = f"hogwild worker {rank} died (exit code {worker.exitcode})"
-                _replaced_worker(trainer, cfg, died)
-                workers[rank] = spawn(rank)
+            for rank, exit_code in pool.ended(timeout=0.2):
+                died = f"hogwild worker {rank} died (exit code {exit_code})"
+                pool.start(rank, trainer.record_restart(died, cfg.max_restarts))
             count()
     finally:
-        stop.set()
-        for worker in workers:
-            worker.join(timeout=10)
-            if worker.is_alive():
-                worker.kill()
+        pool.close()
     count()
 
 

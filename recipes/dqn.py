@@ -60,8 +60,9 @@ from rlpipe.config import (
     with_budget,
 )
 from rlpipe.models import is_discrete, make_q_network
+from rlpipe.optim import set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
-from rlpipe.schedules import cooldown
+from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "dqn"
@@ -235,9 +236,8 @@ def main(cfg: Options) -> dict[str, Any]:
                     buffer.extend(transitions(batch))
                 exploration.step(batch.numel())
                 updates = 0
-                if cfg.lr_schedule == "cooldown":
-                    fraction = trainer.frames / trainer.total_frames
-                    optimizer.param_groups[0]["lr"] = cooldown(cfg.lr, fraction, cfg.lr_cooldown)
+                fraction = trainer.frames / trainer.total_frames
+                set_lr(optimizer, learning_rate(cfg.lr_schedule, cfg.lr, fraction, cfg.lr_cooldown))
                 if trainer.frames + batch.numel() >= learning_starts:
                     with trainer.time("update"):
                         for _ in range(cfg.updates_per_batch):

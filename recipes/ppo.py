@@ -49,7 +49,7 @@ from rlpipe.config import (
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
-from rlpipe.schedules import cooldown, linear
+from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "ppo"
@@ -146,12 +146,7 @@ def lr_schedule(cfg: Options) -> str:
 
 def scheduled_lr(cfg: Options, fraction: float) -> float:
     """The learning rate with ``fraction`` of the run's frames done."""
-    schedule = lr_schedule(cfg)
-    if schedule == "linear":
-        return linear(cfg.lr, 0.0, fraction)
-    if schedule == "cooldown":
-        return cooldown(cfg.lr, fraction, cfg.lr_cooldown)
-    return cfg.lr
+    return learning_rate(lr_schedule(cfg), cfg.lr, fraction, cfg.lr_cooldown)
 
 
 def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:

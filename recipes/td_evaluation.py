@@ -35,7 +35,7 @@ from torch import nn
 from torchrl.modules import ValueOperator
 
 from rlpipe import losses
-from rlpipe.config import MazeOptions, check_maze_options, make_maze
+from rlpipe.config import MazeOptions, check_maze_options, make_run_env
 from rlpipe.estimators import MonteCarloEstimator, td0
 from rlpipe.models import observation_size
 from rlpipe.options import check_positive, check_range, cli
@@ -137,7 +137,7 @@ def main(cfg: Options) -> dict[str, Any]:
     """Evaluate the fixed policy by MC and TD(0); return the summary (also in summary.json)."""
     check(cfg)
     prepare(cfg)
-    env = make_maze(cfg, cfg.num_envs, cfg.seed, max_steps=cfg.max_steps)
+    env = make_run_env(cfg, "train", cfg.num_envs, max_steps=cfg.max_steps)
     model = env.base_env.model
     pi = fixed_policy(cfg, model)
     exact = policy_evaluation(model.P, model.R, model.terminal, pi, gamma=cfg.gamma).V

@@ -19,8 +19,10 @@ Ray is optional: ``pip install -e ".[distributed]"``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import multiprocessing.connection
 import os
 import signal
 import threading
@@ -36,9 +38,8 @@ from torchrl.collectors import BaseCollector, Collector, MultiAsyncCollector
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import envs
 from envs._batched import TensorStepEnv
-from rlpipe.config import env_kwargs
+from rlpipe.config import make_run_env
 from rlpipe.models import CategoricalSampler
 from rlpipe.options import OptionError, RunError, check_range, flag
 from rlpipe.workerserver import worker_context
@@ -70,13 +71,6 @@ _RAY_DEFAULTS = {
     if field.name.startswith("ray_")
 }
 """The ``--ray-*`` options' defaults: any other value is refused with the process backend."""
-
-
-def worker_seed(cfg: Any, rank: int, generation: int = 0) -> int:
-    """The seed of collector worker ``rank``'s envs: ``--seed + 1000 (rank + 1)``, plus
-    ``1_000_003 generation`` for the ``generation``-th replacement of the workers, so that a
-    replaced worker does not replay the episodes its predecessor began with."""
-    return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
 
 
 def have_ray() -> bool:
@@ -276,17 +270,97 @@ class Watchdog:
                 process.kill()
 
 
+@contextlib.contextmanager
+def async_workers(
+    cfg: CollectorBackendOptions,
+    env_fns: Sequence[Callable[[], Any]],
+    policy: Any,
+    *,
+    frames_per_batch: int,
+    total_frames: int,
+) -> Iterator[BaseCollector]:
+    """Worker processes, one per env constructor, whose batches come first-ready,
+    first-served: TorchRL's ``MultiAsyncCollector`` (``async_collector``, watched by a
+    ``Watchdog``) or, with ``--collector-backend ray``, TorchRL's Ray collector. An error in
+    the ``with`` block while a worker is dead leaves it as ``WorkerDied``; on leaving the block
+    the workers are shut down (after a death, the survivors are killed first)."""
+    on_ray = cfg.collector_backend == "ray"
+    collector: Any
+    if on_ray:
+        collector = ray_collector(
+            cfg,
+            env_fns,
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            sync=False,
+        )
+    else:
+        collector = async_collector(
+            env_fns, policy, frames_per_batch=frames_per_batch, total_frames=total_frames
+        )
+    watchdog = None if on_ray else Watchdog(collector.procs)
+    try:
+        yield collector
+    except Exception as error:
+        dead = watchdog.check() if watchdog is not None else ray_worker_death(error, collector)
+        if dead:
+            raise WorkerDied(dead) from error
+        raise
+    finally:
+        if watchdog is None:
+            collector.shutdown(timeout=10)
+        else:
+            watchdog.stop()
+            if watchdog.dead:
+                watchdog.kill_survivors()
+            collector.shutdown(timeout=10, raise_on_error=False)
+
+
+class WorkerPool:
+    """One daemonic process per rank running ``target(*args, rank=, generation=, stop=,
+    learner=)``, started the ``worker_context`` way: ``generation`` counts the workers
+    replaced before it (``env_seed``), ``stop`` is an event that asks every worker to end,
+    ``learner`` this process's pid (``rlpipe.workerserver.exit_with``). ``ended(timeout)`` waits
+    up to ``timeout`` s for any worker to end and returns ``(rank, exit code)`` of those that
+    have; ``start(rank, generation)`` starts a replacement; ``close()`` sets ``stop``, joins
+    each worker for up to 10 s and kills those still running."""
+
+    def __init__(
+        self, target: Callable[..., None], args: tuple[Any, ...], *, workers: int, generation: int
+    ) -> None:
+        self._ctx: Any = worker_context()
+        self.stop = self._ctx.Event()
+        self._target, self._args = target, args
+        self.processes: list[Any] = [None] * workers
+        for rank in range(workers):
+            self.start(rank, generation)
+
+    def start(self, rank: int, generation: int) -> None:
+        kwargs = {"rank": rank, "generation": generation, "stop": self.stop, "learner": os.getpid()}
+        process = self._ctx.Process(
+            target=self._target, args=self._args, kwargs=kwargs, daemon=True
+        )
+        process.start()
+        self.processes[rank] = process
+
+    def ended(self, timeout: float) -> list[tuple[int, int | None]]:
+        multiprocessing.connection.wait([p.sentinel for p in self.processes], timeout=timeout)
+        return [(r, p.exitcode) for r, p in enumerate(self.processes) if p.exitcode is not None]
+
+    def close(self, timeout: float = 10.0) -> None:
+        self.stop.set()
+        for process in self.processes:
+            process.join(timeout=timeout)
+            if process.is_alive():
+                process.kill()
+
+
 def ray_worker_envs(cfg: Any, num_envs: int, workers: int) -> list[Callable[[], Any]]:
     """Constructors of ``workers`` batches of ``num_envs / workers`` training envs, seeded
-    apart from each other (``worker_seed``)."""
+    apart from each other (``env_seed``)."""
     return [
-        functools.partial(
-            envs.make_env,
-            cfg.env,
-            num_envs=num_envs // workers,
-            seed=worker_seed(cfg, rank),
-            **env_kwargs(cfg),
-        )
+        functools.partial(make_run_env, cfg, "worker", num_envs // workers, rank=rank)
         for rank in range(workers)
     ]
 

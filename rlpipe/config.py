@@ -3,8 +3,9 @@
 ``CommonOptions`` (budget, seed, device, logging, evaluation, checkpoints), ``EnvOptions`` (the
 env's backend, discrete force levels, action repeat), ``MazeOptions`` and
 ``TabularControlOptions`` for the tabular recipes; ``check_*`` refuse a bad value before any
-work, naming the option; ``env_kwargs``, ``make_envs``, ``make_eval_env`` and ``make_maze``
-turn options into TorchRL envs; ``env_spec`` is what a run writes to ``env.json``.
+work, naming the option; ``make_run_env`` (seeded by ``env_seed``'s one table), ``make_envs``
+and ``make_eval_env`` turn options into TorchRL envs; ``env_spec`` is what a run writes to
+``env.json``.
 """
 
 from __future__ import annotations
@@ -348,18 +349,42 @@ def check_tabular_control(cfg: TabularControlOptions, recipe: str) -> None:
         check_range(name, getattr(cfg, name), low=0.0, high=1.0)
 
 
-def make_maze(
-    cfg: MazeOptions, num_envs: int, seed: int, max_steps: int = MAZE_MAX_STEPS
+EnvRole = Literal["train", "eval", "worker"]
+
+
+def env_seed(cfg: CommonOptions, role: EnvRole, rank: int = 0, generation: int = 0) -> int:
+    """Every env's seed, from one table: ``train`` envs ``--seed``; ``eval`` envs ``--seed +
+    10**6``; ``worker`` ``rank``'s envs ``--seed + 1000 (rank + 1)``, plus ``1_000_003
+    generation`` for the ``generation``-th replacement of the workers, so that a replaced
+    worker does not replay the episodes its predecessor began with."""
+    if role == "train":
+        return int(cfg.seed)
+    if role == "eval":
+        return int(cfg.seed) + 10**6
+    return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
+
+
+def make_run_env(
+    cfg: CommonOptions,
+    role: EnvRole,
+    num_envs: int,
+    *,
+    rank: int = 0,
+    generation: int = 0,
+    max_steps: int | None = None,
 ) -> EnvBase:
-    """Mazes as the options describe them, truncated at ``max_steps``."""
-    return envs.make_env(num_envs=num_envs, seed=seed, **{**env_spec(cfg), "max_steps": max_steps})
+    """``num_envs`` envs of the kind the options describe (``env_spec``), seeded for their
+    ``role`` (``env_seed``): the one factory of training, evaluation, worker and Ray envs.
+    ``max_steps`` replaces the maze's truncation."""
+    spec = env_spec(cfg)
+    if max_steps is not None:
+        spec["max_steps"] = max_steps
+    return envs.make_env(num_envs=num_envs, seed=env_seed(cfg, role, rank, generation), **spec)
 
 
 def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
-    """The training envs (``num_envs``, seeded by ``--seed``) and the evaluation envs (one per
-    ``--eval-episodes``, seeded apart)."""
-    train = envs.make_env(cfg.env, num_envs=num_envs, seed=cfg.seed, **env_kwargs(cfg))
-    return train, make_eval_env(cfg, cfg.eval_episodes)
+    """The training envs (``num_envs``) and the evaluation envs (one per ``--eval-episodes``)."""
+    return make_run_env(cfg, "train", num_envs), make_eval_env(cfg, cfg.eval_episodes)
 
 
 def env_spec(cfg: CommonOptions) -> dict[str, Any]:
@@ -378,6 +403,5 @@ def env_spec(cfg: CommonOptions) -> dict[str, Any]:
 
 
 def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
-    """``num_envs`` evaluation envs of the kind the options describe, seeded apart from the
-    training envs."""
-    return envs.make_env(num_envs=num_envs, seed=cfg.seed + 10**6, **env_spec(cfg))
+    """``num_envs`` evaluation envs of the kind the options describe."""
+    return make_run_env(cfg, "eval", num_envs)

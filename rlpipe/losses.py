@@ -31,6 +31,7 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBas
 from torch import nn
 from torchrl.modules import QValueActor
 
+from rlpipe.estimators import scale_rewards
 from rlpipe.models import categorical_network, tensor_network
 
 
@@ -40,6 +41,26 @@ def total(out: TensorDictBase) -> torch.Tensor:
     if not losses:
         raise ValueError(f"no loss_* entry in {list(out.keys())}")
     return torch.stack(losses).sum()
+
+
+def actor_critic_gradients(
+    model: nn.Module,
+    batch: TensorDictBase,
+    estimator: TensorDictModuleBase,
+    loss: LossSum,
+    *,
+    reward_scale: float,
+    max_grad_norm: float,
+) -> tuple[TensorDict, torch.Tensor]:
+    """A2C's and A3C's update up to the optimizer step: the ``estimator``'s targets on
+    ``batch`` with its rewards times ``reward_scale`` (in place), ``loss`` on it, and
+    ``model``'s gradients of the total (earlier ones dropped), clipped to ``max_grad_norm``.
+    Returns the loss output and the gradients' norm before clipping."""
+    estimator(scale_rewards(batch, reward_scale))
+    out = loss(batch)
+    model.zero_grad(set_to_none=True)
+    total(out).backward()
+    return out, nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
 
 
 def metrics(out: TensorDictBase) -> dict[str, float]:

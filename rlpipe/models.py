@@ -310,3 +310,38 @@ def make_q_table(env: EnvBase) -> QValueActor:
     table = nn.Linear(observation_size(env), num_actions(env), bias=False)
     nn.init.zeros_(table.weight)
     return QValueActor(table, in_keys=["observation"], spec=env.action_spec_unbatched)
+
+
+class ActorCritic(nn.Module):
+    """The global network: an actor, a critic, and the update count their weights come from."""
+
+    version: torch.Tensor
+
+    def __init__(self, env: EnvBase, hidden: Hidden, init: Init = "default") -> None:
+        super().__init__()
+        self.actor = make_policy(env, hidden=hidden, init=init)
+        self.critic = make_critic(env, hidden=hidden, init=init)
+        self.register_buffer("version", torch.zeros((), dtype=torch.int64))
+
+
+class VersionedPolicy(TensorDictModuleBase):
+    """The actor, writing the version of its weights into every step as ``policy_version``.
+
+    It acts through ``fast_policy(actor)`` (the same parameters, a cheaper call per step), kept
+    out of the module tree so the weights pushed to workers are the model's alone. The version
+    is read before acting: workers' weights live in shared memory and can change during a step,
+    so the tag is the oldest version the action may come from.
+    """
+
+    def __init__(self, model: ActorCritic) -> None:
+        super().__init__()
+        self.model = model
+        self.__dict__["act"] = fast_policy(model.actor)
+        self.in_keys = list(model.actor.in_keys)
+        self.out_keys = [*model.actor.out_keys, "policy_version"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        version = self.model.version.expand(tensordict.batch_size).clone()
+        self.act(tensordict)
+        tensordict.set("policy_version", version)
+        return tensordict

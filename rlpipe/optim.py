@@ -1,20 +1,69 @@
-"""The optimizers the actor-critic recipes share."""
+"""The optimizers the actor-critic recipes share, and hogwild's optimizer state in shared
+memory."""
 
 from __future__ import annotations
 
 from collections.abc import Iterable
 
 import torch
+from torch import nn
+
+_MOMENTS = {"rmsprop": ("square_avg",), "adam": ("exp_avg", "exp_avg_sq")}
+"""The per-parameter state tensors torch's (for-loop) RMSprop and Adam keep besides ``step``."""
+
+
+class SharedOptimizerState:
+    """RMSprop's or Adam's statistics and step count for ``params``, in shared memory: every
+    process whose optimizer is built with ``make_optimizer(..., shared=this)`` on the same
+    (shared) parameters updates the same statistics, as hogwild's workers do. A ``Stateful``
+    for checkpoints."""
+
+    def __init__(self, params: Iterable[nn.Parameter], kind: str) -> None:
+        if kind not in _MOMENTS:
+            raise ValueError(f"optimizer must be rmsprop or adam, got {kind!r}")
+        self.tensors: list[dict[str, torch.Tensor]] = []
+        for param in params:
+            state = {"step": torch.zeros(())}
+            state.update({name: torch.zeros_like(param.data) for name in _MOMENTS[kind]})
+            self.tensors.append({key: value.share_memory_() for key, value in state.items()})
+
+    def state_dict(self) -> list[dict[str, torch.Tensor]]:
+        return [{k: v.clone() for k, v in s.items()} for s in self.tensors]
+
+    def load_state_dict(self, state: list[dict[str, torch.Tensor]]) -> None:
+        for target, saved in zip(self.tensors, state, strict=True):
+            for key, value in saved.items():
+                target[key].copy_(value)
 
 
 def make_optimizer(
-    params: Iterable[torch.nn.Parameter], kind: str, *, lr: float, eps: float = 1e-5
+    params: Iterable[torch.nn.Parameter],
+    kind: str,
+    *,
+    lr: float,
+    eps: float = 1e-5,
+    shared: SharedOptimizerState | None = None,
 ) -> torch.optim.Optimizer:
     """RMSProp with A3C's smoothing (alpha 0.99), or Adam; both with ``eps`` added to the root
     mean square they divide by. The for-loop implementation (``foreach=False``), so that
-    hogwild workers can step one optimizer whose state lives in shared memory."""
+    hogwild workers can step one optimizer whose state lives in shared memory: with
+    ``shared``, the optimizer's state is those tensors (torch's for-loop step updates them in
+    place, ``tests/test_a3c.py`` checks it against an optimizer of its own)."""
+    params = list(params)
+    optimizer: torch.optim.Optimizer
     if kind == "rmsprop":
-        return torch.optim.RMSprop(params, lr=lr, alpha=0.99, eps=eps, foreach=False)
-    if kind == "adam":
-        return torch.optim.Adam(params, lr=lr, eps=eps, foreach=False)
-    raise ValueError(f"optimizer must be rmsprop or adam, got {kind!r}")
+        optimizer = torch.optim.RMSprop(params, lr=lr, alpha=0.99, eps=eps, foreach=False)
+    elif kind == "adam":
+        optimizer = torch.optim.Adam(params, lr=lr, eps=eps, foreach=False)
+    else:
+        raise ValueError(f"optimizer must be rmsprop or adam, got {kind!r}")
+    if shared is not None:
+        for param, state in zip(params, shared.tensors, strict=True):
+            optimizer.state[param] = state
+    return optimizer
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Every parameter group's learning rate to ``lr``."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr

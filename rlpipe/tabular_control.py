@@ -13,7 +13,7 @@ from torchrl.envs import EnvBase
 from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
-from rlpipe.config import TabularControlOptions, make_maze
+from rlpipe.config import TabularControlOptions, make_eval_env, make_run_env
 from rlpipe.models import make_q_table
 from rlpipe.schedules import linear
 from rlpipe.tabular import TabularSolution, compare_q, pair_weights, q_table, value_iteration
@@ -44,7 +44,7 @@ class TabularControl:
 
 
 def tabular_control(cfg: TabularControlOptions, recipe: str) -> TabularControl:
-    env = make_maze(cfg, cfg.num_envs, cfg.seed)
+    env = make_run_env(cfg, "train", cfg.num_envs)
     model = env.base_env.model
     qnet = make_q_table(env)
     exploration = EGreedyModule(
@@ -61,7 +61,7 @@ def tabular_control(cfg: TabularControlOptions, recipe: str) -> TabularControl:
         cfg,
         state={"qnet": qnet, "exploration": exploration, "optimizer": optimizer},
         eval_policy=qnet,
-        eval_env=make_maze(cfg, cfg.eval_episodes, cfg.seed + 10**6),
+        eval_env=make_eval_env(cfg, cfg.eval_episodes),
         extra_eval=setup.compare,
     )
     return setup

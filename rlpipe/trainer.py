@@ -31,7 +31,7 @@ from rlpipe.checkpoint import (
     seed_everything,
     set_rng_state,
 )
-from rlpipe.collectors import RolloutCollector, tensor_env
+from rlpipe.collectors import RolloutCollector, WorkerDied, tensor_env
 from rlpipe.config import GOALS, CommonOptions, env_spec, episode_limit, make_eval_env
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
@@ -187,6 +187,18 @@ class Trainer:
         self._next_video = 0 if every is None else (self.frames // every + 1) * every
         self._video_frames = -1
         self._previous_sigterm: Any = None
+
+    def record_restart(self, died: str, max_restarts: int) -> int:
+        """Count the replacement of a worker that ``died`` (``train/worker_restarts``, logged
+        and checkpointed) and return the new count, the replacement's generation; raise
+        ``WorkerDied`` instead once ``max_restarts`` replacements are used."""
+        restarts = int(self.counters.get("worker_restarts", 0))
+        if restarts >= max_restarts:
+            raise WorkerDied(f"{died}; {restarts} of --max-restarts {max_restarts} used")
+        self.counters["worker_restarts"] = restarts + 1
+        self.run.log(self.frames, {"train/worker_restarts": restarts + 1})
+        print(f"{died}; replacing it ({restarts + 1} of --max-restarts {max_restarts})", flush=True)
+        return restarts + 1
 
     @property
     def remaining(self) -> int:

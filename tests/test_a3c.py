@@ -147,14 +147,10 @@ def test_update_is_the_a2c_composition_and_does_not_accumulate():
 
 
 def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
-    model = torch.nn.Linear(2, 1)
-    optimizer = torch.optim.RMSprop(model.parameters(), lr=1.0)
     cfg = a3c.Options(**{**TINY, "lr": 1e-3, "total_frames": 1000, "lr_schedule": "linear"})
     for frames, expected in ((0, 1e-3), (250, 7.5e-4), (1000, 0.0), (1200, 0.0)):
-        a3c.set_lr(optimizer, cfg, frames, False)
-        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
-    a3c.set_lr(optimizer, a3c.Options(**{**TINY, "lr": 1e-3}), 250, False)
-    assert optimizer.param_groups[0]["lr"] == 1e-3
+        assert a3c.scheduled_lr(cfg, frames, False) == pytest.approx(expected)
+    assert a3c.scheduled_lr(a3c.Options(**{**TINY, "lr": 1e-3}), 250, False) == 1e-3
     a3c.main(a3c.Options(**{**TINY, "lr_schedule": "linear", "log_dir": tmp_path}))
     logged = logged_values(tmp_path)["train/lr"]
     assert (
@@ -165,22 +161,18 @@ def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
 
 
 def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
-    optimizer = torch.optim.RMSprop(torch.nn.Linear(2, 1).parameters(), lr=1.0)
     changes = {"lr": 1.0, "total_frames": 100, "lr_schedule": "cooldown", "lr_cooldown": 0.4}
     cfg = a3c.Options(**{**TINY, **changes})
     for frames, expected in ((0, 1.0), (60, 1.0), (70, 0.75), (90, 0.25), (100, 0.0)):
-        a3c.set_lr(optimizer, cfg, frames, False)
-        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+        assert a3c.scheduled_lr(cfg, frames, False) == pytest.approx(expected)
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
 def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path, monkeypatch):
-    optimizer = torch.optim.RMSprop(torch.nn.Linear(2, 1).parameters(), lr=1.0)
     changes = {"lr": 1.0, "total_frames": 100, "lr_cooldown": 0.4, "lr_at_goal": 0.3}
     cfg = a3c.Options(**{**TINY, **changes})
     for frames, reached, expected in ((10, False, 1.0), (10, True, 0.3), (90, True, 0.075)):
-        a3c.set_lr(optimizer, cfg, frames, reached)
-        assert optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+        assert a3c.scheduled_lr(cfg, frames, reached) == pytest.approx(expected)
     monkeypatch.setitem(config.GOALS, "cartpole-balance", -math.inf)
     # hogwild's learner counts frames every 0.2 s: a budget of a few polls after the first
     # evaluation, so that some are logged after it however fast the workers are
@@ -203,9 +195,15 @@ def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path
 
 def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
     cfg = a3c.Options(**TINY)
-    seeds = {a3c.worker_seed(cfg, rank, generation) for rank in range(4) for generation in range(3)}
+    seeds = {
+        config.env_seed(cfg, "worker", rank, generation)
+        for rank in range(4)
+        for generation in range(3)
+    }
     assert len(seeds) == 12
-    assert a3c.worker_seed(cfg, 1) == cfg.seed + 2000, "the first workers' seeds are unchanged"
+    assert config.env_seed(cfg, "worker", 1) == cfg.seed + 2000, (
+        "the first workers' seeds are unchanged"
+    )
     replaced = a3c.make_worker_env(cfg, 0, 1).reset()["observation"]
     assert not torch.equal(replaced, a3c.make_worker_env(cfg, 0).reset()["observation"])
     first = [a3c.make_worker_env(cfg, rank).reset()["observation"] for rank in range(2)]

@@ -1,0 +1,53 @@
+"""rlpipe.optim: hogwild's optimizer state in shared memory behaves as an optimizer's own."""
+
+import pytest
+import torch
+
+from rlpipe.optim import SharedOptimizerState, make_optimizer
+
+
+def _grads(step: int, params: list[torch.nn.Parameter]) -> None:
+    for i, param in enumerate(params):
+        param.grad = torch.full_like(param, 0.1 * (step + 1) * (-1) ** i)
+
+
+@pytest.mark.parametrize("kind", ["rmsprop", "adam"])
+def test_shared_state_steps_as_the_optimizers_own(kind):
+    torch.manual_seed(0)
+    own_model, shared_model = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    shared_model.load_state_dict(own_model.state_dict())
+    own = make_optimizer(own_model.parameters(), kind, lr=0.01)
+    state = SharedOptimizerState(shared_model.parameters(), kind)
+    shared = make_optimizer(shared_model.parameters(), kind, lr=0.01, shared=state)
+    for step in range(3):
+        for model, optimizer in ((own_model, own), (shared_model, shared)):
+            _grads(step, list(model.parameters()))
+            optimizer.step()
+    for a, b in zip(own_model.parameters(), shared_model.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert [float(s["step"]) for s in state.tensors] == [3.0, 3.0]
+    assert all(t.is_shared() for s in state.tensors for t in s.values())
+
+
+def test_two_optimizers_on_one_shared_state_count_each_others_steps():
+    """Hogwild: each worker's optimizer steps the same statistics and step count."""
+    model = torch.nn.Linear(3, 2)
+    state = SharedOptimizerState(model.parameters(), "adam")
+    first = make_optimizer(model.parameters(), "adam", lr=0.01, shared=state)
+    second = make_optimizer(model.parameters(), "adam", lr=0.01, shared=state)
+    _grads(0, list(model.parameters()))
+    first.step()
+    second.step()
+    assert [float(s["step"]) for s in state.tensors] == [2.0, 2.0]
+    saved = state.state_dict()
+    fresh = SharedOptimizerState(model.parameters(), "adam")
+    fresh.load_state_dict(saved)
+    for a, b in zip(fresh.tensors, state.tensors, strict=True):
+        assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_an_unknown_optimizer_is_named():
+    with pytest.raises(ValueError, match="optimizer must be rmsprop or adam, got 'sgd'"):
+        SharedOptimizerState(torch.nn.Linear(2, 1).parameters(), "sgd")
+    with pytest.raises(ValueError, match="optimizer must be rmsprop or adam, got 'sgd'"):
+        make_optimizer(torch.nn.Linear(2, 1).parameters(), "sgd", lr=0.1)
