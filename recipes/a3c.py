@@ -263,11 +263,14 @@ def hogwild_worker(
         env, fast_policy(local.actor), frames_per_batch=env.batch_size[0] * cfg.t_max
     )
     batches = iter(collector)
+    local_params = list(local.parameters())
     while not stop.is_set():
-        local.load_state_dict(global_model.state_dict())
+        with torch.no_grad():
+            for local_param, global_param in zip(local_params, global_params, strict=True):
+                local_param.copy_(global_param)
         batch = next(batches)
         update(local, batch, cfg, estimator, loss)
-        for global_param, local_param in zip(global_params, local.parameters(), strict=True):
+        for global_param, local_param in zip(global_params, local_params, strict=True):
             global_param.grad = local_param.grad
         set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)))
         optimizer.step()

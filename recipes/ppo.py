@@ -211,7 +211,8 @@ def update(
     optimizer: torch.optim.Optimizer,
     cfg: Options,
 ) -> dict[str, float]:
-    """GAE on the batch, then ``epochs`` passes of minibatch steps; the last step's metrics."""
+    """GAE on the batch, then ``epochs`` passes of minibatch steps, then the KL penalty's
+    adaptation (``--variant kl``); the last step's metrics."""
     scale_rewards(batch, cfg.reward_scale)
     with torch.no_grad():
         advantage(batch)
@@ -226,7 +227,8 @@ def update(
             losses.total(out).backward()
             grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
-    return {**losses.metrics(out), "train/grad_norm": float(grad_norm)}
+    adapted = losses.adapt_penalties(loss, flat)
+    return {**losses.metrics(out), "train/grad_norm": float(grad_norm), **adapted}
 
 
 if __name__ == "__main__":

@@ -297,9 +297,12 @@ class ClippedSurrogate(LossTerm):
 class KLPenalty(LossTerm):
     """PPO's adaptive KL penalty (Schulman et al. 2017, section 4): ``beta * E[KL(pi_old || pi)]``.
 
-    ``pi_old`` is rebuilt from the distribution parameters stored in the batch. With
-    ``adaptive=True``, after each forward in training mode: ``beta *= increase`` when the mean KL
-    exceeds ``1.5 * target_kl``, ``beta *= decrease`` when it is below ``target_kl / 1.5``.
+    ``pi_old`` is rebuilt from the distribution parameters stored in the batch. ``beta`` stays
+    fixed within a policy update; ``adapt(batch)``, called once after the update's epochs, is
+    the paper's rule on the batch's mean KL ``d`` under the new policy: ``beta *= increase``
+    when ``d > 1.5 target_kl``, ``beta *= decrease`` when ``d < target_kl / 1.5``
+    (``adaptive=False``: never). ``adapt_penalties(loss, batch)`` adapts every such term of a
+    sum.
     """
 
     beta: torch.Tensor
@@ -326,16 +329,37 @@ class KLPenalty(LossTerm):
         self.increase, self.decrease = increase, decrease
         self.register_buffer("beta", torch.tensor(float(beta)))
 
-    def forward(self, batch: TensorDictBase) -> TensorDict:
+    def _kl(self, batch: TensorDictBase) -> torch.Tensor:
         old = self.actor.build_dist_from_params(batch.detach())
-        kl = torch.distributions.kl_divergence(old, _distribution(self.actor, batch)).mean()
+        return torch.distributions.kl_divergence(old, _distribution(self.actor, batch)).mean()
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        kl = self._kl(batch)
         beta = self.beta.clone()
-        if self.adaptive and self.training:
+        return self._out(beta * kl, kl=kl, beta=beta)
+
+    def adapt(self, batch: TensorDictBase) -> float:
+        """Adapt ``beta`` to the mean KL of ``batch`` under the current policy; return it."""
+        with torch.no_grad():
+            kl = float(self._kl(batch))
+        if self.adaptive:
             if kl > 1.5 * self.target_kl:
                 self.beta.mul_(self.increase)
             elif kl < self.target_kl / 1.5:
                 self.beta.mul_(self.decrease)
-        return self._out(beta * kl, kl=kl, beta=beta)
+        return kl
+
+
+def adapt_penalties(loss: LossSum, batch: TensorDictBase) -> dict[str, float]:
+    """``adapt(batch)`` every ``KLPenalty`` term of ``loss`` (once per policy update, after its
+    epochs); the log entries ``train/<name>_after_update`` (the KL it adapted to) and
+    ``train/<name>_beta`` (the new weight)."""
+    entries: dict[str, float] = {}
+    for _, term in loss:
+        if isinstance(term, KLPenalty):
+            entries[f"train/{term.name}_after_update"] = term.adapt(batch)
+            entries[f"train/{term.name}_beta"] = float(term.beta)
+    return entries
 
 
 class Entropy(LossTerm):

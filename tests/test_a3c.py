@@ -124,26 +124,56 @@ def test_new_weights_reach_the_workers_sampler(push):
         collector.shutdown()
 
 
-def test_update_is_the_a2c_composition_and_does_not_accumulate():
-    cfg = a3c.Options(**TINY)
+def _a2c_loss_by_hand(model, batch, cfg):
+    """A3C's loss written out on plain tensors: n-step returns bootstrapped from V(s_{t+1}) at
+    the batch's end and at truncations (never after a termination), advantages R - V(s)."""
+    critic, actor = model.critic.module, model.actor.module[0].module
+    obs, next_obs = batch["observation"], batch["next", "observation"]
+    reward = batch["next", "reward"][..., 0] * cfg.reward_scale
+    done, terminated = batch["next", "done"][..., 0], batch["next", "terminated"][..., 0]
+    with torch.no_grad():
+        next_value = critic(next_obs)[..., 0] * (~terminated)
+    returns = torch.zeros_like(reward)
+    for env in range(reward.shape[0]):
+        running = 0.0
+        for t in reversed(range(reward.shape[1])):
+            cut = bool(done[env, t]) or t == reward.shape[1] - 1
+            running = reward[env, t] + cfg.gamma * (next_value[env, t] if cut else running)
+            returns[env, t] = running
+    value = critic(obs)[..., 0]
+    log_probs = torch.log_softmax(actor(obs), -1)
+    chosen = log_probs.gather(-1, batch["action"].unsqueeze(-1))[..., 0]
+    entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+    advantage = (returns - value).detach()
+    return (
+        -(chosen * advantage).mean()
+        + cfg.value_coef * ((value - returns) ** 2).mean()
+        - cfg.entropy_coef * entropy
+    )
+
+
+def test_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
+    cfg = a3c.Options(**{**TINY, "env": "CartPole-v1"})
     env = a3c.make_worker_env(cfg, 0)
     torch.manual_seed(0)
     model = a3c.ActorCritic(env, (16,))
     with torch.no_grad():
-        batch = env.rollout(8, model.actor, break_when_any_done=False)
+        batch = env.rollout(40, model.actor, break_when_any_done=False)
+    assert batch["next", "terminated"].any(), "the batch holds a termination"
     estimator = a3c.NStepEstimator(gamma=cfg.gamma, critic=model.critic)
-    loss = a3c.make_loss(model, cfg)
-    out, _ = a3c.update(model, batch.clone(), cfg, estimator, loss)
-    first = [p.grad.clone() for p in model.parameters()]
-    scaled = batch.clone()
-    scaled["next", "reward"] = scaled["next", "reward"] * cfg.reward_scale
-    reference = losses.a2c(
-        model.actor, model.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
-    )(estimator(scaled))
-    assert losses.total(out).item() == pytest.approx(losses.total(reference).item())
-    a3c.update(model, batch.clone(), cfg, estimator, loss)
-    for g1, p in zip(first, model.parameters(), strict=True):
-        torch.testing.assert_close(g1, p.grad)
+    out, _ = a3c.update(model, batch.clone(), cfg, estimator, a3c.make_loss(model, cfg))
+    ours = [p.grad.clone() for p in model.parameters()]
+    reference = _a2c_loss_by_hand(model, batch, cfg)
+    assert losses.total(out).item() == pytest.approx(reference.item(), rel=1e-5)
+    model.zero_grad()
+    reference.backward()
+    unclipped = torch.cat([p.grad.reshape(-1) for p in model.parameters()])
+    scale = min(1.0, cfg.max_grad_norm / (unclipped.norm().item() + 1e-6))
+    for g, p in zip(ours, model.parameters(), strict=True):
+        torch.testing.assert_close(g, p.grad * scale, rtol=1e-4, atol=1e-6)
+    a3c.update(model, batch.clone(), cfg, estimator, a3c.make_loss(model, cfg))
+    for g, p in zip(ours, model.parameters(), strict=True):
+        torch.testing.assert_close(g, p.grad)
 
 
 def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):

@@ -210,21 +210,27 @@ def test_entropy_and_kl_by_hand():
     assert out["loss_kl"].item() == pytest.approx(3.0 * kl)
 
 
-def test_adaptive_beta_rises_above_target_and_falls_below():
+def test_adaptive_beta_holds_within_an_update_then_rises_above_target_and_falls_below():
     actor = fixed_actor()
     far = _policy_batch(logits=torch.zeros(3, 2))  # KL = 0.1438 > 1.5 * 0.01
     term = losses.KLPenalty(actor, beta=1.0, target_kl=0.01)
-    out = term(far)
-    assert out["beta"].item() == 1.0 and term.beta.item() == 2.0
+    for _ in range(3):
+        assert term(far)["beta"].item() == 1.0, "beta is fixed within a policy update"
+    assert term.adapt(far) == pytest.approx(0.5 * math.log(2.0) + 0.5 * math.log(0.5 / 0.75))
+    assert term.beta.item() == 2.0
     near = _policy_batch(logits=torch.tensor([[0.0, math.log(3.0)]]).expand(3, 2))  # KL = 0
-    term(near)
+    assert term.adapt(near) == pytest.approx(0.0, abs=1e-7)
     assert term.beta.item() == 1.0
     within = losses.KLPenalty(actor, beta=1.0, target_kl=0.1)  # 0.1/1.5 < 0.1438 < 0.15
-    within(far)
+    within.adapt(far)
     assert within.beta.item() == 1.0
-    frozen = losses.KLPenalty(actor, beta=1.0, target_kl=0.01).eval()
-    frozen(far)
-    assert frozen.beta.item() == 1.0
+    fixed = losses.KLPenalty(actor, beta=1.0, target_kl=0.01, adaptive=False)
+    fixed.adapt(far)
+    assert fixed.beta.item() == 1.0
+    combined = losses.Surrogate(actor) + losses.KLPenalty(actor, beta=4.0, target_kl=0.01)
+    logged = losses.adapt_penalties(combined, far)
+    assert logged["train/kl_after_update"] == pytest.approx(0.1438, abs=1e-4)
+    assert logged["train/kl_beta"] == 8.0
 
 
 def test_value_loss_by_hand():

@@ -136,17 +136,21 @@ def test_ppo_kl_matches_torchrl(actor_critic_batch):
     assert ours["kl"].item() == pytest.approx(theirs["kl"].mean().item(), abs=1e-6)
 
 
-def test_ppo_kl_adapts_beta_as_torchrl_but_keeps_its_gradient_consistent(actor_critic_batch):
-    """Why KLPenalty is ours: TorchRL 0.14.1's KLPENPPOLoss updates beta with ``beta.data *=``
-    after using it, so its loss value uses the old beta and its gradient the new one."""
+def test_ppo_kl_adapts_beta_once_per_update_where_torchrl_adapts_per_forward(actor_critic_batch):
+    """Why KLPenalty is ours: TorchRL 0.14.1's KLPENPPOLoss adapts beta in every forward (every
+    minibatch), with ``beta.data *=`` after using it, so its loss value uses the old beta and
+    its gradient the new one. Ours keeps beta within the update and applies the same rule once,
+    on the batch's KL, when ``adapt`` is called after the epochs (the paper's section 4)."""
     actor, critic, batch = actor_critic_batch
     ours_loss, reference = _kl_losses(actor, critic, adaptive=True)
     ours = _merge_penalty(ours_loss(batch.clone()))
     theirs = reference(batch.clone())
     kl_term = next(term for _, term in ours_loss if isinstance(term, losses.KLPenalty))
-    assert kl_term.beta.item() == reference.beta.item() != 1.0
+    assert reference.beta.item() != 1.0 and kl_term.beta.item() == 1.0
     for our_key, their_key in ACTOR_CRITIC_PAIRS:
         assert ours[our_key].item() == pytest.approx(theirs[their_key].item(), abs=1e-6)
+    losses.adapt_penalties(ours_loss, batch.clone())
+    assert kl_term.beta.item() == reference.beta.item(), "the same rule on the same KL"
     their_grads = _grads(theirs["loss_objective"], [actor])
     same_value = _grads(ours["loss_policy"], [actor])
     new_beta = losses.Surrogate(actor) + losses.KLPenalty(
@@ -154,7 +158,7 @@ def test_ppo_kl_adapts_beta_as_torchrl_but_keeps_its_gradient_consistent(actor_c
     )
     new_beta_grads = _grads(losses.total(new_beta(batch.clone())), [actor])
     gap = max((a - b).abs().max().item() for a, b in zip(their_grads, same_value, strict=True))
-    assert gap > 1e-4
+    assert gap > 1e-4, "TorchRL's gradient is not its loss value's"
     for theirs_g, new_g in zip(their_grads, new_beta_grads, strict=True):
         torch.testing.assert_close(theirs_g, new_g, atol=1e-6, rtol=0)
 
