@@ -25,6 +25,10 @@ from typing import Any
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from rlpipe.processes import worker_pids  # noqa: E402
+
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -57,27 +61,11 @@ def _kib(path: Path, field_name: str) -> int:
     return 0
 
 
-def _tree(pid: int) -> list[int]:
-    try:
-        children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-    except FileNotFoundError:
-        return []
-    workers = []
-    for child in children:
-        try:
-            cmdline = Path(f"/proc/{child}/cmdline").read_text()
-        except FileNotFoundError:
-            continue
-        if "spawn_main" in cmdline and "resource_tracker" not in cmdline:
-            workers.append(int(child))
-    return workers
-
-
 def _sample(pid: int, peaks: dict[str, Any], done: threading.Event) -> None:
     while not done.wait(0.5):
         main_rss = _kib(Path(f"/proc/{pid}/status"), "VmRSS")
         main_pss = _kib(Path(f"/proc/{pid}/smaps_rollup"), "Pss")
-        workers = _tree(pid)
+        workers = worker_pids(pid)
         rss = [_kib(Path(f"/proc/{w}/status"), "VmRSS") for w in workers]
         pss = [_kib(Path(f"/proc/{w}/smaps_rollup"), "Pss") for w in workers]
         peaks["main_rss"] = max(peaks["main_rss"], main_rss)
