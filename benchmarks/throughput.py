@@ -394,10 +394,12 @@ METHODS: dict[str, Callable[[int, int], Callable[[], int]]] = {
 RLPIPE_METHODS = (
     "mujoco backend rollout",
     "mujoco backend Collector",
+    "mujoco backend RolloutCollector",
     "A3C worker Collector",
+    "A3C worker RolloutCollector",
 )
-"""The methods whose speed comes from envs/ and rlpipe/, measured at ``--baseline`` too
-(the RolloutCollector rows are new, so a baseline revision has none)."""
+"""The methods whose speed comes from envs/ and rlpipe/, measured at ``--baseline`` too (a
+revision before a939cfe has no RolloutCollector: pick a later one)."""
 SINGLE_THREAD = {
     "physics limit (mujoco.rollout)",
     "mj_step loop",
