@@ -136,12 +136,7 @@ def main(cfg: Options) -> dict[str, Any]:
             for batch in trainer.timed(env_batches(collector), "collect"):
                 with trainer.time("update"):
                     out, grad_norm = losses.actor_critic_gradients(
-                        model,
-                        batch,
-                        estimator,
-                        loss,
-                        reward_scale=cfg.reward_scale,
-                        max_grad_norm=cfg.max_grad_norm,
+                        model, batch, estimator, loss, cfg
                     )
                     optimizer.step()
                 stats = {**losses.metrics(out), "train/grad_norm": float(grad_norm)}

@@ -190,14 +190,7 @@ def update(
 ) -> tuple[TensorDictBase, torch.Tensor]:
     """n-step targets and the A2C loss on one batch (rewards times ``--reward-scale``): fills
     the model's gradients, clipped to ``--max-grad-norm`` (a2c.py's update, too)."""
-    return losses.actor_critic_gradients(
-        model,
-        batch,
-        estimator,
-        loss,
-        reward_scale=cfg.reward_scale,
-        max_grad_norm=cfg.max_grad_norm,
-    )
+    return losses.actor_critic_gradients(model, batch, estimator, loss, cfg)
 
 
 def finished_returns(batch: TensorDictBase) -> list[float]:

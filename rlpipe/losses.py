@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 from collections.abc import Iterator
 from contextvars import ContextVar
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -43,24 +44,29 @@ def total(out: TensorDictBase) -> torch.Tensor:
     return torch.stack(losses).sum()
 
 
+class GradientOptions(Protocol):
+    """What ``actor_critic_gradients`` reads of a recipe's options."""
+
+    reward_scale: float
+    max_grad_norm: float
+
+
 def actor_critic_gradients(
     model: nn.Module,
     batch: TensorDictBase,
     estimator: TensorDictModuleBase,
     loss: LossSum,
-    *,
-    reward_scale: float,
-    max_grad_norm: float,
+    cfg: GradientOptions,
 ) -> tuple[TensorDict, torch.Tensor]:
     """A2C's and A3C's update up to the optimizer step: the ``estimator``'s targets on
-    ``batch`` with its rewards times ``reward_scale`` (in place), ``loss`` on it, and
-    ``model``'s gradients of the total (earlier ones dropped), clipped to ``max_grad_norm``.
-    Returns the loss output and the gradients' norm before clipping."""
-    estimator(scale_rewards(batch, reward_scale))
+    ``batch`` with its rewards times ``cfg.reward_scale`` (in place), ``loss`` on it, and
+    ``model``'s gradients of the total (earlier ones dropped), clipped to
+    ``cfg.max_grad_norm``. Returns the loss output and the gradients' norm before clipping."""
+    estimator(scale_rewards(batch, cfg.reward_scale))
     out = loss(batch)
     model.zero_grad(set_to_none=True)
     total(out).backward()
-    return out, nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
+    return out, nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
 
 
 def metrics(out: TensorDictBase) -> dict[str, float]:
