@@ -42,24 +42,42 @@ def test_shared_trunk_actor_critic():
     assert shared <= {id(p) for p in value.parameters()}
 
 
-def test_dueling_head_subtracts_the_mean_advantage():
-    head = DuelingHead(4, 3, hidden=(8,))
-    x = torch.randn(5, 4)
-    q = head(x)
-    features = head.trunk(x)
-    advantage = head.advantage(features)
-    expected = head.value(features) + advantage - advantage.mean(-1, keepdim=True)
-    torch.testing.assert_close(q, expected)
-    torch.testing.assert_close(q.mean(-1, keepdim=True), head.value(features))
+def test_dueling_head_by_hand():
+    """Features fixed at tanh(atanh 0.5) = 0.5: V = 0.5 + 0.5 + 1 = 2, A = (4, 0, -1) with mean
+    1, so Q = V + A - mean A = (5, 1, 0), whose mean over actions is V."""
+    head = DuelingHead(4, 3, hidden=(2,))
+    with torch.no_grad():
+        for layer in head.modules():
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.zero_()
+                layer.bias.zero_()
+        head.trunk[0][0].bias.fill_(float(torch.atanh(torch.tensor(0.5))))
+        head.value.weight.fill_(1.0)
+        head.value.bias.fill_(1.0)
+        head.advantage.weight.copy_(torch.tensor([[2.0, 0.0], [0.0, 0.0], [0.0, -2.0]]))
+        head.advantage.bias.copy_(torch.tensor([3.0, 0.0, 0.0]))
+    q = head(torch.randn(5, 4))
+    torch.testing.assert_close(q, torch.tensor([[5.0, 1.0, 0.0]]).expand(5, 3))
 
 
 @pytest.mark.parametrize("dueling", [False, True])
-def test_q_network_on_discrete_envs(dueling):
+def test_q_network_acts_greedily_on_known_values(dueling):
     env = envs.make_env("cartpole-balance", num_envs=2, discrete_actions=5, seed=0)
     qnet = make_q_network(env, hidden=(8,), dueling=dueling)
+    values = torch.tensor([0.0, 3.0, 1.0, 2.0, -1.0])
+    with torch.no_grad():
+        for layer in qnet.modules():
+            if isinstance(layer, torch.nn.Linear):
+                layer.weight.zero_()
+                layer.bias.zero_()
+        last = qnet.module[0].module.advantage if dueling else qnet.module[0].module[-1]
+        last.bias.copy_(values)
     td = env.rollout(3, qnet)
+    expected = values - values.mean() if dueling else values
     assert td["action_value"].shape == (2, 3, 5)
-    assert torch.equal(td["action"], td["action_value"].argmax(-1))
+    torch.testing.assert_close(td["action_value"], expected.expand(2, 3, 5))
+    assert (td["action"] == 1).all()
+    torch.testing.assert_close(td["chosen_action_value"], expected[1].expand(2, 3, 1))
 
 
 def test_q_table_starts_at_zero_and_reads_q_of_the_cell():
