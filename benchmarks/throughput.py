@@ -43,6 +43,7 @@ import json
 import os
 import platform
 import shlex
+import signal
 import statistics
 import subprocess
 import sys
@@ -642,4 +643,6 @@ def write(
 
 
 if __name__ == "__main__":
+    # SIGTERM (``timeout``, a job scheduler) as an exit, so that the baseline worktree is removed
+    signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     main(tyro.cli(Options, description=__doc__))
