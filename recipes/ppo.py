@@ -48,6 +48,7 @@ from rlpipe.config import (
 )
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.optim import set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
@@ -189,7 +190,7 @@ def main(cfg: Options) -> dict[str, Any]:
         with trainer:
             for batch in trainer.timed(env_batches(collector), "collect"):
                 fraction = trainer.frames / trainer.total_frames
-                optimizer.param_groups[0]["lr"] = scheduled_lr(cfg, fraction)
+                set_lr(optimizer, scheduled_lr(cfg, fraction))
                 with trainer.time("update"):
                     stats = update(batch, advantage, loss, model, optimizer, cfg)
                 stats["train/lr"] = optimizer.param_groups[0]["lr"]

@@ -38,6 +38,7 @@ from rlpipe import losses
 from rlpipe.config import MazeOptions, check_maze_options, make_run_env
 from rlpipe.estimators import MonteCarloEstimator, td0
 from rlpipe.models import observation_size
+from rlpipe.optim import set_lr
 from rlpipe.options import check_positive, check_range, cli
 from rlpipe.schedules import linear
 from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
@@ -190,12 +191,11 @@ def main(cfg: Options) -> dict[str, Any]:
                     in_batch = pair_weights(cells)
                     for name, power in (("mc", cfg.mc_power), ("td0", cfg.td_power)):
                         weights[name] = torch.minimum(seen.pow(-power), in_batch)
-                    optimizer.param_groups[0]["lr"] = 1.0
+                    set_lr(optimizer, 1.0)
                 else:
                     weights = dict.fromkeys(tables, pair_weights(cells))
-                    optimizer.param_groups[0]["lr"] = linear(
-                        cfg.alpha, cfg.alpha_end, trainer.frames / cfg.total_frames
-                    )
+                    fraction = trainer.frames / cfg.total_frames
+                    set_lr(optimizer, linear(cfg.alpha, cfg.alpha_end, fraction))
                 optimizer.zero_grad(set_to_none=True)
                 stats = {}
                 for name, update in updates.items():

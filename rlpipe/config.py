@@ -361,7 +361,9 @@ def env_seed(cfg: CommonOptions, role: EnvRole, rank: int = 0, generation: int =
         return int(cfg.seed)
     if role == "eval":
         return int(cfg.seed) + 10**6
-    return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
+    if role == "worker":
+        return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
+    raise ValueError(f"role must be train, eval or worker, got {role!r}")
 
 
 def make_run_env(

@@ -48,7 +48,7 @@ def make_optimizer(
     mean square they divide by. The for-loop implementation (``foreach=False``), so that
     hogwild workers can step one optimizer whose state lives in shared memory: with
     ``shared``, the optimizer's state is those tensors (torch's for-loop step updates them in
-    place, ``tests/test_a3c.py`` checks it against an optimizer of its own)."""
+    place; ``tests/test_optim.py`` checks it against an optimizer of its own)."""
     params = list(params)
     optimizer: torch.optim.Optimizer
     if kind == "rmsprop":

@@ -15,6 +15,7 @@ from torchrl.modules import EGreedyModule
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions, make_eval_env, make_run_env
 from rlpipe.models import make_q_table
+from rlpipe.optim import set_lr
 from rlpipe.schedules import linear
 from rlpipe.tabular import TabularSolution, compare_q, pair_weights, q_table, value_iteration
 from rlpipe.trainer import Trainer
@@ -80,7 +81,7 @@ def tabular_update(
     cells = batch.get("observation").argmax(-1)
     batch.set("_weight", pair_weights(torch.stack([cells, batch.get("action")], -1)))
     alpha = linear(cfg.alpha, cfg.alpha_end, frames / cfg.total_frames)
-    optimizer.param_groups[0]["lr"] = alpha
+    set_lr(optimizer, alpha)
     with torch.enable_grad():
         out = loss(batch)
         optimizer.zero_grad(set_to_none=True)

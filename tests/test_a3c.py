@@ -234,6 +234,10 @@ def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
     assert config.env_seed(cfg, "worker", 1) == cfg.seed + 2000, (
         "the first workers' seeds are unchanged"
     )
+    assert config.env_seed(cfg, "eval") == cfg.seed + 10**6
+    assert config.env_seed(cfg, "train") == cfg.seed
+    with pytest.raises(ValueError, match="role must be train, eval or worker, got 'learner'"):
+        config.env_seed(cfg, "learner")
     replaced = a3c.make_worker_env(cfg, 0, 1).reset()["observation"]
     assert not torch.equal(replaced, a3c.make_worker_env(cfg, 0).reset()["observation"])
     first = [a3c.make_worker_env(cfg, rank).reset()["observation"] for rank in range(2)]

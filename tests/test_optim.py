@@ -1,9 +1,11 @@
-"""rlpipe.optim: hogwild's optimizer state in shared memory behaves as an optimizer's own."""
+"""rlpipe.optim: hogwild's optimizer state in shared memory behaves as an optimizer's own;
+rlpipe.schedules.learning_rate, the schedule every recipe's --lr-schedule names."""
 
 import pytest
 import torch
 
 from rlpipe.optim import SharedOptimizerState, make_optimizer
+from rlpipe.schedules import learning_rate
 
 
 def _grads(step: int, params: list[torch.nn.Parameter]) -> None:
@@ -51,3 +53,13 @@ def test_an_unknown_optimizer_is_named():
         SharedOptimizerState(torch.nn.Linear(2, 1).parameters(), "sgd")
     with pytest.raises(ValueError, match="optimizer must be rmsprop or adam, got 'sgd'"):
         make_optimizer(torch.nn.Linear(2, 1).parameters(), "sgd", lr=0.1)
+
+
+def test_learning_rate_schedules_by_hand_and_an_unknown_one_is_named():
+    assert learning_rate("constant", 0.1, 0.9, 0.25) == 0.1
+    assert learning_rate("linear", 0.1, 0.75, 0.25) == pytest.approx(0.025)
+    assert learning_rate("cooldown", 0.1, 0.5, 0.25) == 0.1
+    assert learning_rate("cooldown", 0.1, 0.875, 0.25) == pytest.approx(0.05)
+    match = "schedule must be one of constant, linear, cooldown, got 'cosine'"
+    with pytest.raises(ValueError, match=match):
+        learning_rate("cosine", 0.1, 0.5, 0.25)
