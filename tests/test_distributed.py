@@ -225,6 +225,7 @@ def test_any_error_while_a_ray_actor_is_dead_is_a_worker_death():
         deadline = time.time() + 30
         died = ""
         while not died and time.time() < deadline:
+            time.sleep(0.2)
             died = collectors.ray_worker_death(gloo_error, collector)
         assert died.startswith("a Ray collector worker died (actor ")
         assert died.endswith("Connection closed by peer [127.0.0.1]:40000")
