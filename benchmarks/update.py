@@ -224,32 +224,41 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     optimizer = make_optimizer(model.parameters(), opts.optimizer, lr=opts.lr, eps=opts.eps)
     estimator = NStepEstimator(gamma=opts.gamma, critic=model.critic)
 
-    def step_with(loss: Any, estimator: Any) -> Callable[[], None]:
+    params = list(model.parameters())
+
+    def step_with(gradients: Callable[[Any], Any]) -> Callable[[], None]:
         def step() -> None:
-            a3c.update(model, batch.clone(), opts, estimator, loss)
+            gradients(batch.clone())
             optimizer.step()
 
         return step
 
-    steps = {"rlpipe": step_with(a3c.make_loss(model, opts), estimator)}
-    if baseline is not None:
-        steps["baseline"] = step_with(
-            baseline.losses.a2c(
-                model.actor,
-                model.critic,
-                value_coef=opts.value_coef,
-                entropy_coef=opts.entropy_coef,
-            ),
-            baseline.estimators.NStepEstimator(gamma=opts.gamma, critic=model.critic),
+    loss = a3c.make_loss(model, opts)
+    steps = {
+        "rlpipe": step_with(
+            lambda b: losses.actor_critic_gradients(params, b, estimator, loss, opts)
         )
+    }
+    if baseline is not None:
+        old_loss = baseline.losses.a2c(
+            model.actor, model.critic, value_coef=opts.value_coef, entropy_coef=opts.entropy_coef
+        )
+        old_estimator = baseline.estimators.NStepEstimator(gamma=opts.gamma, critic=model.critic)
+
+        def old_gradients(b: Any) -> None:
+            # The update as it was until 809ad49: the model's modules walked for its parameters.
+            old_estimator(b.set(("next", "reward"), b.get(("next", "reward")) * opts.reward_scale))
+            out = old_loss(b)
+            model.zero_grad(set_to_none=True)
+            baseline.losses.total(out).backward()
+            nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
+
+        steps["baseline"] = step_with(old_gradients)
     whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
 
-    loss = a3c.make_loss(model, opts)
     prepared = batch.clone()
     prepared.set(("next", "reward"), prepared.get(("next", "reward")) * opts.reward_scale)
     estimator(prepared)
-
-    params = list(model.parameters())
 
     def backward() -> None:
         backward_clipped(losses.total(loss(prepared)), params, opts.max_grad_norm)

@@ -36,7 +36,7 @@ from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs._batched import TensorStepEnv, done_spec, reward_spec, step_entries
+from envs._batched import TensorStepEnv, done_spec, reward_spec
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -139,6 +139,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._returns = np.zeros(num_envs, dtype=np.float64)
         self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+        self._on_cpu = self.device == torch.device("cpu")
 
         shape = (num_envs,)
         low, high = self.mj_model.actuator_ctrlrange[0]
@@ -200,14 +201,18 @@ class MujocoCartpoleEnv(TensorStepEnv):
         state[:, 0] = self._qpos[:, 0]
         state[:, 1:3] = self._xmat[:, self._pole, _XMAT_POLE]
         state[:, 3:] = self._qvel
-        arrays = {
-            "position": state[:, :3],
-            "velocity": state[:, 3:],
-            "observation": state.astype(np.float32),
-            "step_count": self._steps[:, None].copy(),
-            "episode_reward": self._returns[:, None].astype(np.float32),
+        return {
+            "position": self._tensor(state[:, :3]),
+            "velocity": self._tensor(state[:, 3:]),
+            "observation": self._tensor(state.astype(np.float32)),
+            "step_count": self._tensor(self._steps[:, None].copy()),
+            "episode_reward": self._tensor(self._returns[:, None].astype(np.float32)),
         }
-        return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
+
+    def _tensor(self, array: np.ndarray) -> torch.Tensor:
+        """``array`` as a tensor on the env's device (sharing its memory on the CPU)."""
+        tensor = torch.from_numpy(array)
+        return tensor if self._on_cpu else tensor.to(self.device)
 
     def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         if len(ids):
@@ -228,16 +233,17 @@ class MujocoCartpoleEnv(TensorStepEnv):
             substeps[1, k] = self._xmat[:, self._pole, _XMAT_ZZ]
             substeps[2, k] = self._qvel[:, 1]
         reward = self._reward(*substeps).sum(0)
-        self._steps += 1
-        self._returns += reward
-        truncated = torch.from_numpy(self._steps >= self.time_limit_steps).to(self.device)
-        truncated = truncated.unsqueeze(-1)
-        reward_tensor = torch.from_numpy(reward.astype(np.float32)).to(self.device)
-        return step_entries(
-            {**self._observation(), "reward": reward_tensor.unsqueeze(-1)},
-            terminated=torch.zeros_like(truncated),
-            truncated=truncated,
-        )
+        # In place: ``self._steps += 1`` would go through nn.Module.__setattr__ on every step.
+        np.add(self._steps, 1, out=self._steps)
+        np.add(self._returns, reward, out=self._returns)
+        truncated = self._tensor(self._steps[:, None] >= self.time_limit_steps)
+        return {
+            **self._observation(),
+            "reward": self._tensor(reward[:, None].astype(np.float32)),
+            "done": truncated,
+            "terminated": torch.zeros_like(truncated),
+            "truncated": truncated.clone(),
+        }
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

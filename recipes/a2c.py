@@ -110,7 +110,8 @@ def main(cfg: Options) -> dict[str, Any]:
     actor = make_policy(env, hidden=cfg.hidden, init=cfg.init)
     critic = make_critic(env, hidden=cfg.hidden, init=cfg.init)
     model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
-    optimizer = make_optimizer(model.parameters(), cfg.optimizer, lr=cfg.lr)
+    params = list(model.parameters())
+    optimizer = make_optimizer(params, cfg.optimizer, lr=cfg.lr)
     estimator = (
         NStepEstimator(gamma=cfg.gamma, critic=critic)
         if cfg.targets == "nstep"
@@ -136,7 +137,7 @@ def main(cfg: Options) -> dict[str, Any]:
             for batch in trainer.timed(env_batches(collector), "collect"):
                 with trainer.time("update"):
                     out, grad_norm = losses.actor_critic_gradients(
-                        model, batch, estimator, loss, cfg
+                        params, batch, estimator, loss, cfg
                     )
                     optimizer.step()
                 stats = {**losses.metrics(out), "train/grad_norm": float(grad_norm)}

@@ -181,18 +181,6 @@ def scheduled_lr(cfg: Options, frames: int, goal_reached: bool) -> float:
     return lr * cfg.lr_at_goal if goal_reached else lr
 
 
-def update(
-    model: ActorCritic,
-    batch: TensorDictBase,
-    cfg: Options,
-    estimator: NStepEstimator,
-    loss: losses.LossSum,
-) -> tuple[TensorDictBase, torch.Tensor]:
-    """n-step targets and the A2C loss on one batch (rewards times ``--reward-scale``): fills
-    the model's gradients, clipped to ``--max-grad-norm`` (a2c.py's update, too)."""
-    return losses.actor_critic_gradients(model, batch, estimator, loss, cfg)
-
-
 def finished_returns(batch: TensorDictBase) -> list[float]:
     done = batch["next", "done"].squeeze(-1)
     return batch["next", "episode_reward"].squeeze(-1)[done].tolist()
@@ -262,7 +250,7 @@ def hogwild_worker(
             for local_param, global_param in zip(local_params, global_params, strict=True):
                 local_param.copy_(global_param)
         batch = next(batches)
-        update(local, batch, cfg, estimator, loss)
+        losses.actor_critic_gradients(local_params, batch, estimator, loss, cfg)
         for global_param, local_param in zip(global_params, local_params, strict=True):
             global_param.grad = local_param.grad
         set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)))
@@ -335,6 +323,7 @@ def _collect(
     """One collector's life: train on its batches until the budget is spent or a worker dies."""
     estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     loss = make_loss(model, cfg)
+    params = list(model.parameters())
     policy = VersionedPolicy(model)
     generation = int(trainer.counters["worker_restarts"])
     env_fns = [
@@ -351,7 +340,7 @@ def _collect(
         for batch in trainer.timed(collector, "wait"):
             with trainer.time("update"):
                 versions = batch["policy_version"]
-                out, grad_norm = update(model, batch, cfg, estimator, loss)
+                out, grad_norm = losses.actor_critic_gradients(params, batch, estimator, loss, cfg)
                 reached = trainer.goal_frames is not None
                 set_lr(optimizer, scheduled_lr(cfg, trainer.frames, reached))
                 optimizer.step()

@@ -39,12 +39,13 @@ def returns_to_go(
     cut = done.bool().clone()
     cut[..., -1, :] = True
     tail = torch.zeros_like(reward) if bootstrap is None else bootstrap.to(reward.dtype)
-    returns = torch.empty_like(reward)
-    running = torch.zeros_like(reward[..., 0, :])
+    rewards, cuts, tails = reward.unbind(-2), cut.unbind(-2), tail.unbind(-2)
+    returns: list[torch.Tensor] = [rewards[-1]] * horizon
+    running = tails[-1]
     for t in reversed(range(horizon)):
-        running = reward[..., t, :] + gamma * torch.where(cut[..., t, :], tail[..., t, :], running)
-        returns[..., t, :] = running
-    return returns
+        running = rewards[t] + gamma * torch.where(cuts[t], tails[t], running)
+        returns[t] = running
+    return torch.stack(returns, -2)
 
 
 def _check_gamma(gamma: float) -> None:

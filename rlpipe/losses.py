@@ -21,8 +21,8 @@ for the KL penalty.
 from __future__ import annotations
 
 import copy
-from collections.abc import Iterator
-from contextvars import ContextVar
+import inspect
+from collections.abc import Iterator, Sequence
 from typing import Protocol
 
 import torch
@@ -52,21 +52,23 @@ class GradientOptions(Protocol):
 
 
 def actor_critic_gradients(
-    model: nn.Module,
+    parameters: Sequence[torch.Tensor],
     batch: TensorDictBase,
     estimator: TensorDictModuleBase,
     loss: LossSum,
     cfg: GradientOptions,
 ) -> tuple[TensorDict, torch.Tensor]:
     """A2C's and A3C's update up to the optimizer step: the ``estimator``'s targets on
-    ``batch`` with its rewards times ``cfg.reward_scale`` (in place), ``loss`` on it, and
-    ``model``'s gradients of the total (earlier ones dropped), clipped to
-    ``cfg.max_grad_norm``. Returns the loss output and the gradients' norm before clipping."""
+    ``batch`` with its rewards times ``cfg.reward_scale`` (in place), ``loss`` on it, and the
+    gradients of the total in ``parameters`` (the model's, as a list: earlier gradients
+    dropped), clipped to ``cfg.max_grad_norm``. Returns the loss output and the gradients'
+    norm before clipping."""
     estimator(scale_rewards(batch, cfg.reward_scale))
     out = loss(batch)
-    model.zero_grad(set_to_none=True)
+    for parameter in parameters:
+        parameter.grad = None
     total(out).backward()
-    return out, nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+    return out, nn.utils.clip_grad_norm_(parameters, cfg.max_grad_norm)
 
 
 def metrics(out: TensorDictBase) -> dict[str, float]:
@@ -99,26 +101,35 @@ def _regression(
     return 0.5 * elementwise.sum() if kind == "half_mse" else elementwise.mean()
 
 
-_SHARED_DISTRIBUTIONS: ContextVar[dict[tuple[int, int], torch.distributions.Distribution] | None]
-_SHARED_DISTRIBUTIONS = ContextVar("rlpipe_shared_distributions", default=None)
+class Passes:
+    """The network passes on one batch that several terms of a loss read, computed once:
+    ``distribution(actor)``, pi(.|s) under the actor's current parameters.
 
-
-def _distribution(
-    actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
-) -> torch.distributions.Distribution:
-    """pi(.|s) under the actor's current parameters, without writing into ``batch``.
-
-    Inside a ``LossSum`` call, the terms that read the same actor on the same batch (A2C's
-    policy gradient and entropy, PPO's surrogate and entropy) share one forward pass: the same
-    distribution object, so the same autograd graph and the same gradients as separate passes.
+    ``LossSum`` gives one ``Passes`` to every term that takes it (a ``passes`` argument of
+    ``forward``), so A2C's policy gradient and entropy, or PPO's surrogate and entropy, share
+    one forward pass and one autograd graph: the gradients of separate passes, at the cost of
+    one. A term called on its own makes its own.
     """
-    shared = _SHARED_DISTRIBUTIONS.get()
-    if shared is None:
-        return _current_distribution(actor, batch)
-    key = (id(actor), id(batch))
-    if key not in shared:
-        shared[key] = _current_distribution(actor, batch)
-    return shared[key]
+
+    def __init__(self, batch: TensorDictBase) -> None:
+        self.batch = batch
+        self._distributions: dict[int, torch.distributions.Distribution] = {}
+
+    def distribution(
+        self, actor: ProbabilisticTensorDictSequential
+    ) -> torch.distributions.Distribution:
+        found = self._distributions.get(id(actor))
+        if found is None:
+            found = self._distributions[id(actor)] = _current_distribution(actor, self.batch)
+        return found
+
+
+def _passes(batch: TensorDictBase, passes: Passes | None) -> Passes:
+    if passes is None:
+        return Passes(batch)
+    if passes.batch is not batch:
+        raise ValueError("passes were computed on another batch")
+    return passes
 
 
 def _current_distribution(
@@ -157,7 +168,10 @@ def _advantage(batch: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
 
 
 class LossTerm(nn.Module):
-    """One term of a loss. Subclasses set ``name`` and implement ``forward``."""
+    """One term of a loss. Subclasses set ``name`` and implement ``forward(batch)``; a term
+    that reads an actor's distribution takes ``forward(batch, passes=None)`` and asks
+    ``passes.distribution(actor)`` (``Passes``), so that inside a ``LossSum`` it shares the
+    pass with the other terms."""
 
     name: str = "term"
 
@@ -188,8 +202,9 @@ class LossSum(nn.Module):
     """A weighted sum of terms, behaving like a TorchRL ``LossModule``.
 
     ``forward(batch)`` returns a TensorDict of each term's weighted ``loss_*`` entry plus all
-    diagnostics; ``total(out)`` sums the losses. Two terms with the same ``name`` are an error
-    (the second would hide the first in the log).
+    diagnostics; ``total(out)`` sums the losses. The terms whose ``forward`` takes ``passes``
+    get one ``Passes`` of the batch between them. Two terms with the same ``name`` are an
+    error (the second would hide the first in the log).
     """
 
     def __init__(self, terms: list[tuple[float, LossTerm]]) -> None:
@@ -203,20 +218,20 @@ class LossSum(nn.Module):
             )
         self.weights = [weight for weight, _ in terms]
         self.terms = nn.ModuleList([term for _, term in terms])
+        self._shares = ["passes" in inspect.signature(term.forward).parameters for _, term in terms]
 
     def __iter__(self) -> Iterator[tuple[float, LossTerm]]:
         return iter(zip(self.weights, self.terms, strict=True))  # type: ignore[arg-type]
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
-        out = TensorDict({}, batch_size=[])
-        token = _SHARED_DISTRIBUTIONS.set({})
-        try:
-            for weight, term in self:
-                for key, value in term(batch).items():
-                    out.set(key, weight * value if str(key).startswith("loss_") else value)
-        finally:
-            _SHARED_DISTRIBUTIONS.reset(token)
-        return out
+        passes = Passes(batch)
+        entries: dict[str, torch.Tensor] = {}
+        for weight, term, shares in zip(self.weights, self.terms, self._shares, strict=True):
+            out = term(batch, passes=passes) if shares else term(batch)
+            for key, value in out.items():
+                name = str(key)
+                entries[name] = weight * value if name.startswith("loss_") else value
+        return TensorDict(entries, batch_size=[])
 
     def __add__(self, other: LossTerm | LossSum) -> LossSum:
         other_terms = list(other) if isinstance(other, LossSum) else [(1.0, other)]
@@ -247,14 +262,18 @@ class PolicyGradient(LossTerm):
         super().__init__()
         self.actor, self.name = actor, name
 
-    def forward(self, batch: TensorDictBase) -> TensorDict:
-        log_prob = _distribution(self.actor, batch).log_prob(batch.get("action").detach())
+    def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
+        dist = _passes(batch, passes).distribution(self.actor)
+        log_prob = dist.log_prob(batch.get("action").detach())
         return self._out(-(log_prob * _advantage(batch, log_prob)).mean())
 
 
-def _ratio(actor: ProbabilisticTensorDictSequential, batch: TensorDictBase) -> torch.Tensor:
+def _ratio(
+    actor: ProbabilisticTensorDictSequential, batch: TensorDictBase, passes: Passes | None
+) -> torch.Tensor:
     """``pi(a|s) / pi_old(a|s)`` from the stored behaviour ``action_log_prob``, ``[B]``."""
-    log_prob = _distribution(actor, batch).log_prob(batch.get("action").detach())
+    dist = _passes(batch, passes).distribution(actor)
+    log_prob = dist.log_prob(batch.get("action").detach())
     old = batch.get("action_log_prob").detach().reshape(log_prob.shape)
     return (log_prob - old).exp()
 
@@ -266,8 +285,8 @@ class Surrogate(LossTerm):
         super().__init__()
         self.actor, self.name = actor, name
 
-    def forward(self, batch: TensorDictBase) -> TensorDict:
-        ratio = _ratio(self.actor, batch)
+    def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
+        ratio = _ratio(self.actor, batch, passes)
         return self._out(-(ratio * _advantage(batch, ratio)).mean(), ratio=ratio.mean())
 
 
@@ -291,8 +310,8 @@ class ClippedSurrogate(LossTerm):
             raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
         self.actor, self.epsilon, self.name = actor, epsilon, name
 
-    def forward(self, batch: TensorDictBase) -> TensorDict:
-        ratio = _ratio(self.actor, batch)
+    def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
+        ratio = _ratio(self.actor, batch, passes)
         advantage = _advantage(batch, ratio)
         clipped = ratio.clamp(1.0 - self.epsilon, 1.0 + self.epsilon)
         objective = torch.minimum(ratio * advantage, clipped * advantage)
@@ -335,12 +354,13 @@ class KLPenalty(LossTerm):
         self.increase, self.decrease = increase, decrease
         self.register_buffer("beta", torch.tensor(float(beta)))
 
-    def _kl(self, batch: TensorDictBase) -> torch.Tensor:
+    def _kl(self, batch: TensorDictBase, passes: Passes | None = None) -> torch.Tensor:
         old = self.actor.build_dist_from_params(batch.detach())
-        return torch.distributions.kl_divergence(old, _distribution(self.actor, batch)).mean()
+        new = _passes(batch, passes).distribution(self.actor)
+        return torch.distributions.kl_divergence(old, new).mean()
 
-    def forward(self, batch: TensorDictBase) -> TensorDict:
-        kl = self._kl(batch)
+    def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
+        kl = self._kl(batch, passes)
         beta = self.beta.clone()
         return self._out(beta * kl, kl=kl, beta=beta)
 
@@ -379,8 +399,8 @@ class Entropy(LossTerm):
         super().__init__()
         self.actor, self.name = actor, name
 
-    def forward(self, batch: TensorDictBase) -> TensorDict:
-        entropy = _entropy(_distribution(self.actor, batch)).mean()
+    def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
+        entropy = _entropy(_passes(batch, passes).distribution(self.actor)).mean()
         return self._out(entropy, entropy=entropy)
 
 

@@ -152,7 +152,7 @@ def _a2c_loss_by_hand(model, batch, cfg):
     )
 
 
-def test_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
+def test_the_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
     cfg = a3c.Options(**{**TINY, "env": "CartPole-v1"})
     env = a3c.make_worker_env(cfg, 0)
     torch.manual_seed(0)
@@ -161,7 +161,9 @@ def test_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
         batch = env.rollout(40, model.actor, break_when_any_done=False)
     assert batch["next", "terminated"].any(), "the batch holds a termination"
     estimator = a3c.NStepEstimator(gamma=cfg.gamma, critic=model.critic)
-    out, _ = a3c.update(model, batch.clone(), cfg, estimator, a3c.make_loss(model, cfg))
+    params = list(model.parameters())
+    loss = a3c.make_loss(model, cfg)
+    out, _ = losses.actor_critic_gradients(params, batch.clone(), estimator, loss, cfg)
     ours = [p.grad.clone() for p in model.parameters()]
     reference = _a2c_loss_by_hand(model, batch, cfg)
     assert losses.total(out).item() == pytest.approx(reference.item(), rel=1e-5)
@@ -171,7 +173,7 @@ def test_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
     scale = min(1.0, cfg.max_grad_norm / (unclipped.norm().item() + 1e-6))
     for g, p in zip(ours, model.parameters(), strict=True):
         torch.testing.assert_close(g, p.grad * scale, rtol=1e-4, atol=1e-6)
-    a3c.update(model, batch.clone(), cfg, estimator, a3c.make_loss(model, cfg))
+    losses.actor_critic_gradients(params, batch.clone(), estimator, loss, cfg)
     for g, p in zip(ours, model.parameters(), strict=True):
         torch.testing.assert_close(g, p.grad)
 

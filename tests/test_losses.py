@@ -332,6 +332,30 @@ def test_a_loss_sum_runs_each_actor_once_with_the_gradients_of_separate_terms():
         torch.testing.assert_close(a, b, rtol=0, atol=1e-7)
 
 
+def test_terms_share_a_pass_only_when_given_it_and_a_term_without_passes_still_composes():
+    actor, critic, td = _actor_critic_batch()
+    calls = LayerCalls(next(actor.parameters()))
+    passes = losses.Passes(td)
+    with calls:
+        gradient = losses.PolicyGradient(actor)(td, passes=passes)
+        entropy = losses.Entropy(actor)(td, passes=passes)
+    assert calls.count == 1, "two terms given one Passes run the actor once"
+    alone = losses.PolicyGradient(actor)(td)["loss_policy"]
+    torch.testing.assert_close(gradient["loss_policy"], alone, rtol=0, atol=0)
+
+    class MeanAction(losses.LossTerm):
+        name = "mean_action"
+
+        def forward(self, batch):
+            return self._out(batch["action"].float().mean())
+
+    out = (losses.Entropy(actor) + 2.0 * MeanAction())(td)
+    assert out["loss_mean_action"].item() == pytest.approx(2 * td["action"].float().mean().item())
+    torch.testing.assert_close(out["loss_entropy"], entropy["loss_entropy"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="another batch"):
+        losses.Entropy(actor)(td.clone(), passes=passes)
+
+
 def test_target_network_is_frozen_and_updates():
     torch.manual_seed(0)
     online = nn.Linear(3, 2)
