@@ -479,6 +479,31 @@ class RolloutCollector:
         )
         return batch.to(self.device)
 
+    def first_returns(self) -> torch.Tensor:
+        """Each env's first-episode return (``episode_reward`` at its first ``done``; where
+        none ends within the ``T`` steps, the return so far), ``[num_envs]`` float64: what
+        ``rollout(last=True)`` shows, with the same steps, resets and RNG draws, and no step
+        stored. The collector is spent."""
+        root, env = self._root, self.env
+        returns = torch.full(self._traj_ids.shape, torch.nan, dtype=torch.float64)
+        with torch.no_grad(), set_exploration_type(self.exploration_type):
+            for t in range(self.steps):
+                step = env.step_tensors(self._policy(root)["action"].to(env.device))
+                done = step["done"].reshape(-1).cpu()
+                if t == self.steps - 1:
+                    done = torch.ones_like(done)
+                first = done & returns.isnan()
+                if bool(first.any()):
+                    returns[first] = step["episode_reward"].reshape(-1).cpu()[first].double()
+                if t == self.steps - 1:
+                    break
+                if bool(done.any()):
+                    root = env.reset_tensors(done.nonzero().reshape(-1).numpy())
+                else:
+                    root = {key: step[key] for key in self._carried}
+        self._root = root
+        return returns
+
     def __iter__(self) -> Iterator[TensorDictBase]:
         while self.total_frames < 0 or self.frames < self.total_frames:
             batch = self.rollout()

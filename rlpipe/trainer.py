@@ -58,8 +58,9 @@ def evaluate(
     ``env`` holds a batch of envs, and each rollout counts each env's first episode; rollouts
     are repeated until ``episodes`` returns are in (default: one rollout, one episode per env).
     Episodes still running after ``max_steps`` count with their return so far. Where the env
-    steps on plain tensors the rollout is a ``RolloutCollector``'s (the same values as TorchRL's
-    ``env.rollout``, several times faster); ``tensor_path=False`` takes TorchRL's.
+    steps on plain tensors the returns are a ``RolloutCollector``'s ``first_returns()`` (the
+    same values as TorchRL's ``env.rollout``, several times faster, no step stored);
+    ``tensor_path=False`` takes TorchRL's rollout.
     """
     wanted = env.batch_size.numel() if episodes is None else episodes
     found: list[torch.Tensor] = []
@@ -67,17 +68,18 @@ def evaluate(
     while sum(len(e) for e in found) < wanted:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             if fast:
-                rollout = RolloutCollector(
+                collector = RolloutCollector(
                     env,
                     policy,
                     frames_per_batch=env.batch_size.numel() * max_steps,
                     exploration_type=ExplorationType.DETERMINISTIC,
                     device=_device_of(policy),
-                ).rollout(last=True)
-            else:
-                rollout = env.rollout(
-                    max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
                 )
+                found.append(collector.first_returns().reshape(-1))
+                continue
+            rollout = env.rollout(
+                max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
+            )
         done = rollout["next", "done"].squeeze(-1)
         returns = rollout["next", "episode_reward"].squeeze(-1)
         first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
