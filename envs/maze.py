@@ -26,6 +26,7 @@ from envs._batched import done_spec, reward_spec, transition
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 DEFAULT_LAYOUT = "...G\n.#.P\n...."
 """The chapter's 3x4 maze: wall at (2,2), pit at (4,2), goal at (4,3)."""
@@ -343,8 +344,6 @@ class MazeModel:
         import matplotlib.pyplot as plt
         from matplotlib.figure import Figure
 
-        from envs.render import figure_to_array
-
         figure = Figure(figsize=(width / 100, height / 100), dpi=100)
         ax = figure.add_subplot()
         if values is not None:
@@ -370,7 +369,7 @@ class MazeModel:
                 [x - 1], [self.height - y], s=500, color="tab:blue", alpha=0.45, edgecolors="white"
             )
         figure.tight_layout()
-        image = figure_to_array(figure)
+        image = _figure_to_array(figure)
         return image[:height, :width]
 
     def _kind_grid(self) -> list[list[str]]:
@@ -500,3 +499,12 @@ class MazeEnv(EnvBase):
     def render_text(self, index: int = 0) -> str:
         """The layout with ``A`` where environment ``index`` of the batch stands."""
         return self.model.render_text(agent=self.cell(index))
+
+
+def _figure_to_array(figure: Figure) -> np.ndarray:
+    """A matplotlib figure rasterised to RGB ``[height, width, 3]`` (uint8)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(figure)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba(), dtype=np.uint8)[..., :3].copy()

@@ -10,7 +10,8 @@ is none, ``envs.gl.RenderingUnavailable`` says what to install.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+import weakref
+from typing import Any
 
 import numpy as np
 from torchrl.envs import EnvBase, TransformedEnv
@@ -19,9 +20,6 @@ from envs.gl import RenderingUnavailable, require_backend
 from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.maze import MazeEnv
 from envs.mujoco_cartpole import MujocoCartpoleEnv
-
-if TYPE_CHECKING:
-    from matplotlib.figure import Figure
 
 HEIGHT, WIDTH = 240, 320
 
@@ -116,8 +114,13 @@ class _MujocoScene:
         return np.flipud(self.pixels).copy()
 
 
+_SCENES: weakref.WeakKeyDictionary[MujocoCartpoleEnv, dict[tuple[int, int], _MujocoScene]]
+_SCENES = weakref.WeakKeyDictionary()
+"""Each env's off-screen scenes by frame size, made on its first frame, gone with the env."""
+
+
 def _mujoco_frame(env: MujocoCartpoleEnv, index: int, height: int, width: int) -> np.ndarray:
-    cache: dict[tuple[int, int], _MujocoScene] = env.__dict__.setdefault("_scenes", {})
+    cache = _SCENES.setdefault(env, {})
     if (height, width) not in cache:
         cache[height, width] = _MujocoScene(env.mj_model, height, width)
     return cache[height, width].render(*env.physics_state(index))
@@ -152,12 +155,3 @@ def cartpole_v1_frame(
         fill=(129, 132, 203),
     )
     return np.asarray(image, dtype=np.uint8).copy()
-
-
-def figure_to_array(figure: Figure) -> np.ndarray:
-    """A matplotlib figure rasterised to RGB ``[height, width, 3]`` (uint8)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    canvas = FigureCanvasAgg(figure)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba(), dtype=np.uint8)[..., :3].copy()

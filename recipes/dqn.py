@@ -242,7 +242,7 @@ def main(cfg: Options) -> dict[str, Any]:
                     with trainer.time("update"):
                         for _ in range(cfg.updates_per_batch):
                             out = gradient_step(buffer, loss, qnet, optimizer, cfg)
-                            target.update()
+                            target.update(qnet)
                             updates += 1
                 stats = {
                     "train/epsilon": exploration.eps.item(),

@@ -427,10 +427,12 @@ class ValueLoss(LossTerm):
 
 
 class TargetNetwork(nn.Module):
-    """A frozen copy of a network (DQN's target): no gradients, updated only by ``update()``.
+    """A frozen copy of a network (DQN's target): no gradients, updated only by
+    ``update(online)``.
 
-    ``update()`` copies the online weights every ``period`` calls (hard, Mnih et al. 2015), or,
-    with ``tau``, moves softly: ``theta' <- tau theta + (1 - tau) theta'`` every call (Polyak).
+    ``update(online)`` copies the online network's weights every ``period`` calls (hard, Mnih
+    et al. 2015), or, with ``tau``, moves softly: ``theta' <- tau theta + (1 - tau) theta'``
+    every call (Polyak). The copy is its only module: the online network is the caller's.
     """
 
     calls: torch.Tensor
@@ -441,7 +443,6 @@ class TargetNetwork(nn.Module):
             raise ValueError(f"period must be >= 1, got {period}")
         if tau is not None and not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
-        self.online = [online]  # in a list, so that it is not registered as a submodule twice
         self.network = copy.deepcopy(online).requires_grad_(False)
         self.period, self.tau = period, tau
         self.register_buffer("calls", torch.zeros((), dtype=torch.int64))
@@ -451,17 +452,17 @@ class TargetNetwork(nn.Module):
             return self.network(batch)
 
     @torch.no_grad()
-    def update(self) -> None:
+    def update(self, online: nn.Module) -> None:
         """Count a call (``calls``, a buffer, so checkpoints keep the hard update's phase) and
-        update the copy when due."""
+        update the copy from ``online`` (the network it was made from) when due."""
         self.calls.add_(1)
-        online = self.online[0].state_dict()
+        weights = online.state_dict()
         if self.tau is not None:
             for key, value in self.network.state_dict().items():
                 if value.dtype.is_floating_point:
-                    value.lerp_(online[key], self.tau)
+                    value.lerp_(weights[key], self.tau)
         elif int(self.calls) % self.period == 0:
-            self.network.load_state_dict(online)
+            self.network.load_state_dict(weights)
 
 
 _TD_TARGETS = ("q_learning", "double", "sarsa")

@@ -333,7 +333,7 @@ def test_a_loss_sum_runs_each_actor_once_with_the_gradients_of_separate_terms():
 
 
 def test_terms_share_a_pass_only_when_given_it_and_a_term_without_passes_still_composes():
-    actor, critic, td = _actor_critic_batch()
+    actor, _, td = _actor_critic_batch()
     calls = LayerCalls(next(actor.parameters()))
     passes = losses.Passes(td)
     with calls:
@@ -364,11 +364,11 @@ def test_target_network_is_frozen_and_updates():
     start = online.weight.detach().clone()
     with torch.no_grad():
         online.weight.add_(1.0)
-    hard.update()
+    hard.update(online)
     assert torch.equal(hard.network.weight, start)
-    hard.update()
+    hard.update(online)
     assert torch.equal(hard.network.weight, online.weight)
-    soft.update()
+    soft.update(online)
     assert torch.allclose(soft.network.weight, start + 0.25)
     assert not any(p.requires_grad for p in hard.parameters())
     with pytest.raises(ValueError, match="tau must be in"):
@@ -453,12 +453,12 @@ def test_td_loss_reports_per_sample_errors_and_leaves_the_batch_alone():
 def test_target_network_keeps_its_update_phase_through_a_checkpoint():
     online = nn.Linear(3, 2)
     target = losses.TargetNetwork(online, period=2)
-    target.update()
+    target.update(online)
     restored = losses.TargetNetwork(online, period=2)
     restored.load_state_dict(target.state_dict())
     with torch.no_grad():
         online.weight.add_(1.0)
-    restored.update()
+    restored.update(online)
     assert int(restored.calls) == 2
     assert torch.equal(restored.network.weight, online.weight)
 
