@@ -101,11 +101,6 @@ class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOp
     frames)."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
-    updates_per_batch: int = 1
-    """Each worker batch is split along its envs into this many parts, one update each, in
-    turn: a worker steps more envs per call, which costs less per frame, with the same frames
-    per update. A hogwild worker computes every part's gradient at the weights it collected
-    with, as that many workers would. It must divide --envs-per-worker."""
     reward_scale: float = 0.1
     """Rewards are multiplied by this before the returns are formed (logged returns are
     unscaled)."""
@@ -160,12 +155,7 @@ def check(cfg: Options) -> None:
     check_cooldown(cfg)
     check_range("lr_at_goal", cfg.lr_at_goal, low=0.0, high=1.0, low_open=True)
     check_range("eps", cfg.eps, low=0.0, low_open=True)
-    check_positive(cfg, "workers", "envs_per_worker", "t_max", "updates_per_batch")
-    if cfg.envs_per_worker % cfg.updates_per_batch:
-        raise OptionError(
-            f"--updates-per-batch {cfg.updates_per_batch} must divide --envs-per-worker "
-            f"{cfg.envs_per_worker}"
-        )
+    check_positive(cfg, "workers", "envs_per_worker", "t_max")
     if cfg.max_restarts < 0:
         raise OptionError(f"--max-restarts must be >= 0, got {cfg.max_restarts}")
 
@@ -260,14 +250,13 @@ def hogwild_worker(
             for local_param, global_param in zip(local_params, global_params, strict=True):
                 local_param.copy_(global_param)
         batch = next(batches)
-        for part_batch in batch.chunk(cfg.updates_per_batch, 0):
-            losses.actor_critic_gradients(local_params, part_batch, estimator, loss, cfg)
-            for global_param, local_param in zip(global_params, local_params, strict=True):
-                global_param.grad = local_param.grad
-            set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)))
-            optimizer.step()
-            shared.counts[rank, 1] += 1
-            shared.counts[rank, 0] += part_batch.numel()
+        losses.actor_critic_gradients(local_params, batch, estimator, loss, cfg)
+        for global_param, local_param in zip(global_params, local_params, strict=True):
+            global_param.grad = local_param.grad
+        set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)))
+        optimizer.step()
+        shared.counts[rank, 1] += 1
+        shared.counts[rank, 0] += batch.numel()
         returns = finished_returns(batch)
         if returns:
             shared.returns[rank] = sum(returns) / len(returns)
@@ -348,42 +337,26 @@ def _collect(
         frames_per_batch=frames_per_batch,
         total_frames=whole_batches(trainer.remaining, frames_per_batch),
     ) as collector:
-        for whole in trainer.timed(collector, "wait"):
-            for batch in whole.chunk(cfg.updates_per_batch, 0):
-                _learn(cfg, model, params, optimizer, trainer, batch, estimator, loss, collector)
-
-
-def _learn(
-    cfg: Options,
-    model: ActorCritic,
-    params: list[torch.nn.Parameter],
-    optimizer: torch.optim.Optimizer,
-    trainer: Trainer,
-    batch: TensorDictBase,
-    estimator: NStepEstimator,
-    loss: losses.LossSum,
-    collector: Any,
-) -> None:
-    """The learner's update on one batch (collector mode), and its log entries."""
-    with trainer.time("update"):
-        versions = batch["policy_version"]
-        out, grad_norm = losses.actor_critic_gradients(params, batch, estimator, loss, cfg)
-        reached = trainer.goal_frames is not None
-        set_lr(optimizer, scheduled_lr(cfg, trainer.frames, reached))
-        optimizer.step()
-        model.version.fill_(trainer.updates + 1)
-        if cfg.weight_sync == "push":
-            collector.update_policy_weights_()
-    metrics = None
-    if trainer.log_due:
-        metrics = {
-            **losses.metrics(out),
-            "train/staleness": (trainer.updates - versions.double()).mean().item(),
-            "train/batch_policy_version": versions.double().mean().item(),
-            "train/grad_norm": float(grad_norm),
-            "train/lr": optimizer.param_groups[0]["lr"],
-        }
-    trainer.step(batch, metrics, updates=1)
+        for batch in trainer.timed(collector, "wait"):
+            with trainer.time("update"):
+                versions = batch["policy_version"]
+                out, grad_norm = losses.actor_critic_gradients(params, batch, estimator, loss, cfg)
+                reached = trainer.goal_frames is not None
+                set_lr(optimizer, scheduled_lr(cfg, trainer.frames, reached))
+                optimizer.step()
+                model.version.fill_(trainer.updates + 1)
+                if cfg.weight_sync == "push":
+                    collector.update_policy_weights_()
+            metrics = None
+            if trainer.log_due:
+                metrics = {
+                    **losses.metrics(out),
+                    "train/staleness": (trainer.updates - versions.double()).mean().item(),
+                    "train/batch_policy_version": versions.double().mean().item(),
+                    "train/grad_norm": float(grad_norm),
+                    "train/lr": optimizer.param_groups[0]["lr"],
+                }
+            trainer.step(batch, metrics, updates=1)
 
 
 def _run_hogwild(

@@ -84,17 +84,6 @@ def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
     assert all(changed)
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_updates_per_batch_splits_each_worker_batch_into_updates_of_its_parts(mode, tmp_path):
-    """8 envs x 8 steps a worker batch, in 2 parts: one update per 32 frames, as with 4 envs."""
-    options = {**TINY, "envs_per_worker": 8, "updates_per_batch": 2, "eval_every": 10**6}
-    summary = a3c.main(a3c.Options(mode=mode, log_dir=tmp_path, **options))
-    assert summary["frames"] >= 1024
-    assert summary["updates"] == summary["frames"] // 32
-    with pytest.raises(OptionError, match="--updates-per-batch 3 must divide --envs-per-worker 8"):
-        a3c.check(a3c.Options(**{**options, "updates_per_batch": 3}))
-
-
 def test_collector_workers_receive_new_weights(tmp_path):
     a3c.main(a3c.Options(mode="collector", log_dir=tmp_path, **{**TINY, "total_frames": 4096}))
     versions = logged_values(tmp_path)["train/batch_policy_version"]
