@@ -398,6 +398,7 @@ RLPIPE_METHODS = (
     "mujoco backend RolloutCollector",
     "A3C worker Collector",
     "A3C worker RolloutCollector",
+    "gymnasium make_vec",
 )
 """The methods whose speed comes from envs/ and rlpipe/, measured at ``--baseline`` too (a
 revision before a939cfe has no RolloutCollector: pick a later one)."""

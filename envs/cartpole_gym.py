@@ -18,7 +18,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium.vector.utils import batch_space
 
 from envs.cartpole import DMC_TASKS
@@ -42,11 +41,11 @@ def _spaces(env: MujocoCartpoleEnv) -> tuple[gym.spaces.Box, gym.Space[Any]]:
     return observation, action
 
 
-def _action_tensor(env: MujocoCartpoleEnv, action: Any, num_envs: int) -> torch.Tensor:
-    """A batch of gymnasium actions as the tensor ``step_tensors`` takes."""
-    if env._levels is None:
-        return torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(num_envs, 1)
-    return torch.as_tensor(np.asarray(action, dtype=np.int64)).reshape(num_envs)
+def _action_array(env: MujocoCartpoleEnv, action: Any, num_envs: int) -> np.ndarray:
+    """A batch of gymnasium actions as ``step_arrays`` takes them, with the dtype
+    ``envs.make_env``'s action spec has (float32 forces, int64 levels)."""
+    dtype = np.float32 if env._levels is None else np.int64
+    return np.asarray(action, dtype=dtype).reshape(num_envs, 1)
 
 
 def _check_render_mode(render_mode: str | None) -> None:
@@ -90,13 +89,11 @@ class CartpoleGymEnv(gym.Env[np.ndarray, Any]):
         super().reset(seed=seed)
         if seed is not None:
             self._env._set_seed(seed)
-        out = self._env.reset_tensors(np.arange(1))
-        return out["observation"][0].numpy(), {}
+        return self._env.reset_arrays(np.arange(1))[0], {}
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        out = self._env.step_tensors(_action_tensor(self._env, action, 1))
-        truncated = bool(out["truncated"][0, 0])
-        return out["observation"][0].numpy(), float(out["reward"][0, 0]), False, truncated, {}
+        observation, reward, truncated = self._env.step_arrays(_action_array(self._env, action, 1))
+        return observation[0], float(reward[0]), False, bool(truncated[0]), {}
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
@@ -152,21 +149,20 @@ class CartpoleVectorEnv(gym.vector.VectorEnv[np.ndarray, Any, Any]):
         super().reset(seed=seed)
         if seed is not None:
             self._env._set_seed(seed)
-        out = self._env.reset_tensors(np.arange(self.num_envs))
+        observation = self._env.reset_arrays(np.arange(self.num_envs))
         self._ended[:] = False
-        return out["observation"].numpy(), {}
+        return observation, {}
 
     def step(
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        out = self._env.step_tensors(_action_tensor(self._env, actions, self.num_envs))
-        observation = out["observation"].numpy().copy()
-        reward = out["reward"][:, 0].numpy().astype(np.float64)
-        truncated = out["truncated"][:, 0].numpy().copy()
+        action = _action_array(self._env, actions, self.num_envs)
+        observation, reward32, truncated = self._env.step_arrays(action)
+        reward = reward32.astype(np.float64)
         terminated = np.zeros(self.num_envs, dtype=bool)
         if self._ended.any():
             ids = np.flatnonzero(self._ended)
-            first = self._env.reset_tensors(ids)["observation"].numpy()
+            first = self._env.reset_arrays(ids)
             observation[ids], reward[ids], truncated[ids] = first[ids], 0.0, False
         self._ended = terminated | truncated
         return observation, reward, terminated, truncated, {}

@@ -196,11 +196,16 @@ class MujocoCartpoleEnv(TensorStepEnv):
         small_velocity = (1 + _gaussian_tolerance(pole_velocity, margin=5)) / 2
         return np.asarray(upright * small_control * small_velocity * centered)
 
-    def _observation(self) -> dict[str, torch.Tensor]:
+    def _state(self) -> np.ndarray:
+        """``[N, 5]`` float64: cart position, pole angle cosine and sine, cart and pole velocity."""
         state = np.empty((self.batch_size[0], 5))
         state[:, 0] = self._qpos[:, 0]
         state[:, 1:3] = self._xmat[:, self._pole, _XMAT_POLE]
         state[:, 3:] = self._qvel
+        return state
+
+    def _observation(self) -> dict[str, torch.Tensor]:
+        state = self._state()
         return {
             "position": self._tensor(state[:, :3]),
             "velocity": self._tensor(state[:, 3:]),
@@ -214,18 +219,22 @@ class MujocoCartpoleEnv(TensorStepEnv):
         tensor = torch.from_numpy(array)
         return tensor if self._on_cpu else tensor.to(self.device)
 
-    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
+    def _reset_physics(self, ids: np.ndarray) -> None:
         if len(ids):
             self._batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
             self._qpos[ids], self._qvel[ids] = self._initial_state(len(ids))
             self._batch.forward(ids)
             self._steps[ids] = 0
             self._returns[ids] = 0.0
+
+    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
+        self._reset_physics(ids)
         return self._observation()
 
-    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        action_array = action.detach().reshape(self.batch_size[0], 1).cpu().numpy()
-        self._ctrl[:] = action_array if self._levels is None else self._levels[action_array]
+    def _advance(self, action: np.ndarray) -> np.ndarray:
+        """Apply ``action`` (``[N, 1]``: forces, or level indices) for ``action_repeat`` control
+        steps; count the step and its reward. The step's reward, ``[N]`` float64."""
+        self._ctrl[:] = action if self._levels is None else self._levels[action]
         substeps = self._substeps
         for k in range(self.action_repeat):
             self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
@@ -236,6 +245,10 @@ class MujocoCartpoleEnv(TensorStepEnv):
         # In place: ``self._steps += 1`` would go through nn.Module.__setattr__ on every step.
         np.add(self._steps, 1, out=self._steps)
         np.add(self._returns, reward, out=self._returns)
+        return reward
+
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        reward = self._advance(action.detach().reshape(self.batch_size[0], 1).cpu().numpy())
         truncated = self._tensor(self._steps[:, None] >= self.time_limit_steps)
         return {
             **self._observation(),
@@ -244,6 +257,20 @@ class MujocoCartpoleEnv(TensorStepEnv):
             "terminated": torch.zeros_like(truncated),
             "truncated": truncated.clone(),
         }
+
+    def step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``step_tensors`` on NumPy arrays, for gymnasium (``envs.CartpoleVectorEnv``): the
+        new float32 ``observation`` ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated``
+        ``[N]``, the values ``step_tensors`` gives, in new arrays. ``action``: ``[N]`` or
+        ``[N, 1]``, float forces or (with ``discrete_actions``) integer levels."""
+        reward = self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
+        truncated = self._steps >= self.time_limit_steps
+        return self._state().astype(np.float32), reward.astype(np.float32), truncated
+
+    def reset_arrays(self, ids: np.ndarray) -> np.ndarray:
+        """Reset envs ``ids``; every env's float32 ``observation`` ``[N, 5]``, a new array."""
+        self._reset_physics(ids)
+        return self._state().astype(np.float32)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
