@@ -2,16 +2,21 @@
 
 Trains ``stable_baselines3.PPO("MlpPolicy", ...)`` with its default hyperparameters on
 ``rlpipe/cartpole-<task>-v0`` (``--num-envs`` copies in SB3's ``DummyVecEnv``, as ``make_vec_env``
-builds them), one run per seed, each in a process of its own (``--parallel`` at once). Every
-``--eval-every`` steps a callback evaluates the deterministic policy on ``--eval-episodes``
-fresh episodes of the same id (``evaluate_policy``); a seed reaches the goal when an evaluation's
-mean return is at least ``--goal`` (950 for the balance tasks, the goal of rlpipe's own
-recipes). Writes ``results/gym-learner-<task>.md`` (a row per seed, and reached / run) and
+builds them), or with ``--backend dm_control`` on dm-control itself through shimmy
+(``dm_control/cartpole-<task>-v0``, its dict observation flattened to the same 5 floats, the
+action repeated ``--action-repeat`` times with the rewards summed), one run per seed, each in a
+process of its own (``--parallel`` at once). Every ``--eval-every`` steps a callback evaluates
+the deterministic policy on ``--eval-episodes`` fresh episodes of the same env
+(``evaluate_policy``); a seed reaches the goal when an evaluation's mean return is at least
+``--goal`` (950 for the balance tasks, the goal of rlpipe's own recipes). Writes
+``results/gym-learner-<task>[-dm_control].md`` (a row per seed, and reached / run) and
 ``.json`` (every evaluation).
 
-Stable-Baselines3 is not a dependency of rlpipe: ``pip install stable-baselines3`` first.
+Stable-Baselines3 is not a dependency of rlpipe: ``pip install stable-baselines3`` first (and
+``pip install --no-deps shimmy`` for ``--backend dm_control``).
 
     python benchmarks/gym_learner.py --seeds 0 1 2 3 4
+    python benchmarks/gym_learner.py --seeds 0 1 2 3 4 --backend dm_control
     python benchmarks/gym_learner.py --task swingup --goal 800 --total-steps 1000000
 """
 
@@ -25,8 +30,10 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import gymnasium as gym
+import numpy as np
 import tyro
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -38,6 +45,8 @@ class Options:
     """One run per seed."""
     task: str = "balance"
     """The cart-pole task: balance, balance_sparse, swingup or swingup_sparse."""
+    backend: Literal["rlpipe", "dm_control"] = "rlpipe"
+    """rlpipe's id, or dm-control's own env through shimmy."""
     goal: float = 950.0
     """Mean evaluation return a seed must reach."""
     total_steps: int = 300_000
@@ -56,6 +65,36 @@ class Options:
     """Where the table and the JSON file are written."""
 
 
+class ActionRepeat(gym.Wrapper[Any, Any, Any, Any]):
+    """Each step applies the action ``repeat`` times and returns the summed reward."""
+
+    def __init__(self, env: gym.Env[Any, Any], repeat: int) -> None:
+        super().__init__(env)
+        self.repeat = repeat
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        total = 0.0
+        for _ in range(self.repeat):
+            observation, reward, terminated, truncated, info = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return observation, total, terminated, truncated, info
+
+
+def dm_control_env(task: str, action_repeat: int) -> gym.Env[Any, Any]:
+    """dm-control's cart-pole through shimmy, observations flattened (position, velocity)."""
+    import shimmy
+
+    gym.register_envs(shimmy)
+    env = gym.make(f"dm_control/cartpole-{task}-v0")
+    env = gym.wrappers.FlattenObservation(env)
+    env = gym.wrappers.TransformObservation(
+        env, lambda o: o.astype(np.float32), env.observation_space
+    )
+    return ActionRepeat(env, action_repeat)
+
+
 def run_seed(cfg: Options, seed: int) -> dict[str, Any]:
     """Train one seed; its evaluations and when (steps, seconds) it reached the goal."""
     import torch
@@ -68,8 +107,10 @@ def run_seed(cfg: Options, seed: int) -> dict[str, Any]:
 
     import envs
 
-    env_id = envs.GYM_IDS[cfg.task]
+    env_id: Any = envs.GYM_IDS[cfg.task]
     kwargs = {"action_repeat": cfg.action_repeat}
+    if cfg.backend == "dm_control":
+        env_id, kwargs = dm_control_env, {"task": cfg.task, **kwargs}
     start = time.perf_counter()
     train = make_vec_env(env_id, n_envs=cfg.num_envs, seed=seed, env_kwargs=kwargs)
     evaluation = make_vec_env(env_id, n_envs=1, seed=seed + 10_000, env_kwargs=kwargs)
@@ -128,8 +169,11 @@ def write(cfg: Options, runs: list[dict[str, Any]]) -> str:
 
     reached = [r for r in runs if r["reached"]]
     command = "python benchmarks/gym_learner.py " + " ".join(sys.argv[1:])
+    name = f"rlpipe/cartpole-{cfg.task}-v0"
+    if cfg.backend == "dm_control":
+        name = f"dm_control/cartpole-{cfg.task}-v0 (shimmy)"
     lines = [
-        f"# Stable-Baselines3 PPO on rlpipe/cartpole-{cfg.task}-v0",
+        f"# Stable-Baselines3 PPO on {name}",
         "",
         f"`{command.strip()}`; stable-baselines3 {stable_baselines3.__version__}, PPO's default "
         f"hyperparameters, {cfg.num_envs} envs, action_repeat={cfg.action_repeat}, evaluation "
@@ -155,7 +199,8 @@ def write(cfg: Options, runs: list[dict[str, Any]]) -> str:
     ]
     table = "\n".join(lines) + "\n"
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
-    stem = cfg.out_dir / f"gym-learner-{cfg.task}"
+    suffix = "" if cfg.backend == "rlpipe" else f"-{cfg.backend}"
+    stem = cfg.out_dir / f"gym-learner-{cfg.task}{suffix}"
     stem.with_suffix(".md").write_text(table)
     meta = {**asdict(cfg), "out_dir": str(cfg.out_dir), "command": command.strip()}
     stem.with_suffix(".json").write_text(json.dumps({"meta": meta, "runs": runs}, indent=2))

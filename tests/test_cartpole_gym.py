@@ -94,6 +94,40 @@ def test_the_vector_env_steps_the_batch_and_resets_on_the_next_step():
     vector.close()
 
 
+def test_the_vector_env_steps_as_gymnasiums_own_sync_vector_env_over_the_single_envs():
+    """gymnasium has no checker for vector envs; its own ``SyncVectorEnv`` over the registered
+    single envs is the reference: from the same physics states, the same actions give the same
+    observations, rewards and flags, through an episode's end and the next-step autoreset."""
+    n, kwargs = 3, {"action_repeat": 20, "discrete_actions": 5}
+    ours = gym.make_vec(
+        envs.GYM_IDS["swingup"], num_envs=n, vectorization_mode="vector_entry_point", **kwargs
+    )
+    sync = gym.make_vec(envs.GYM_IDS["swingup"], num_envs=n, vectorization_mode="sync", **kwargs)
+    assert isinstance(sync, gym.vector.SyncVectorEnv)
+    assert sync.metadata["autoreset_mode"] == ours.metadata["autoreset_mode"]
+    assert (sync.single_observation_space, sync.single_action_space) == (
+        ours.single_observation_space,
+        ours.single_action_space,
+    )
+    ours.reset(seed=1)
+    sync.reset(seed=2)
+    batch = ours.unwrapped._env
+    for i, single in enumerate(sync.envs):
+        single.unwrapped._env.set_physics_state(0, *batch.physics_state(i))
+    rng = np.random.default_rng(0)
+    episode = 1000 // kwargs["action_repeat"]
+    for t in range(episode + 1):
+        actions = rng.integers(0, 5, size=n)
+        got, want = ours.step(actions), sync.step(actions)
+        for name, a, b in zip(("observation", "reward", "terminated", "truncated"), got, want):
+            if t < episode or name != "observation":
+                np.testing.assert_array_equal(a, b, err_msg=f"{name} at step {t}")
+        assert got[3].all() if t == episode - 1 else not got[3].any()
+    assert (got[1] == 0).all(), "the autoreset step returns reward 0"
+    ours.close()
+    sync.close()
+
+
 @pytest.mark.parametrize("vector", [False, True])
 def test_bad_options_are_named(vector):
     def build(**options):
