@@ -120,7 +120,7 @@ def test_the_vector_env_steps_as_gymnasiums_own_sync_vector_env_over_the_single_
     for t in range(episode + 1):
         actions = rng.integers(0, 5, size=n)
         got, want = ours.step(actions), sync.step(actions)
-        for name, a, b in zip(FIELDS, got, want, strict=True):
+        for name, a, b in zip(FIELDS, got[:4], want[:4], strict=True):
             if t < episode or name != "observation":
                 np.testing.assert_array_equal(a, b, err_msg=f"{name} at step {t}")
         assert got[3].all() if t == episode - 1 else not got[3].any()
