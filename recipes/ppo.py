@@ -38,16 +38,19 @@ from rlpipe.config import (
     ActorCriticOptions,
     CooldownOption,
     EnvOptions,
+    IntrinsicOptions,
     budget_help,
     check_actor_critic,
     check_cooldown,
     check_env_options,
+    check_intrinsic,
     make_envs,
     whole_batches,
     with_budget,
 )
 from rlpipe.estimators import gae, scale_rewards
-from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
+from rlpipe.models import fast_policy, make_critic, make_policy, observation_size
 from rlpipe.optim import set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import learning_rate
@@ -70,7 +73,12 @@ every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k; on cartpole
 
 @dataclass
 class Options(
-    CooldownOption, EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions
+    IntrinsicOptions,
+    CooldownOption,
+    EnvOptions,
+    CollectorBackendOptions,
+    RayWorkersOption,
+    ActorCriticOptions,
 ):
     env_action_repeat: ClassVar[dict[str, int]] = {"cartpole-swingup": 4}
     """On cartpole-swingup each action holds for 4 control steps (40 ms): seed 0 reached 850
@@ -136,6 +144,7 @@ def check(cfg: Options) -> None:
     check_range("beta", cfg.beta, low=0.0)
     check_literals(cfg, ("lr_schedule",))
     check_cooldown(cfg)
+    check_intrinsic(cfg)
 
 
 def lr_schedule(cfg: Options) -> str:
@@ -150,11 +159,20 @@ def scheduled_lr(cfg: Options, fraction: float) -> float:
     return learning_rate(lr_schedule(cfg), cfg.lr, fraction, cfg.lr_cooldown)
 
 
-def make_loss(actor: Any, critic: Any, cfg: Options) -> losses.LossSum:
+def make_loss(actor: Any, critic: Any, cfg: Options, model: nn.ModuleDict) -> losses.LossSum:
+    """PPO's loss; with ``--intrinsic rnd`` plus the intrinsic critic's regression and the
+    predictor's (``model["critic_int"]``, ``model["rnd"]``)."""
     common = {"value_coef": cfg.value_coef, "entropy_coef": cfg.entropy_coef}
     if cfg.variant == "clip":
-        return losses.ppo_clip(actor, critic, epsilon=cfg.epsilon, **common)
-    return losses.ppo_kl(actor, critic, beta=cfg.beta, target_kl=cfg.target_kl, **common)
+        loss = losses.ppo_clip(actor, critic, epsilon=cfg.epsilon, **common)
+    else:
+        loss = losses.ppo_kl(actor, critic, beta=cfg.beta, target_kl=cfg.target_kl, **common)
+    if cfg.intrinsic == "rnd":
+        value_int = losses.ValueLoss(
+            model["critic_int"], name="value_int", target_key="value_target_int"
+        )
+        loss = loss + cfg.value_coef * value_int + cfg.rnd_coef * losses.Distillation(model["rnd"])
+    return loss
 
 
 def main(cfg: Options) -> dict[str, Any]:
@@ -167,10 +185,20 @@ def main(cfg: Options) -> dict[str, Any]:
     env, eval_env = make_envs(cfg, cfg.num_envs)
     actor = make_policy(env, hidden=cfg.hidden, init=cfg.init)
     critic = make_critic(env, hidden=cfg.hidden, init=cfg.init)
-    model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    model = nn.ModuleDict({"actor": actor, "critic": critic})
+    if cfg.intrinsic == "rnd":
+        model["rnd"] = RND(observation_size(env), hidden=cfg.hidden, gamma=cfg.intrinsic_gamma)
+        model["critic_int"] = make_critic(env, hidden=cfg.hidden, init=cfg.init)
+    model = model.to(cfg.device)
+    trained = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(trained, lr=cfg.lr)
     advantage = gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)
-    loss = make_loss(actor, critic, cfg)
+    intrinsic_advantage = None
+    if cfg.intrinsic == "rnd":
+        intrinsic_advantage = gae(
+            gamma=cfg.intrinsic_gamma, lmbda=cfg.lmbda, critic=model["critic_int"]
+        )
+    loss = make_loss(actor, critic, cfg, model)
     trainer = Trainer(
         RECIPE,
         cfg,
@@ -192,7 +220,9 @@ def main(cfg: Options) -> dict[str, Any]:
                 fraction = trainer.frames / trainer.total_frames
                 set_lr(optimizer, scheduled_lr(cfg, fraction))
                 with trainer.time("update"):
-                    stats = update(batch, advantage, loss, model, optimizer, cfg)
+                    stats = update(
+                        batch, advantage, loss, model, optimizer, cfg, intrinsic_advantage
+                    )
                 stats["train/lr"] = optimizer.param_groups[0]["lr"]
                 trainer.step(batch, stats, updates=steps(cfg))
         collector.shutdown()
@@ -211,12 +241,18 @@ def update(
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
     cfg: Options,
+    intrinsic_advantage: Any = None,
 ) -> dict[str, float]:
-    """GAE on the batch, then ``epochs`` passes of minibatch steps, then the KL penalty's
-    adaptation (``--variant kl``); the last step's metrics."""
+    """GAE on the batch (with ``--intrinsic rnd`` plus the intrinsic advantage), then
+    ``epochs`` passes of minibatch steps, then the KL penalty's adaptation (``--variant kl``);
+    the last step's metrics."""
     scale_rewards(batch, cfg.reward_scale)
+    intrinsic: dict[str, float] = {}
     with torch.no_grad():
         advantage(batch)
+        if intrinsic_advantage is not None:
+            add_intrinsic_advantage(batch, model["rnd"], intrinsic_advantage, cfg.intrinsic_coef)
+            intrinsic["train/intrinsic_reward"] = batch.get(INTRINSIC_REWARD).mean().item()
     flat = batch.reshape(-1)
     if cfg.normalize_advantage:
         adv = flat.get("advantage")
@@ -229,7 +265,7 @@ def update(
             grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
     adapted = losses.adapt_penalties(loss, flat)
-    return {**losses.metrics(out), "train/grad_norm": float(grad_norm), **adapted}
+    return {**losses.metrics(out), "train/grad_norm": float(grad_norm), **adapted, **intrinsic}
 
 
 if __name__ == "__main__":

@@ -264,6 +264,28 @@ def check_cooldown(cfg: CooldownOption) -> None:
 
 
 @dataclass
+class IntrinsicOptions:
+    """An exploration bonus added to the advantage (``rlpipe.exploration``)."""
+
+    intrinsic: Literal["none", "rnd"] = "none"
+    """none, or rnd: random network distillation's novelty bonus (Burda et al. 2018), with its
+    own critic and non-episodic returns, and the predictor's regression in the loss."""
+    intrinsic_coef: float = 0.5
+    """Weight of the intrinsic advantage next to the extrinsic one (the paper's 1 to 2)."""
+    intrinsic_gamma: float = 0.99
+    """Discount of the intrinsic returns."""
+    rnd_coef: float = 1.0
+    """Weight of the predictor's regression in the loss."""
+
+
+def check_intrinsic(cfg: IntrinsicOptions) -> None:
+    check_literals(cfg, ("intrinsic",))
+    check_range("intrinsic_coef", cfg.intrinsic_coef, low=0.0)
+    check_range("intrinsic_gamma", cfg.intrinsic_gamma, low=0.0, high=1.0)
+    check_range("rnd_coef", cfg.rnd_coef, low=0.0)
+
+
+@dataclass
 class ActorCriticOptions(LearnerOptions):
     """An actor and a critic trained on one loss: the weights of its terms, gradient clipping."""
 

@@ -33,6 +33,7 @@ from torch import nn
 from torchrl.modules import QValueActor
 
 from rlpipe.estimators import scale_rewards
+from rlpipe.exploration import RND
 from rlpipe.models import categorical_network, tensor_network
 
 
@@ -413,17 +414,38 @@ class ValueLoss(LossTerm):
     """
 
     def __init__(
-        self, critic: TensorDictModuleBase, *, loss: str = "mse", name: str = "value"
+        self,
+        critic: TensorDictModuleBase,
+        *,
+        loss: str = "mse",
+        name: str = "value",
+        target_key: str = "value_target",
     ) -> None:
         super().__init__()
         if loss not in ("mse", "huber", "half_mse"):
             raise ValueError(f"loss must be 'mse', 'huber' or 'half_mse', got {loss!r}")
-        self.critic, self.loss, self.name = critic, loss, name
+        self.critic, self.loss, self.name, self.target_key = critic, loss, name, target_key
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         value = state_values(self.critic, batch)
-        target = batch.get("value_target").detach().reshape(value.shape)
+        target = batch.get(self.target_key).detach().reshape(value.shape)
         return self._out(_regression(value, target, self.loss, batch), value=value.mean())
+
+
+class Distillation(LossTerm):
+    """Random network distillation's predictor regression (Burda et al. 2018): the mean over
+    the batch of ``rnd.error(s')``, the predictor's squared error against the fixed random
+    target on each step's next observation. Its gradient reaches the predictor only; added to
+    a policy's loss it trains the novelty model the intrinsic reward reads
+    (``rlpipe.exploration.RND``)."""
+
+    def __init__(self, rnd: RND, *, name: str = "rnd") -> None:
+        super().__init__()
+        self.rnd, self.name = rnd, name
+
+    def forward(self, batch: TensorDictBase) -> TensorDict:
+        error = self.rnd.error(batch.get(("next", self.rnd.key)))
+        return self._out(error.mean())
 
 
 class TargetNetwork(nn.Module):

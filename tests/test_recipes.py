@@ -94,6 +94,8 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("a2c", {"reward_scale": -0.1}, r"--reward-scale must be in \(0, inf\), got -0.1"),
         ("a2c", {"init": "xavier"}, "--init must be one of default, orthogonal, got 'xavier'"),
         ("ppo", {"init": "zeros"}, "--init must be one of default, orthogonal, got 'zeros'"),
+        ("ppo", {"intrinsic": "icm"}, "--intrinsic must be one of none, rnd, got 'icm'"),
+        ("ppo", {"intrinsic_gamma": 1.2}, r"--intrinsic-gamma must be in \[0, 1\], got 1.2"),
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
@@ -246,6 +248,19 @@ def test_dqn_cools_its_learning_rate_down_when_asked(tmp_path):
     late = [v for frames, v in lrs if frames > cfg.total_frames * 0.5]
     assert early and set(early) == {cfg.lr}
     assert late and late == sorted(late, reverse=True) and late[-1] < 0.5 * cfg.lr
+
+
+def test_ppo_with_random_network_distillation_trains_the_predictor_and_logs_the_bonus(tmp_path):
+    ppo, cfg = tiny_options("ppo", tmp_path, env="cartpole-swingup_sparse", intrinsic="rnd")
+    summary = ppo.main(cfg)
+    keys = logged(cfg.log_dir)
+    assert {"loss/rnd", "loss/value_int", "train/intrinsic_reward"} <= set(keys)
+    assert all(v > 0 for _, v in keys["train/intrinsic_reward"])
+    saved = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=False)
+    model = saved["state"]["model"]
+    assert model["rnd.returns.count"].item() == summary["frames"]
+    assert model["rnd.observations.count"].item() == summary["frames"]
+    assert any(key.startswith("critic_int.") for key in model)
 
 
 def test_ppo_schedules_its_learning_rate_by_env(tmp_path):
