@@ -80,7 +80,16 @@ def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(
         throughput.main(throughput.Options(baseline="no-such-rev", sizes=[1], out_dir=tmp_path))
 
 
-BENCHMARKS = ["a3c", "distributed", "faults", "learning", "seeds", "throughput", "update"]
+BENCHMARKS = [
+    "a3c",
+    "distributed",
+    "faults",
+    "gym_learner",
+    "learning",
+    "seeds",
+    "throughput",
+    "update",
+]
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
@@ -96,6 +105,19 @@ def test_every_benchmark_starts(name, monkeypatch, capsys):
 def test_every_benchmark_is_listed():
     scripts = {p.stem for p in (ROOT / "benchmarks").glob("*.py") if not p.stem.startswith("_")}
     assert scripts == set(BENCHMARKS)
+
+
+def test_the_gym_learner_benchmark_names_the_library_it_needs(monkeypatch):
+    """Stable-Baselines3 is not a dependency: without it the benchmark says how to get it."""
+    spec = importlib.util.spec_from_file_location(
+        "bench_gym_learner", ROOT / "benchmarks" / "gym_learner.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "bench_gym_learner", module)
+    spec.loader.exec_module(module)
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    with pytest.raises(SystemExit, match="pip install stable-baselines3"):
+        module.main(module.Options(seeds=[0]))
 
 
 def load_faults():
