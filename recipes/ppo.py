@@ -61,6 +61,7 @@ RECIPE = "ppo"
 BUDGETS = {
     "cartpole-balance": 500_000,
     "cartpole-swingup": 800_000,
+    "cartpole-swingup_sparse": 1_500_000,
     "cartpole": 1_000_000,
     "CartPole-v1": 150_000,
     "maze": 50_000,
@@ -68,7 +69,8 @@ BUDGETS = {
 """Default --total-frames per env ("cartpole": the other cart-pole tasks). On cartpole-balance
 every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k; on cartpole-swingup 9 of
 10 reached 850 within 560k, and the cooldown of the learning rate starts at 600k
-(docs/experiments.md)."""
+(docs/experiments.md). cartpole-swingup_sparse: seed 0 with action repeat 4 was at 500-800
+from 840k frames on (docs/experiments.md)."""
 
 
 @dataclass
@@ -80,10 +82,14 @@ class Options(
     RayWorkersOption,
     ActorCriticOptions,
 ):
-    env_action_repeat: ClassVar[dict[str, int]] = {"cartpole-swingup": 4}
+    env_action_repeat: ClassVar[dict[str, int]] = {
+        "cartpole-swingup": 4,
+        "cartpole-swingup_sparse": 4,
+    }
     """On cartpole-swingup each action holds for 4 control steps (40 ms): seed 0 reached 850
     at 380k frames and held 852-859 to 1M; with 2 it was at 482 after 400k frames, with 1 at
-    205 after 440k (docs/experiments.md)."""
+    205 after 440k. On cartpole-swingup_sparse, seed 0 with 4 evaluated 500-800 from 840k
+    frames on; with 1, 5 seeds never passed 30 in 1M (docs/experiments.md)."""
 
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
