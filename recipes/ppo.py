@@ -165,9 +165,10 @@ def scheduled_lr(cfg: Options, fraction: float) -> float:
     return learning_rate(lr_schedule(cfg), cfg.lr, fraction, cfg.lr_cooldown)
 
 
-def make_loss(actor: Any, critic: Any, cfg: Options, model: nn.ModuleDict) -> losses.LossSum:
-    """PPO's loss; with ``--intrinsic rnd`` plus the intrinsic critic's regression and the
-    predictor's (``model["critic_int"]``, ``model["rnd"]``)."""
+def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
+    """PPO's loss on ``model["actor"]`` and ``model["critic"]``; with ``--intrinsic rnd`` plus
+    the regressions of ``model["critic_int"]`` and of ``model["rnd"]``'s predictor."""
+    actor, critic = model["actor"], model["critic"]
     common = {"value_coef": cfg.value_coef, "entropy_coef": cfg.entropy_coef}
     if cfg.variant == "clip":
         loss = losses.ppo_clip(actor, critic, epsilon=cfg.epsilon, **common)
@@ -204,7 +205,7 @@ def main(cfg: Options) -> dict[str, Any]:
         intrinsic_advantage = gae(
             gamma=cfg.intrinsic_gamma, lmbda=cfg.lmbda, critic=model["critic_int"]
         )
-    loss = make_loss(actor, critic, cfg, model)
+    loss = make_loss(model, cfg)
     trainer = Trainer(
         RECIPE,
         cfg,

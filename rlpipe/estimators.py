@@ -48,7 +48,8 @@ def returns_to_go(
     return torch.stack(returns, -2)
 
 
-def _check_gamma(gamma: float) -> None:
+def check_gamma(gamma: float) -> None:
+    """A ValueError unless the discount ``gamma`` is in [0, 1]."""
     if not 0.0 <= gamma <= 1.0:
         raise ValueError(f"gamma must be in [0, 1], got {gamma}")
 
@@ -71,7 +72,7 @@ class MonteCarloEstimator(TensorDictModuleBase):
         mask_key: str | None = None,
     ) -> None:
         super().__init__()
-        _check_gamma(gamma)
+        check_gamma(gamma)
         if isinstance(baseline, str) and baseline not in ("none", "mean"):
             raise ValueError(f"baseline must be 'none', 'mean' or a critic, got {baseline!r}")
         self.gamma = gamma
@@ -106,7 +107,7 @@ class NStepEstimator(TensorDictModuleBase):
 
     def __init__(self, *, gamma: float, critic: TensorDictModuleBase) -> None:
         super().__init__()
-        _check_gamma(gamma)
+        check_gamma(gamma)
         self.gamma = gamma
         self.critic = critic
         self.in_keys = [("next", "reward"), ("next", "done"), ("next", "terminated")]
@@ -138,13 +139,13 @@ class NStepEstimator(TensorDictModuleBase):
 
 def td0(*, gamma: float, critic: TensorDictModuleBase) -> TD0Estimator:
     """TorchRL's TD(0): ``target = r + gamma (1 - terminated) V(s')``, advantage target - V."""
-    _check_gamma(gamma)
+    check_gamma(gamma)
     return TD0Estimator(gamma=gamma, value_network=critic)
 
 
 def gae(*, gamma: float, lmbda: float, critic: TensorDictModuleBase) -> GAE:
     """TorchRL's GAE (Schulman et al. 2016): ``A_t = sum_l (gamma lmbda)^l delta_{t+l}``."""
-    _check_gamma(gamma)
+    check_gamma(gamma)
     if not 0.0 <= lmbda <= 1.0:
         raise ValueError(f"lmbda must be in [0, 1], got {lmbda}")
     return GAE(gamma=gamma, lmbda=lmbda, value_network=critic, average_gae=False)

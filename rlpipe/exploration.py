@@ -23,9 +23,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.modules import MLP
 
-from rlpipe.models import Hidden
+from rlpipe.estimators import check_gamma
+from rlpipe.models import Hidden, mlp
 
 INTRINSIC_REWARD = ("next", "intrinsic_reward")
 """Where ``RND.intrinsic_reward`` writes the bonus of each step, ``[N, T, 1]``."""
@@ -93,14 +93,9 @@ class RND(nn.Module):
         key: str = "observation",
     ) -> None:
         super().__init__()
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
-
-        def mlp() -> MLP:
-            return MLP(observation_size, features, num_cells=list(hidden), activation_class=nn.Tanh)
-
-        self.target = mlp().requires_grad_(False)
-        self.predictor = mlp()
+        check_gamma(gamma)
+        self.target = mlp(observation_size, features, hidden).requires_grad_(False)
+        self.predictor = mlp(observation_size, features, hidden)
         self.observations = RunningMeanStd((observation_size,))
         self.returns = RunningMeanStd()
         self.gamma, self.key = gamma, key
@@ -125,9 +120,9 @@ class RND(nn.Module):
         self.observations.update(observation)
         error = self.error(observation).to(torch.float64)
         envs, horizon = error.shape
-        if self.running_return is None or self.running_return.shape[0] != envs:
-            self.running_return = torch.zeros(envs, dtype=torch.float64)
-        running = self.running_return.to(error.device)
+        running = self.running_return
+        if running is None or running.shape[0] != envs:
+            running = torch.zeros(envs, dtype=torch.float64, device=error.device)
         returns = []
         for t in range(horizon):
             running = self.gamma * running + error[:, t]

@@ -57,7 +57,8 @@ def num_actions(env: EnvBase) -> int:
     return int(spec.n)
 
 
-def _mlp(in_features: int, out_features: int, hidden: Hidden) -> MLP:
+def mlp(in_features: int, out_features: int, hidden: Hidden) -> MLP:
+    """The tanh MLP every network here is built on: ``hidden`` widths, a linear output."""
     return MLP(
         in_features=in_features,
         out_features=out_features,
@@ -141,7 +142,7 @@ def make_policy(
     """
     spec = env.action_spec_unbatched
     out = int(spec.n) if isinstance(spec, Categorical) else 2 * int(spec.shape[-1])
-    net = _initialised(_mlp(observation_size(env), out, hidden), init, 0.01)
+    net = _initialised(mlp(observation_size(env), out, hidden), init, 0.01)
     return _policy_head(env, net, "observation", continuous)
 
 
@@ -249,7 +250,7 @@ def make_critic(
 ) -> ValueOperator:
     """A state-value critic V(s), writing ``state_value`` (``[..., 1]``); ``init="orthogonal"``:
     ``orthogonal_init`` with a last layer of gain 1."""
-    net = _initialised(_mlp(observation_size(env), 1, hidden), init, 1.0)
+    net = _initialised(mlp(observation_size(env), 1, hidden), init, 1.0)
     return ValueOperator(net, in_keys=["observation"])
 
 
@@ -264,7 +265,7 @@ def make_actor_critic(
         raise ValueError("a shared trunk needs at least one hidden layer")
     width = hidden[-1]
     trunk = TensorDictModule(
-        nn.Sequential(_mlp(observation_size(env), width, hidden[:-1]), nn.Tanh()),
+        nn.Sequential(mlp(observation_size(env), width, hidden[:-1]), nn.Tanh()),
         in_keys=["observation"],
         out_keys=["hidden"],
     )
@@ -282,7 +283,7 @@ class DuelingHead(nn.Module):
         super().__init__()
         if not hidden:
             raise ValueError("a dueling network needs at least one hidden layer")
-        self.trunk = nn.Sequential(_mlp(in_features, hidden[-1], hidden[:-1]), nn.Tanh())
+        self.trunk = nn.Sequential(mlp(in_features, hidden[-1], hidden[:-1]), nn.Tanh())
         self.value = nn.Linear(hidden[-1], 1)
         self.advantage = nn.Linear(hidden[-1], n_actions)
 
@@ -297,7 +298,7 @@ def make_q_network(
 ) -> QValueActor:
     """Q(s, .) over the env's discrete actions, greedy ``action``; ``dueling`` splits V and A."""
     n, size = num_actions(env), observation_size(env)
-    net = DuelingHead(size, n, hidden) if dueling else _mlp(size, n, hidden)
+    net = DuelingHead(size, n, hidden) if dueling else mlp(size, n, hidden)
     return QValueActor(net, in_keys=["observation"], spec=env.action_spec_unbatched)
 
 
