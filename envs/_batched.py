@@ -73,27 +73,36 @@ def not_done(num_envs: int, device: torch.device) -> torch.Tensor:
 
 
 class TensorStepEnv(EnvBase):
-    """A batched env that also steps and resets on plain tensors, with no TensorDict built.
+    """A batched env that also steps and resets on NumPy arrays, with no TensorDict built.
 
-    A subclass writes ``step_tensors(action)`` (one step of every env for ``action``, ``[N,
-    ...]`` as the action spec: the keys of ``env.step(td)["next"]``, ``done`` included, as
-    ``step_entries`` gives them) and ``_restart(ids)`` (reset envs ``ids``; the observation
-    entries of every env). TorchRL's ``step`` and ``reset`` call the same two methods, so
-    ``step_tensors`` and ``reset_tensors`` give the values TorchRL gives, to the bit;
-    ``rlpipe.collectors.RolloutCollector`` uses them to skip TorchRL's per-step layers.
+    A subclass writes ``step_numpy(action)`` (one step of every env for an ``[N, ...]`` action:
+    the entries of ``env.step(td)["next"]`` as new NumPy arrays, the three flags included) and
+    ``reset_numpy(ids)`` (reset envs ``ids``: the observation entries of every env). TorchRL's
+    ``step`` and ``reset`` go through the same two methods, so the arrays hold the values
+    TorchRL gives, to the bit; ``rlpipe.collectors.RolloutCollector`` uses them to skip
+    TorchRL's per-step layers and the per-step tensors (``step_tensors`` and
+    ``reset_tensors`` give them as tensors on the env's device).
     """
 
-    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def step_numpy(self, action: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
-    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
+    def reset_numpy(self, ids: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError
+
+    def _tensors(self, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
+
+    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``step_numpy`` on tensors: the next entries for ``action``, on the env's device."""
+        return self._tensors(self.step_numpy(action.detach().cpu().numpy()))
 
     def reset_tensors(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
         """Reset envs ``ids``: the keys of ``env.reset(td)`` for every env (the others' current
         observations), every flag False."""
         flags = not_done(self.batch_size[0], self.device)
-        return step_entries(self._restart(ids), terminated=flags, truncated=flags.clone())
+        entries = self._tensors(self.reset_numpy(ids))
+        return step_entries(entries, terminated=flags, truncated=flags.clone())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         entries = self.step_tensors(tensordict.get("action"))
@@ -102,3 +111,12 @@ class TensorStepEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         entries = self.reset_tensors(reset_ids(tensordict, self.batch_size[0]))
         return TensorDict(entries, batch_size=self.batch_size, device=self.device)
+
+
+def step_flags(terminated: np.ndarray, truncated: np.ndarray) -> dict[str, np.ndarray]:
+    """The three ``[N, 1]`` flags of a step from ``[N]`` arrays, each a new array."""
+    return {
+        "done": (terminated | truncated)[:, None],
+        "terminated": terminated[:, None].copy(),
+        "truncated": truncated[:, None].copy(),
+    }

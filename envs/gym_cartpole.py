@@ -20,7 +20,7 @@ import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs._batched import TensorStepEnv, done_spec, reward_spec, step_entries
+from envs._batched import TensorStepEnv, done_spec, reward_spec, step_flags
 
 
 class BatchedCartPoleEnv(TensorStepEnv):
@@ -84,23 +84,22 @@ class BatchedCartPoleEnv(TensorStepEnv):
         self.full_reward_spec = reward_spec(num_envs, self.device)
         self.full_done_spec = done_spec(num_envs, self.device)
 
-    def _observation(self) -> dict[str, torch.Tensor]:
-        arrays = {
+    def _observation(self) -> dict[str, np.ndarray]:
+        return {
             "observation": self._state.astype(np.float32),
             "step_count": self._steps[:, None].copy(),
             "episode_reward": self._returns[:, None].astype(np.float32),
         }
-        return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
 
-    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
+    def reset_numpy(self, ids: np.ndarray) -> dict[str, np.ndarray]:
         self._state[ids] = self._rng.uniform(-0.05, 0.05, size=(len(ids), 4))
         self._steps[ids] = 0
         self._returns[ids] = 0.0
         return self._observation()
 
-    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+    def step_numpy(self, action: np.ndarray) -> dict[str, np.ndarray]:
         p = self.physics
-        actions = action.reshape(-1).cpu().numpy()
+        actions = np.asarray(action).reshape(-1)
         x, x_dot, theta, theta_dot = self._state.T
         force = np.where(actions == 1, p["force_mag"], -p["force_mag"])
         costheta, sintheta = np.cos(theta), np.sin(theta)
@@ -121,15 +120,14 @@ class BatchedCartPoleEnv(TensorStepEnv):
         )
         x, theta = self._state[:, 0], self._state[:, 2]
         terminated = (np.abs(x) > p["x_threshold"]) | (np.abs(theta) > p["theta_threshold_radians"])
-        self._steps += 1
-        self._returns += 1.0
+        np.add(self._steps, 1, out=self._steps)
+        np.add(self._returns, 1.0, out=self._returns)
         truncated = self._steps >= self.time_limit_steps
-        reward = torch.ones(*self.batch_size, 1, dtype=torch.float32, device=self.device)
-        return step_entries(
-            {**self._observation(), "reward": reward},
-            terminated=torch.from_numpy(terminated).to(self.device).unsqueeze(-1),
-            truncated=torch.from_numpy(truncated).to(self.device).unsqueeze(-1),
-        )
+        return {
+            **self._observation(),
+            "reward": np.ones((len(actions), 1), dtype=np.float32),
+            **step_flags(terminated, truncated),
+        }
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

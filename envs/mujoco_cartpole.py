@@ -36,7 +36,7 @@ from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs._batched import TensorStepEnv, done_spec, reward_spec
+from envs._batched import TensorStepEnv, done_spec, reward_spec, step_flags
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -77,8 +77,8 @@ class MujocoCartpoleEnv(TensorStepEnv):
     ``position`` (3) and ``velocity`` (2), float32 ``observation`` (the two concatenated),
     float32 ``action`` in [-1, 1] (``[1]``), float32 ``reward`` (``[1]``), int64 ``step_count``
     and float32 ``episode_reward`` (``[1]`` each). Environments whose episode ended reset on
-    their own through TorchRL's ``_reset`` mask. ``step_tensors`` and ``reset_tensors`` do the
-    same on plain tensors (``envs._batched.TensorStepEnv``).
+    their own through TorchRL's ``_reset`` mask. ``step_numpy`` and ``reset_numpy`` do the same on
+    NumPy arrays (``envs._batched.TensorStepEnv``).
 
     Args:
         task: balance, balance_sparse, swingup or swingup_sparse.
@@ -139,7 +139,6 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._returns = np.zeros(num_envs, dtype=np.float64)
         self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
-        self._on_cpu = self.device == torch.device("cpu")
 
         shape = (num_envs,)
         low, high = self.mj_model.actuator_ctrlrange[0]
@@ -204,20 +203,15 @@ class MujocoCartpoleEnv(TensorStepEnv):
         state[:, 3:] = self._qvel
         return state
 
-    def _observation(self) -> dict[str, torch.Tensor]:
+    def _observation(self) -> dict[str, np.ndarray]:
         state = self._state()
         return {
-            "position": self._tensor(state[:, :3]),
-            "velocity": self._tensor(state[:, 3:]),
-            "observation": self._tensor(state.astype(np.float32)),
-            "step_count": self._tensor(self._steps[:, None].copy()),
-            "episode_reward": self._tensor(self._returns[:, None].astype(np.float32)),
+            "position": state[:, :3],
+            "velocity": state[:, 3:],
+            "observation": state.astype(np.float32),
+            "step_count": self._steps[:, None].copy(),
+            "episode_reward": self._returns[:, None].astype(np.float32),
         }
-
-    def _tensor(self, array: np.ndarray) -> torch.Tensor:
-        """``array`` as a tensor on the env's device (sharing its memory on the CPU)."""
-        tensor = torch.from_numpy(array)
-        return tensor if self._on_cpu else tensor.to(self.device)
 
     def _reset_physics(self, ids: np.ndarray) -> None:
         if len(ids):
@@ -227,7 +221,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
             self._steps[ids] = 0
             self._returns[ids] = 0.0
 
-    def _restart(self, ids: np.ndarray) -> dict[str, torch.Tensor]:
+    def reset_numpy(self, ids: np.ndarray) -> dict[str, np.ndarray]:
         self._reset_physics(ids)
         return self._observation()
 
@@ -247,22 +241,20 @@ class MujocoCartpoleEnv(TensorStepEnv):
         np.add(self._returns, reward, out=self._returns)
         return reward
 
-    def step_tensors(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        reward = self._advance(action.detach().reshape(self.batch_size[0], 1).cpu().numpy())
-        truncated = self._tensor(self._steps[:, None] >= self.time_limit_steps)
+    def step_numpy(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        reward = self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
+        truncated = self._steps >= self.time_limit_steps
         return {
             **self._observation(),
-            "reward": self._tensor(reward[:, None].astype(np.float32)),
-            "done": truncated,
-            "terminated": torch.zeros_like(truncated),
-            "truncated": truncated.clone(),
+            "reward": reward[:, None].astype(np.float32),
+            **step_flags(np.zeros_like(truncated), truncated),
         }
 
     def step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``step_tensors`` on NumPy arrays, for gymnasium (``envs.CartpoleVectorEnv``): the
-        new float32 ``observation`` ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated``
-        ``[N]``, the values ``step_tensors`` gives, in new arrays. ``action``: ``[N]`` or
-        ``[N, 1]``, float forces or (with ``discrete_actions``) integer levels."""
+        """The gymnasium step (``envs.CartpoleVectorEnv``): the new float32 ``observation``
+        ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated`` ``[N]``, the values
+        ``step_numpy`` gives, in new arrays. ``action``: ``[N]`` or ``[N, 1]``, float forces or
+        (with ``discrete_actions``) integer levels."""
         reward = self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
         truncated = self._steps >= self.time_limit_steps
         return self._state().astype(np.float32), reward.astype(np.float32), truncated

@@ -375,20 +375,34 @@ def tensor_env(env: EnvBase) -> TensorStepEnv | None:
     return env if isinstance(env, TensorStepEnv) else None
 
 
+def _time_major(value: np.ndarray, steps: int) -> np.ndarray:
+    """An uninitialised ``[steps, *value.shape]`` array of ``value``'s dtype."""
+    return np.empty((steps, *value.shape), dtype=value.dtype)
+
+
+def _batch_major(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """``[T, N, ...]`` arrays as contiguous ``[N, T, ...]`` tensors."""
+    return {
+        key: torch.from_numpy(np.ascontiguousarray(value.swapaxes(0, 1)))
+        for key, value in arrays.items()
+    }
+
+
 class RolloutCollector:
     """The batches of TorchRL's ``Collector(env, policy, frames_per_batch=...)``, collected on
-    plain tensors.
+    NumPy arrays.
 
     Each step runs the policy on the observation (``CategoricalSampler.act`` on the tensor, or
-    the policy module on a TensorDict of the current entries), ``env.step_tensors(action)`` and,
-    for the envs whose episode ended, ``env.reset_tensors(ids)``; the steps are stacked once per
-    batch into a ``[num_envs, T]`` TensorDict with the keys, dtypes and values the ``Collector``
-    writes on the same seeds: the current entries, the policy's outputs, ``next`` (the step's
-    entries and reward) and ``("collector", "traj_ids")``, autoresets included
-    (``tests/test_collectors.py``). Its interface is the ``Collector``'s: iterate it (up to
-    ``total_frames``, -1: for ever), ``update_policy_weights_()`` (nothing to do: the policy
-    acts with its own parameters), ``shutdown()``. ``device``: where the policy runs and the
-    batch is stored (the env steps on the CPU).
+    the policy module on a TensorDict of the current entries), ``env.step_numpy(action)`` and,
+    for the envs whose episode ended, ``env.reset_numpy(ids)``; the env's entries go into
+    time-major arrays allocated once per batch, and the batch is one ``[num_envs, T]``
+    TensorDict with the keys, dtypes and values the ``Collector`` writes on the same seeds: the
+    current entries, the policy's outputs, ``next`` (the step's entries and reward) and
+    ``("collector", "traj_ids")``, autoresets included (``tests/test_collectors.py``). Its
+    interface is the ``Collector``'s: iterate it (up to ``total_frames``, -1: for ever),
+    ``update_policy_weights_()`` (nothing to do: the policy acts with its own parameters),
+    ``shutdown()``. ``device``: where the policy runs and the batch is stored (the env steps on
+    the CPU).
     """
 
     def __init__(
@@ -419,8 +433,8 @@ class RolloutCollector:
         self.frames = 0
         self._act = policy.act if isinstance(policy, CategoricalSampler) else None
         self._carried = [*base.full_observation_spec.keys(), *base.full_done_spec.keys()]
-        self._traj_ids = torch.arange(num_envs)
-        self._root = base.reset_tensors(np.arange(num_envs))
+        self._traj_ids = np.arange(num_envs)
+        self._root = self._reset(np.arange(num_envs))
         spec = getattr(policy, "spec", None)
         known = set(spec.keys(True, True)) if spec is not None else set()
         if any(key not in known for key in policy.out_keys):
@@ -431,51 +445,73 @@ class RolloutCollector:
             if "action" not in outputs:
                 raise ValueError(f"the policy writes {sorted(outputs)}, and no 'action'")
 
-    def _policy(self, root: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def _reset(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        """Reset envs ``ids``: every env's observation entries, and the flags all False."""
+        num_envs = len(self._traj_ids)
+        unset = np.zeros((num_envs, 1), dtype=bool)
+        entries = self.env.reset_numpy(ids)
+        return {**entries, "done": unset, "terminated": unset, "truncated": unset}
+
+    def _policy(self, root: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         if self._act is not None:
-            return self._act(root["observation"].to(self.device))
-        tensordict = TensorDict(root, batch_size=self.env.batch_size).to(self.device)
+            return self._act(torch.from_numpy(root["observation"]).to(self.device))
+        tensors = {key: torch.from_numpy(value) for key, value in root.items()}
+        tensordict = TensorDict(tensors, batch_size=self.env.batch_size).to(self.device)
         tensordict = self.policy(tensordict)
         return {key: tensordict.get(key) for key in self.policy.out_keys}
+
+    def _action(self, root: dict[str, np.ndarray]) -> np.ndarray:
+        """The action alone: a categorical policy's argmax needs no log-probability."""
+        if self._act is not None and self.exploration_type == ExplorationType.DETERMINISTIC:
+            assert isinstance(self.policy, CategoricalSampler)
+            observation = torch.from_numpy(root["observation"]).to(self.device)
+            return self.policy.greedy(observation).cpu().numpy()
+        return self._policy(root)["action"].cpu().numpy()
 
     def rollout(self, *, last: bool = False) -> TensorDictBase:
         """One batch: ``T`` steps of every env, ``[num_envs, T]``. ``last``: no batch follows,
         so the envs that end on its final step are not reset (TorchRL's ``env.rollout`` does
         not reset them either, and a reset draws from the env's RNG); the collector is spent."""
-        root, env = self._root, self.env
-        steps: list[dict[str, torch.Tensor]] = []
-        nexts: list[dict[str, torch.Tensor]] = []
-        traj_ids: list[torch.Tensor] = []
+        root, env, steps = self._root, self.env, self.steps
+        roots = {key: _time_major(value, steps) for key, value in root.items()}
+        nexts: dict[str, np.ndarray] = {}
+        traj_ids = np.empty((steps, len(self._traj_ids)), dtype=np.int64)
+        outputs: list[dict[str, torch.Tensor]] = []
         with torch.no_grad(), set_exploration_type(self.exploration_type):
-            for t in range(self.steps):
+            for t in range(steps):
+                for key, value in root.items():
+                    roots[key][t] = value
+                traj_ids[t] = self._traj_ids
                 out = self._policy(root)
-                step = env.step_tensors(out["action"].to(env.device))
-                steps.append({**root, **out})
-                nexts.append(step)
-                traj_ids.append(self._traj_ids)
-                if last and t == self.steps - 1:
+                step = env.step_numpy(out["action"].cpu().numpy())
+                outputs.append(out)
+                if not nexts:
+                    nexts = {key: _time_major(value, steps) for key, value in step.items()}
+                for key, value in step.items():
+                    nexts[key][t] = value
+                if last and t == steps - 1:
                     break
                 done = step["done"].reshape(-1)
-                if bool(done.any()):
-                    ids = done.nonzero().reshape(-1).cpu()
-                    root = env.reset_tensors(ids.numpy())
-                    self._traj_ids = self._traj_ids.clone()
+                if done.any():
+                    ids = np.flatnonzero(done)
+                    root = self._reset(ids)
+                    self._traj_ids = self._traj_ids.copy()
                     first = int(self._traj_ids.max()) + 1
-                    self._traj_ids[ids] = torch.arange(first, first + len(ids))
+                    self._traj_ids[ids] = np.arange(first, first + len(ids))
                 else:
+                    # The env's new arrays, not rows of ``nexts``: a matmul's float32 rounding
+                    # can depend on where its input starts, and TorchRL's Collector hands the
+                    # policy new tensors.
                     root = {key: step[key] for key in self._carried}
         self._root = root
-
-        def stacked(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-            return {key: torch.stack([item[key] for item in items], 1) for key in items[0]}
-
         batch = TensorDict(
             {
-                **stacked(steps),
-                "next": stacked(nexts),
-                "collector": {"traj_ids": torch.stack(traj_ids, 1)},
+                **_batch_major(roots),
+                **{key: torch.stack([o[key] for o in outputs], 1) for key in outputs[0]},
+                "next": _batch_major(nexts),
+                "collector": _batch_major({"traj_ids": traj_ids}),
             },
-            batch_size=[self._traj_ids.numel(), self.steps],
+            batch_size=[len(self._traj_ids), steps],
         )
         return batch.to(self.device)
 
@@ -485,24 +521,24 @@ class RolloutCollector:
         ``rollout(last=True)`` shows, with the same steps, resets and RNG draws, and no step
         stored. The collector is spent."""
         root, env = self._root, self.env
-        returns = torch.full(self._traj_ids.shape, torch.nan, dtype=torch.float64)
+        returns = np.full(len(self._traj_ids), np.nan)
         with torch.no_grad(), set_exploration_type(self.exploration_type):
             for t in range(self.steps):
-                step = env.step_tensors(self._policy(root)["action"].to(env.device))
-                done = step["done"].reshape(-1).cpu()
+                step = env.step_numpy(self._action(root))
+                done = step["done"].reshape(-1)
                 if t == self.steps - 1:
-                    done = torch.ones_like(done)
-                first = done & returns.isnan()
-                if bool(first.any()):
-                    returns[first] = step["episode_reward"].reshape(-1).cpu()[first].double()
+                    done = np.ones_like(done)
+                first = done & np.isnan(returns)
+                if first.any():
+                    returns[first] = step["episode_reward"].reshape(-1)[first]
                 if t == self.steps - 1:
                     break
-                if bool(done.any()):
-                    root = env.reset_tensors(done.nonzero().reshape(-1).numpy())
+                if done.any():
+                    root = self._reset(np.flatnonzero(done))
                 else:
                     root = {key: step[key] for key in self._carried}
         self._root = root
-        return returns
+        return torch.from_numpy(returns)
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         while self.total_frames < 0 or self.frames < self.total_frames:

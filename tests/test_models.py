@@ -113,6 +113,23 @@ def test_categorical_sampler_acts_as_the_actor_does():
     assert abs(frequency - expected) < 0.02
 
 
+def test_categorical_sampler_draws_each_of_several_actions_at_its_probability():
+    """The inverse-CDF draw on 5 actions whose probabilities differ (a biased last layer)."""
+    env = envs.make_env("cartpole-balance", num_envs=1, seed=0, discrete_actions=5)
+    actor = make_policy(env, hidden=(8,))
+    with torch.no_grad():
+        actor.module[0].module[-1].bias.copy_(torch.tensor([2.0, -1.0, 0.5, 0.0, -3.0]))
+    sampler = fast_policy(actor)
+    td = env.reset()
+    probs = actor.get_dist(td.clone()).probs[0]
+    torch.manual_seed(1)
+    actions = sampler(td.expand(50000).clone())["action"]
+    frequency = torch.bincount(actions, minlength=5).float() / actions.numel()
+    assert actions.min() >= 0 and actions.max() <= 4
+    torch.testing.assert_close(frequency, probs, atol=0.01, rtol=0)
+    assert probs.max() > 0.5 and probs.min() < 0.01, "the probabilities do not differ enough"
+
+
 def test_fast_policy_keeps_a_continuous_actor():
     env = envs.make_env("cartpole-balance")
     actor = make_policy(env, hidden=(8,))

@@ -216,7 +216,7 @@ def test_cartpole_observations_match_the_env_layout():
     qpos = np.array([0.3, 0.7])
     qvel = np.array([-0.2, 1.5])
     env.base_env.set_physics_state(0, qpos, qvel)
-    observed = env.base_env._observation()["observation"][0]
+    observed = torch.from_numpy(env.base_env._observation()["observation"][0])
     built = envs.cartpole_observations(
         torch.tensor(0.7), torch.tensor(1.5), cart_position=0.3, cart_velocity=-0.2
     )
