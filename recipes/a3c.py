@@ -62,6 +62,7 @@ from rlpipe.config import (
     CooldownOption,
     EnvOptions,
     action_repeat,
+    budget_help,
     check_actor_critic,
     check_cooldown,
     check_env_options,
@@ -69,6 +70,7 @@ from rlpipe.config import (
     make_eval_env,
     make_run_env,
     whole_batches,
+    with_budget,
 )
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
@@ -79,15 +81,25 @@ from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a3c"
 
+BUDGETS = {
+    "cartpole-swingup_sparse": 1_500_000,
+    "cartpole": 400_000,
+    "CartPole-v1": 400_000,
+    "maze": 400_000,
+}
+"""Default --total-frames per env ("cartpole": the other cart-pole tasks). On
+cartpole-swingup_sparse with action repeat 4, 5 of 5 screened seeds reached 500 within 1.5M
+frames (docs/experiments.md)."""
+
 
 @dataclass
 class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOptions):
     default_action_repeat: ClassVar[int] = 2
     """On the cart-pole tasks each action holds for 2 control steps (20 ms)."""
+    env_action_repeat: ClassVar[dict[str, int]] = {"cartpole-swingup_sparse": 4}
+    """On cartpole-swingup_sparse each action holds for 4 (40 ms): with 2 and 400k frames no
+    seed of 5 evaluated above 12; with 4, 5 of 5 reached 500 within 1.5M (docs/experiments.md)."""
 
-    total_frames: int = 400_000
-    """Environment steps to train for, all workers together (each is --action-repeat control
-    steps of the simulator)."""
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
     mode: Literal["collector", "hogwild"] = "hogwild"
@@ -268,6 +280,7 @@ def hogwild_worker(
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train A3C; return the summary (also written to summary.json in the run directory)."""
+    cfg = with_budget(cfg, BUDGETS)
     check(cfg)
     prepare(cfg)
     eval_env = make_eval_env(cfg, cfg.eval_episodes)
@@ -400,4 +413,4 @@ def _run_hogwild(
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")

@@ -141,8 +141,9 @@ class EnvOptions(CommonOptions):
     action_repeat: int | None = None
     """cartpole-* only: apply each action for K of dm-control's 10 ms control steps, their
     rewards summed, so an episode is 1000 / K steps and its return stays in [0, 1000]; K must
-    divide 1000 (default: the recipe's: 2 in a3c.py and a2c.py, 4 in ppo.py on
-    cartpole-swingup, 1 elsewhere)."""
+    divide 1000 (default: the recipe's: 2 in a3c.py and a2c.py, 4 in a3c.py on
+    cartpole-swingup_sparse and in ppo.py on cartpole-swingup and swingup_sparse, 1
+    elsewhere)."""
 
     default_action_repeat: ClassVar[int] = 1
     """What ``action_repeat=None`` means on the cart-pole tasks; a recipe may raise it."""
