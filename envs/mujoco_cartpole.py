@@ -253,16 +253,16 @@ class MujocoCartpoleEnv(TensorStepEnv):
     def step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The gymnasium step (``envs.CartpoleVectorEnv``): the new float32 ``observation``
         ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated`` ``[N]``, the values
-        ``step_numpy`` gives, in new arrays. ``action``: ``[N]`` or ``[N, 1]``, float forces or
-        (with ``discrete_actions``) integer levels."""
+        ``step_numpy`` gives, without the entries gymnasium does not use (taking them from
+        ``step_numpy`` measured 20-40 us slower a call at N = 8). ``action``: ``[N]`` or
+        ``[N, 1]``, float forces or (with ``discrete_actions``) integer levels."""
         reward = self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
         truncated = self._steps >= self.time_limit_steps
         return self._state().astype(np.float32), reward.astype(np.float32), truncated
 
     def reset_arrays(self, ids: np.ndarray) -> np.ndarray:
         """Reset envs ``ids``; every env's float32 ``observation`` ``[N, 5]``, a new array."""
-        self._reset_physics(ids)
-        return self._state().astype(np.float32)
+        return self.reset_numpy(ids)["observation"]
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

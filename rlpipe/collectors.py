@@ -431,7 +431,7 @@ class RolloutCollector:
         self.steps, self.total_frames = frames_per_batch // num_envs, total_frames
         self.exploration_type = exploration_type
         self.frames = 0
-        self._act = policy.act if isinstance(policy, CategoricalSampler) else None
+        self._sampler = policy if isinstance(policy, CategoricalSampler) else None
         self._carried = [*base.full_observation_spec.keys(), *base.full_done_spec.keys()]
         self._traj_ids = np.arange(num_envs)
         self._root = self._reset(np.arange(num_envs))
@@ -453,8 +453,8 @@ class RolloutCollector:
         return {**entries, "done": unset, "terminated": unset, "truncated": unset}
 
     def _policy(self, root: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        if self._act is not None:
-            return self._act(torch.from_numpy(root["observation"]).to(self.device))
+        if self._sampler is not None:
+            return self._sampler.act(torch.from_numpy(root["observation"]).to(self.device))
         tensors = {key: torch.from_numpy(value) for key, value in root.items()}
         tensordict = TensorDict(tensors, batch_size=self.env.batch_size).to(self.device)
         tensordict = self.policy(tensordict)
@@ -462,10 +462,9 @@ class RolloutCollector:
 
     def _action(self, root: dict[str, np.ndarray]) -> np.ndarray:
         """The action alone: a categorical policy's argmax needs no log-probability."""
-        if self._act is not None and self.exploration_type == ExplorationType.DETERMINISTIC:
-            assert isinstance(self.policy, CategoricalSampler)
+        if self._sampler is not None and self.exploration_type == ExplorationType.DETERMINISTIC:
             observation = torch.from_numpy(root["observation"]).to(self.device)
-            return self.policy.greedy(observation).cpu().numpy()
+            return self._sampler.greedy(observation).cpu().numpy()
         return self._policy(root)["action"].cpu().numpy()
 
     def rollout(self, *, last: bool = False) -> TensorDictBase:
@@ -495,7 +494,6 @@ class RolloutCollector:
                 if done.any():
                     ids = np.flatnonzero(done)
                     root = self._reset(ids)
-                    self._traj_ids = self._traj_ids.copy()
                     first = int(self._traj_ids.max()) + 1
                     self._traj_ids[ids] = np.arange(first, first + len(ids))
                 else:
