@@ -1,6 +1,7 @@
-"""What the benchmarks that run a recipe once per seed share: the command line (their own
-options, then ``--`` and the recipe's), the machine's description, and the folder the runs go
-in (kept with ``--runs-dir``, else a temporary one)."""
+"""What the benchmarks share: the command line (their own options, then ``--`` and the
+recipe's), the machine's description, the folder the runs go in (kept with ``--runs-dir``,
+else a temporary one), and the code of a ``--baseline`` revision in a git worktree that is
+removed afterwards."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import argparse
 import contextlib
 import os
 import platform
+import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,3 +45,39 @@ def runs_folder(runs_dir: Path | None, prefix: str) -> Iterator[Path]:
         return
     with tempfile.TemporaryDirectory(prefix=prefix) as scratch:
         yield Path(scratch)
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def is_revision(revision: str) -> bool:
+    """Whether ``revision`` names a commit of this checkout's git repository."""
+    check = ["git", "-C", str(ROOT), "rev-parse", "--verify", "--quiet", f"{revision}^{{commit}}"]
+    return subprocess.run(check, capture_output=True, check=False).returncode == 0
+
+
+@contextlib.contextmanager
+def baseline_tree(revision: str | None) -> Iterator[Path | None]:
+    """A temporary git worktree of ``revision`` (None: no tree), removed afterwards."""
+    if revision is None:
+        yield None
+        return
+    with tempfile.TemporaryDirectory(prefix="rlpipe-baseline-") as parent:
+        tree = Path(parent) / "tree"
+        add = ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), revision]
+        if subprocess.run(add, capture_output=True, text=True, check=False).returncode != 0:
+            raise SystemExit(f"error: --baseline {revision!r} is not a revision of {ROOT}")
+        try:
+            yield tree
+        finally:
+            remove = ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)]
+            subprocess.run(remove, capture_output=True, check=False)
+
+
+def with_code(environment: dict[str, str], code: Path | None) -> dict[str, str]:
+    """``environment`` with ``code`` (a tree such as ``baseline_tree``'s) first on
+    ``PYTHONPATH``, so that ``envs`` and ``rlpipe`` are imported from it."""
+    if code is None:
+        return dict(environment)
+    paths = [str(code), *filter(None, [environment.get("PYTHONPATH")])]
+    return {**environment, "PYTHONPATH": os.pathsep.join(paths)}

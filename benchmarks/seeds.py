@@ -17,8 +17,16 @@ interval, computed by ``rliable`` (Agarwal et al. 2021).
 ``--load`` keeps one busy process spinning on one core for the whole benchmark: users' machines
 are not idle, and asynchronous runs change with the schedule.
 
-Writes ``benchmarks/results/seeds-<recipe>-<env>[-load][-<tag>].md`` and ``.json``, anew after
-every seed, so a benchmark stopped part-way keeps the seeds it finished.
+``--baseline REV`` also runs each seed with the code of git revision ``REV`` (a worktree,
+removed afterwards), right before or after the current code's (alternating), and reports both
+and their ratios: a speed-up measured in one run, on the same seeds. Where a recipe is
+deterministic (ppo, a2c, reinforce, dqn on a fixed seed) and the change keeps its numbers, the
+frames to the goal are the same and the times compare the code alone.
+
+    python benchmarks/seeds.py --recipe ppo --seeds 3 --baseline HEAD~1 -- --total-frames 100000
+
+Writes ``benchmarks/results/seeds-<recipe>-<env>[-load][-<tag>][-vs-<REV>].md`` and ``.json``,
+anew after every seed, so a benchmark stopped part-way keeps the seeds it finished.
 """
 
 from __future__ import annotations
@@ -40,7 +48,14 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._runs import machine, runs_folder, split_recipe_options  # noqa: E402
+from benchmarks._runs import (  # noqa: E402
+    baseline_tree,
+    is_revision,
+    machine,
+    runs_folder,
+    split_recipe_options,
+    with_code,
+)
 from benchmarks._runs import parser as make_parser  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
 from rlpipe.plot import read_metrics  # noqa: E402
@@ -132,11 +147,15 @@ def busy_core() -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
 
 
-def run_seed(recipe: str, env: str, seed: int, extra: list[str], run_dir: Path) -> int:
-    """Run the recipe for one seed in its own process group; end the group on Ctrl-C."""
+def run_seed(
+    recipe: str, env: str, seed: int, extra: list[str], run_dir: Path, code: Path | None = None
+) -> int:
+    """Run the recipe for one seed in its own process group (from the ``code`` tree if given);
+    end the group on Ctrl-C."""
+    tree = ROOT if code is None else code
     command = [
         sys.executable,
-        str(ROOT / "recipes" / f"{recipe}.py"),
+        str(tree / "recipes" / f"{recipe}.py"),
         "--env",
         env,
         "--seed",
@@ -148,7 +167,12 @@ def run_seed(recipe: str, env: str, seed: int, extra: list[str], run_dir: Path) 
     ]
     log = (run_dir.parent / f"{run_dir.name}.log").open("w")
     process = subprocess.Popen(
-        command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        command,
+        cwd=tree,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+        env=with_code(dict(os.environ), code),
     )
     try:
         return process.wait()
@@ -181,6 +205,24 @@ def markdown(result: dict[str, Any]) -> str:
         + " time to goal, median [IQR] s | final return IQM [95% CI] |",
         "| --- | --- | --- |" + (" --- |" if "within_s" in s else "") + " --- | --- |",
     ]
+    baseline = result.get("baseline")
+    if baseline is not None:
+        lines[-2] = "| code " + lines[-2]
+        lines[-1] = "| --- " + lines[-1]
+        lines.append("| this checkout " + _summary_row(s))
+        lines.append(f"| {baseline} " + _summary_row(result["baseline_summary"]))
+    else:
+        lines.append(_summary_row(s))
+    lines.append("")
+    if baseline is not None:
+        lines += [_ratios(records, result["baseline_records"], baseline), ""]
+    lines += _seed_table(records)
+    if baseline is not None:
+        lines += ["", f"At {baseline}:", "", *_seed_table(result["baseline_records"])]
+    return "\n".join(lines) + "\n"
+
+
+def _summary_row(s: dict[str, Any]) -> str:
     row = f"| {s['seeds']} | {s['reached']} / {s['seeds']} | {s['final_holds']} / {s['seeds']} |"
     if "within_s" in s:
         row += f" {s['reached_within']} / {s['seeds']} |"
@@ -193,8 +235,38 @@ def markdown(result: dict[str, Any]) -> str:
         row += f" {s['final_iqm']:.1f} [{low:.1f}, {high:.1f}] |"
     else:
         row += " - |"
-    lines += [row, ""]
-    lines += [
+    return row
+
+
+def _median(values: list[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return float(np.median(known)) if known else None
+
+
+def _ratios(records: list[dict[str, Any]], old: list[dict[str, Any]], baseline: str) -> str:
+    """The medians of the per-seed ratios, this checkout's against ``baseline``'s."""
+    pairs = list(zip(records, old, strict=False))
+
+    def ratio(key: str, new_over_old: bool) -> float | None:
+        values = [
+            (a[key] / b[key] if new_over_old else b[key] / a[key])
+            for a, b in pairs
+            if a[key] and b[key]
+        ]
+        return _median(values)
+
+    same = sum(1 for a, b in pairs if a["frames_to_goal"] == b["frames_to_goal"])
+    return (
+        f"Per seed, this checkout against {baseline}, medians over {len(pairs)} seeds: "
+        f"frames/s {_fmt(ratio('fps', True), '.2f')}x, wall time "
+        f"{_fmt(ratio('wall_time_s', False), '.2f')}x faster, time to goal "
+        f"{_fmt(ratio('time_to_goal_s', False), '.2f')}x faster; the same frames to the goal on "
+        f"{same} / {len(pairs)} seeds."
+    )
+
+
+def _seed_table(records: list[dict[str, Any]]) -> list[str]:
+    lines = [
         "| seed | exit | frames | wall s | frames/s | time to goal s | frames to goal | best eval "
         "| at frames | final eval |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -206,7 +278,7 @@ def markdown(result: dict[str, Any]) -> str:
             f"{_fmt(r['frames_to_goal'], ',')} | {_fmt(r['best_eval_return'])} | "
             f"{_fmt(r['best_eval_frames'], ',')} | {_fmt(r['final_eval_return'])} |"
         )
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -229,18 +301,26 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tag", default=None, help="suffix of the result files' names")
     parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
     parser.add_argument("--runs-dir", type=Path, default=None, help="keep the run directories here")
+    parser.add_argument(
+        "--baseline", default=None, help="also run each seed with the code at this git revision"
+    )
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error(f"--seeds must be >= 1, got {args.seeds}")
     if args.tag is not None and not args.tag.replace("-", "").replace("_", "").isalnum():
         parser.error(f"--tag must be letters, digits, - and _, got {args.tag!r}")
+    if args.baseline is not None and not is_revision(args.baseline):
+        parser.error(f"--baseline must be a git revision of {ROOT}, got {args.baseline!r}")
     goal = GOALS[args.env] if args.goal is None else args.goal
     name = f"seeds-{args.recipe}-{args.env}{'-load' if args.load else ''}"
     name += f"-{args.tag}" if args.tag else ""
+    if args.baseline is not None:
+        name += "-vs-" + "".join(c if c.isalnum() or c in "-_" else "-" for c in args.baseline)
     recipe_command = shlex.join(
         ["python", f"recipes/{args.recipe}.py", "--env", args.env, "--seed", "S", *extra]
     )
     records: list[dict[str, Any]] = []
+    baseline_records: list[dict[str, Any]] = []
     result: dict[str, Any] = {
         "recipe": args.recipe,
         "env": args.env,
@@ -252,10 +332,16 @@ def main(argv: list[str] | None = None) -> int:
         "date": time.strftime("%Y-%m-%d"),
         "records": records,
     }
+    if args.baseline is not None:
+        result.update({"baseline": args.baseline, "baseline_records": baseline_records})
     args.out_dir.mkdir(parents=True, exist_ok=True)
 
     def write() -> str:
         result["summary"] = summarize(records, goal=goal, within=args.within, reps=args.reps)
+        if baseline_records:
+            result["baseline_summary"] = summarize(
+                baseline_records, goal=goal, within=args.within, reps=args.reps
+            )
         text = markdown(result)
         (args.out_dir / f"{name}.md").write_text(text)
         (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
@@ -264,15 +350,26 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, raise_interrupt)
     load = busy_core() if args.load else None
     try:
-        with runs_folder(args.runs_dir, "rlpipe-seeds-") as scratch:
+        with (
+            runs_folder(args.runs_dir, "rlpipe-seeds-") as scratch,
+            baseline_tree(args.baseline) as tree,
+        ):
             for seed in range(args.first_seed, args.first_seed + args.seeds):
-                run_dir = scratch / f"seed{seed}"
-                code = run_seed(args.recipe, args.env, seed, extra, run_dir)
-                record = seed_record(seed, run_dir, goal, code)
-                if code != 0:
-                    tail = (scratch / f"seed{seed}.log").read_text()[-2000:]
-                    print(f"seed {seed} exited with {code}:\n{tail}", file=sys.stderr)
-                records.append(record)
+                versions: list[tuple[str, Path | None, list[dict[str, Any]]]] = [
+                    ("", None, records)
+                ]
+                if tree is not None:
+                    versions.append(("-baseline", tree, baseline_records))
+                    if seed % 2:
+                        versions.reverse()
+                for suffix, code_tree, kept in versions:
+                    run_dir = scratch / f"seed{seed}{suffix}"
+                    code = run_seed(args.recipe, args.env, seed, extra, run_dir, code_tree)
+                    if code != 0:
+                        tail = (scratch / f"{run_dir.name}.log").read_text()[-2000:]
+                        print(f"{run_dir.name} exited with {code}:\n{tail}", file=sys.stderr)
+                    kept.append(seed_record(seed, run_dir, goal, code))
+                record = records[-1]
                 write()
                 best, final = record["best_eval_return"], record["final_eval_return"]
                 print(

@@ -37,7 +37,6 @@ Collector (N = 16) into its layers. Writes ``results/throughput.md`` and ``throu
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import os
@@ -47,9 +46,8 @@ import signal
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,6 +62,11 @@ from torchrl.collectors import Collector
 from torchrl.envs import CatTensors, DMControlEnv, DoubleToFloat, SerialEnv, TransformedEnv
 
 import envs
+
+# Appended, not prepended: a --baseline measurement puts the old tree first on PYTHONPATH, and
+# its envs and rlpipe must win over this checkout's. benchmarks._runs is imported where the
+# parent process uses it: in a measuring child, "benchmarks" is the old tree's.
+sys.path.append(str(Path(__file__).resolve().parents[1]))
 
 # dm-control is imported where it is used, after torch's compiler stack (tensordict, torchrl):
 # a child process inherits MUJOCO_GL=egl from envs.choose_backend, and importing triton after
@@ -414,11 +417,9 @@ SINGLE_THREAD = {
 def _fresh(arguments: list[str], code: Path | None) -> Any:
     """Run this script with ``arguments`` in a fresh interpreter, ``envs`` and ``rlpipe``
     imported from ``code`` if given; its last line of output, parsed as JSON."""
-    environment = dict(os.environ)
-    if code is not None:
-        environment["PYTHONPATH"] = os.pathsep.join(
-            [str(code), *filter(None, [environment.get("PYTHONPATH")])]
-        )
+    from benchmarks._runs import with_code
+
+    environment = with_code(dict(os.environ), code)
     command = [sys.executable, __file__, *arguments]
     out = subprocess.run(command, capture_output=True, text=True, check=False, env=environment)
     if out.returncode != 0:
@@ -440,26 +441,9 @@ def measure(method: str, n: int, threads: int, min_time: float, code: Path | Non
     return float(_fresh(arguments, code)["steps_per_s"])
 
 
-@contextlib.contextmanager
-def baseline_tree(revision: str | None) -> Iterator[Path | None]:
-    """A temporary git worktree of ``revision`` (None: no tree), removed afterwards."""
-    if revision is None:
-        yield None
-        return
-    root = Path(__file__).resolve().parent.parent
-    with tempfile.TemporaryDirectory(prefix="rlpipe-baseline-") as parent:
-        tree = Path(parent) / "tree"
-        add = ["git", "-C", str(root), "worktree", "add", "--detach", str(tree), revision]
-        if subprocess.run(add, capture_output=True, text=True, check=False).returncode != 0:
-            raise SystemExit(f"error: --baseline {revision!r} is not a revision of {root}")
-        try:
-            yield tree
-        finally:
-            remove = ["git", "-C", str(root), "worktree", "remove", "--force", str(tree)]
-            subprocess.run(remove, capture_output=True, check=False)
-
-
 def main(cfg: Options) -> list[dict[str, Any]]:
+    from benchmarks._runs import baseline_tree
+
     for name, values in (("sizes", cfg.sizes), ("threads", cfg.threads)):
         if not values or any(v < 1 for v in values):
             raise SystemExit(f"error: --{name} must be integers >= 1, got {values}")

@@ -60,7 +60,7 @@ from rlpipe.config import (
     with_budget,
 )
 from rlpipe.models import is_discrete, make_q_network
-from rlpipe.optim import set_lr
+from rlpipe.optim import make_optimizer, set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
@@ -211,7 +211,7 @@ def main(cfg: Options) -> dict[str, Any]:
     ).to(cfg.device)
     policy = TensorDictSequential(qnet, exploration)
     loss = losses.dqn(qnet, target, gamma=cfg.gamma, double=cfg.double, loss=cfg.loss)
-    optimizer = torch.optim.Adam(qnet.parameters(), lr=cfg.lr)
+    optimizer = make_optimizer(qnet.parameters(), "adam", lr=cfg.lr, eps=1e-8)
     trainer = Trainer(
         RECIPE,
         cfg,

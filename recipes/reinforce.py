@@ -38,6 +38,7 @@ from rlpipe.config import (
 )
 from rlpipe.estimators import MonteCarloEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.optim import make_optimizer
 from rlpipe.options import check_positive, check_range, cli
 from rlpipe.trainer import Trainer, prepare
 
@@ -101,7 +102,7 @@ def main(cfg: Options) -> dict[str, Any]:
         estimator = MonteCarloEstimator(gamma=cfg.gamma, baseline=cfg.baseline, mask_key="valid")
         loss = losses.reinforce(actor)
     model = nn.ModuleDict(modules).to(cfg.device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    optimizer = make_optimizer(model.parameters(), "adam", lr=cfg.lr, eps=1e-8)
     trainer = Trainer(
         RECIPE,
         cfg,

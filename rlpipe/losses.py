@@ -138,11 +138,13 @@ def _current_distribution(
 ) -> torch.distributions.Distribution:
     """``actor.get_dist`` on the batch's inputs; for a categorical ``make_policy`` actor, the
     same ``Categorical(logits=net(observation))`` built on the tensor directly (half the cost
-    of the TensorDict path on A3C's 128-frame batches)."""
+    of the TensorDict path on A3C's 128-frame batches), without argument checks: the logits
+    are the network's and the actions the batch's, and the checks (finite logits at
+    construction, actions in range at ``log_prob``) cost about 100 us a call."""
     network = categorical_network(actor)
     if network is not None:
         net, key = network
-        return torch.distributions.Categorical(logits=net(batch.get(key)))
+        return torch.distributions.Categorical(logits=net(batch.get(key)), validate_args=False)
     return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
 
 

@@ -31,6 +31,31 @@ def test_shared_state_steps_as_the_optimizers_own(kind):
     assert all(t.is_shared() for s in state.tensors for t in s.values())
 
 
+@pytest.mark.parametrize("kind", ["rmsprop", "adam"])
+def test_the_multi_tensor_step_is_the_per_parameter_loops_to_the_bit(kind):
+    """make_optimizer takes torch's foreach implementation for speed; over 50 steps of a real
+    loss it must give exactly what the for-loop one (the CPU default) gives."""
+    torch.manual_seed(0)
+    fast = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
+    slow = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
+    slow.load_state_dict(fast.state_dict())
+    start = [p.detach().clone() for p in fast.parameters()]
+    ours = make_optimizer(fast.parameters(), kind, lr=0.01, eps=1e-5)
+    options = {"alpha": 0.99} if kind == "rmsprop" else {}
+    loop = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[kind](
+        slow.parameters(), lr=0.01, eps=1e-5, foreach=False, **options
+    )
+    for _ in range(50):
+        x = torch.randn(32, 5)
+        for model, optimizer in ((fast, ours), (slow, loop)):
+            optimizer.zero_grad()
+            model(x).pow(2).mean().backward()
+            optimizer.step()
+    for a, b, before in zip(fast.parameters(), slow.parameters(), start, strict=True):
+        assert torch.equal(a, b)
+        assert not torch.equal(a, before)
+
+
 def test_two_optimizers_on_one_shared_state_count_each_others_steps():
     """Hogwild: each worker's optimizer steps the same statistics and step count."""
     model = torch.nn.Linear(3, 2)

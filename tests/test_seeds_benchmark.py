@@ -1,5 +1,6 @@
 import importlib.util
 import json
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -93,12 +94,40 @@ def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
     assert "| 3 | 0 | 512 |" in table and "final return IQM" in table
 
 
+def test_a_baseline_runs_each_seed_with_the_old_code_and_removes_its_tree(seeds, tmp_path):
+    """--baseline HEAD: the committed code beside this checkout's; PPO on a fixed seed is
+    deterministic, so where the checkout's changes keep its numbers both runs end alike."""
+    tiny = ["--total-frames", "512", "--eval-every", "256", "--eval-episodes", "2"]
+    tiny += ["--final-eval-episodes", "2", "--num-envs", "4", "--steps-per-env", "64"]
+    argv = ["--recipe", "ppo", "--env", "CartPole-v1", "--seeds", "1", "--first-seed", "3"]
+    argv += ["--out-dir", str(tmp_path), "--runs-dir", str(tmp_path / "runs"), "--tag", "tiny"]
+    argv += ["--reps", "200", "--baseline", "HEAD", "--", *tiny]
+    before = _worktrees()
+    assert seeds.main(argv) == 0
+    assert _worktrees() == before
+    result = json.loads((tmp_path / "seeds-ppo-CartPole-v1-tiny-vs-HEAD.json").read_text())
+    (new,), (old,) = result["records"], result["baseline_records"]
+    assert new["returncode"] == old["returncode"] == 0 and new["frames"] == old["frames"] == 512
+    assert result["baseline_summary"]["seeds"] == 1
+    log = (tmp_path / "runs" / "seed3-baseline.log").read_text()
+    assert (tmp_path / "runs" / "seed3-baseline" / "summary.json").is_file(), log
+    table = (tmp_path / "seeds-ppo-CartPole-v1-tiny-vs-HEAD.md").read_text()
+    assert "| this checkout | 1 |" in table and "| HEAD | 1 |" in table
+    assert "this checkout against HEAD" in table and "At HEAD:" in table
+
+
+def _worktrees() -> str:
+    listed = ["git", "-C", str(ROOT), "worktree", "list", "--porcelain"]
+    return subprocess.run(listed, capture_output=True, text=True, check=True).stdout
+
+
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["--seeds", "0"], "--seeds must be >= 1, got 0"),
         (["--tag", "two words"], "--tag must be letters, digits, - and _, got 'two words'"),
         (["--recipe", "sac"], "invalid choice: 'sac'"),
+        (["--baseline", "no-such-rev"], "--baseline must be a git revision of"),
     ],
 )
 def test_bad_arguments_are_named_before_any_run(seeds, argv, message, capsys, tmp_path):
