@@ -63,7 +63,9 @@ def baseline_tree(revision: str | None) -> Iterator[Path | None]:
         yield None
         return
     with tempfile.TemporaryDirectory(prefix="rlpipe-baseline-") as parent:
-        tree = Path(parent) / "tree"
+        # git names the worktree's admin folder after the tree's basename: a unique one, so
+        # that two benchmarks adding a tree at once do not race for the same name.
+        tree = Path(parent) / Path(parent).name
         add = ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), revision]
         if subprocess.run(add, capture_output=True, text=True, check=False).returncode != 0:
             raise SystemExit(f"error: --baseline {revision!r} is not a revision of {ROOT}")
