@@ -28,19 +28,29 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
+from rlpipe.config import GOALS as RETURN_GOALS  # noqa: E402
+
+DQN_BALANCE_GOAL = 900.0
+"""DQN's goal on cartpole-balance, below the env's 950 (its seed count: ``seeds.py --recipe dqn
+--goal 900``)."""
+
 GOALS: list[dict] = [
-    {"recipe": "ppo", "env": "cartpole-balance", "return": 950, "seconds": 30, "timed": True},
-    {"recipe": "a2c", "env": "cartpole-balance", "return": 950, "seconds": 30, "timed": True},
-    {"recipe": "dqn", "env": "cartpole-balance", "return": 900},
-    {"recipe": "ppo", "env": "cartpole-swingup", "return": 850, "seconds": 120},
-    {"recipe": "ppo", "env": "CartPole-v1", "return": 475, "seconds": 7, "timed": True},
-    {"recipe": "a2c", "env": "CartPole-v1", "return": 475, "seconds": 7, "timed": True},
-    {"recipe": "dqn", "env": "CartPole-v1", "return": 475},
-    {"recipe": "reinforce", "env": "CartPole-v1", "return": 475},
+    {"recipe": "ppo", "env": "cartpole-balance", "seconds": 30, "timed": True},
+    {"recipe": "a2c", "env": "cartpole-balance", "seconds": 30, "timed": True},
+    {"recipe": "dqn", "env": "cartpole-balance", "return": DQN_BALANCE_GOAL},
+    {"recipe": "ppo", "env": "cartpole-swingup", "seconds": 120},
+    {"recipe": "ppo", "env": "CartPole-v1", "seconds": 7, "timed": True},
+    {"recipe": "a2c", "env": "CartPole-v1", "seconds": 7, "timed": True},
+    {"recipe": "dqn", "env": "CartPole-v1"},
+    {"recipe": "reinforce", "env": "CartPole-v1"},
     {"recipe": "q_learning", "env": "maze", "q_error": 0.05, "optimal": True},
     {"recipe": "sarsa", "env": "maze", "optimal": True},
     {"recipe": "td_evaluation", "env": "maze", "v_error": 0.05},
 ]
+# A cart-pole row's return goal is its env's in rlpipe.config.GOALS unless the row names its own.
+for _goal in GOALS:
+    if _goal["env"] in RETURN_GOALS:
+        _goal.setdefault("return", RETURN_GOALS[_goal["env"]])
 
 
 def run_one(recipe: str, env: str, seed: int, log_dir: str) -> None:
