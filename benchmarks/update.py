@@ -26,7 +26,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -46,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import envs  # noqa: E402
+from benchmarks._runs import baseline_tree, is_revision  # noqa: E402
 from recipes import a3c, dqn, ppo  # noqa: E402
 from rlpipe import losses  # noqa: E402
 from rlpipe.estimators import NStepEstimator  # noqa: E402
@@ -70,24 +70,12 @@ class Options:
     (inductor; about 30 s of compilation per case on a 2-core machine)."""
 
 
-def load_at(revision: str, name: str) -> ModuleType:
-    """``rlpipe/<name>.py`` as it was at git ``revision``, imported as a module of its own
-    (``losses`` and ``estimators`` import nothing from rlpipe)."""
-    shown = subprocess.run(
-        ["git", "show", f"{revision}:rlpipe/{name}.py"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
+def load_from(tree: Path, name: str) -> ModuleType:
+    """``rlpipe/<name>.py`` of the checkout ``tree`` (a ``--baseline`` worktree), imported as a
+    module of its own: its rlpipe imports are this checkout's."""
+    spec = importlib.util.spec_from_file_location(
+        f"baseline_{name}", tree / "rlpipe" / f"{name}.py"
     )
-    if shown.returncode != 0:
-        raise SystemExit(
-            f"--baseline {revision}: git has no rlpipe/{name}.py there ({shown.stderr.strip()}); "
-            "give a commit of this repository, e.g. HEAD~3 or a hash from git log"
-        )
-    source = shown.stdout
-    path = Path(tempfile.mkdtemp()) / f"baseline_{name}.py"
-    path.write_text(source)
-    spec = importlib.util.spec_from_file_location(f"baseline_{name}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -463,16 +451,22 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
 
 
 def main(cfg: Options) -> list[dict[str, Any]]:
-    # An empty inductor cache, so that the compilation time is a first run's, not a cached one.
-    os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="update-inductor-")
     torch.set_num_threads(1)
     torch.manual_seed(0)
     baseline = None
-    if cfg.baseline is not None:
-        baseline = Baseline(
-            cfg.baseline, load_at(cfg.baseline, "losses"), load_at(cfg.baseline, "estimators")
+    if cfg.baseline is not None and not is_revision(cfg.baseline):
+        raise SystemExit(
+            f"error: --baseline must be a git revision of {ROOT}, got {cfg.baseline!r} (say "
+            "HEAD~3 or a hash from git log)"
         )
-    results = [a3c_case(cfg, baseline), ppo_case(cfg, baseline), dqn_case(cfg, baseline)]
+    with baseline_tree(cfg.baseline) as tree:
+        if cfg.baseline is not None and tree is not None:
+            losses_at, estimators_at = load_from(tree, "losses"), load_from(tree, "estimators")
+            baseline = Baseline(cfg.baseline, losses_at, estimators_at)
+    # An empty inductor cache, so that the compilation time is a first run's, not a cached one.
+    with tempfile.TemporaryDirectory(prefix="update-inductor-") as cache:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = cache
+        results = [a3c_case(cfg, baseline), ppo_case(cfg, baseline), dqn_case(cfg, baseline)]
     text = table(results, cfg.baseline)
     machine = f"{platform.machine()}, {torch.get_num_threads()} torch thread"
     command = (
