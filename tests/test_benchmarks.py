@@ -23,8 +23,9 @@ def load_update(monkeypatch):
 
 def test_a_bad_baseline_revision_is_named(monkeypatch):
     update = load_update(monkeypatch)
-    with pytest.raises(SystemExit, match=r"--baseline no-such-rev: git has no rlpipe/losses\.py"):
-        update.load_at("no-such-rev", "losses")
+    options = update.Options(baseline="no-such-rev", repeats=2, blocks=1, compile=False)
+    with pytest.raises(SystemExit, match="--baseline must be a git revision of .*'no-such-rev'"):
+        update.main(options)
 
 
 def test_update_benchmark_times_every_step_against_a_baseline(tmp_path, monkeypatch):
