@@ -58,6 +58,7 @@ from rlpipe.collectors import (
     local_collector,
 )
 from rlpipe.config import (
+    GOALS,
     ActorCriticOptions,
     CooldownOption,
     EnvOptions,
@@ -122,8 +123,11 @@ class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOp
     """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run; linear:
     to 0 over the whole run (the paper's); constant."""
     lr_at_goal: float = 0.3
-    """Once an evaluation has reached the env's goal, the learning rate is this fraction of
-    what the schedule gives, in (0, 1] (1: no change)."""
+    """Once an evaluation has returned --lr-drop-at or more, the learning rate is this fraction
+    of what the schedule gives, in (0, 1] (1: no change)."""
+    lr_drop_at: float | None = None
+    """The evaluation return from which --lr-at-goal applies (default: the env's goal in
+    rlpipe.config.GOALS, 950 on cartpole-balance; on an env without one, never)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99), or adam."""
     eps: float = 1e-5
@@ -186,11 +190,17 @@ def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
     )
 
 
-def scheduled_lr(cfg: Options, frames: int, goal_reached: bool) -> float:
+def scheduled_lr(cfg: Options, frames: int, dropped: bool) -> float:
     """``--lr`` on ``--lr-schedule`` after ``frames`` frames, times ``--lr-at-goal`` once an
-    evaluation reached the goal."""
+    evaluation has returned ``--lr-drop-at`` (``dropped``, from ``lr_dropped``)."""
     lr = learning_rate(cfg.lr_schedule, cfg.lr, frames / cfg.total_frames, cfg.lr_cooldown)
-    return lr * cfg.lr_at_goal if goal_reached else lr
+    return lr * cfg.lr_at_goal if dropped else lr
+
+
+def lr_dropped(cfg: Options, trainer: Trainer) -> bool:
+    """Whether an evaluation so far (resumed runs included) has returned ``--lr-drop-at``."""
+    threshold = GOALS.get(cfg.env) if cfg.lr_drop_at is None else cfg.lr_drop_at
+    return threshold is not None and trainer.best_return >= threshold
 
 
 def finished_returns(batch: TensorDictBase) -> list[float]:
@@ -207,19 +217,19 @@ class HogwildShared:
     worker killed at any instruction leaves nothing locked: per-worker frame and update counts
     (``counts[rank] = (frames, updates)``, the learner sums them) and the mean return of the
     episodes each worker finished last (``returns[rank]``, NaN until it finishes one); and,
-    written by the learner, whether an evaluation has reached the goal (``goal_reached``)."""
+    written by the learner, whether an evaluation has returned ``--lr-drop-at`` (``dropped``)."""
 
     counts: torch.Tensor
     returns: torch.Tensor
-    goal_reached: torch.Tensor
+    dropped: torch.Tensor
     start_frames: int
 
     @classmethod
-    def create(cls, workers: int, start_frames: int, goal_reached: bool) -> HogwildShared:
+    def create(cls, workers: int, start_frames: int, dropped: bool) -> HogwildShared:
         return cls(
             counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
             returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
-            goal_reached=torch.tensor(goal_reached).share_memory_(),
+            dropped=torch.tensor(dropped).share_memory_(),
             start_frames=start_frames,
         )
 
@@ -265,7 +275,7 @@ def hogwild_worker(
         losses.actor_critic_gradients(local_params, batch, estimator, loss, cfg)
         for global_param, local_param in zip(global_params, local_params, strict=True):
             global_param.grad = local_param.grad
-        set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)))
+        set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.dropped)))
         optimizer.step()
         shared.counts[rank, 1] += 1
         shared.counts[rank, 0] += batch.numel()
@@ -354,8 +364,7 @@ def _collect(
             with trainer.time("update"):
                 versions = batch["policy_version"]
                 out, grad_norm = losses.actor_critic_gradients(params, batch, estimator, loss, cfg)
-                reached = trainer.goal_frames is not None
-                set_lr(optimizer, scheduled_lr(cfg, trainer.frames, reached))
+                set_lr(optimizer, scheduled_lr(cfg, trainer.frames, lr_dropped(cfg, trainer)))
                 optimizer.step()
                 model.version.fill_(trainer.updates + 1)
                 if cfg.weight_sync == "push":
@@ -376,7 +385,7 @@ def _run_hogwild(
     cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
 ) -> None:
     """Run the hogwild workers until the budget is spent, replacing any that dies."""
-    shared = HogwildShared.create(cfg.workers, trainer.frames, trainer.goal_frames is not None)
+    shared = HogwildShared.create(cfg.workers, trainer.frames, lr_dropped(cfg, trainer))
     counted = torch.zeros(2, dtype=torch.int64)
 
     def count() -> None:
@@ -390,10 +399,10 @@ def _run_hogwild(
         if trainer.log_due:
             metrics = {
                 "train/updates": float(trainer.updates + updates),
-                "train/lr": scheduled_lr(cfg, shared.frames(), bool(shared.goal_reached)),
+                "train/lr": scheduled_lr(cfg, shared.frames(), bool(shared.dropped)),
             }
         trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
-        shared.goal_reached.fill_(trainer.goal_frames is not None)
+        shared.dropped.fill_(lr_dropped(cfg, trainer))
 
     pool = WorkerPool(
         hogwild_worker,

@@ -200,29 +200,43 @@ def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_reaching_the_goal_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path, monkeypatch):
+def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path):
     changes = {"lr": 1.0, "total_frames": 100, "lr_cooldown": 0.4, "lr_at_goal": 0.3}
     cfg = a3c.Options(**{**TINY, **changes})
     for frames, reached, expected in ((10, False, 1.0), (10, True, 0.3), (90, True, 0.075)):
         assert a3c.scheduled_lr(cfg, frames, reached) == pytest.approx(expected)
-    monkeypatch.setitem(config.GOALS, "cartpole-balance", -math.inf)
     # hogwild's learner counts frames every 0.2 s: a budget of a few polls after the first
-    # evaluation, so that some are logged after it however fast the workers are
+    # evaluation, so that some are logged after it however fast the workers are; any
+    # evaluation returns more than -1e9
     changes = {
         "mode": mode,
         "lr_schedule": "constant",
         "log_dir": tmp_path,
         "total_frames": 16384,
         "eval_every": 4096,
+        "lr_drop_at": -1e9,
     }
     summary = a3c.main(a3c.Options(**{**TINY, **changes}))
     rows = logged(tmp_path)
     first_eval = rows["eval/return_mean"][0][0]
     lrs = rows["train/lr"]
-    assert summary["frames_to_goal"] == first_eval
+    assert summary["frames_to_goal"] is None, "the env's goal (950) is not the lr threshold"
     assert all(lr == TINY_LR for frames, lr in lrs if frames <= first_eval)
     after = [lr for frames, lr in lrs if frames > first_eval]
     assert after and all(lr == pytest.approx(0.3 * TINY_LR) for lr in after)
+
+
+def test_lr_drop_at_is_its_own_option_defaulting_to_the_envs_goal():
+    class Evaluated:
+        best_return = 960.0
+
+    cfg = a3c.Options(**TINY)
+    assert a3c.lr_dropped(cfg, Evaluated()), "960 >= cartpole-balance's goal, 950"
+    assert not a3c.lr_dropped(dataclasses.replace(cfg, lr_drop_at=970.0), Evaluated())
+    assert a3c.lr_dropped(dataclasses.replace(cfg, lr_drop_at=960.0), Evaluated())
+    assert not a3c.lr_dropped(dataclasses.replace(cfg, env="maze"), Evaluated()), "no goal"
+    Evaluated.best_return = -math.inf
+    assert not a3c.lr_dropped(cfg, Evaluated()), "no evaluation yet"
 
 
 def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():

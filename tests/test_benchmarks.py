@@ -24,7 +24,7 @@ def load_update(monkeypatch):
 def test_a_bad_baseline_revision_is_named(monkeypatch):
     update = load_update(monkeypatch)
     options = update.Options(baseline="no-such-rev", repeats=2, blocks=1, compile=False)
-    with pytest.raises(SystemExit, match="--baseline must be a git revision of .*'no-such-rev'"):
+    with pytest.raises(SystemExit, match=r"--baseline must be a git revision of .*'no-such-rev'"):
         update.main(options)
 
 
