@@ -379,6 +379,33 @@ class MazeModel:
         return grid
 
 
+class MazeDynamics:
+    """One step of the maze for a batch of cells, given one uniform draw ``u`` in [0, 1) per
+    cell: the exit action of a goal or pit cell ends the episode where it is; any other action
+    moves in its direction, or, with probability ``slip``, in one of the two perpendicular ones
+    (split equally); walls and edges leave the cell in place. Its transition probabilities are
+    ``MazeModel.P`` (``tests/test_maze.py``); ``MazeEnv`` and ``MazeGymEnv`` both step with it."""
+
+    def __init__(self, model: MazeModel, device: torch.device | str = "cpu") -> None:
+        self.next_cell = model.next_cell.to(device)
+        self.perpendicular = torch.tensor(_PERPENDICULAR, device=device)
+        self.reward = model.R.to(device=device, dtype=torch.float32)
+        self.terminal = model.terminal.to(device)
+        self.slip = model.slip
+
+    def step(
+        self, cell: torch.Tensor, action: torch.Tensor, u: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(next_cell, reward, terminated)`` for int64 ``cell`` and ``action``, all ``[n]``."""
+        exits = self.terminal[cell]
+        side = self.perpendicular[action]
+        direction = torch.where(
+            u < self.slip / 2, side[:, 0], torch.where(u < self.slip, side[:, 1], action)
+        )
+        moved = self.next_cell[cell, direction]
+        return torch.where(exits, cell, moved), self.reward[cell, action], exits
+
+
 class MazeEnv(EnvBase):
     """The grid maze as a batched TorchRL environment (batch size ``[num_envs]``).
 
@@ -422,11 +449,7 @@ class MazeEnv(EnvBase):
         n_states = self.model.num_states
         dev = self.device
         self._start_cells = torch.tensor(self.model.start_cells(start), device=dev)
-        self._next_cell = self.model.next_cell.to(dev)
-        self._perpendicular = torch.tensor(_PERPENDICULAR, device=dev)
-        self._reward = self.model.R.to(device=dev, dtype=torch.float32)
-        self._terminal = self.model.terminal.to(dev)
-        self._slip = slip
+        self._dynamics = MazeDynamics(self.model, dev)
         self._cell = torch.zeros(num_envs, dtype=torch.int64, device=dev)
         self._rng = torch.Generator(device=dev)
         self._rng.manual_seed(int(torch.randint(0, 2**62, ()).item()))
@@ -470,16 +493,8 @@ class MazeEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.batch_size[0]
         action = tensordict.get("action").reshape(n).long()
-        cell = self._cell
-        exits = self._terminal[cell]
         u = torch.rand(n, generator=self._rng, device=self.device)
-        side = self._perpendicular[action]
-        direction = torch.where(
-            u < self._slip / 2, side[:, 0], torch.where(u < self._slip, side[:, 1], action)
-        )
-        moved = self._next_cell[cell, direction]
-        reward = self._reward[cell, action]
-        self._cell = torch.where(exits, cell, moved)
+        self._cell, reward, exits = self._dynamics.step(self._cell, action, u)
         terminated = exits.reshape(n, 1)
         return transition(
             {**self._observation(self._cell), "reward": reward.reshape(n, 1)},

@@ -1,17 +1,18 @@
 """The grid maze as a Gymnasium environment, registered as ``rlpipe/Maze-v0``.
 
 Other libraries can train on it with ``gymnasium.make("rlpipe/Maze-v0", slip=0.2)`` after
-``import envs``. Transitions are sampled from the exact model ``P`` of ``envs.maze.MazeModel``.
+``import envs``. It steps with ``envs.maze.MazeDynamics``, as ``envs.maze.MazeEnv`` does, on one
+uniform draw of Gymnasium's ``np_random`` per step.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import torch
 
-from envs.maze import MazeModel
+from envs.maze import MazeDynamics, MazeModel
 
 GYM_ID = "rlpipe/Maze-v0"
 
@@ -19,7 +20,8 @@ GYM_ID = "rlpipe/Maze-v0"
 class MazeGymEnv(gym.Env[Any, Any]):
     """Observation: the cell index, ``Discrete(S)``; action: ``Discrete(4)``, up/down/left/right.
 
-    Keyword arguments are those of ``envs.maze.MazeEnv``; ``render_mode="ansi"`` renders text.
+    Keyword arguments are those of ``envs.maze.MazeEnv`` but ``num_envs`` and ``device``
+    (``layout``, ``slip``, the rewards, ``start``); ``render_mode="ansi"`` renders text.
     Truncation comes from Gymnasium's ``max_episode_steps``.
     """
 
@@ -28,30 +30,18 @@ class MazeGymEnv(gym.Env[Any, Any]):
     def __init__(
         self,
         *,
-        layout: str | Path | None = None,
-        slip: float = 0.0,
-        step_reward: float = -1.0,
-        goal_reward: float = 10.0,
-        pit_reward: float = -10.0,
         start: str | tuple[int, int] | None = None,
         render_mode: str | None = None,
+        **maze: Any,
     ) -> None:
         if render_mode not in (None, "ansi"):
             raise ValueError(f"render_mode must be None or 'ansi', got {render_mode!r}")
-        self.model = MazeModel.from_layout(
-            layout,
-            slip=slip,
-            step_reward=step_reward,
-            goal_reward=goal_reward,
-            pit_reward=pit_reward,
-        )
+        self.model = MazeModel.from_layout(maze.pop("layout", None), **maze)
         self.render_mode = render_mode
         self.observation_space = gym.spaces.Discrete(self.model.num_states)
         self.action_space = gym.spaces.Discrete(self.model.num_actions)
         self._starts = self.model.start_cells(start)
-        self._P = self.model.P.numpy()
-        self._R = self.model.R.numpy()
-        self._terminal = self.model.terminal.numpy()
+        self._dynamics = MazeDynamics(self.model)
         self._cell = self._starts[0]
 
     def reset(
@@ -64,12 +54,13 @@ class MazeGymEnv(gym.Env[Any, Any]):
     def step(self, action: int) -> tuple[int, float, bool, bool, dict[str, Any]]:
         if not self.action_space.contains(action):
             raise ValueError(f"action must be an int in 0..3, got {action!r}")
-        s = self._cell
-        reward = float(self._R[s, action])
-        if self._terminal[s]:
-            return s, reward, True, False, {}
-        self._cell = int(self.np_random.choice(self.model.num_states, p=self._P[s, action]))
-        return self._cell, reward, False, False, {}
+        cell, reward, terminated = self._dynamics.step(
+            torch.tensor([self._cell]),
+            torch.tensor([int(action)]),
+            torch.tensor([self.np_random.random()], dtype=torch.float32),
+        )
+        self._cell = int(cell[0])
+        return self._cell, float(reward[0]), bool(terminated[0]), False, {}
 
     def render(self) -> str | None:
         if self.render_mode == "ansi":

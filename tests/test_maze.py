@@ -71,6 +71,27 @@ def test_sampled_transitions_match_p():
             assert not out["next", "terminated"].any()
 
 
+def test_the_gymnasium_maze_samples_p_with_the_same_dynamics():
+    """MazeGymEnv steps with MazeEnv's MazeDynamics, one np_random draw a step."""
+    slip, n = 0.3, 4000
+    model = MazeModel.from_layout(slip=slip)
+    s, a = model.index(1, 2), RIGHT
+    env = gym.make(envs.GYM_ID, slip=slip, start=model.coords(s)).unwrapped
+    env.reset(seed=0)
+    counts = torch.zeros(model.num_states)
+    for _ in range(n):
+        env.reset()
+        cell, reward, terminated, truncated, _ = env.step(a)
+        counts[cell] += 1
+        assert (reward, terminated, truncated) == (-1.0, False, False)
+    freq = counts.double() / n
+    tolerance = 5 * (model.P[s, a] * (1 - model.P[s, a]) / n).sqrt() + 1e-12
+    assert ((freq - model.P[s, a]).abs() <= tolerance).all(), (freq, model.P[s, a])
+    again = gym.make(envs.GYM_ID, slip=slip).unwrapped
+    first = [again.reset(seed=5)[0], *(again.step(UP)[0] for _ in range(20))]
+    assert first == [again.reset(seed=5)[0], *(again.step(UP)[0] for _ in range(20))]
+
+
 def test_terminal_cells_exit_with_their_reward():
     env = MazeEnv(num_envs=4, start=(4, 3))
     td = env.reset().set("action", torch.tensor([UP, DOWN, LEFT, RIGHT]))
