@@ -79,10 +79,11 @@ def _sample(pid: int, peaks: dict[str, Any], done: threading.Event) -> None:
 def load_a3c_default(name: str) -> Any:
     """A default of ``recipes/a3c.py``'s options."""
     sys.path.insert(0, str(ROOT))
+    from recipes.a3c import ENV_DEFAULTS
     from recipes.a3c import Options as A3COptions
 
     if name == "action_repeat":
-        return A3COptions.default_action_repeat
+        return ENV_DEFAULTS["cartpole"]["action_repeat"]
     default = A3COptions.__dataclass_fields__[name]
     return default.default_factory() if callable(default.default_factory) else default.default
 

@@ -17,7 +17,7 @@ collected with the new weights.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 from torch import nn
 
@@ -31,13 +31,14 @@ from rlpipe.collectors import (
 )
 from rlpipe.config import (
     ActorCriticOptions,
+    EnvDefaults,
     EnvOptions,
-    budget_help,
     check_actor_critic,
     check_env_options,
+    env_defaults_help,
     make_envs,
     whole_batches,
-    with_budget,
+    with_env_defaults,
 )
 from rlpipe.estimators import NStepEstimator, gae
 from rlpipe.models import fast_policy, make_critic, make_policy
@@ -47,15 +48,15 @@ from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a2c"
 
-BUDGETS = {
-    "cartpole-balance": 400_000,
-    "cartpole-balance_sparse": 400_000,
-    "cartpole-swingup": 2_000_000,
-    "cartpole": 1_000_000,
-    "CartPole-v1": 200_000,
-    "maze": 50_000,
+ENV_DEFAULTS: EnvDefaults = {
+    "cartpole": {"total_frames": 1_000_000, "action_repeat": 2},
+    "cartpole-balance": {"total_frames": 400_000},
+    "cartpole-balance_sparse": {"total_frames": 400_000},
+    "cartpole-swingup": {"total_frames": 2_000_000},
+    "CartPole-v1": {"total_frames": 200_000},
+    "maze": {"total_frames": 50_000},
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks). On
+"""On the cart-pole tasks each action holds for 2 control steps, as in a3c.py. On
 cartpole-balance_sparse seed 0 held 1000 from 100k frames to 540k (docs/experiments.md)."""
 
 
@@ -90,7 +91,6 @@ class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCritic
     cartpole-balance reached 950 within 30 s, where 7 of 10 reached it at all before; on
     CartPole-v1 10 of 10 reached 475 within 7 s, 7 of 10 before: docs/experiments.md); logged
     returns are unscaled."""
-    default_action_repeat: ClassVar[int] = 2
 
 
 def check(cfg: Options) -> None:
@@ -103,7 +103,7 @@ def check(cfg: Options) -> None:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train A2C; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_budget(cfg, BUDGETS)
+    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -147,4 +147,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")
+    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")

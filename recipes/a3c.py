@@ -42,7 +42,7 @@ import math
 import os
 import signal
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -61,17 +61,18 @@ from rlpipe.config import (
     GOALS,
     ActorCriticOptions,
     CooldownOption,
+    EnvDefaults,
     EnvOptions,
     action_repeat,
-    budget_help,
     check_actor_critic,
     check_cooldown,
     check_env_options,
+    env_defaults_help,
     env_seed,
     make_eval_env,
     make_run_env,
     whole_batches,
-    with_budget,
+    with_env_defaults,
 )
 from rlpipe.estimators import NStepEstimator
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
@@ -82,25 +83,19 @@ from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "a3c"
 
-BUDGETS = {
-    "cartpole-swingup_sparse": 1_500_000,
-    "cartpole": 400_000,
-    "CartPole-v1": 400_000,
-    "maze": 400_000,
+ENV_DEFAULTS: EnvDefaults = {
+    "cartpole": {"total_frames": 400_000, "action_repeat": 2},
+    "cartpole-swingup_sparse": {"total_frames": 1_500_000, "action_repeat": 4},
+    "CartPole-v1": {"total_frames": 400_000},
+    "maze": {"total_frames": 400_000},
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks). On
-cartpole-swingup_sparse with action repeat 4, 5 of 5 screened seeds reached 500 within 1.5M
-frames (docs/experiments.md)."""
+"""On the cart-pole tasks each action holds for 2 control steps (20 ms); on
+cartpole-swingup_sparse for 4 (40 ms): with 2 and 400k frames no seed of 5 evaluated above
+12; with 4, 5 of 5 reached 500 within 1.5M (docs/experiments.md)."""
 
 
 @dataclass
 class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOptions):
-    default_action_repeat: ClassVar[int] = 2
-    """On the cart-pole tasks each action holds for 2 control steps (20 ms)."""
-    env_action_repeat: ClassVar[dict[str, int]] = {"cartpole-swingup_sparse": 4}
-    """On cartpole-swingup_sparse each action holds for 4 (40 ms): with 2 and 400k frames no
-    seed of 5 evaluated above 12; with 4, 5 of 5 reached 500 within 1.5M (docs/experiments.md)."""
-
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
     mode: Literal["collector", "hogwild"] = "hogwild"
@@ -290,7 +285,7 @@ def hogwild_worker(
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train A3C; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_budget(cfg, BUDGETS)
+    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
     check(cfg)
     prepare(cfg)
     eval_env = make_eval_env(cfg, cfg.eval_episodes)
@@ -422,4 +417,4 @@ def _run_hogwild(
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")
+    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")

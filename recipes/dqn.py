@@ -49,15 +49,16 @@ from rlpipe.collectors import (
 )
 from rlpipe.config import (
     CooldownOption,
+    EnvDefaults,
     EnvOptions,
     LearnerOptions,
-    budget_help,
     check_cooldown,
     check_env_options,
     check_learner,
+    env_defaults_help,
     make_envs,
     whole_batches,
-    with_budget,
+    with_env_defaults,
 )
 from rlpipe.models import is_discrete, make_q_network
 from rlpipe.optim import make_optimizer, set_lr
@@ -67,13 +68,12 @@ from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "dqn"
 
-BUDGETS = {
-    "cartpole-balance": 150_000,
-    "cartpole": 300_000,
-    "CartPole-v1": 60_000,
-    "maze": 30_000,
+ENV_DEFAULTS: EnvDefaults = {
+    "cartpole": {"total_frames": 300_000},
+    "cartpole-balance": {"total_frames": 150_000},
+    "CartPole-v1": {"total_frames": 60_000},
+    "maze": {"total_frames": 30_000},
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
 
 STORED_KEYS = (
     "observation",
@@ -195,7 +195,7 @@ def transitions(batch: TensorDictBase) -> TensorDictBase:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train DQN; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_budget(cfg, BUDGETS)
+    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -287,4 +287,4 @@ def bytes_per_transition(buffer: TensorDictReplayBuffer) -> float | None:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")
+    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")

@@ -19,9 +19,8 @@ stored, so the batch is never re-evaluated under the old weights.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import torch
 from torch import nn
@@ -37,16 +36,17 @@ from rlpipe.collectors import (
 from rlpipe.config import (
     ActorCriticOptions,
     CooldownOption,
+    EnvDefaults,
     EnvOptions,
     IntrinsicOptions,
-    budget_help,
     check_actor_critic,
     check_cooldown,
     check_env_options,
     check_intrinsic,
+    env_defaults_help,
     make_envs,
     whole_batches,
-    with_budget,
+    with_env_defaults,
 )
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
@@ -58,19 +58,24 @@ from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "ppo"
 
-BUDGETS = {
-    "cartpole-balance": 500_000,
-    "cartpole-swingup": 800_000,
-    "cartpole-swingup_sparse": 1_500_000,
-    "cartpole": 1_000_000,
-    "CartPole-v1": 150_000,
-    "maze": 50_000,
+ENV_DEFAULTS: EnvDefaults = {
+    "cartpole": {"total_frames": 1_000_000, "discrete_actions": 5, "lr_schedule": "constant"},
+    "cartpole-balance": {"total_frames": 500_000},
+    "cartpole-swingup": {"total_frames": 800_000, "action_repeat": 4, "lr_schedule": "cooldown"},
+    "cartpole-swingup_sparse": {"total_frames": 1_500_000, "action_repeat": 4},
+    "CartPole-v1": {"total_frames": 150_000, "lr_schedule": "linear"},
+    "maze": {"total_frames": 50_000, "lr_schedule": "constant"},
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks). On cartpole-balance
-every seed of 10 reached 950 within 500k frames, 4 of 5 within 300k; on cartpole-swingup 9 of
-10 reached 850 within 560k, and the cooldown of the learning rate starts at 600k
-(docs/experiments.md). cartpole-swingup_sparse: seed 0 with action repeat 4 was at 500-800
-from 840k frames on (docs/experiments.md)."""
+"""Budgets: on cartpole-balance every seed of 10 reached 950 within 500k frames, 4 of 5 within
+300k; on cartpole-swingup 9 of 10 reached 850 within 560k, and the cooldown of the learning rate
+starts at 600k; on cartpole-swingup_sparse seed 0 with action repeat 4 was at 500-800 from 840k
+frames on. Action repeat 4 on cartpole-swingup (40 ms): seed 0 reached 850 at 380k frames and
+held 852-859 to 1M; with 2 it was at 482 after 400k frames, with 1 at 205 after 440k; on
+cartpole-swingup_sparse with 1, 5 seeds never passed 30 in 1M. Learning-rate schedules: linear
+on CartPole-v1 (10 of 10 seeds held 475 with it, 9 of 10 constant), cooldown on
+cartpole-swingup (with a constant rate 9 of 10 seeds reached 850 there, 5 of 10 final policies
+held it), constant elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3
+constant). All in docs/experiments.md."""
 
 
 @dataclass
@@ -82,15 +87,6 @@ class Options(
     RayWorkersOption,
     ActorCriticOptions,
 ):
-    env_action_repeat: ClassVar[dict[str, int]] = {
-        "cartpole-swingup": 4,
-        "cartpole-swingup_sparse": 4,
-    }
-    """On cartpole-swingup each action holds for 4 control steps (40 ms): seed 0 reached 850
-    at 380k frames and held 852-859 to 1M; with 2 it was at 482 after 400k frames, with 1 at
-    205 after 440k. On cartpole-swingup_sparse, seed 0 with 4 evaluated 500-800 from 840k
-    frames on; with 1, 5 seeds never passed 30 in 1M (docs/experiments.md)."""
-
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     variant: Literal["clip", "kl"] = "clip"
@@ -107,13 +103,10 @@ class Options(
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
-    lr_schedule: Literal["auto", "constant", "linear", "cooldown"] = "auto"
+    lr_schedule: Literal["constant", "linear", "cooldown"] | None = None
     """linear: decay the learning rate to 0 over --total-frames; cooldown: constant, then
-    linearly to 0 over the last --lr-cooldown of the run; constant; auto: linear on CartPole-v1
-    (10 of 10 seeds held 475 with it, 9 of 10 constant), cooldown on cartpole-swingup (with a
-    constant rate 9 of 10 seeds reached 850 there, 5 of 10 final policies held it), constant
-    elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant:
-    docs/experiments.md)."""
+    linearly to 0 over the last --lr-cooldown of the run; constant (default: per env, below:
+    linear on CartPole-v1, cooldown on cartpole-swingup, constant elsewhere)."""
     epsilon: float = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
     beta: float = 1.0
@@ -154,10 +147,8 @@ def check(cfg: Options) -> None:
 
 
 def lr_schedule(cfg: Options) -> str:
-    """``--lr-schedule`` with ``auto`` resolved for ``--env``."""
-    if cfg.lr_schedule != "auto":
-        return cfg.lr_schedule
-    return {"CartPole-v1": "linear", "cartpole-swingup": "cooldown"}.get(cfg.env, "constant")
+    """``--lr-schedule``, or the env's default (``ENV_DEFAULTS``) where it was left unset."""
+    return with_env_defaults(cfg, ENV_DEFAULTS).lr_schedule or "constant"
 
 
 def scheduled_lr(cfg: Options, fraction: float) -> float:
@@ -184,9 +175,7 @@ def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train PPO; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_budget(cfg, BUDGETS)
-    if cfg.discrete_actions is None and cfg.env.startswith("cartpole-"):
-        cfg = dataclasses.replace(cfg, discrete_actions=5)
+    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -279,4 +268,4 @@ def update(
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")
+    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")

@@ -27,14 +27,15 @@ from torch import nn
 
 from rlpipe import losses
 from rlpipe.config import (
+    EnvDefaults,
     EnvOptions,
     LearnerOptions,
-    budget_help,
     check_env_options,
     check_learner,
+    env_defaults_help,
     episode_limit,
     make_envs,
-    with_budget,
+    with_env_defaults,
 )
 from rlpipe.estimators import MonteCarloEstimator
 from rlpipe.models import fast_policy, make_critic, make_policy
@@ -44,12 +45,11 @@ from rlpipe.trainer import Trainer, prepare
 
 RECIPE = "reinforce"
 
-BUDGETS = {
-    "CartPole-v1": 500_000,
-    "cartpole": 1_000_000,
-    "maze": 50_000,
+ENV_DEFAULTS: EnvDefaults = {
+    "CartPole-v1": {"total_frames": 500_000},
+    "cartpole": {"total_frames": 1_000_000},
+    "maze": {"total_frames": 50_000},
 }
-"""Default --total-frames per env ("cartpole": the other cart-pole tasks)."""
 
 
 @dataclass
@@ -87,7 +87,7 @@ def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train REINFORCE; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_budget(cfg, BUDGETS)
+    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
@@ -136,4 +136,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\nDefault --total-frames: {budget_help(BUDGETS)}.")
+    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")

@@ -14,7 +14,7 @@ import dataclasses
 import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Literal, TypeVar
+from typing import Any, Literal, TypeVar
 
 import torch
 from torchrl.envs import EnvBase
@@ -80,17 +80,46 @@ class CommonOptions:
     run directory (default: no videos; a finished run plays with python -m rlpipe.play)."""
 
 
-def with_budget(cfg: C, budgets: dict[str, int]) -> C:
-    """``cfg`` with ``total_frames`` set from ``budgets`` (keyed by env id, or ``"cartpole"``
-    for every cart-pole task) when it was left at None."""
-    if cfg.total_frames is not None or cfg.env not in envs.ENV_IDS:
-        return cfg
-    key = cfg.env if cfg.env in budgets else _family(cfg.env)
-    return dataclasses.replace(cfg, total_frames=budgets[key])
+EnvDefaults = dict[str, dict[str, Any]]
+"""A recipe's per-env defaults: option values keyed by env id, or by ``"cartpole"`` for every
+cart-pole task (``{"cartpole": {"total_frames": 400_000}, "cartpole-swingup_sparse": {...}}``)."""
 
 
-def budget_help(budgets: dict[str, int]) -> str:
-    return ", ".join(f"{env} {frames:,}" for env, frames in budgets.items())
+def with_env_defaults(cfg: C, defaults: EnvDefaults) -> C:
+    """``cfg`` with every option left at None that ``defaults`` names for ``--env`` set: the
+    env id's entry, then its family's (``"cartpole"``), the id's winning. The one way a recipe
+    gives an option a per-env default; ``env_defaults_help`` lists them for ``--help``, and the
+    values chosen are what ``config.json`` records. An entry may only name options whose
+    default is None (one given on the command line, or any other, would be overridden or
+    ignored without a word)."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    for entry in defaults.values():
+        for name in entry:
+            if name not in fields or fields[name].default is not None:
+                raise ValueError(
+                    f"per-env default for {name!r}: {type(cfg).__name__} has no option "
+                    f"{name!r} whose default is None"
+                )
+    family = _family(cfg.env)
+    merged = {**defaults.get(family, {}), **defaults.get(cfg.env, {})}
+    unset = {name: value for name, value in merged.items() if getattr(cfg, name) is None}
+    return dataclasses.replace(cfg, **unset) if unset else cfg
+
+
+def env_defaults_help(defaults: EnvDefaults) -> str:
+    """``defaults`` as ``--help`` lines: one per env id or family, option flags and values."""
+
+    def shown(value: Any) -> str:
+        return (
+            f"{value:,}" if isinstance(value, int) and not isinstance(value, bool) else str(value)
+        )
+
+    lines = [
+        f"  {'cartpole-*' if key == 'cartpole' else key}: "
+        + ", ".join(f"--{name.replace('_', '-')} {shown(v)}" for name, v in entry.items())
+        for key, entry in defaults.items()
+    ]
+    return "Defaults per env (an env id's entry over cartpole-*'s):\n" + "\n".join(lines)
 
 
 def check_common(cfg: CommonOptions) -> None:
@@ -145,11 +174,6 @@ class EnvOptions(CommonOptions):
     cartpole-swingup_sparse and in ppo.py on cartpole-swingup and swingup_sparse, 1
     elsewhere)."""
 
-    default_action_repeat: ClassVar[int] = 1
-    """What ``action_repeat=None`` means on the cart-pole tasks; a recipe may raise it."""
-    env_action_repeat: ClassVar[dict[str, int]] = {}
-    """Env ids whose default action repeat differs from ``default_action_repeat``."""
-
 
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
 
@@ -192,13 +216,9 @@ def check_env_options(cfg: EnvOptions) -> None:
 
 
 def action_repeat(cfg: EnvOptions) -> int:
-    """Control steps per agent step: ``--action-repeat``, else the recipe's default for the
-    cart-pole task (``env_action_repeat``, then ``default_action_repeat``), else 1."""
-    if cfg.action_repeat is not None:
-        return cfg.action_repeat
-    if _family(cfg.env) != "cartpole":
-        return 1
-    return cfg.env_action_repeat.get(cfg.env, cfg.default_action_repeat)
+    """Control steps per agent step: ``--action-repeat`` (or the recipe's per-env default,
+    ``with_env_defaults``), else 1."""
+    return 1 if cfg.action_repeat is None else cfg.action_repeat
 
 
 def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:

@@ -70,9 +70,15 @@ def check_literals(cfg: Any, names: tuple[str, ...]) -> None:
     annotation in ``cfg``'s dataclass admits (tyro enforces them only on the command line)."""
     hints = typing.get_type_hints(type(cfg))
     for name in names:
-        if typing.get_origin(hints[name]) is not Literal:
+        hint, optional = hints[name], False
+        members = typing.get_args(hint)
+        if typing.get_origin(hint) is not Literal and type(None) in members:
+            (hint,) = [member for member in members if member is not type(None)]
+            optional = True
+        if typing.get_origin(hint) is not Literal:
             raise TypeError(f"option {name!r} is not annotated with a Literal")
-        check_choice(name, getattr(cfg, name), typing.get_args(hints[name]))
+        if not (optional and getattr(cfg, name) is None):
+            check_choice(name, getattr(cfg, name), typing.get_args(hint))
 
 
 def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:

@@ -139,7 +139,9 @@ class Trainer:
         tags: dict[str, str] | None = None,
     ) -> None:
         if cfg.total_frames is None:
-            raise ValueError("total_frames is None: resolve it first (rlpipe.config.with_budget)")
+            raise ValueError(
+                "total_frames is None: resolve it first (rlpipe.config.with_env_defaults)"
+            )
         self.recipe, self.cfg, self.state = recipe, cfg, state
         self.total_frames: int = cfg.total_frames
         self.extra_eval = extra_eval

@@ -11,6 +11,8 @@ import time
 import pytest
 import torch
 
+import envs
+from rlpipe import config
 from rlpipe.options import OptionError
 from rlpipe.runs import load_run
 from tests.conftest import TINY, load_recipe, logged, spawn, tiny_options
@@ -277,8 +279,42 @@ def test_ppo_schedules_its_learning_rate_by_env(tmp_path):
         assert ppo.scheduled_lr(swingup, fraction) == pytest.approx(expected)
     constant = ppo.Options(env="cartpole-swingup", lr_schedule="constant")
     assert ppo.lr_schedule(constant) == "constant"
-    match = "--lr-schedule must be one of auto, constant, linear, cooldown, got 'cosine'"
+    match = "--lr-schedule must be one of constant, linear, cooldown, got 'cosine'"
     with pytest.raises(OptionError, match=match):
         ppo.main(ppo.Options(lr_schedule="cosine"))
     with pytest.raises(OptionError, match=r"--lr-cooldown must be in \(0, 1\], got 0.0"):
         ppo.main(ppo.Options(lr_cooldown=0.0))
+
+
+@pytest.mark.parametrize("name", ["a2c", "a3c", "dqn", "ppo", "reinforce"])
+def test_every_recipes_env_defaults_name_its_unset_options_and_resolve_on_every_env(name):
+    recipe = load_recipe(name)
+    for env_id in envs.ENV_IDS:
+        cfg = config.with_env_defaults(recipe.Options(env=env_id), recipe.ENV_DEFAULTS)
+        assert isinstance(cfg.total_frames, int) and cfg.total_frames > 0, (name, env_id)
+        recipe.check(cfg)
+    assert "Defaults per env" in config.env_defaults_help(recipe.ENV_DEFAULTS)
+
+
+def test_env_defaults_take_the_id_over_the_family_and_never_override_an_option_given():
+    ppo = load_recipe("ppo")
+    defaults = {
+        "cartpole": {"total_frames": 7, "action_repeat": 2},
+        "cartpole-swingup": {"action_repeat": 4},
+    }
+    swingup = config.with_env_defaults(ppo.Options(env="cartpole-swingup"), defaults)
+    assert (swingup.total_frames, swingup.action_repeat) == (7, 4)
+    balance = config.with_env_defaults(ppo.Options(env="cartpole-balance"), defaults)
+    assert (balance.total_frames, balance.action_repeat) == (7, 2)
+    given = config.with_env_defaults(ppo.Options(env="cartpole-swingup", action_repeat=5), defaults)
+    assert given.action_repeat == 5
+    maze = config.with_env_defaults(ppo.Options(env="maze"), defaults)
+    assert (maze.total_frames, maze.action_repeat) == (None, None)
+    assert config.env_defaults_help(defaults).splitlines()[1:] == [
+        "  cartpole-*: --total-frames 7, --action-repeat 2",
+        "  cartpole-swingup: --action-repeat 4",
+    ]
+    with pytest.raises(ValueError, match="per-env default for 'lr': Options has no option 'lr'"):
+        config.with_env_defaults(ppo.Options(), {"cartpole": {"lr": 0.1}})
+    with pytest.raises(ValueError, match="no option 'learning_rate'"):
+        config.with_env_defaults(ppo.Options(), {"maze": {"learning_rate": 0.1}})
