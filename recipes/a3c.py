@@ -38,19 +38,18 @@ if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     start_worker_server()
 
 import functools
-import math
 import os
 import signal
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
-from tensordict import TensorDictBase
 
 from rlpipe import losses
 from rlpipe.checkpoint import seed_everything
 from rlpipe.collectors import (
     CollectorBackendOptions,
+    WorkerCounts,
     WorkerDied,
     WorkerPool,
     async_workers,
@@ -198,53 +197,24 @@ def lr_dropped(cfg: Options, trainer: Trainer) -> bool:
     return threshold is not None and trainer.best_return >= threshold
 
 
-def finished_returns(batch: TensorDictBase) -> list[float]:
-    done = batch["next", "done"].squeeze(-1)
-    return batch["next", "episode_reward"].squeeze(-1)[done].tolist()
-
-
 # ---- hogwild workers ---------------------------------------------------------------------------
-
-
-@dataclass
-class HogwildShared:
-    """What the hogwild learner and workers share, each slot written by one process only, so a
-    worker killed at any instruction leaves nothing locked: per-worker frame and update counts
-    (``counts[rank] = (frames, updates)``, the learner sums them) and the mean return of the
-    episodes each worker finished last (``returns[rank]``, NaN until it finishes one); and,
-    written by the learner, whether an evaluation has returned ``--lr-drop-at`` (``dropped``)."""
-
-    counts: torch.Tensor
-    returns: torch.Tensor
-    dropped: torch.Tensor
-    start_frames: int
-
-    @classmethod
-    def create(cls, workers: int, start_frames: int, dropped: bool) -> HogwildShared:
-        return cls(
-            counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
-            returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
-            dropped=torch.tensor(dropped).share_memory_(),
-            start_frames=start_frames,
-        )
-
-    def frames(self) -> int:
-        return self.start_frames + int(self.counts[:, 0].sum())
 
 
 def hogwild_worker(
     cfg: Options,
     global_model: ActorCritic,
     optimizer_state: SharedOptimizerState,
-    shared: HogwildShared,
+    counts: WorkerCounts,
+    dropped: torch.Tensor,
     *,
     rank: int,
     generation: int,
     stop: Any,
     learner: int,
 ) -> None:
-    """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer;
-    end when ``stop`` is set or the ``learner`` process has ended."""
+    """Pull global weights, collect t_max steps, push local gradients, step the shared optimizer
+    (at the rate ``dropped`` says, the learner's flag), report to ``counts``; end when ``stop``
+    is set or the ``learner`` process has ended."""
     exit_with(learner)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
@@ -270,13 +240,9 @@ def hogwild_worker(
         losses.actor_critic_gradients(local_params, batch, estimator, loss, cfg)
         for global_param, local_param in zip(global_params, local_params, strict=True):
             global_param.grad = local_param.grad
-        set_lr(optimizer, scheduled_lr(cfg, shared.frames(), bool(shared.dropped)))
+        set_lr(optimizer, scheduled_lr(cfg, counts.frames(), bool(dropped)))
         optimizer.step()
-        shared.counts[rank, 1] += 1
-        shared.counts[rank, 0] += batch.numel()
-        returns = finished_returns(batch)
-        if returns:
-            shared.returns[rank] = sum(returns) / len(returns)
+        counts.add(rank, batch)
     collector.shutdown()
 
 
@@ -380,28 +346,24 @@ def _run_hogwild(
     cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
 ) -> None:
     """Run the hogwild workers until the budget is spent, replacing any that dies."""
-    shared = HogwildShared.create(cfg.workers, trainer.frames, lr_dropped(cfg, trainer))
-    counted = torch.zeros(2, dtype=torch.int64)
+    counts = WorkerCounts.create(cfg.workers, trainer.frames)
+    dropped = torch.tensor(lr_dropped(cfg, trainer)).share_memory_()
 
     def count() -> None:
-        nonlocal counted
-        now = shared.counts.sum(0)
-        frames, updates = (int(x) for x in now - counted)
-        counted = now
-        returns = [r for r in shared.returns.tolist() if not math.isnan(r)]
+        frames, updates, returns = counts.take()
         model.version.fill_(trainer.updates + updates)
         metrics = None
         if trainer.log_due:
             metrics = {
                 "train/updates": float(trainer.updates + updates),
-                "train/lr": scheduled_lr(cfg, shared.frames(), bool(shared.dropped)),
+                "train/lr": scheduled_lr(cfg, counts.frames(), bool(dropped)),
             }
         trainer.step(None, metrics, frames=frames, updates=updates, returns=returns)
-        shared.dropped.fill_(lr_dropped(cfg, trainer))
+        dropped.fill_(lr_dropped(cfg, trainer))
 
     pool = WorkerPool(
         hogwild_worker,
-        (cfg, model, optimizer, shared),
+        (cfg, model, optimizer, counts, dropped),
         workers=cfg.workers,
         generation=int(trainer.counters["worker_restarts"]),
     )

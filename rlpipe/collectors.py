@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import math
 import multiprocessing.connection
 import os
 import signal
@@ -315,6 +316,55 @@ def async_workers(
             if watchdog.dead:
                 watchdog.kill_survivors()
             collector.shutdown(timeout=10, raise_on_error=False)
+
+
+def finished_returns(batch: TensorDictBase) -> torch.Tensor:
+    """The returns (``("next", "episode_reward")``) of the episodes that end in ``batch``."""
+    done = batch.get(("next", "done")).squeeze(-1)
+    return batch.get(("next", "episode_reward")).squeeze(-1)[done]
+
+
+@dataclass
+class WorkerCounts:
+    """What hogwild workers report to their learner, in shared memory, each slot written by one
+    process only, so a worker killed at any instruction leaves nothing locked: per-worker frames
+    and updates (``counts[rank] = (frames, updates)``) and the mean return of the episodes each
+    worker finished last (``returns[rank]``, NaN until it finishes one). Workers ``add`` each
+    batch; the learner reads ``frames()`` (from ``start_frames``, a resumed run's) and ``take()``
+    what came since its last call."""
+
+    counts: torch.Tensor
+    returns: torch.Tensor
+    start_frames: int
+    taken: torch.Tensor
+
+    @classmethod
+    def create(cls, workers: int, start_frames: int = 0) -> WorkerCounts:
+        return cls(
+            counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
+            returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
+            start_frames=start_frames,
+            taken=torch.zeros(2, dtype=torch.int64),
+        )
+
+    def add(self, rank: int, batch: TensorDictBase, updates: int = 1) -> None:
+        """In worker ``rank``: count ``batch``'s frames and ``updates``, note its returns."""
+        self.counts[rank, 1] += updates
+        self.counts[rank, 0] += batch.numel()
+        returns = finished_returns(batch)
+        if returns.numel():
+            self.returns[rank] = returns.double().mean()
+
+    def frames(self) -> int:
+        return self.start_frames + int(self.counts[:, 0].sum())
+
+    def take(self) -> tuple[int, int, list[float]]:
+        """In the learner: frames and updates since the last ``take``, and each worker's last
+        mean return (those that have one)."""
+        now = self.counts.sum(0)
+        frames, updates = (int(x) for x in now - self.taken)
+        self.taken = now
+        return frames, updates, [r for r in self.returns.tolist() if not math.isnan(r)]
 
 
 class WorkerPool:

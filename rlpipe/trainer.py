@@ -31,7 +31,7 @@ from rlpipe.checkpoint import (
     seed_everything,
     set_rng_state,
 )
-from rlpipe.collectors import RolloutCollector, WorkerDied, tensor_env
+from rlpipe.collectors import RolloutCollector, WorkerDied, finished_returns, tensor_env
 from rlpipe.config import GOALS, CommonOptions, env_spec, episode_limit, make_eval_env
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
@@ -275,9 +275,8 @@ class Trainer:
         self.frames += frames
         self.updates += updates
         if batch is not None and ("next", "episode_reward") in batch.keys(True):
-            done = batch.get(("next", "done")).squeeze(-1)
-            if done.any():
-                finished = batch.get(("next", "episode_reward")).squeeze(-1)[done]
+            finished = finished_returns(batch)
+            if finished.numel():
                 self.last_return = finished.double().mean().item()
         if returns:
             self.last_return = sum(returns) / len(returns)

@@ -2,10 +2,12 @@
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
 import envs
+from rlpipe import collectors
 from rlpipe.collectors import ON_CPU, RolloutCollector, make_collector, tensor_env
 from rlpipe.models import fast_policy, make_policy
 from rlpipe.trainer import evaluate
@@ -99,3 +101,22 @@ def test_evaluations_on_the_tensor_path_match_torchrls_rollout(env_id, kind):
     ).rollout()
     logits = policy.net(batch["observation"])
     assert torch.equal(batch["action"], logits.argmax(-1))
+
+
+def test_worker_counts_add_per_worker_and_the_learner_takes_what_came_since():
+    def batch(frames: int, finished: list[float]) -> TensorDict:
+        done = torch.zeros(frames, 1, dtype=torch.bool)
+        reward = torch.zeros(frames, 1)
+        done[: len(finished)] = True
+        reward[: len(finished), 0] = torch.tensor(finished)
+        return TensorDict({"next": {"done": done, "episode_reward": reward}}, batch_size=[frames])
+
+    counts = collectors.WorkerCounts.create(workers=2, start_frames=1000)
+    counts.add(0, batch(8, []))
+    assert counts.take() == (8, 1, [])
+    counts.add(1, batch(16, [10.0, 20.0]))
+    counts.add(0, batch(8, [4.0]), updates=2)
+    assert counts.frames() == 1032
+    assert counts.take() == (24, 3, [4.0, 15.0])
+    assert counts.take() == (0, 0, [4.0, 15.0]), "returns stay each worker's last"
+    assert collectors.finished_returns(batch(4, [3.0])).tolist() == [3.0]
