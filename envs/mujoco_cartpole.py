@@ -28,10 +28,12 @@ for 1000 steps of every task.
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import torch
-from dm_control.suite import cartpole
 from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -50,6 +52,30 @@ _XMAT_POLE = [_XMAT_ZZ, _XMAT_XZ]
 
 CONTROL_STEPS = 1000
 """Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
+
+
+def _suite_dir() -> Path:
+    spec = importlib.util.find_spec("dm_control")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("envs needs dm-control: pip install dm-control")
+    return Path(spec.submodule_search_locations[0]) / "suite"
+
+
+_SUITE = _suite_dir()
+_CART_RANGE = (-0.25, 0.25)
+_ANGLE_COSINE_RANGE = (0.995, 1)
+"""dm_control.suite.cartpole.Balance's sparse bounds (tests/test_mujoco_cartpole.py compares)."""
+
+
+def model_and_assets() -> tuple[bytes, dict[str, bytes]]:
+    """``dm_control.suite.cartpole.get_model_and_assets()``: the model XML and the suite's
+    common assets, read from dm-control's package files without importing ``dm_control.suite``
+    (which imports every domain of the suite: about 0.8 s of each process's start)."""
+    assets = {
+        f"./common/{name}": (_SUITE / "common" / name).read_bytes()
+        for name in ("materials.xml", "skybox.xml", "visual.xml")
+    }
+    return (_SUITE / "cartpole.xml").read_bytes(), assets
 
 
 _GAUSSIAN_SCALE = np.sqrt(-2 * np.log(0.1))
@@ -120,7 +146,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.task = task
         self._swing_up, self._sparse = _TASKS[task]
-        xml, assets = cartpole.get_model_and_assets()
+        xml, assets = model_and_assets()
         self.mj_model = mujoco.MjModel.from_xml_string(xml, assets)
         check_action_repeat(action_repeat)
         self.action_repeat = action_repeat
@@ -184,8 +210,8 @@ class MujocoCartpoleEnv(TensorStepEnv):
         (0, 0), the same operations on the same values (bit-identical, tested), without its
         per-call argument checks."""
         if self._sparse:
-            cart_in_bounds = rewards.tolerance(cart, cartpole.Balance._CART_RANGE)
-            angle_in_bounds = rewards.tolerance(cosine, cartpole.Balance._ANGLE_COSINE_RANGE)
+            cart_in_bounds = rewards.tolerance(cart, _CART_RANGE)
+            angle_in_bounds = rewards.tolerance(cosine, _ANGLE_COSINE_RANGE)
             return np.asarray(cart_in_bounds * angle_in_bounds)
         upright = (cosine + 1) / 2
         centered = (1 + _gaussian_tolerance(cart, margin=2)) / 2

@@ -1,5 +1,8 @@
 """The batched MuJoCo cart-pole backend against dm-control itself."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -260,3 +263,20 @@ def test_action_repeat_sums_the_rewards_of_repeated_control_steps(backend):
 def test_action_repeat_must_divide_the_episode(backend):
     with pytest.raises(ValueError, match=r"action_repeat must be an int >= 1 that divides the "):
         envs.make_env("cartpole-balance", backend=backend, action_repeat=3)
+
+
+def test_the_model_is_read_as_dm_control_reads_it_without_importing_its_suite():
+    from dm_control.suite import cartpole
+
+    from envs import mujoco_cartpole
+
+    assert mujoco_cartpole.model_and_assets() == cartpole.get_model_and_assets()
+    assert mujoco_cartpole._CART_RANGE == cartpole.Balance._CART_RANGE
+    assert mujoco_cartpole._ANGLE_COSINE_RANGE == cartpole.Balance._ANGLE_COSINE_RANGE
+    imported = subprocess.run(
+        [sys.executable, "-c", "import sys, envs; print('dm_control.suite' in sys.modules)"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert imported.stdout.strip() == "False"
