@@ -106,7 +106,7 @@ def met(goal: dict, summary: dict) -> bool:
 def goal_text(goal: dict) -> str:
     parts = []
     if "return" in goal:
-        parts.append(f"eval >= {goal['return']}")
+        parts.append(f"eval >= {goal['return']:g}")
     if "seconds" in goal:
         parts.append(f"within {goal['seconds']} s")
     if "q_error" in goal:

@@ -257,11 +257,11 @@ def _ratios(records: list[dict[str, Any]], old: list[dict[str, Any]], baseline: 
 
     same = sum(1 for a, b in pairs if a["frames_to_goal"] == b["frames_to_goal"])
     return (
-        f"Per seed, this checkout against {baseline}, medians over {len(pairs)} seeds: "
-        f"frames/s {_fmt(ratio('fps', True), '.2f')}x, wall time "
-        f"{_fmt(ratio('wall_time_s', False), '.2f')}x faster, time to goal "
-        f"{_fmt(ratio('time_to_goal_s', False), '.2f')}x faster; the same frames to the goal on "
-        f"{same} / {len(pairs)} seeds."
+        f"Per seed, {baseline}'s figure over this checkout's, medians over {len(pairs)} seeds "
+        f"(above 1: this checkout is faster): frames/s (this checkout's over {baseline}'s) "
+        f"{_fmt(ratio('fps', True), '.2f')}, wall time {_fmt(ratio('wall_time_s', False), '.2f')}, "
+        f"time to goal {_fmt(ratio('time_to_goal_s', False), '.2f')}; the same frames to the goal "
+        f"on {same} / {len(pairs)} seeds."
     )
 
 

@@ -1,9 +1,11 @@
 """Every benchmark script starts (its imports are current: --help runs it as __main__), and
-benchmarks/update.py on a few steps: every case, the baseline ratio, the floor, the files.
-benchmarks/seeds.py's statistics: tests/test_seeds_benchmark.py."""
+benchmarks/update.py on a few steps: every case, the baseline ratio, the floor, the files;
+learning.py's criteria and a3c.py's defaults and memory reading by hand. benchmarks/seeds.py's
+statistics: tests/test_seeds_benchmark.py."""
 
 import importlib.util
 import json
+import os
 import runpy
 import sys
 from pathlib import Path
@@ -156,3 +158,42 @@ def test_fault_benchmark_names_a_bad_argument_before_any_run(argv, message, caps
         faults.main(argv)
     assert exited.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def _load(name, monkeypatch):
+    spec = importlib.util.spec_from_file_location(
+        f"bench_{name}", ROOT / "benchmarks" / f"{name}.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, f"bench_{name}", module)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_learning_benchmark_judges_each_row_by_its_own_criteria(monkeypatch):
+    learning = _load("learning", monkeypatch)
+    rows = {(g["recipe"], g["env"]): g for g in learning.GOALS}
+    assert rows["ppo", "cartpole-balance"]["return"] == 950.0, "the env's goal, config.GOALS"
+    assert rows["dqn", "cartpole-balance"]["return"] == 900.0, "DQN's own"
+    assert "return" not in rows["sarsa", "maze"]
+    timed = rows["ppo", "cartpole-balance"]
+    assert learning.met(timed, {"final_eval_return": 960.0, "time_to_goal_s": 25.0})
+    assert not learning.met(timed, {"final_eval_return": 960.0, "time_to_goal_s": 31.0})
+    assert not learning.met(timed, {"final_eval_return": 940.0, "time_to_goal_s": 25.0})
+    assert not learning.met(timed, {"final_eval_return": None, "time_to_goal_s": None})
+    q = rows["q_learning", "maze"]
+    assert learning.met(q, {"max_abs_q_error": 0.01, "greedy_optimal": 1.0})
+    assert not learning.met(q, {"max_abs_q_error": 0.01, "greedy_optimal": 0.0})
+    assert not learning.met(q, {"max_abs_q_error": 0.2, "greedy_optimal": 1.0})
+    v = rows["td_evaluation", "maze"]
+    assert not learning.met(v, {"mc_max_abs_error": 0.01, "td0_max_abs_error": 0.06})
+    assert learning.goal_text(timed) == "eval >= 950, within 30 s"
+
+
+def test_the_a3c_benchmark_reads_the_recipes_defaults_and_its_memory(monkeypatch):
+    bench = _load("a3c", monkeypatch)
+    assert bench.load_a3c_default("action_repeat") == 2
+    assert bench.load_a3c_default("envs_per_worker") == 16
+    assert bench.load_a3c_default("workers") == max(2, os.cpu_count() or 2)
+    resident = bench._kib(Path("/proc/self/status"), "VmRSS")
+    assert 10_000 < resident < 50_000_000, "this test process's resident memory, in KiB"

@@ -113,7 +113,7 @@ def test_a_baseline_runs_each_seed_with_the_old_code_and_removes_its_tree(seeds,
     assert (tmp_path / "runs" / "seed3-baseline" / "summary.json").is_file(), log
     table = (tmp_path / "seeds-ppo-CartPole-v1-tiny-vs-HEAD.md").read_text()
     assert "| this checkout | 1 |" in table and "| HEAD | 1 |" in table
-    assert "this checkout against HEAD" in table and "At HEAD:" in table
+    assert "HEAD's figure over this checkout's" in table and "At HEAD:" in table
 
 
 def _worktrees() -> str:
