@@ -11,7 +11,7 @@ import os
 import platform
 import subprocess
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 
 
@@ -76,8 +76,8 @@ def baseline_tree(revision: str | None) -> Iterator[Path | None]:
             subprocess.run(remove, capture_output=True, check=False)
 
 
-def with_code(environment: dict[str, str], code: Path | None) -> dict[str, str]:
-    """``environment`` with ``code`` (a tree such as ``baseline_tree``'s) first on
+def with_code(environment: Mapping[str, str], code: Path | None) -> dict[str, str]:
+    """A copy of ``environment`` with ``code`` (a tree such as ``baseline_tree``'s) first on
     ``PYTHONPATH``, so that ``envs`` and ``rlpipe`` are imported from it."""
     if code is None:
         return dict(environment)

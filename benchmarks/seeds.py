@@ -172,7 +172,7 @@ def run_seed(
         stdout=log,
         stderr=subprocess.STDOUT,
         start_new_session=True,
-        env=with_code(dict(os.environ), code),
+        env=with_code(os.environ, code),
     )
     try:
         return process.wait()

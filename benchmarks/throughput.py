@@ -419,7 +419,7 @@ def _fresh(arguments: list[str], code: Path | None) -> Any:
     imported from ``code`` if given; its last line of output, parsed as JSON."""
     from benchmarks._runs import with_code
 
-    environment = with_code(dict(os.environ), code)
+    environment = with_code(os.environ, code)
     command = [sys.executable, __file__, *arguments]
     out = subprocess.run(command, capture_output=True, text=True, check=False, env=environment)
     if out.returncode != 0:

@@ -460,7 +460,7 @@ def main(cfg: Options) -> list[dict[str, Any]]:
             "HEAD~3 or a hash from git log)"
         )
     with baseline_tree(cfg.baseline) as tree:
-        if cfg.baseline is not None and tree is not None:
+        if tree is not None:
             losses_at, estimators_at = load_from(tree, "losses"), load_from(tree, "estimators")
             baseline = Baseline(cfg.baseline, losses_at, estimators_at)
     # An empty inductor cache, so that the compilation time is a first run's, not a cached one.

@@ -336,7 +336,9 @@ class WorkerCounts:
     counts: torch.Tensor
     returns: torch.Tensor
     start_frames: int
-    taken: torch.Tensor
+    taken: torch.Tensor = dataclasses.field(
+        init=False, default_factory=lambda: torch.zeros(2, dtype=torch.int64)
+    )
 
     @classmethod
     def create(cls, workers: int, start_frames: int = 0) -> WorkerCounts:
@@ -344,7 +346,6 @@ class WorkerCounts:
             counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
             returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
             start_frames=start_frames,
-            taken=torch.zeros(2, dtype=torch.int64),
         )
 
     def add(self, rank: int, batch: TensorDictBase, updates: int = 1) -> None:
