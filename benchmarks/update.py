@@ -101,6 +101,29 @@ def median_ms(step: Callable[[], Any], repeats: int, blocks: int) -> float:
     return statistics.median(times)
 
 
+def backward_ms(
+    forward: Callable[[], Any],
+    params: list[nn.Parameter],
+    max_norm: float,
+    repeats: int,
+    blocks: int,
+) -> float:
+    """Median block time of ``backward_clipped`` alone: each repeat runs ``forward()`` (a loss
+    output) untimed, then times the backward pass and the clipping on it. Timed directly, not
+    as forward-and-backward minus forward, which under load can come out negative."""
+
+    def once() -> float:
+        total = losses.total(forward())
+        start = time.perf_counter()
+        backward_clipped(total, params, max_norm)
+        return time.perf_counter() - start
+
+    for _ in range(20):
+        once()
+    times = [sum(once() for _ in range(repeats)) / repeats * 1e3 for _ in range(blocks)]
+    return statistics.median(times)
+
+
 def interleaved_ms(
     steps: dict[str, Callable[[], Any]], repeats: int, blocks: int
 ) -> dict[str, float]:
@@ -248,14 +271,13 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     prepared.set(("next", "reward"), prepared.get(("next", "reward")) * opts.reward_scale)
     estimator(prepared)
 
-    def backward() -> None:
-        backward_clipped(losses.total(loss(prepared)), params, opts.max_grad_norm)
-
     forward_ms = median_ms(lambda: loss(prepared), cfg.repeats, cfg.blocks)
     parts = {
         "n-step targets": median_ms(lambda: estimator(batch.clone()), cfg.repeats, cfg.blocks),
         "loss forward": forward_ms,
-        "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
+        "backward and clipping": backward_ms(
+            lambda: loss(prepared), params, opts.max_grad_norm, cfg.repeats, cfg.blocks
+        ),
         "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
     }
 
@@ -324,13 +346,12 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         )
     whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
 
-    def backward() -> None:
-        backward_clipped(losses.total(loss(minibatch)), params, opts.max_grad_norm)
-
     forward_ms = median_ms(lambda: loss(minibatch), cfg.repeats, cfg.blocks)
     parts = {
         "loss forward": forward_ms,
-        "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
+        "backward and clipping": backward_ms(
+            lambda: loss(minibatch), params, opts.max_grad_norm, cfg.repeats, cfg.blocks
+        ),
         "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
     }
 
@@ -385,14 +406,13 @@ def dqn_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
     sample = buffer.sample()
 
-    def backward() -> None:
-        backward_clipped(losses.total(loss(sample)), params, opts.max_grad_norm)
-
     forward_ms = median_ms(lambda: loss(sample), cfg.repeats, cfg.blocks)
     parts = {
         "replay sample": median_ms(buffer.sample, cfg.repeats, cfg.blocks),
         "loss forward": forward_ms,
-        "backward and clipping": median_ms(backward, cfg.repeats, cfg.blocks) - forward_ms,
+        "backward and clipping": backward_ms(
+            lambda: loss(sample), params, opts.max_grad_norm, cfg.repeats, cfg.blocks
+        ),
         "optimizer step": median_ms(optimizer.step, cfg.repeats, cfg.blocks),
     }
 
