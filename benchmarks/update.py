@@ -237,9 +237,13 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
     params = list(model.parameters())
 
+    reward = batch.get(("next", "reward"))
+
     def step_with(gradients: Callable[[Any], Any]) -> Callable[[], None]:
         def step() -> None:
-            gradients(batch.clone())
+            # The update scales the batch's rewards (a new tensor under the key), so each
+            # repeat puts the collected ones back; a worker's batch is fresh and never cloned.
+            gradients(batch.set(("next", "reward"), reward))
             optimizer.step()
 
         return step

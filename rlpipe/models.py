@@ -334,21 +334,25 @@ class ActorCritic(nn.Module):
 class VersionedPolicy(TensorDictModuleBase):
     """The actor, writing the version of its weights into every step as ``policy_version``.
 
-    It acts through ``fast_policy(actor)`` (the same parameters, a cheaper call per step), kept
-    out of the module tree so the weights pushed to workers are the model's alone. The version
-    is read before acting: workers' weights live in shared memory and can change during a step,
-    so the tag is the oldest version the action may come from.
+    It acts through ``fast_policy(model.actor)`` (the actor's parameters, a cheaper call per
+    step), and its module tree is that policy and ``version`` (``model.version`` itself, a
+    buffer shared with the model), so the weights a collector sends to its workers are the
+    actor's and the version, not the critic's. The version is read before acting: workers'
+    weights live in shared memory and can change during a step, so the tag is the oldest
+    version the action may come from.
     """
+
+    version: torch.Tensor
 
     def __init__(self, model: ActorCritic) -> None:
         super().__init__()
-        self.model = model
-        self.__dict__["act"] = fast_policy(model.actor)
+        self.act = fast_policy(model.actor)
+        self.register_buffer("version", model.version)
         self.in_keys = list(model.actor.in_keys)
         self.out_keys = [*model.actor.out_keys, "policy_version"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        version = self.model.version.expand(tensordict.batch_size).clone()
+        version = self.version.expand(tensordict.batch_size).clone()
         self.act(tensordict)
         tensordict.set("policy_version", version)
         return tensordict
