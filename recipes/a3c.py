@@ -40,6 +40,7 @@ if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
 import functools
 import os
 import signal
+import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -84,13 +85,14 @@ RECIPE = "a3c"
 
 ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 400_000, "action_repeat": 2},
-    "cartpole-swingup_sparse": {"total_frames": 1_500_000, "action_repeat": 4},
+    "cartpole-swingup_sparse": {"total_frames": 3_000_000, "action_repeat": 4},
     "CartPole-v1": {"total_frames": 400_000},
     "maze": {"total_frames": 400_000},
 }
 """On the cart-pole tasks each action holds for 2 control steps (20 ms); on
 cartpole-swingup_sparse for 4 (40 ms): with 2 and 400k frames no seed of 5 evaluated above
-12; with 4, 5 of 5 reached 500 within 1.5M (docs/experiments.md)."""
+12; with 4, 5 of 5 reached 500 within 1.5M, and 3M frames (the cooldown over a longer end)
+took the final return's IQM from 715 to about 800 (docs/experiments.md)."""
 
 
 @dataclass
@@ -236,13 +238,17 @@ def hogwild_worker(
         with torch.no_grad():
             for local_param, global_param in zip(local_params, global_params, strict=True):
                 local_param.copy_(global_param)
+        tick = time.perf_counter()
         batch = next(batches)
+        collected = time.perf_counter()
         losses.actor_critic_gradients(local_params, batch, estimator, loss, cfg)
         for global_param, local_param in zip(global_params, local_params, strict=True):
             global_param.grad = local_param.grad
         set_lr(optimizer, scheduled_lr(cfg, counts.frames(), bool(dropped)))
         optimizer.step()
-        counts.add(rank, batch)
+        counts.add(
+            rank, batch, collect_s=collected - tick, update_s=time.perf_counter() - collected
+        )
     collector.shutdown()
 
 
@@ -272,10 +278,12 @@ def main(cfg: Options) -> dict[str, Any]:
         tags={"mode": cfg.mode},
         counters={"worker_restarts": 0},
     )
+    counts = WorkerCounts.create(cfg.workers, trainer.frames) if cfg.mode == "hogwild" else None
     if trainer.remaining:
         with trainer:
             if isinstance(optimizer, SharedOptimizerState):
-                _run_hogwild(cfg, model, optimizer, trainer)
+                assert counts is not None
+                _run_hogwild(cfg, model, optimizer, trainer, counts)
             else:
                 _run_collector(cfg, model, optimizer, trainer)
     return trainer.finish(
@@ -284,6 +292,7 @@ def main(cfg: Options) -> dict[str, Any]:
         workers=cfg.workers,
         action_repeat=action_repeat(cfg),
         worker_restarts=int(trainer.counters["worker_restarts"]),
+        **(counts.times() if counts is not None else {}),
     )
 
 
@@ -343,10 +352,14 @@ def _collect(
 
 
 def _run_hogwild(
-    cfg: Options, model: ActorCritic, optimizer: SharedOptimizerState, trainer: Trainer
+    cfg: Options,
+    model: ActorCritic,
+    optimizer: SharedOptimizerState,
+    trainer: Trainer,
+    counts: WorkerCounts,
 ) -> None:
-    """Run the hogwild workers until the budget is spent, replacing any that dies."""
-    counts = WorkerCounts.create(cfg.workers, trainer.frames)
+    """Run the hogwild workers until the budget is spent, replacing any that dies; they
+    report to ``counts``."""
     dropped = torch.tensor(lr_dropped(cfg, trainer)).share_memory_()
 
     def count() -> None:

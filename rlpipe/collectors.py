@@ -328,13 +328,15 @@ def finished_returns(batch: TensorDictBase) -> torch.Tensor:
 class WorkerCounts:
     """What hogwild workers report to their learner, in shared memory, each slot written by one
     process only, so a worker killed at any instruction leaves nothing locked: per-worker frames
-    and updates (``counts[rank] = (frames, updates)``) and the mean return of the episodes each
-    worker finished last (``returns[rank]``, NaN until it finishes one). Workers ``add`` each
-    batch; the learner reads ``frames()`` (from ``start_frames``, a resumed run's) and ``take()``
-    what came since its last call."""
+    and updates (``counts[rank] = (frames, updates)``), the mean return of the episodes each
+    worker finished last (``returns[rank]``, NaN until it finishes one) and the seconds each
+    spent collecting and updating (``seconds[rank]``). Workers ``add`` each batch; the learner
+    reads ``frames()`` (from ``start_frames``, a resumed run's), ``take()`` what came since its
+    last call and ``times()``."""
 
     counts: torch.Tensor
     returns: torch.Tensor
+    seconds: torch.Tensor
     start_frames: int
     taken: torch.Tensor = dataclasses.field(
         init=False, default_factory=lambda: torch.zeros(2, dtype=torch.int64)
@@ -345,13 +347,25 @@ class WorkerCounts:
         return cls(
             counts=torch.zeros(workers, 2, dtype=torch.int64).share_memory_(),
             returns=torch.full((workers,), float("nan"), dtype=torch.float64).share_memory_(),
+            seconds=torch.zeros(workers, 2, dtype=torch.float64).share_memory_(),
             start_frames=start_frames,
         )
 
-    def add(self, rank: int, batch: TensorDictBase, updates: int = 1) -> None:
-        """In worker ``rank``: count ``batch``'s frames and ``updates``, note its returns."""
+    def add(
+        self,
+        rank: int,
+        batch: TensorDictBase,
+        updates: int = 1,
+        *,
+        collect_s: float = 0.0,
+        update_s: float = 0.0,
+    ) -> None:
+        """In worker ``rank``: count ``batch``'s frames and ``updates``, note its returns and
+        the seconds it took to collect it and to update on it."""
         self.counts[rank, 1] += updates
         self.counts[rank, 0] += batch.numel()
+        self.seconds[rank, 0] += collect_s
+        self.seconds[rank, 1] += update_s
         returns = finished_returns(batch)
         if returns.numel():
             self.returns[rank] = returns.double().mean()
@@ -366,6 +380,13 @@ class WorkerCounts:
         frames, updates = (int(x) for x in now - self.taken)
         self.taken = now
         return frames, updates, [r for r in self.returns.tolist() if not math.isnan(r)]
+
+    def times(self) -> dict[str, float]:
+        """Seconds a worker spent collecting and updating, the mean over the worker slots:
+        ``time_collect_s`` and ``time_update_s``, as the single-process recipes' summaries
+        give their loop's."""
+        collect, update = (float(x) for x in self.seconds.mean(0))
+        return {"time_collect_s": collect, "time_update_s": update}
 
 
 class WorkerPool:

@@ -63,6 +63,9 @@ def test_both_modes_train_and_summarise(mode, weight_sync, tmp_path):
     assert checkpoint["frames"] == summary["frames"]
     metrics = logged_values(tmp_path)
     assert "eval/return_mean" in metrics and "time/fps" in metrics
+    timed = ("time_collect_s", "time_update_s") if mode == "hogwild" else ("time_update_s",)
+    for key in timed:
+        assert 0.0 < summary[key] < summary["wall_time_s"], key
 
 
 def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
