@@ -261,6 +261,9 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         old_estimator = baseline.estimators.NStepEstimator(gamma=opts.gamma, critic=model.critic)
 
         def old_gradients(b: Any) -> None:
+            if hasattr(baseline.losses, "actor_critic_gradients"):
+                baseline.losses.actor_critic_gradients(params, b, old_estimator, old_loss, opts)
+                return
             # The update as it was until 809ad49: the model's modules walked for its parameters.
             old_estimator(b.set(("next", "reward"), b.get(("next", "reward")) * opts.reward_scale))
             out = old_loss(b)
