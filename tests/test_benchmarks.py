@@ -1,7 +1,8 @@
 """Every benchmark script starts (its imports are current: --help runs it as __main__), and
 benchmarks/update.py on a few steps: every case, the baseline ratio, the floor, the files;
-learning.py's criteria and a3c.py's defaults and memory reading by hand. benchmarks/seeds.py's
-statistics: tests/test_seeds_benchmark.py."""
+learning.py's criteria and a3c.py's defaults and memory reading by hand; distributed.py's
+transport timings on a few batches and its tables. benchmarks/seeds.py's statistics:
+tests/test_seeds_benchmark.py."""
 
 import importlib.util
 import json
@@ -197,3 +198,23 @@ def test_the_a3c_benchmark_reads_the_recipes_defaults_and_its_memory(monkeypatch
     assert bench.load_a3c_default("workers") == max(2, os.cpu_count() or 2)
     resident = bench._kib(Path("/proc/self/status"), "VmRSS")
     assert 10_000 < resident < 50_000_000, "this test process's resident memory, in KiB"
+
+
+def test_the_distributed_benchmark_times_a_batch_and_a_push_and_tabulates_them(monkeypatch):
+    bench = _load("distributed", monkeypatch)
+    local = bench.transport("in-process", batches=3)
+    moved = bench.transport("process", batches=3)
+    assert local["frames"] == moved["frames"] == 16 * 8, "the recipe's default worker batch"
+    assert local["s_per_batch"] > 0 and moved["s_per_batch"] > 0
+    assert local["s_per_push"] != local["s_per_push"], "nothing to push in-process: NaN"
+    assert moved["s_per_push"] > 0
+    moved["overhead_s_per_batch"] = moved["s_per_batch"] - local["s_per_batch"]
+    run = {"backend": "process", "seed": 0, "frames": 4096, "wall_time_s": 2.0, "fps": 2048.0}
+    run |= {"updates_per_s": 16.0, "time_to_eval_950_s": None, "final_eval_return": 512.25}
+    text = bench.tables({"training": [run], "transport": [local, moved]})
+    assert "| process | 0 | 4,096 | 2.0 | 2,048 | 16 | not reached | 512.2 |" in text
+    assert f"| in-process | 128 | {1000 * local['s_per_batch']:.2f} | - | - |" in text
+    overhead = f"{1000 * moved['overhead_s_per_batch']:.2f}"
+    assert f"| process | 128 | {1000 * moved['s_per_batch']:.2f} | {overhead} |" in text
+    with pytest.raises(SystemExit, match=r"--backends must be process and/or ray, got \['tcp'\]"):
+        bench.main(bench.Options(backends=["tcp"]))
