@@ -85,14 +85,14 @@ RECIPE = "a3c"
 
 ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 400_000, "action_repeat": 2},
-    "cartpole-swingup_sparse": {"total_frames": 3_000_000, "action_repeat": 4},
+    "cartpole-swingup_sparse": {"total_frames": 5_000_000, "action_repeat": 4},
     "CartPole-v1": {"total_frames": 400_000},
     "maze": {"total_frames": 400_000},
 }
 """On the cart-pole tasks each action holds for 2 control steps (20 ms); on
 cartpole-swingup_sparse for 4 (40 ms): with 2 and 400k frames no seed of 5 evaluated above
-12; with 4, 5 of 5 reached 500 within 1.5M, and 3M frames (the cooldown over a longer end)
-took the final return's IQM from 715 to about 800 (docs/experiments.md)."""
+12; with 4, 10 of 10 reached 500 within 1.5M and the final return's IQM rose with the
+budget: 715 at 1.5M, 797 at 3M, about 815 at 5M (docs/experiments.md)."""
 
 
 @dataclass
