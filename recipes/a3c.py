@@ -246,9 +246,8 @@ def hogwild_worker(
             global_param.grad = local_param.grad
         set_lr(optimizer, scheduled_lr(cfg, counts.frames(), bool(dropped)))
         optimizer.step()
-        counts.add(
-            rank, batch, collect_s=collected - tick, update_s=time.perf_counter() - collected
-        )
+        counts.add(rank, batch)
+        counts.add_seconds(rank, collected - tick, time.perf_counter() - collected)
     collector.shutdown()
 
 

@@ -330,9 +330,9 @@ class WorkerCounts:
     process only, so a worker killed at any instruction leaves nothing locked: per-worker frames
     and updates (``counts[rank] = (frames, updates)``), the mean return of the episodes each
     worker finished last (``returns[rank]``, NaN until it finishes one) and the seconds each
-    spent collecting and updating (``seconds[rank]``). Workers ``add`` each batch; the learner
-    reads ``frames()`` (from ``start_frames``, a resumed run's), ``take()`` what came since its
-    last call and ``times()``."""
+    spent collecting and updating (``seconds[rank]``). Workers ``add`` each batch and
+    ``add_seconds`` its times; the learner reads ``frames()`` (from ``start_frames``, a resumed
+    run's), ``take()`` what came since its last call, and ``times()``."""
 
     counts: torch.Tensor
     returns: torch.Tensor
@@ -351,24 +351,18 @@ class WorkerCounts:
             start_frames=start_frames,
         )
 
-    def add(
-        self,
-        rank: int,
-        batch: TensorDictBase,
-        updates: int = 1,
-        *,
-        collect_s: float = 0.0,
-        update_s: float = 0.0,
-    ) -> None:
-        """In worker ``rank``: count ``batch``'s frames and ``updates``, note its returns and
-        the seconds it took to collect it and to update on it."""
+    def add(self, rank: int, batch: TensorDictBase, updates: int = 1) -> None:
+        """In worker ``rank``: count ``batch``'s frames and ``updates``, note its returns."""
         self.counts[rank, 1] += updates
         self.counts[rank, 0] += batch.numel()
-        self.seconds[rank, 0] += collect_s
-        self.seconds[rank, 1] += update_s
         returns = finished_returns(batch)
         if returns.numel():
             self.returns[rank] = returns.double().mean()
+
+    def add_seconds(self, rank: int, collecting: float, updating: float) -> None:
+        """In worker ``rank``: add the seconds it spent collecting a batch and updating on it."""
+        self.seconds[rank, 0] += collecting
+        self.seconds[rank, 1] += updating
 
     def frames(self) -> int:
         return self.start_frames + int(self.counts[:, 0].sum())

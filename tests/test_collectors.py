@@ -120,8 +120,8 @@ def test_worker_counts_add_per_worker_and_the_learner_takes_what_came_since():
     assert counts.take() == (24, 3, [4.0, 15.0])
     assert counts.take() == (0, 0, [4.0, 15.0]), "returns stay each worker's last"
     assert counts.times() == {"time_collect_s": 0.0, "time_update_s": 0.0}
-    counts.add(0, batch(8, []), collect_s=3.0, update_s=1.0)
-    counts.add(1, batch(8, []), collect_s=1.0, update_s=0.5)
-    counts.add(1, batch(8, []), collect_s=2.0, update_s=0.5)
+    counts.add_seconds(0, 3.0, 1.0)
+    counts.add_seconds(1, 1.0, 0.5)
+    counts.add_seconds(1, 2.0, 0.5)
     assert counts.times() == {"time_collect_s": 3.0, "time_update_s": 1.0}, "a worker's mean"
     assert collectors.finished_returns(batch(4, [3.0])).tolist() == [3.0]
