@@ -92,7 +92,7 @@ ENV_DEFAULTS: EnvDefaults = {
 """On the cart-pole tasks each action holds for 2 control steps (20 ms); on
 cartpole-swingup_sparse for 4 (40 ms): with 2 and 400k frames no seed of 5 evaluated above
 12; with 4, 10 of 10 reached 500 within 1.5M and the final return's IQM rose with the
-budget: 715 at 1.5M, 797 at 3M, about 815 at 5M (docs/experiments.md)."""
+budget: 715 at 1.5M, 797 at 3M, 825 at 5M (10 seeds each; docs/experiments.md)."""
 
 
 @dataclass
