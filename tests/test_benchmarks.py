@@ -16,23 +16,26 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_update(monkeypatch):
-    spec = importlib.util.spec_from_file_location("bench_update", ROOT / "benchmarks" / "update.py")
-    update = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, "bench_update", update)  # its dataclasses look it up
-    spec.loader.exec_module(update)
-    return update
+def load_benchmark(name, monkeypatch):
+    """``benchmarks/<name>.py`` imported as module ``bench_<name>``."""
+    spec = importlib.util.spec_from_file_location(
+        f"bench_{name}", ROOT / "benchmarks" / f"{name}.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, f"bench_{name}", module)  # its dataclasses look it up
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_a_bad_baseline_revision_is_named(monkeypatch):
-    update = load_update(monkeypatch)
+    update = load_benchmark("update", monkeypatch)
     options = update.Options(baseline="no-such-rev", repeats=2, blocks=1, compile=False)
     with pytest.raises(SystemExit, match=r"--baseline must be a git revision of .*'no-such-rev'"):
         update.main(options)
 
 
 def test_update_benchmark_times_every_step_against_a_baseline(tmp_path, monkeypatch):
-    update = load_update(monkeypatch)
+    update = load_benchmark("update", monkeypatch)
     results = update.main(
         update.Options(baseline="HEAD", repeats=2, blocks=1, out_dir=tmp_path, compile=False)
     )
@@ -161,18 +164,8 @@ def test_fault_benchmark_names_a_bad_argument_before_any_run(argv, message, caps
     assert message in capsys.readouterr().err
 
 
-def _load(name, monkeypatch):
-    spec = importlib.util.spec_from_file_location(
-        f"bench_{name}", ROOT / "benchmarks" / f"{name}.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    monkeypatch.setitem(sys.modules, f"bench_{name}", module)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_the_learning_benchmark_judges_each_row_by_its_own_criteria(monkeypatch):
-    learning = _load("learning", monkeypatch)
+    learning = load_benchmark("learning", monkeypatch)
     rows = {(g["recipe"], g["env"]): g for g in learning.GOALS}
     assert rows["ppo", "cartpole-balance"]["return"] == 950.0, "the env's goal, config.GOALS"
     assert rows["dqn", "cartpole-balance"]["return"] == 900.0, "DQN's own"
@@ -192,7 +185,7 @@ def test_the_learning_benchmark_judges_each_row_by_its_own_criteria(monkeypatch)
 
 
 def test_the_a3c_benchmark_reads_the_recipes_defaults_and_its_memory(monkeypatch):
-    bench = _load("a3c", monkeypatch)
+    bench = load_benchmark("a3c", monkeypatch)
     assert bench.load_a3c_default("action_repeat") == 2
     assert bench.load_a3c_default("envs_per_worker") == 16
     assert bench.load_a3c_default("workers") == max(2, os.cpu_count() or 2)
@@ -201,7 +194,7 @@ def test_the_a3c_benchmark_reads_the_recipes_defaults_and_its_memory(monkeypatch
 
 
 def test_the_distributed_benchmark_times_a_batch_and_a_push_and_tabulates_them(monkeypatch):
-    bench = _load("distributed", monkeypatch)
+    bench = load_benchmark("distributed", monkeypatch)
     local = bench.transport("in-process", batches=3)
     moved = bench.transport("process", batches=3)
     assert local["frames"] == moved["frames"] == 16 * 8, "the recipe's default worker batch"
