@@ -45,7 +45,6 @@ during the benchmark falls on both.
 from __future__ import annotations
 
 import contextlib
-import functools
 import json
 import math
 import os
@@ -55,7 +54,6 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -141,26 +139,27 @@ def exit_status(process: subprocess.Popen[Any]) -> int | str:
     return code
 
 
-def fault_run(
-    mode: str,
-    seed: int,
-    run_dir: Path,
-    extra: list[str],
-    *,
-    kill_every: float,
-    min_kills: int,
-    stop_within: float,
-    timeout: float,
-    rng: random.Random,
-) -> dict[str, Any]:
-    """One run of ``recipes/a3c.py`` under the killer; what happened, and whether it passed."""
-    command = [
-        sys.executable,
-        str(ROOT / "recipes" / "a3c.py"),
-        *("--mode", mode, "--seed", str(seed), "--max-restarts", "1000"),
-        *("--total-frames", str(FAULT_BUDGET)),
+A3C = str(ROOT / "recipes" / "a3c.py")
+
+
+def a3c_options(mode: str, seed: int, run_dir: Path, extra: list[str], *more: str) -> list[str]:
+    """The ``recipes/a3c.py`` options of a run: ``mode``, ``seed``, the fault budget, ``more``,
+    logging to ``run_dir``, then the user's ``extra`` options."""
+    return [
+        *("--mode", mode, "--seed", str(seed), "--total-frames", str(FAULT_BUDGET), *more),
         *("--log-dir", str(run_dir), "--no-progress", *extra),
     ]
+
+
+def fault_run(
+    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Any, rng: random.Random
+) -> dict[str, Any]:
+    """One run of ``recipes/a3c.py`` under the killer; what happened, and whether it passed.
+    ``limits``: the parsed ``--kill-every``, ``--min-kills``, ``--stop-within``, ``--timeout``."""
+    kill_every, min_kills = limits.kill_every, limits.min_kills
+    stop_within, timeout = limits.stop_within, limits.timeout
+    options = a3c_options(mode, seed, run_dir, extra, "--max-restarts", "1000")
+    command = [sys.executable, A3C, *options]
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
     process = start_group(command, stdout=log, stderr=log)
     start = time.monotonic()
@@ -264,27 +263,16 @@ def census(pgid: int, since: float, pids: set[int]) -> dict[str, int]:
 
 
 def learner_fault_run(
-    mode: str,
-    seed: int,
-    run_dir: Path,
-    extra: list[str],
-    *,
-    kill_every: float,
-    stop_within: float,
-    timeout: float,
-    rng: random.Random,
+    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Any, rng: random.Random
 ) -> dict[str, Any]:
-    """One run of ``recipes/a3c.py`` whose learner is SIGKILLed, then resumed to 950."""
-    options = [
-        *("--mode", mode, "--seed", str(seed)),
-        *("--total-frames", str(FAULT_BUDGET), "--checkpoint-every", "25000"),
-        *("--log-dir", str(run_dir), "--no-progress", *extra),
-    ]
-    script = str(ROOT / "recipes" / "a3c.py")
+    """One run of ``recipes/a3c.py`` whose learner is SIGKILLed, then resumed to 950
+    (``limits`` as ``fault_run``'s)."""
+    kill_every, stop_within, timeout = limits.kill_every, limits.stop_within, limits.timeout
+    options = a3c_options(mode, seed, run_dir, extra, "--checkpoint-every", "25000")
     failures: list[str] = []
     tail = MetricsTail(run_dir / "metrics.csv")
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
-    first = start_group([sys.executable, script, *options], stdout=log, stderr=log)
+    first = start_group([sys.executable, A3C, *options], stdout=log, stderr=log)
     start = time.monotonic()
     killed_at_frames: int | None = None
     after_kill: dict[str, int] = {}
@@ -311,7 +299,7 @@ def learner_fault_run(
     elif after_kill.get("5", 1):
         failures.append(f"processes left after the learner's SIGKILL: {after_kill}")
     resumed = _resume_to_goal(
-        script, options, run_dir, failures, stop_within=stop_within, timeout=timeout
+        A3C, options, run_dir, failures, stop_within=stop_within, timeout=timeout
     )
     return {
         "fault": "learner",
@@ -391,15 +379,23 @@ def _resume_to_goal(
     }
 
 
+def heading(result: dict[str, Any], title: str, what: str) -> list[str]:
+    """A result page's first lines: its title, then the command, machine and date, and ``what``
+    the benchmark did."""
+    ran = f"`{result['command']}` on {result['machine']}, {result['date']}."
+    return [f"# Fault benchmark: {title}", "", f"{ran} {what}", ""]
+
+
 def learner_markdown(result: dict[str, Any]) -> str:
-    lines = [
-        "# Fault benchmark: A3C's learner SIGKILLed, then resumed from its checkpoint",
-        "",
-        f"`{result['command']}` on {result['machine']}, {result['date']}. The learner's process "
-        f"SIGKILLed within {result['kill_every_s']:g} s of its first checkpoint; processes of "
-        "the run alive 0, 1, 2 and 5 s after; then `--resume` until an evaluation reached "
-        f"{GOAL:.0f}, SIGINT, and the processes alive 0, 1, 2 and 5 s after its exit.",
-        "",
+    lines = heading(
+        result,
+        "A3C's learner SIGKILLed, then resumed from its checkpoint",
+        f"The learner's process SIGKILLed within {result['kill_every_s']:g} s of its first "
+        "checkpoint; processes of the run alive 0, 1, 2 and 5 s after; then `--resume` until an "
+        f"evaluation reached {GOAL:.0f}, SIGINT, and the processes alive 0, 1, 2 and 5 s after "
+        "its exit.",
+    )
+    lines += [
         "| mode | runs | passed | alive 0 / 1 / 2 / 5 s after the kill (max over runs) "
         "| alive 0 / 1 / 2 / 5 s after the resumed run's exit (max) |",
         "| --- | --- | --- | --- | --- |",
@@ -435,13 +431,14 @@ def learner_markdown(result: dict[str, Any]) -> str:
 
 
 def markdown(result: dict[str, Any]) -> str:
-    lines = [
-        "# Fault benchmark: A3C under worker kills, then SIGINT",
-        "",
-        f"`{result['command']}` on {result['machine']}, {result['date']}. A worker SIGKILLed "
-        f"every {result['kill_every_s']:g} s from the run's first logged frames, SIGINT once an "
-        f"evaluation reached {GOAL:.0f} and at least {result['min_kills']} kills were done.",
-        "",
+    lines = heading(
+        result,
+        "A3C under worker kills, then SIGINT",
+        f"A worker SIGKILLed every {result['kill_every_s']:g} s from the run's first logged "
+        f"frames, SIGINT once an evaluation reached {GOAL:.0f} and at least "
+        f"{result['min_kills']} kills were done.",
+    )
+    lines += [
         "| mode | runs | passed |",
         "| --- | --- | --- |",
     ]
@@ -522,25 +519,12 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, raise_interrupt)
     rng = random.Random(0)
-    run: Callable[..., dict[str, Any]] = (
-        functools.partial(fault_run, min_kills=args.min_kills)
-        if args.fault == "workers"
-        else learner_fault_run
-    )
+    run = fault_run if args.fault == "workers" else learner_fault_run
     with runs_folder(args.runs_dir, "rlpipe-faults-") as scratch:
         for seed in range(args.first_seed, args.first_seed + args.runs):
             for mode in modes:
                 run_dir = scratch / f"{args.fault}-{mode}-seed{seed}"
-                record = run(
-                    mode,
-                    seed,
-                    run_dir,
-                    extra,
-                    kill_every=args.kill_every,
-                    stop_within=args.stop_within,
-                    timeout=args.timeout,
-                    rng=rng,
-                )
+                record = run(mode, seed, run_dir, extra, args, rng)
                 what = (
                     f"{record['kills']} kills"
                     if args.fault == "workers"

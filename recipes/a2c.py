@@ -23,8 +23,7 @@ from torch import nn
 
 from rlpipe import losses
 from rlpipe.collectors import (
-    CollectorBackendOptions,
-    RayWorkersOption,
+    CollectorOptions,
     check_backend,
     env_batches,
     make_collector,
@@ -61,7 +60,7 @@ cartpole-balance_sparse seed 0 held 1000 from 100k frames to 540k (docs/experime
 
 
 @dataclass
-class Options(EnvOptions, CollectorBackendOptions, RayWorkersOption, ActorCriticOptions):
+class Options(EnvOptions, CollectorOptions, ActorCriticOptions):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     num_envs: int = 16
@@ -118,13 +117,8 @@ def main(cfg: Options) -> dict[str, Any]:
         else gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)
     )
     loss = losses.a2c(actor, critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef)
-    trainer = Trainer(
-        RECIPE,
-        cfg,
-        state={"model": model, "optimizer": optimizer},
-        eval_policy=fast_policy(actor),
-        eval_env=eval_env,
-    )
+    state = {"model": model, "optimizer": optimizer}
+    trainer = Trainer(RECIPE, cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env)
     if trainer.remaining:
         collector = make_collector(
             cfg,

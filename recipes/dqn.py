@@ -41,8 +41,7 @@ from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
 from rlpipe.collectors import (
-    CollectorBackendOptions,
-    RayWorkersOption,
+    CollectorOptions,
     check_backend,
     env_batches,
     make_collector,
@@ -86,9 +85,7 @@ STORED_KEYS = (
 
 
 @dataclass
-class Options(
-    CooldownOption, EnvOptions, CollectorBackendOptions, RayWorkersOption, LearnerOptions
-):
+class Options(CooldownOption, EnvOptions, CollectorOptions, LearnerOptions):
     eval_every: int = 20_000
     """Evaluate the greedy policy every this many frames."""
     num_envs: int = 8

@@ -24,11 +24,11 @@ from typing import Any, Literal
 
 import torch
 from torch import nn
+from torchrl.envs import EnvBase
 
 from rlpipe import losses
 from rlpipe.collectors import (
-    CollectorBackendOptions,
-    RayWorkersOption,
+    CollectorOptions,
     check_backend,
     env_batches,
     make_collector,
@@ -83,8 +83,7 @@ class Options(
     IntrinsicOptions,
     CooldownOption,
     EnvOptions,
-    CollectorBackendOptions,
-    RayWorkersOption,
+    CollectorOptions,
     ActorCriticOptions,
 ):
     eval_every: int = 20_000
@@ -156,6 +155,21 @@ def scheduled_lr(cfg: Options, fraction: float) -> float:
     return learning_rate(lr_schedule(cfg), cfg.lr, fraction, cfg.lr_cooldown)
 
 
+def make_model(env: EnvBase, cfg: Options) -> nn.ModuleDict:
+    """The actor and the critic on ``--device``; with ``--intrinsic rnd`` also the RND networks
+    (``model["rnd"]``) and the intrinsic returns' critic (``model["critic_int"]``)."""
+    model = nn.ModuleDict(
+        {
+            "actor": make_policy(env, hidden=cfg.hidden, init=cfg.init),
+            "critic": make_critic(env, hidden=cfg.hidden, init=cfg.init),
+        }
+    )
+    if cfg.intrinsic == "rnd":
+        model["rnd"] = RND(observation_size(env), hidden=cfg.hidden, gamma=cfg.intrinsic_gamma)
+        model["critic_int"] = make_critic(env, hidden=cfg.hidden, init=cfg.init)
+    return model.to(cfg.device)
+
+
 def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
     """PPO's loss on ``model["actor"]`` and ``model["critic"]``; with ``--intrinsic rnd`` plus
     the regressions of ``model["critic_int"]`` and of ``model["rnd"]``'s predictor."""
@@ -179,13 +193,8 @@ def main(cfg: Options) -> dict[str, Any]:
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)
-    actor = make_policy(env, hidden=cfg.hidden, init=cfg.init)
-    critic = make_critic(env, hidden=cfg.hidden, init=cfg.init)
-    model = nn.ModuleDict({"actor": actor, "critic": critic})
-    if cfg.intrinsic == "rnd":
-        model["rnd"] = RND(observation_size(env), hidden=cfg.hidden, gamma=cfg.intrinsic_gamma)
-        model["critic_int"] = make_critic(env, hidden=cfg.hidden, init=cfg.init)
-    model = model.to(cfg.device)
+    model = make_model(env, cfg)
+    actor, critic = model["actor"], model["critic"]
     trained = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(trained, "adam", lr=cfg.lr, eps=1e-8)
     advantage = gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)

@@ -25,10 +25,9 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
 from rlpipe import losses
-from rlpipe.config import TabularControlOptions, check_tabular_control, whole_batches
+from rlpipe.config import TabularControlOptions, whole_batches
 from rlpipe.options import cli
 from rlpipe.tabular_control import tabular_control, tabular_update
-from rlpipe.trainer import prepare
 
 RECIPE = "q_learning"
 
@@ -38,14 +37,8 @@ class Options(TabularControlOptions):
     """Q-learning's options: the maze, step sizes and exploration (see --help)."""
 
 
-def check(cfg: Options) -> None:
-    check_tabular_control(cfg, RECIPE)
-
-
 def main(cfg: Options) -> dict[str, Any]:
     """Train tabular Q-learning; return the summary (also written to summary.json)."""
-    check(cfg)
-    prepare(cfg)
     setup = tabular_control(cfg, RECIPE)
     trainer, exploration = setup.trainer, setup.exploration
     loss = losses.q_learning(setup.qnet, gamma=cfg.gamma)

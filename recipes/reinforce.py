@@ -103,13 +103,8 @@ def main(cfg: Options) -> dict[str, Any]:
         loss = losses.reinforce(actor)
     model = nn.ModuleDict(modules).to(cfg.device)
     optimizer = make_optimizer(model.parameters(), "adam", lr=cfg.lr, eps=1e-8)
-    trainer = Trainer(
-        RECIPE,
-        cfg,
-        state={"model": model, "optimizer": optimizer},
-        eval_policy=fast_policy(actor),
-        eval_env=eval_env,
-    )
+    state = {"model": model, "optimizer": optimizer}
+    trainer = Trainer(RECIPE, cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env)
     with trainer:
         while trainer.remaining:
             with trainer.time("collect"), torch.no_grad():

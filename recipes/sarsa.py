@@ -25,10 +25,9 @@ import torch
 from tensordict.nn import TensorDictSequential
 
 from rlpipe import losses
-from rlpipe.config import TabularControlOptions, check_tabular_control
+from rlpipe.config import TabularControlOptions
 from rlpipe.options import cli
 from rlpipe.tabular_control import tabular_control, tabular_update
-from rlpipe.trainer import prepare
 
 RECIPE = "sarsa"
 
@@ -41,14 +40,8 @@ class Options(TabularControlOptions):
     """Frames over which epsilon decays linearly."""
 
 
-def check(cfg: Options) -> None:
-    check_tabular_control(cfg, RECIPE)
-
-
 def main(cfg: Options) -> dict[str, Any]:
     """Train tabular SARSA; return the summary (also written to summary.json)."""
-    check(cfg)
-    prepare(cfg)
     setup = tabular_control(cfg, RECIPE)
     env, trainer, exploration = setup.env, setup.trainer, setup.exploration
     policy = TensorDictSequential(setup.qnet, exploration)

@@ -65,6 +65,12 @@ class RayWorkersOption:
     """Ray collector actors with --collector-backend ray; --num-envs is split among them."""
 
 
+@dataclass
+class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
+    """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
+    dqn); a3c's workers have batches of their own."""
+
+
 _RAY_DEFAULTS = {
     field.name: field.default
     for options in (CollectorBackendOptions, RayWorkersOption)

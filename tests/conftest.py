@@ -44,6 +44,7 @@ def load_recipe(name: str) -> ModuleType:
 
 TINY: dict[str, dict[str, Any]] = {
     "a2c": {"num_envs": 4, "t_max": 8},
+    "a3c": {"workers": 2, "envs_per_worker": 4, "t_max": 8},
     "ppo": {"num_envs": 4, "steps_per_env": 16, "minibatch_size": 32, "epochs": 2},
     "reinforce": {"num_envs": 2},
     "dqn": {"num_envs": 4, "learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
@@ -54,10 +55,9 @@ TINY: dict[str, dict[str, Any]] = {
 """Small batches per recipe, for tiny_options."""
 
 
-def tiny_options(name: str, tmp_path: Path, **overrides: Any) -> tuple[ModuleType, Any]:
-    """Recipe ``name`` and its options for a run of a few hundred frames in ``tmp_path/name``:
-    small batches (``TINY``), small networks, few evaluation episodes."""
-    recipe = load_recipe(name)
+def tiny_settings(name: str, **overrides: Any) -> dict[str, Any]:
+    """Keyword arguments of recipe ``name``'s options for a run of a few hundred frames: small
+    batches (``TINY``), small networks, few evaluation episodes, no progress bar."""
     settings = {
         "total_frames": 256,
         "eval_every": 128,
@@ -65,13 +65,19 @@ def tiny_options(name: str, tmp_path: Path, **overrides: Any) -> tuple[ModuleTyp
         "final_eval_episodes": 4,
         "log_every": 64,
         "no_progress": True,
-        "log_dir": tmp_path / name,
         **TINY[name],
     }
-    if "hidden" in recipe.Options.__dataclass_fields__:
+    if "hidden" in load_recipe(name).Options.__dataclass_fields__:
         settings["hidden"] = (16,)
-    settings.update(overrides)
-    return recipe, recipe.Options(**settings)
+    return {**settings, **overrides}
+
+
+def tiny_options(name: str, tmp_path: Path, **overrides: Any) -> tuple[ModuleType, Any]:
+    """Recipe ``name`` and its ``tiny_settings`` options, logging to ``tmp_path/name``."""
+    recipe = load_recipe(name)
+    return recipe, recipe.Options(
+        **tiny_settings(name, **{"log_dir": tmp_path / name, **overrides})
+    )
 
 
 @pytest.fixture(scope="session")

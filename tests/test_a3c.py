@@ -23,23 +23,13 @@ from tests.conftest import (
     logged,
     logged_values,
     start_a3c,
+    tiny_settings,
 )
 from tests.test_recipes import SUMMARY_KEYS
 
 a3c = load_recipe("a3c")
 
-TINY = dict(
-    total_frames=1024,
-    workers=2,
-    envs_per_worker=4,
-    t_max=8,
-    eval_every=512,
-    eval_episodes=2,
-    final_eval_episodes=4,
-    log_every=64,
-    no_progress=True,
-    hidden=(16,),
-)
+TINY = tiny_settings("a3c", total_frames=1024, eval_every=512)
 
 
 TINY_LR = a3c.Options.__dataclass_fields__["lr"].default

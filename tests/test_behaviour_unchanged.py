@@ -21,32 +21,25 @@ import json
 import pytest
 
 from rlpipe.plot import read_metrics
-from tests.conftest import load_recipe
+from tests.conftest import tiny_options
 
 REFERENCE = "ppo-CartPole-v1-seed3.json"
 RTOL, ATOL = 1e-3, 1e-6
 
 
 def test_ppo_logs_what_it_logged_when_recorded(root, tmp_path):
-    ppo = load_recipe("ppo")
-    cfg = ppo.Options(
+    ppo, cfg = tiny_options(
+        "ppo",
+        tmp_path,
         env="CartPole-v1",
         seed=3,
-        num_envs=4,
-        steps_per_env=16,
-        minibatch_size=32,
         epochs=4,
         lr=5e-3,
         entropy_coef=0.01,
         total_frames=512,
         eval_every=256,
-        eval_episodes=2,
-        final_eval_episodes=4,
-        log_every=64,
-        hidden=(16,),
         lr_schedule="constant",  # recorded before CartPole-v1's default became linear
         reward_scale=1.0,  # and before PPO's default became 0.1
-        no_progress=True,
         log_dir=tmp_path,
     )
     summary = ppo.main(cfg)

@@ -127,15 +127,8 @@ def test_the_gym_learner_benchmark_names_the_library_it_needs(monkeypatch):
         module.main(module.Options(seeds=[0]))
 
 
-def load_faults():
-    spec = importlib.util.spec_from_file_location("bench_faults", ROOT / "benchmarks" / "faults.py")
-    faults = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(faults)
-    return faults
-
-
-def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path):
-    faults = load_faults()
+def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path, monkeypatch):
+    faults = load_benchmark("faults", monkeypatch)
     path = tmp_path / "metrics.csv"
     tail = faults.MetricsTail(path)
     assert tail.update() == (0, float("-inf"))
@@ -156,8 +149,8 @@ def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path):
         (["--kill-every", "0"], "--kill-every must be > 0, got 0.0"),
     ],
 )
-def test_fault_benchmark_names_a_bad_argument_before_any_run(argv, message, capsys):
-    faults = load_faults()
+def test_fault_benchmark_names_a_bad_argument_before_any_run(argv, message, capsys, monkeypatch):
+    faults = load_benchmark("faults", monkeypatch)
     with pytest.raises(SystemExit) as exited:
         faults.main(argv)
     assert exited.value.code == 2

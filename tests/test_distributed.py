@@ -15,13 +15,21 @@ import pytest
 
 from rlpipe import collectors
 from rlpipe.options import OptionError
-from tests.conftest import force_second_action, load_recipe, logged_values, start_a3c
+from tests.conftest import (
+    force_second_action,
+    load_recipe,
+    logged_values,
+    start_a3c,
+    tiny_options,
+)
 
 # Ray on the loopback address only: without this a local instance (and the runs these tests
 # start, which inherit the environment) talks to the machine's network address.
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 
 a3c = load_recipe("a3c")
+ON_RAY = {"env": "CartPole-v1", "collector_backend": "ray", "ray_workers": 2}
+"""tiny_options' overrides of a run on two Ray actors."""
 ppo = load_recipe("ppo")
 
 needs_ray = pytest.mark.skipif(not collectors.have_ray(), reason='pip install -e ".[distributed]"')
@@ -105,20 +113,15 @@ def test_missing_ray_names_the_extra(monkeypatch, tmp_path):
 
 @needs_ray
 def test_a3c_collector_mode_on_ray(tmp_path):
-    cfg = a3c.Options(
+    _, cfg = tiny_options(
+        "a3c",
+        tmp_path,
         env="CartPole-v1",
         mode="collector",
         collector_backend="ray",
         total_frames=4096,
-        workers=2,
-        envs_per_worker=4,
         eval_every=2048,
-        eval_episodes=2,
-        final_eval_episodes=4,
-        log_every=64,
-        hidden=(16,),
         log_dir=tmp_path,
-        no_progress=True,
     )
     summary = a3c.main(cfg)
     assert summary["frames"] >= 4096 and summary["updates"] >= 100
@@ -133,49 +136,21 @@ def test_a3c_collector_mode_on_ray(tmp_path):
     assert not _ray_workers()
 
 
-@needs_ray
-def test_ppo_on_ray_splits_envs_among_workers(tmp_path):
-    cfg = ppo.Options(
-        env="CartPole-v1",
-        collector_backend="ray",
-        ray_workers=2,
-        num_envs=4,
-        steps_per_env=32,
-        minibatch_size=64,
-        total_frames=512,
-        eval_every=256,
-        eval_episodes=2,
-        final_eval_episodes=4,
-        hidden=(16,),
-        log_dir=tmp_path,
-        no_progress=True,
-    )
-    summary = ppo.main(cfg)
-    iterations, minibatches = 512 // (4 * 32), 4 * 32 // 64
-    assert summary["frames"] == 512 and summary["updates"] == iterations * 4 * minibatches
-    assert not _ray_workers()
+RAY_RUNS = {
+    "ppo": {"total_frames": 512, "eval_every": 256, "steps_per_env": 32, "minibatch_size": 64},
+    "dqn": {"total_frames": 400, "eval_every": 200, "learning_starts": 100, "batch_size": 16},
+}
 
 
 @needs_ray
-def test_dqn_collects_on_ray(tmp_path):
-    dqn = load_recipe("dqn")
-    cfg = dqn.Options(
-        env="CartPole-v1",
-        collector_backend="ray",
-        ray_workers=2,
-        num_envs=4,
-        total_frames=400,
-        learning_starts=100,
-        batch_size=16,
-        eval_every=200,
-        eval_episodes=2,
-        final_eval_episodes=4,
-        hidden=(16,),
-        log_dir=tmp_path,
-        no_progress=True,
-    )
-    summary = dqn.main(cfg)
-    assert summary["frames"] == 400 and summary["updates"] > 0
+@pytest.mark.parametrize("name", sorted(RAY_RUNS))
+def test_recipes_collect_on_ray_actors(name, tmp_path):
+    recipe, cfg = tiny_options(name, tmp_path, **ON_RAY, **RAY_RUNS[name])
+    summary = recipe.main(cfg)
+    assert summary["frames"] == cfg.total_frames and summary["updates"] > 0
+    if name == "ppo":  # the two actors' envs together make each batch
+        batches, minibatches = 512 // (4 * 32), 4 * 32 // 64
+        assert summary["updates"] == batches * cfg.epochs * minibatches
     assert not _ray_workers()
 
 
