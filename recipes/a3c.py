@@ -58,7 +58,6 @@ from rlpipe.collectors import (
     local_collector,
 )
 from rlpipe.config import (
-    GOALS,
     ActorCriticOptions,
     CooldownOption,
     EnvDefaults,
@@ -84,15 +83,22 @@ from rlpipe.trainer import Trainer, prepare
 RECIPE = "a3c"
 
 ENV_DEFAULTS: EnvDefaults = {
-    "cartpole": {"total_frames": 400_000, "action_repeat": 2},
-    "cartpole-swingup_sparse": {"total_frames": 5_000_000, "action_repeat": 4},
-    "CartPole-v1": {"total_frames": 400_000},
+    "cartpole": {"total_frames": 400_000, "action_repeat": 2, "lr_drop_at": 950.0},
+    "cartpole-swingup": {"lr_drop_at": 850.0},
+    "cartpole-swingup_sparse": {
+        "total_frames": 5_000_000,
+        "action_repeat": 4,
+        "lr_drop_at": 850.0,
+    },
+    "CartPole-v1": {"total_frames": 400_000, "lr_drop_at": 475.0},
     "maze": {"total_frames": 400_000},
 }
 """On the cart-pole tasks each action holds for 2 control steps (20 ms); on
 cartpole-swingup_sparse for 4 (40 ms): with 2 and 400k frames no seed of 5 evaluated above
 12; with 4, 10 of 10 reached 500 within 1.5M and the final return's IQM rose with the
-budget: 715 at 1.5M, 797 at 3M, 825 at 5M (10 seeds each; docs/experiments.md)."""
+budget: 715 at 1.5M, 797 at 3M, 825 at 5M (10 seeds each; docs/experiments.md). The learning
+rate drops (``--lr-at-goal``) at the returns the seed counts judge by: 950 on cartpole-balance
+(round 3c), 475 on CartPole-v1."""
 
 
 @dataclass
@@ -122,8 +128,8 @@ class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOp
     """Once an evaluation has returned --lr-drop-at or more, the learning rate is this fraction
     of what the schedule gives, in (0, 1] (1: no change)."""
     lr_drop_at: float | None = None
-    """The evaluation return from which --lr-at-goal applies (default: the env's goal in
-    rlpipe.config.GOALS, 950 on cartpole-balance; on an env without one, never)."""
+    """The evaluation return from which --lr-at-goal applies (default per env, below; on an
+    env without one, never)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99), or adam."""
     eps: float = 1e-5
@@ -195,8 +201,7 @@ def scheduled_lr(cfg: Options, frames: int, dropped: bool) -> float:
 
 def lr_dropped(cfg: Options, trainer: Trainer) -> bool:
     """Whether an evaluation so far (resumed runs included) has returned ``--lr-drop-at``."""
-    threshold = GOALS.get(cfg.env) if cfg.lr_drop_at is None else cfg.lr_drop_at
-    return threshold is not None and trainer.best_return >= threshold
+    return cfg.lr_drop_at is not None and trainer.best_return >= cfg.lr_drop_at
 
 
 # ---- hogwild workers ---------------------------------------------------------------------------

@@ -219,15 +219,21 @@ def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(mode, tmp_pa
     assert after and all(lr == pytest.approx(0.3 * TINY_LR) for lr in after)
 
 
-def test_lr_drop_at_is_its_own_option_defaulting_to_the_envs_goal():
+def test_lr_drop_at_is_its_own_option_not_the_benchmarks_goal(monkeypatch):
     class Evaluated:
         best_return = 960.0
 
-    cfg = a3c.Options(**TINY)
-    assert a3c.lr_dropped(cfg, Evaluated()), "960 >= cartpole-balance's goal, 950"
-    assert not a3c.lr_dropped(dataclasses.replace(cfg, lr_drop_at=970.0), Evaluated())
-    assert a3c.lr_dropped(dataclasses.replace(cfg, lr_drop_at=960.0), Evaluated())
-    assert not a3c.lr_dropped(dataclasses.replace(cfg, env="maze"), Evaluated()), "no goal"
+    def resolved(**changes):
+        return config.with_env_defaults(a3c.Options(**{**TINY, **changes}), a3c.ENV_DEFAULTS)
+
+    monkeypatch.setitem(config.GOALS, "cartpole-balance", 990.0)
+    cfg = resolved()
+    assert cfg.lr_drop_at == 950.0
+    assert a3c.lr_dropped(cfg, Evaluated()), "960 >= a3c's 950 on cartpole-balance"
+    assert not a3c.lr_dropped(resolved(lr_drop_at=970.0), Evaluated())
+    assert a3c.lr_dropped(resolved(lr_drop_at=960.0), Evaluated())
+    assert resolved(env="CartPole-v1").lr_drop_at == 475.0
+    assert not a3c.lr_dropped(resolved(env="maze"), Evaluated()), "no threshold on the maze"
     Evaluated.best_return = -math.inf
     assert not a3c.lr_dropped(cfg, Evaluated()), "no evaluation yet"
 
