@@ -90,6 +90,13 @@ class TensorStepEnv(EnvBase):
     def reset_numpy(self, ids: np.ndarray) -> dict[str, np.ndarray]:
         raise NotImplementedError
 
+    def step_returns(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What an evaluation reads of ``step_numpy(action)``: the float32 ``observation``,
+        ``episode_reward`` as ``[N]`` float32 and ``done`` as ``[N]`` bool. A subclass may
+        compute just these (the same values, as new arrays)."""
+        step = self.step_numpy(action)
+        return step["observation"], step["episode_reward"].reshape(-1), step["done"].reshape(-1)
+
     def _tensors(self, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}
 

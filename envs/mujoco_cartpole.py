@@ -276,6 +276,11 @@ class MujocoCartpoleEnv(TensorStepEnv):
             **step_flags(np.zeros_like(truncated), truncated),
         }
 
+    def step_returns(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
+        done = self._steps >= self.time_limit_steps
+        return self._state().astype(np.float32), self._returns.astype(np.float32), done
+
     def step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The gymnasium step (``envs.CartpoleVectorEnv``): the new float32 ``observation``
         ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated`` ``[N]``, the values

@@ -589,24 +589,32 @@ class RolloutCollector:
         """Each env's first-episode return (``episode_reward`` at its first ``done``; where
         none ends within the ``T`` steps, the return so far), ``[num_envs]`` float64: what
         ``rollout(last=True)`` shows, with the same steps, resets and RNG draws, and no step
-        stored. The collector is spent."""
+        stored. A policy that reads only the observation acts on what ``env.step_returns``
+        gives (no other entry is built). The collector is spent."""
         root, env = self._root, self.env
+        lean = list(self.policy.in_keys) == ["observation"]
         returns = np.full(len(self._traj_ids), np.nan)
         with torch.no_grad(), set_exploration_type(self.exploration_type):
             for t in range(self.steps):
-                step = env.step_numpy(self._action(root))
-                done = step["done"].reshape(-1)
+                action = self._action(root)
+                if lean:
+                    observation, episode_return, done = env.step_returns(action)
+                    step = {"observation": observation}
+                else:
+                    step = env.step_numpy(action)
+                    episode_return = step["episode_reward"].reshape(-1)
+                    done = step["done"].reshape(-1)
                 if t == self.steps - 1:
                     done = np.ones_like(done)
                 first = done & np.isnan(returns)
                 if first.any():
-                    returns[first] = step["episode_reward"].reshape(-1)[first]
+                    returns[first] = episode_return[first]
                 if t == self.steps - 1:
                     break
                 if done.any():
                     root = self._reset(np.flatnonzero(done))
                 else:
-                    root = {key: step[key] for key in self._carried}
+                    root = step if lean else {key: step[key] for key in self._carried}
         self._root = root
         return torch.from_numpy(returns)
 

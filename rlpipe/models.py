@@ -151,10 +151,14 @@ class PlainMLP:
     ``nn.Tanh`` layers (every ``make_policy`` and ``make_critic`` network): the same operations
     on the same parameters, without ``nn.Module.__call__`` around each layer (about 8 us a
     layer on this project's CPUs, a third of a 3-layer MLP's call on A3C's 16-row batches).
-    It holds ``net`` itself, so it follows ``load_state_dict``, ``to`` and shared memory."""
+    It holds ``net``'s parameter objects, which ``load_state_dict``, ``to`` and
+    ``share_memory`` update in place, so it follows them."""
 
     def __init__(self, net: nn.Sequential) -> None:
         self.net = net
+        self._layers = [
+            (layer.weight, layer.bias) if type(layer) is nn.Linear else None for layer in net
+        ]
 
     @staticmethod
     def applies(net: nn.Module) -> bool:
@@ -163,8 +167,8 @@ class PlainMLP:
         return all(type(layer) in (nn.Linear, nn.Tanh) for layer in net.children())
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        for layer in self.net:
-            x = F.linear(x, layer.weight, layer.bias) if type(layer) is nn.Linear else x.tanh()
+        for linear in self._layers:
+            x = x.tanh() if linear is None else F.linear(x, *linear)
         return x
 
 

@@ -80,17 +80,23 @@ def test_make_collector_picks_the_tensor_path_only_for_tensor_step_envs():
 
 
 @pytest.mark.parametrize(
-    ("env_id", "kind"), [("CartPole-v1", "fast"), ("cartpole-balance", "actor")]
+    ("env_id", "kind", "options"),
+    [
+        ("CartPole-v1", "fast", {}),
+        ("cartpole-balance", "actor", {}),
+        ("cartpole-swingup", "fast", {"discrete_actions": 3, "action_repeat": 2, "max_steps": 50}),
+    ],
 )
-def test_evaluations_on_the_tensor_path_match_torchrls_rollout(env_id, kind):
+def test_evaluations_on_the_tensor_path_match_torchrls_rollout(env_id, kind, options):
     """Three evaluations in a row on one env: each must draw its resets from the env's RNG as
-    TorchRL's rollout does (not after the final step), or the later ones start elsewhere."""
+    TorchRL's rollout does (not after the final step), or the later ones start elsewhere. The
+    cart-pole's episodes end (``max_steps``) inside the evaluations' 120 steps."""
     torch.manual_seed(0)
-    env = envs.make_env(env_id, num_envs=6, seed=3)
+    env = envs.make_env(env_id, num_envs=6, seed=3, **options)
     actor = make_policy(env, hidden=(8,))
     policy = fast_policy(actor) if kind == "fast" else actor
     fast = [evaluate(policy, env, max_steps=120) for _ in range(3)]
-    env = envs.make_env(env_id, num_envs=6, seed=3)
+    env = envs.make_env(env_id, num_envs=6, seed=3, **options)
     slow = [evaluate(policy, env, max_steps=120, tensor_path=False) for _ in range(3)]
     assert fast == slow
     assert len(set(fast)) == 3, "the evaluations did not differ: the test shows nothing"

@@ -8,12 +8,14 @@ import envs
 from rlpipe.models import (
     CategoricalSampler,
     DuelingHead,
+    PlainMLP,
     fast_policy,
     make_actor_critic,
     make_critic,
     make_policy,
     make_q_network,
     make_q_table,
+    mlp,
 )
 
 
@@ -153,3 +155,16 @@ def test_orthogonal_init_starts_the_policy_near_uniform_with_orthogonal_weights(
     assert (probs - 1 / 3).abs().max() < 0.02 < (default_probs - 1 / 3).abs().max()
     with pytest.raises(ValueError, match="init must be one of default, orthogonal, got 'xavier'"):
         make_policy(env, init="xavier")
+
+
+def test_plain_mlp_computes_the_networks_forward_and_follows_its_parameters():
+    torch.manual_seed(0)
+    net, other = mlp(5, 3, (8, 8)), mlp(5, 3, (8, 8))
+    plain = PlainMLP(net)
+    x = torch.randn(4, 5)
+    assert torch.equal(plain(x), net(x))
+    net.load_state_dict(other.state_dict())
+    assert torch.equal(plain(x), other(x)), "load_state_dict copies into the same parameters"
+    net.double().share_memory()
+    assert plain(x.double()).dtype == torch.float64
+    assert torch.equal(plain(x.double()), other.double()(x.double()))
