@@ -76,10 +76,10 @@ def baseline_tree(revision: str | None) -> Iterator[Path | None]:
             subprocess.run(remove, capture_output=True, check=False)
 
 
-def with_code(environment: Mapping[str, str], code: Path | None) -> dict[str, str]:
-    """A copy of ``environment`` with ``code`` (a tree such as ``baseline_tree``'s) first on
-    ``PYTHONPATH``, so that ``envs`` and ``rlpipe`` are imported from it."""
-    if code is None:
-        return dict(environment)
-    paths = [str(code), *filter(None, [environment.get("PYTHONPATH")])]
+def with_code(environment: Mapping[str, str], code: Path | None = None) -> dict[str, str]:
+    """A copy of ``environment`` with ``code`` (a tree such as ``baseline_tree``'s; default:
+    the tree this benchmark runs from) first on ``PYTHONPATH``, so that ``envs`` and ``rlpipe``
+    are imported from it: an editable install would otherwise give every run the code of the
+    checkout it was installed from, whatever worktree the benchmark runs in."""
+    paths = [str(ROOT if code is None else code), *filter(None, [environment.get("PYTHONPATH")])]
     return {**environment, "PYTHONPATH": os.pathsep.join(paths)}

@@ -13,6 +13,7 @@ evaluation period and action repeat. Prints a table and writes ``results/a3c.md`
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -27,6 +28,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._runs import with_code  # noqa: E402
 from rlpipe.processes import worker_pids  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -115,7 +117,13 @@ def run_one(
     )
     done = threading.Event()
     start = time.perf_counter()
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=with_code(os.environ),
+    )
     sampler = threading.Thread(target=_sample, args=(process.pid, peaks, done), daemon=True)
     sampler.start()
     _, stderr = process.communicate()

@@ -61,7 +61,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._runs import machine, runs_folder, split_recipe_options  # noqa: E402
+from benchmarks._runs import machine, runs_folder, split_recipe_options, with_code  # noqa: E402
 from benchmarks._runs import parser as make_parser  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
 from rlpipe.processes import alive, group_members, kill_group, start_group, worker_pids  # noqa: E402
@@ -161,7 +161,7 @@ def fault_run(
     options = a3c_options(mode, seed, run_dir, extra, "--max-restarts", "1000")
     command = [sys.executable, A3C, *options]
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
-    process = start_group(command, stdout=log, stderr=log)
+    process = start_group(command, stdout=log, stderr=log, env=with_code(os.environ))
     start = time.monotonic()
     tail = MetricsTail(run_dir / "metrics.csv")
     kills: list[dict[str, Any]] = []
@@ -272,7 +272,9 @@ def learner_fault_run(
     failures: list[str] = []
     tail = MetricsTail(run_dir / "metrics.csv")
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
-    first = start_group([sys.executable, A3C, *options], stdout=log, stderr=log)
+    first = start_group(
+        [sys.executable, A3C, *options], stdout=log, stderr=log, env=with_code(os.environ)
+    )
     start = time.monotonic()
     killed_at_frames: int | None = None
     after_kill: dict[str, int] = {}
@@ -336,7 +338,10 @@ def _resume_to_goal(
     tail.best, tail.frames = -math.inf, 0
     with open(run_dir.with_suffix(".resumed.log"), "w") as log:
         process = start_group(
-            [sys.executable, script, *options, "--resume", str(checkpoint)], stdout=log, stderr=log
+            [sys.executable, script, *options, "--resume", str(checkpoint)],
+            stdout=log,
+            stderr=log,
+            env=with_code(os.environ),
         )
         start = time.monotonic()
         first_frames: int | None = None

@@ -27,7 +27,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(ROOT))
 
+from benchmarks._runs import with_code  # noqa: E402
 from rlpipe.config import GOALS as RETURN_GOALS  # noqa: E402
 
 DQN_BALANCE_GOAL = 900.0
@@ -75,7 +77,9 @@ def measure(goal: dict, seed: int) -> dict:
             log_dir,
         ]
         start = time.perf_counter()
-        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+        result = subprocess.run(
+            command, capture_output=True, text=True, cwd=ROOT, env=with_code(os.environ)
+        )
         elapsed = time.perf_counter() - start
     lines = [line for line in result.stdout.splitlines() if line.startswith("RESULT ")]
     if result.returncode != 0 or not lines:

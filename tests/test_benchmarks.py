@@ -8,6 +8,7 @@ import importlib.util
 import json
 import os
 import runpy
+import subprocess
 import sys
 from pathlib import Path
 
@@ -204,3 +205,24 @@ def test_the_distributed_benchmark_times_a_batch_and_a_push_and_tabulates_them(m
     assert f"| process | 128 | {1000 * moved['s_per_batch']:.2f} | {overhead} |" in text
     with pytest.raises(SystemExit, match=r"--backends must be process and/or ray, got \['tcp'\]"):
         bench.main(bench.Options(backends=["tcp"]))
+
+
+def test_benchmark_runs_import_the_code_of_the_tree_they_run_from(tmp_path):
+    """An editable install maps ``rlpipe`` to the checkout it was installed from; a run that a
+    benchmark starts imports the code of the benchmark's own tree (or a baseline's) instead."""
+    from benchmarks._runs import with_code
+
+    assert with_code({})["PYTHONPATH"] == str(ROOT)
+    tree, elsewhere = tmp_path / "tree", tmp_path / "elsewhere"
+    (tree / "rlpipe").mkdir(parents=True)
+    (tree / "rlpipe" / "__init__.py").write_text("")
+    elsewhere.mkdir()
+    found = subprocess.run(
+        [sys.executable, "-c", "import rlpipe; print(rlpipe.__file__)"],
+        capture_output=True,
+        text=True,
+        cwd=elsewhere,
+        env=with_code(os.environ, tree),
+        check=True,
+    )
+    assert found.stdout.strip() == str(tree / "rlpipe" / "__init__.py")
