@@ -62,20 +62,25 @@ ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 1_000_000, "discrete_actions": 5, "lr_schedule": "constant"},
     "cartpole-balance": {"total_frames": 500_000},
     "cartpole-swingup": {"total_frames": 800_000, "action_repeat": 4, "lr_schedule": "cooldown"},
-    "cartpole-swingup_sparse": {"total_frames": 1_500_000, "action_repeat": 4},
+    "cartpole-swingup_sparse": {
+        "total_frames": 2_000_000,
+        "action_repeat": 4,
+        "lr_schedule": "cooldown",
+    },
     "CartPole-v1": {"total_frames": 150_000, "lr_schedule": "linear"},
     "maze": {"total_frames": 50_000, "lr_schedule": "constant"},
 }
 """Budgets: on cartpole-balance every seed of 10 reached 950 within 500k frames, 4 of 5 within
 300k; on cartpole-swingup 9 of 10 reached 850 within 560k, and the cooldown of the learning rate
-starts at 600k; on cartpole-swingup_sparse seed 0 with action repeat 4 was at 500-800 from 840k
-frames on. Action repeat 4 on cartpole-swingup (40 ms): seed 0 reached 850 at 380k frames and
-held 852-859 to 1M; with 2 it was at 482 after 400k frames, with 1 at 205 after 440k; on
-cartpole-swingup_sparse with 1, 5 seeds never passed 30 in 1M. Learning-rate schedules: linear
-on CartPole-v1 (10 of 10 seeds held 475 with it, 9 of 10 constant), cooldown on
-cartpole-swingup (with a constant rate 9 of 10 seeds reached 850 there, 5 of 10 final policies
-held it), constant elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3
-constant). All in docs/experiments.md."""
+starts at 600k; on cartpole-swingup_sparse with action repeat 4, 2M frames and the cooldown from
+1.5M every seed of 10 ended above 500 (1.5M at a constant rate: 7 of 10). Action repeat 4 on
+cartpole-swingup (40 ms): seed 0 reached 850 at 380k frames and held 852-859 to 1M; with 2 it
+was at 482 after 400k frames, with 1 at 205 after 440k; on cartpole-swingup_sparse with 1, 5
+seeds never passed 30 in 1M. Learning-rate schedules: linear on CartPole-v1 (10 of 10 seeds held
+475 with it, 9 of 10 constant), cooldown on cartpole-swingup and cartpole-swingup_sparse (with a
+constant rate 9 of 10 seeds reached 850 on the first, 5 of 10 final policies held it), constant
+elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant). All in
+docs/experiments.md."""
 
 
 @dataclass
