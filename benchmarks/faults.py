@@ -44,6 +44,7 @@ during the benchmark falls on both.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import math
@@ -82,14 +83,15 @@ class MetricsTail:
 
     def update(self) -> tuple[int, float]:
         try:
-            with open(self.path) as handle:
+            with open(self.path, "rb") as handle:
                 handle.seek(self.offset)
                 chunk = handle.read()
         except FileNotFoundError:
             return self.frames, self.best
-        complete = chunk[: chunk.rfind("\n") + 1]
-        self.offset += len(complete.encode())
-        for line in complete.splitlines():
+        # Bytes, not text: csv writes "\r\n", which text mode reads as one character.
+        complete = chunk[: chunk.rfind(b"\n") + 1]
+        self.offset += len(complete)
+        for line in complete.decode().splitlines():
             fields = line.split(",")
             if len(fields) != 4 or not fields[0].isdigit():
                 continue
@@ -152,7 +154,12 @@ def a3c_options(mode: str, seed: int, run_dir: Path, extra: list[str], *more: st
 
 
 def fault_run(
-    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Any, rng: random.Random
+    mode: str,
+    seed: int,
+    run_dir: Path,
+    extra: list[str],
+    limits: argparse.Namespace,
+    rng: random.Random,
 ) -> dict[str, Any]:
     """One run of ``recipes/a3c.py`` under the killer; what happened, and whether it passed.
     ``limits``: the parsed ``--kill-every``, ``--min-kills``, ``--stop-within``, ``--timeout``."""
@@ -263,7 +270,12 @@ def census(pgid: int, since: float, pids: set[int]) -> dict[str, int]:
 
 
 def learner_fault_run(
-    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Any, rng: random.Random
+    mode: str,
+    seed: int,
+    run_dir: Path,
+    extra: list[str],
+    limits: argparse.Namespace,
+    rng: random.Random,
 ) -> dict[str, Any]:
     """One run of ``recipes/a3c.py`` whose learner is SIGKILLed, then resumed to 950
     (``limits`` as ``fault_run``'s)."""

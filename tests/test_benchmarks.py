@@ -4,6 +4,7 @@ learning.py's criteria and a3c.py's defaults and memory reading by hand; distrib
 transport timings on a few batches and its tables. benchmarks/seeds.py's statistics:
 tests/test_seeds_benchmark.py."""
 
+import csv
 import importlib.util
 import json
 import os
@@ -140,6 +141,24 @@ def test_fault_benchmark_reads_a_growing_metrics_file(tmp_path, monkeypatch):
             "urn_mean,612.5\n512,3.0,eval/return_mean,951.0\n640,4.0,eval/return_mean,3.0\n"
         )
     assert tail.update() == (640, 951.0)
+
+
+def test_fault_benchmark_follows_the_metrics_file_the_runs_write(tmp_path, monkeypatch):
+    """The runs write ``metrics.csv`` with csv's ``\\r\\n`` line ends, and a resumed run appends
+    to it: reading on from where it stopped, the tail sees each new line whole."""
+    faults = load_benchmark("faults", monkeypatch)
+    path = tmp_path / "metrics.csv"
+    tail = faults.MetricsTail(path)
+    with open(path, "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["frames", "wall_time_s", "key", "value"])
+        for frames in range(71552, 71552 + 40 * 128, 128):
+            writer.writerow([frames, "3.394", "time/fps", "21080.807310474138"])
+    assert tail.update() == (71552 + 39 * 128, float("-inf"))
+    tail.frames = 0
+    with open(path, "a", newline="") as handle:
+        csv.writer(handle).writerow([53632, "3.044", "eval/return_mean", "963.8"])
+    assert tail.update() == (53632, 963.8)
 
 
 @pytest.mark.parametrize(
