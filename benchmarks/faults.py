@@ -44,7 +44,6 @@ during the benchmark falls on both.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import math
@@ -55,6 +54,7 @@ import signal
 import subprocess
 import sys
 import time
+from argparse import Namespace
 from pathlib import Path
 from typing import Any
 
@@ -154,12 +154,7 @@ def a3c_options(mode: str, seed: int, run_dir: Path, extra: list[str], *more: st
 
 
 def fault_run(
-    mode: str,
-    seed: int,
-    run_dir: Path,
-    extra: list[str],
-    limits: argparse.Namespace,
-    rng: random.Random,
+    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Namespace, rng: random.Random
 ) -> dict[str, Any]:
     """One run of ``recipes/a3c.py`` under the killer; what happened, and whether it passed.
     ``limits``: the parsed ``--kill-every``, ``--min-kills``, ``--stop-within``, ``--timeout``."""
@@ -270,12 +265,7 @@ def census(pgid: int, since: float, pids: set[int]) -> dict[str, int]:
 
 
 def learner_fault_run(
-    mode: str,
-    seed: int,
-    run_dir: Path,
-    extra: list[str],
-    limits: argparse.Namespace,
-    rng: random.Random,
+    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Namespace, rng: random.Random
 ) -> dict[str, Any]:
     """One run of ``recipes/a3c.py`` whose learner is SIGKILLed, then resumed to 950
     (``limits`` as ``fault_run``'s)."""
