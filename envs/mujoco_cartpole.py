@@ -276,11 +276,6 @@ class MujocoCartpoleEnv(TensorStepEnv):
             **step_flags(np.zeros_like(truncated), truncated),
         }
 
-    def step_returns(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
-        done = self._steps >= self.time_limit_steps
-        return self._state().astype(np.float32), self._returns.astype(np.float32), done
-
     def step_arrays(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The gymnasium step (``envs.CartpoleVectorEnv``): the new float32 ``observation``
         ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated`` ``[N]``, the values
@@ -290,6 +285,10 @@ class MujocoCartpoleEnv(TensorStepEnv):
         reward = self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
         truncated = self._steps >= self.time_limit_steps
         return self._state().astype(np.float32), reward.astype(np.float32), truncated
+
+    def step_returns(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        observation, _, done = self.step_arrays(action)
+        return observation, self._returns.astype(np.float32), done
 
     def reset_arrays(self, ids: np.ndarray) -> np.ndarray:
         """Reset envs ``ids``; every env's float32 ``observation`` ``[N, 5]``, a new array."""
