@@ -321,7 +321,7 @@ def layers(n: int, min_time: float) -> dict[str, float]:
 
     def physics() -> None:
         for _ in range(repeat):
-            base._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
+            base._batch.step()
 
     collector = Collector(
         env,

@@ -2,15 +2,19 @@
 
 TorchRL's ``DMControlEnv`` spends nearly all of its time outside the physics. This env steps N
 copies of dm-control's own cart-pole model (``dm_control.suite.cartpole.get_model_and_assets``)
-with ``mujoco.batch.Batch``, which runs a thread pool over one state row per simulation and is
-bit-identical to a loop over one ``MjData`` each. Everything else is dm-control's, vectorised:
+with ``mujoco.batch.Batch`` (persistent: one ``MjData`` per simulation), which runs a thread
+pool over the simulations and is bit-identical to a loop over one ``MjData`` each. Everything
+else is dm-control's, vectorised:
 
 - reset: ``mj_resetData``, the task's initial-state distribution, then ``mj_forward``
   (``Physics.reset_context``);
-- step: ``ctrl = action``, then ``mj_step`` followed by the position/velocity stages (what
-  dm-control's legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``, leaves current);
-- observations: ``position`` = (cart position, pole angle cosine, sine) from ``xmat``,
-  ``velocity`` = ``qvel``; rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
+- step: ``ctrl = action``, then ``mj_step`` (the same ``qpos`` and ``qvel`` as dm-control's
+  legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``);
+- observations: ``position`` = (cart position, pole angle cosine, sine), ``velocity`` =
+  ``qvel``. dm-control reads the cosine and sine from the pole's ``xmat``, which needs the
+  position stage after every step (a sixth of the step's physics at N = 16); here they are
+  ``cos`` and ``sin`` of the hinge's ``qpos``, the same values to 2e-16;
+- rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
 - episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps;
 - ``action_repeat=K``: each step applies the action for K of those control steps and returns
   the sum of their rewards, so an episode is 1000 / K steps and its return is still in
@@ -46,10 +50,6 @@ _TASKS: dict[str, tuple[bool, bool]] = {
     "swingup": (True, False),
     "swingup_sparse": (True, True),
 }
-_XMAT_ZZ, _XMAT_XZ = 8, 2
-_XMAT_POLE = [_XMAT_ZZ, _XMAT_XZ]
-"""The pole's xmat entries the observation holds: its angle's cosine, then its sine."""
-
 CONTROL_STEPS = 1000
 """Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
 
@@ -153,14 +153,14 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self.time_limit_steps = CONTROL_STEPS // action_repeat
         if max_steps is not None:
             self.time_limit_steps = min(self.time_limit_steps, max_steps)
-        self._pole = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole_1")
-        self._batch = mujoco_batch.Batch(self.mj_model, nsim=num_envs, nthread=threads)
+        self._batch = mujoco_batch.Batch(
+            self.mj_model, nsim=num_envs, nthread=threads, persistent=True
+        )
         self._qpos = self._batch.bind("qpos")
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
-        self._xmat = self._batch.bind("xmat")
         self._substeps = np.zeros((3, action_repeat, num_envs))
-        """After each control step of the current step: cart position, pole cosine, pole
+        """After each control step of the current step: cart position, pole angle, pole
         angular velocity (what the reward reads)."""
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._returns = np.zeros(num_envs, dtype=np.float64)
@@ -202,13 +202,12 @@ class MujocoCartpoleEnv(TensorStepEnv):
         qvel = 0.01 * rng.standard_normal((count, nv))
         return qpos, qvel
 
-    def _reward(
-        self, cart: np.ndarray, cosine: np.ndarray, pole_velocity: np.ndarray
-    ) -> np.ndarray:
+    def _reward(self, cart: np.ndarray, angle: np.ndarray, pole_velocity: np.ndarray) -> np.ndarray:
         """``Balance._get_reward`` for every env and control step at once (``[K, N]`` float64
         from ``[K, N]`` states): dm-control's ``rewards.tolerance`` calls written out for bounds
         (0, 0), the same operations on the same values (bit-identical, tested), without its
         per-call argument checks."""
+        cosine = np.cos(angle)
         if self._sparse:
             cart_in_bounds = rewards.tolerance(cart, _CART_RANGE)
             angle_in_bounds = rewards.tolerance(cosine, _ANGLE_COSINE_RANGE)
@@ -225,7 +224,8 @@ class MujocoCartpoleEnv(TensorStepEnv):
         """``[N, 5]`` float64: cart position, pole angle cosine and sine, cart and pole velocity."""
         state = np.empty((self.batch_size[0], 5))
         state[:, 0] = self._qpos[:, 0]
-        state[:, 1:3] = self._xmat[:, self._pole, _XMAT_POLE]
+        np.cos(self._qpos[:, 1], out=state[:, 1])
+        np.sin(self._qpos[:, 1], out=state[:, 2])
         state[:, 3:] = self._qvel
         return state
 
@@ -257,9 +257,9 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self._ctrl[:] = action if self._levels is None else self._levels[action]
         substeps = self._substeps
         for k in range(self.action_repeat):
-            self._batch.step(stage=mujoco.mjtStage.mjSTAGE_VEL)
+            self._batch.step()
             substeps[0, k] = self._qpos[:, 0]
-            substeps[1, k] = self._xmat[:, self._pole, _XMAT_ZZ]
+            substeps[1, k] = self._qpos[:, 1]
             substeps[2, k] = self._qvel[:, 1]
         reward = self._reward(*substeps).sum(0)
         # In place: ``self._steps += 1`` would go through nn.Module.__setattr__ on every step.

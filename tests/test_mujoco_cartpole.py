@@ -22,7 +22,7 @@ def _suite_envs(task, n):
 
 def _current_reward(env):
     """The float64 reward of every env's current state (before the cast to float32)."""
-    return env._reward(env._qpos[:, 0], env._xmat[:, env._pole, 8], env._qvel[:, 1])
+    return env._reward(env._qpos[:, 0], env._qpos[:, 1], env._qvel[:, 1])
 
 
 @pytest.mark.parametrize("task", envs.DMC_TASKS)
@@ -141,8 +141,7 @@ def test_written_out_reward_is_dm_controls_to_the_bit(task):
     env._ctrl[:, 0] = rng.uniform(-1.5, 1.5, n)
     env._qpos[:8] = env._qvel[:8] = env._ctrl[:8] = 0.0
     env._ctrl[8:11, 0] = [-1.0, 1.0, -0.0]
-    env._batch.forward(np.arange(n))
-    cart, cosine = env._qpos[:, 0], env._xmat[:, env._pole, 8]
+    cart, cosine = env._qpos[:, 0], np.cos(env._qpos[:, 1])
     control = rewards.tolerance(env._ctrl[:, 0], margin=1, value_at_margin=0, sigmoid="quadratic")
     reference = (
         (cosine + 1)
