@@ -574,7 +574,7 @@ class RolloutCollector:
                     # policy new tensors.
                     root = {key: step[key] for key in self._carried}
         self._root = root
-        batch = TensorDict(
+        return TensorDict(
             {
                 **_batch_major(roots),
                 **{key: torch.stack([o[key] for o in outputs], 1) for key in outputs[0]},
@@ -582,8 +582,8 @@ class RolloutCollector:
                 "collector": _batch_major({"traj_ids": traj_ids}),
             },
             batch_size=[len(self._traj_ids), steps],
+            device=self.device,
         )
-        return batch.to(self.device)
 
     def first_returns(self) -> torch.Tensor:
         """Each env's first-episode return (``episode_reward`` at its first ``done``; where
