@@ -4,6 +4,7 @@
     python benchmarks/seeds.py --recipe a3c --env cartpole-balance --seeds 20 --load
     python benchmarks/seeds.py --recipe ppo --env CartPole-v1 --seeds 10 --within 7
     python benchmarks/seeds.py --recipe a3c --seeds 10 --tag entropy -- --entropy-coef 0.01
+    python benchmarks/seeds.py --recipe q_learning --env maze --seeds 3
 
 Each seed runs ``python recipes/<recipe>.py --env E --seed S`` (plus the options after ``--``) in
 a fresh process, one after the other. From each run's ``metrics.csv`` and ``summary.json`` it
@@ -12,7 +13,12 @@ evaluation and the final policy's return (``final_eval_return``: the recipes eva
 ``--final-eval-episodes`` episodes). Over the seeds it reports the fraction that reached the goal,
 the fraction whose final policy holds it, the median and interquartile range of the time to the
 goal, and the interquartile mean (IQM) of the final return with its 95% stratified bootstrap
-interval, computed by ``rliable`` (Agarwal et al. 2021).
+interval, computed by ``rliable`` (Agarwal et al. 2021). Each seed's table row also gives the
+peak resident memory of the run's largest process, and what the recipe's summary reports
+beyond returns: DQN's replay bytes per transition; on the maze, where a recipe is judged by the
+exact solution rather than by a return (``CRITERIA``: Q-learning's max |Q - Q*| and greedy
+optimality, SARSA's greedy optimality, TD evaluation's max |V - V^pi|), those errors, and the
+count of seeds that meet the criteria.
 
 ``--load`` keeps one busy process spinning on one core for the whole benchmark: users' machines
 are not idle, and asynchronous runs change with the schedule.
@@ -39,8 +45,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -62,15 +69,55 @@ from rlpipe.plot import read_metrics  # noqa: E402
 from rlpipe.trainer import raise_interrupt  # noqa: E402
 
 BOOTSTRAP_REPS = 10_000
-RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn")
+RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn", "q_learning", "sarsa", "td_evaluation")
+
+CRITERIA: dict[str, tuple[str, Callable[[dict[str, Any]], bool]]] = {
+    "q_learning": (
+        "max |Q - Q*| <= 0.05 and the greedy policy optimal",
+        lambda s: s["max_abs_q_error"] <= 0.05 and s["greedy_optimal"] == 1.0,
+    ),
+    "sarsa": ("the greedy policy optimal", lambda s: s["greedy_optimal"] == 1.0),
+    "td_evaluation": (
+        "max |V - V^pi| <= 0.05 for Monte Carlo and TD(0)",
+        lambda s: max(s["mc_max_abs_error"], s["td0_max_abs_error"]) <= 0.05,
+    ),
+}
+"""What the tabular recipes are judged by: their summary against the maze's exact solution."""
+
+REPORTED = {
+    "buffer_bytes_per_transition": ("replay bytes / transition", ".0f"),
+    "max_abs_q_error": ("max abs(Q - Q*)", ".2g"),
+    "greedy_optimal": ("greedy optimal", ".0f"),
+    "mc_max_abs_error": ("MC max abs(V - V^pi)", ".3f"),
+    "td0_max_abs_error": ("TD(0) max abs(V - V^pi)", ".3f"),
+}
+"""Summary entries a seed's row shows where its recipe reports them, and their format."""
 
 
-def seed_record(seed: int, run_dir: Path, goal: float, returncode: int) -> dict[str, Any]:
-    """What one seed's run directory says: time and frames to ``goal``, best and final eval."""
+class Run(NamedTuple):
+    returncode: int
+    peak_rss_mb: float
+    """The largest resident set of the run's process and the children it waited for."""
+
+
+def seed_record(
+    seed: int,
+    run_dir: Path,
+    goal: float | None,
+    returncode: int,
+    *,
+    recipe: str | None = None,
+    peak_rss_mb: float | None = None,
+) -> dict[str, Any]:
+    """What one seed's run directory says: time and frames to ``goal`` (None: no return goal),
+    best and final eval, the summary's ``REPORTED`` entries and whether it meets the recipe's
+    ``CRITERIA``."""
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     evals = read_metrics(run_dir).get("eval/return_mean", []) if run_dir.is_dir() else []
-    reached = next(((f, w) for f, w, v in evals if v >= goal), None)
+    reached = None if goal is None else next(((f, w) for f, w, v in evals if v >= goal), None)
+    criteria = CRITERIA.get(recipe or "")
+    reported = {key: summary[key] for key in REPORTED if summary.get(key) is not None}
     best = max(evals, key=lambda row: row[2], default=None)
     final = summary.get("final_eval_return", summary.get("eval_return_mean"))
     return {
@@ -84,6 +131,9 @@ def seed_record(seed: int, run_dir: Path, goal: float, returncode: int) -> dict[
         "best_eval_return": None if best is None else best[2],
         "best_eval_frames": None if best is None else int(best[0]),
         "final_eval_return": final,
+        "peak_rss_mb": peak_rss_mb,
+        "reported": reported,
+        "meets_criteria": None if criteria is None or not summary else criteria[1](summary),
     }
 
 
@@ -106,16 +156,17 @@ def iqm_interval(scores: list[float], *, reps: int = BOOTSTRAP_REPS) -> tuple[fl
 def summarize(
     records: list[dict[str, Any]],
     *,
-    goal: float,
+    goal: float | None,
     within: float | None = None,
     reps: int = BOOTSTRAP_REPS,
 ) -> dict[str, Any]:
     """Over seeds: how many reached ``goal`` (and within ``within`` seconds), how many final
-    policies hold it, the median and quartiles of the time to it, the IQM of the final return."""
+    policies hold it, the median and quartiles of the time to it, the IQM of the final return,
+    and how many meet their recipe's ``CRITERIA`` where it has them."""
     n = len(records)
     times = sorted(r["time_to_goal_s"] for r in records if r["time_to_goal_s"] is not None)
     finals = [r["final_eval_return"] for r in records if r["final_eval_return"] is not None]
-    held = sum(1 for value in finals if value >= goal)
+    held = 0 if goal is None else sum(1 for value in finals if value >= goal)
     out: dict[str, Any] = {
         "seeds": n,
         "goal": goal,
@@ -128,6 +179,9 @@ def summarize(
         "time_to_goal_q75_s": float(np.percentile(times, 75)) if times else None,
         "failed_runs": sum(1 for r in records if r["returncode"] != 0),
     }
+    judged = [r["meets_criteria"] for r in records if "meets_criteria" in r]
+    if any(value is not None for value in judged):
+        out["meets_criteria"] = sum(1 for value in judged if value)
     if within is not None:
         fast = sum(1 for t in times if t <= within)
         out.update(
@@ -149,7 +203,7 @@ def busy_core() -> subprocess.Popen:
 
 def run_seed(
     recipe: str, env: str, seed: int, extra: list[str], run_dir: Path, code: Path | None = None
-) -> int:
+) -> Run:
     """Run the recipe for one seed in its own process group (from the ``code`` tree if given);
     end the group on Ctrl-C."""
     tree = ROOT if code is None else code
@@ -175,7 +229,9 @@ def run_seed(
         env=with_code(os.environ, code),
     )
     try:
-        return process.wait()
+        _, status, usage = os.wait4(process.pid, 0)
+        process.returncode = os.waitstatus_to_exitcode(status)
+        return Run(process.returncode, usage.ru_maxrss / 1024)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
@@ -194,16 +250,23 @@ def _fmt(value: float | None, spec: str = ".1f") -> str:
 def markdown(result: dict[str, Any]) -> str:
     s, records = result["summary"], result["records"]
     title = f"{result['recipe']} on {result['env']}"
+    judged = [] if s["goal"] is None else [f"goal: eval >= {s['goal']:g}"]
+    if result["recipe"] in CRITERIA:
+        judged.append(f"criteria: {CRITERIA[result['recipe']][0]}")
+    columns = ["seeds", "reached goal", "final policy holds it"]
+    if "within_s" in s:
+        columns.append(f"reached within {s['within_s']:g} s")
+    columns += ["time to goal, median [IQR] s", "final return IQM [95% CI]"]
+    if "meets_criteria" in s:
+        columns.append("meets the criteria")
     lines = [
         f"# Seeds: {title}{' (loaded: one core busy)' if result['load'] else ''}",
         "",
         f"`{result['command']}` on {result['machine']}, {result['date']}. Each seed is "
-        f"`{result['recipe_command']}` in a fresh process; goal: eval >= {s['goal']:g}.",
+        f"`{result['recipe_command']}` in a fresh process; {'; '.join(judged)}.",
         "",
-        "| seeds | reached goal | final policy holds it |"
-        + (f" reached within {s['within_s']:g} s |" if "within_s" in s else "")
-        + " time to goal, median [IQR] s | final return IQM [95% CI] |",
-        "| --- | --- | --- |" + (" --- |" if "within_s" in s else "") + " --- | --- |",
+        "| " + " | ".join(columns) + " |",
+        "|" + " --- |" * len(columns),
     ]
     baseline = result.get("baseline")
     if baseline is not None:
@@ -235,6 +298,8 @@ def _summary_row(s: dict[str, Any]) -> str:
         row += f" {s['final_iqm']:.1f} [{low:.1f}, {high:.1f}] |"
     else:
         row += " - |"
+    if "meets_criteria" in s:
+        row += f" {s['meets_criteria']} / {s['seeds']} |"
     return row
 
 
@@ -266,18 +331,27 @@ def _ratios(records: list[dict[str, Any]], old: list[dict[str, Any]], baseline: 
 
 
 def _seed_table(records: list[dict[str, Any]]) -> list[str]:
-    lines = [
-        "| seed | exit | frames | wall s | frames/s | time to goal s | frames to goal | best eval "
-        "| at frames | final eval |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
-    ]
+    reported = [key for key in REPORTED if any(key in r.get("reported", {}) for r in records)]
+    columns = ["seed", "exit", "frames", "wall s", "frames/s", "time to goal s", "frames to goal"]
+    columns += ["best eval", "at frames", "final eval", "peak RSS MB"]
+    columns += [REPORTED[key][0] for key in reported]
+    lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     for r in records:
-        lines.append(
-            f"| {r['seed']} | {r['returncode']} | {_fmt(r['frames'], ',')} | "
-            f"{_fmt(r['wall_time_s'])} | {_fmt(r['fps'], ',.0f')} | {_fmt(r['time_to_goal_s'])} | "
-            f"{_fmt(r['frames_to_goal'], ',')} | {_fmt(r['best_eval_return'])} | "
-            f"{_fmt(r['best_eval_frames'], ',')} | {_fmt(r['final_eval_return'])} |"
-        )
+        cells = [
+            str(r["seed"]),
+            str(r["returncode"]),
+            _fmt(r["frames"], ","),
+            _fmt(r["wall_time_s"]),
+            _fmt(r["fps"], ",.0f"),
+            _fmt(r["time_to_goal_s"]),
+            _fmt(r["frames_to_goal"], ","),
+            _fmt(r["best_eval_return"]),
+            _fmt(r["best_eval_frames"], ","),
+            _fmt(r["final_eval_return"]),
+            _fmt(r.get("peak_rss_mb"), ".0f"),
+        ]
+        cells += [_fmt(r.get("reported", {}).get(key), REPORTED[key][1]) for key in reported]
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -287,12 +361,16 @@ def main(argv: list[str] | None = None) -> int:
     argv, extra = split_recipe_options(argv)
     parser = make_parser("seeds", __doc__)
     parser.add_argument("--recipe", default="a3c", choices=RECIPES, help="recipe to run")
-    parser.add_argument("--env", default="cartpole-balance", choices=sorted(GOALS))
+    parser.add_argument("--env", default="cartpole-balance", choices=[*sorted(GOALS), "maze"])
     parser.add_argument("--seeds", type=int, default=10, help="how many seeds (default 10)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--load", action="store_true", help="keep one core busy throughout")
     parser.add_argument(
-        "--goal", type=float, default=None, help="eval return to reach (default: the env's goal)"
+        "--goal",
+        type=float,
+        default=None,
+        help="eval return to reach (default: the env's goal; the maze has none, its recipes "
+        "are judged by CRITERIA)",
     )
     parser.add_argument("--within", type=float, default=None, help="also count goals in S s")
     parser.add_argument(
@@ -311,7 +389,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--tag must be letters, digits, - and _, got {args.tag!r}")
     if args.baseline is not None and not is_revision(args.baseline):
         parser.error(f"--baseline must be a git revision of {ROOT}, got {args.baseline!r}")
-    goal = GOALS[args.env] if args.goal is None else args.goal
+    goal = GOALS.get(args.env) if args.goal is None else args.goal
+    if goal is None and args.recipe not in CRITERIA:
+        parser.error(
+            f"--env {args.env} has no return goal and {args.recipe} no criteria: give --goal"
+        )
     name = f"seeds-{args.recipe}-{args.env}{'-load' if args.load else ''}"
     name += f"-{args.tag}" if args.tag else ""
     if args.baseline is not None:
@@ -364,17 +446,30 @@ def main(argv: list[str] | None = None) -> int:
                         versions.reverse()
                 for suffix, code_tree, kept in versions:
                     run_dir = scratch / f"seed{seed}{suffix}"
-                    code = run_seed(args.recipe, args.env, seed, extra, run_dir, code_tree)
-                    if code != 0:
+                    run = run_seed(args.recipe, args.env, seed, extra, run_dir, code_tree)
+                    if run.returncode != 0:
                         tail = (scratch / f"{run_dir.name}.log").read_text()[-2000:]
-                        print(f"{run_dir.name} exited with {code}:\n{tail}", file=sys.stderr)
-                    kept.append(seed_record(seed, run_dir, goal, code))
+                        print(
+                            f"{run_dir.name} exited with {run.returncode}:\n{tail}",
+                            file=sys.stderr,
+                        )
+                    record = seed_record(
+                        seed,
+                        run_dir,
+                        goal,
+                        run.returncode,
+                        recipe=args.recipe,
+                        peak_rss_mb=run.peak_rss_mb,
+                    )
+                    kept.append(record)
                 record = records[-1]
                 write()
                 best, final = record["best_eval_return"], record["final_eval_return"]
+                meets = record["meets_criteria"]
                 print(
                     f"seed {seed}: goal at {_fmt(record['time_to_goal_s'])} s, "
-                    f"best {_fmt(best)}, final {_fmt(final)}",
+                    f"best {_fmt(best)}, final {_fmt(final)}"
+                    + ("" if meets is None else f", meets the criteria: {meets}"),
                     flush=True,
                 )
     finally:

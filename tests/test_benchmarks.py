@@ -1,7 +1,7 @@
 """Every benchmark script starts (its imports are current: --help runs it as __main__), and
 benchmarks/update.py on a few steps: every case, the baseline ratio, the floor, the files;
-learning.py's criteria and a3c.py's defaults and memory reading by hand; distributed.py's
-transport timings on a few batches and its tables. benchmarks/seeds.py's statistics:
+a3c.py's defaults and memory reading by hand; distributed.py's transport timings on a few
+batches and its tables. benchmarks/seeds.py's statistics, tabular criteria and memory:
 tests/test_seeds_benchmark.py."""
 
 import csv
@@ -94,7 +94,6 @@ BENCHMARKS = [
     "distributed",
     "faults",
     "gym_learner",
-    "learning",
     "seeds",
     "throughput",
     "update",
@@ -175,26 +174,6 @@ def test_fault_benchmark_names_a_bad_argument_before_any_run(argv, message, caps
         faults.main(argv)
     assert exited.value.code == 2
     assert message in capsys.readouterr().err
-
-
-def test_the_learning_benchmark_judges_each_row_by_its_own_criteria(monkeypatch):
-    learning = load_benchmark("learning", monkeypatch)
-    rows = {(g["recipe"], g["env"]): g for g in learning.GOALS}
-    assert rows["ppo", "cartpole-balance"]["return"] == 950.0, "the env's goal, config.GOALS"
-    assert rows["dqn", "cartpole-balance"]["return"] == 900.0, "DQN's own"
-    assert "return" not in rows["sarsa", "maze"]
-    timed = rows["ppo", "cartpole-balance"]
-    assert learning.met(timed, {"final_eval_return": 960.0, "time_to_goal_s": 25.0})
-    assert not learning.met(timed, {"final_eval_return": 960.0, "time_to_goal_s": 31.0})
-    assert not learning.met(timed, {"final_eval_return": 940.0, "time_to_goal_s": 25.0})
-    assert not learning.met(timed, {"final_eval_return": None, "time_to_goal_s": None})
-    q = rows["q_learning", "maze"]
-    assert learning.met(q, {"max_abs_q_error": 0.01, "greedy_optimal": 1.0})
-    assert not learning.met(q, {"max_abs_q_error": 0.01, "greedy_optimal": 0.0})
-    assert not learning.met(q, {"max_abs_q_error": 0.2, "greedy_optimal": 1.0})
-    v = rows["td_evaluation", "maze"]
-    assert not learning.met(v, {"mc_max_abs_error": 0.01, "td0_max_abs_error": 0.06})
-    assert learning.goal_text(timed) == "eval >= 950, within 30 s"
 
 
 def test_the_a3c_benchmark_reads_the_recipes_defaults_and_its_memory(monkeypatch):

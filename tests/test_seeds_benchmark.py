@@ -1,3 +1,4 @@
+import contextlib
 import importlib.util
 import json
 import subprocess
@@ -90,21 +91,77 @@ def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
     assert result["extra_options"] == tiny
     config = json.loads((tmp_path / "runs" / "seed3" / "config.json").read_text())
     assert (config["seed"], config["total_frames"], config["env"]) == (3, 512, "CartPole-v1")
+    assert result["records"][0]["peak_rss_mb"] > 100, "a torch process's resident memory"
     table = (tmp_path / "seeds-ppo-CartPole-v1-tiny.md").read_text()
-    assert "| 3 | 0 | 512 |" in table and "final return IQM" in table
+    assert "| 3 | 0 | 512 |" in table and "final return IQM" in table and "peak RSS MB" in table
 
 
-def test_a_baseline_runs_each_seed_with_the_old_code_and_removes_its_tree(seeds, tmp_path):
+@pytest.mark.parametrize(
+    "recipe, summary, meets",
+    [
+        ("q_learning", {"max_abs_q_error": 0.01, "greedy_optimal": 1.0}, True),
+        ("q_learning", {"max_abs_q_error": 0.01, "greedy_optimal": 0.0}, False),
+        ("q_learning", {"max_abs_q_error": 0.2, "greedy_optimal": 1.0}, False),
+        ("sarsa", {"max_abs_q_error": 1.4, "greedy_optimal": 1.0}, True),
+        ("td_evaluation", {"mc_max_abs_error": 0.02, "td0_max_abs_error": 0.03}, True),
+        ("td_evaluation", {"mc_max_abs_error": 0.01, "td0_max_abs_error": 0.06}, False),
+    ],
+)
+def test_tabular_recipes_are_judged_by_their_criteria_against_the_exact_solution(
+    seeds, tmp_path, recipe, summary, meets
+):
+    (tmp_path / "summary.json").write_text(json.dumps({"frames": 100, **summary}))
+    (tmp_path / "metrics.csv").write_text("frames,wall_time_s,key,value\n")
+    r = seeds.seed_record(0, tmp_path, None, 0, recipe=recipe)
+    assert r["meets_criteria"] is meets and r["reported"] == summary
+    assert r["time_to_goal_s"] is None
+    s = seeds.summarize([r, {**r, "meets_criteria": False}], goal=None, reps=200)
+    assert s["meets_criteria"] == int(meets) and s["final_holds"] == 0
+
+
+def test_a_tiny_maze_benchmark_reports_the_criteria(seeds, tmp_path):
+    argv = ["--recipe", "q_learning", "--env", "maze", "--seeds", "1", "--out-dir", str(tmp_path)]
+    argv += ["--reps", "200", "--", "--total-frames", "2000"]
+    assert seeds.main(argv) == 0
+    result = json.loads((tmp_path / "seeds-q_learning-maze.json").read_text())
+    (record,) = result["records"]
+    assert record["meets_criteria"] is False, "2000 frames do not learn Q*"
+    assert set(record["reported"]) == {"max_abs_q_error", "greedy_optimal"}
+    table = (tmp_path / "seeds-q_learning-maze.md").read_text()
+    assert "criteria: max |Q - Q*| <= 0.05" in table and "| 0 / 1 |" in table
+
+
+def test_an_env_without_a_goal_needs_one_for_a_return_recipe(seeds, capsys):
+    with pytest.raises(SystemExit):
+        seeds.main(["--recipe", "ppo", "--env", "maze"])
+    error = capsys.readouterr().err
+    assert "--env maze has no return goal and ppo no criteria: give --goal" in error
+
+
+def test_a_baseline_runs_each_seed_with_the_old_code_and_removes_its_tree(
+    seeds, tmp_path, monkeypatch
+):
     """--baseline HEAD: the committed code beside this checkout's; PPO on a fixed seed is
-    deterministic, so where the checkout's changes keep its numbers both runs end alike."""
+    deterministic, so where the checkout's changes keep its numbers both runs end alike. The
+    tree it ran is gone afterwards (other tests may hold trees of their own meanwhile)."""
+    trees = []
+    make_tree = seeds.baseline_tree
+
+    @contextlib.contextmanager
+    def recorded(revision):
+        with make_tree(revision) as tree:
+            trees.append(tree)
+            yield tree
+
+    monkeypatch.setattr(seeds, "baseline_tree", recorded)
     tiny = ["--total-frames", "512", "--eval-every", "256", "--eval-episodes", "2"]
     tiny += ["--final-eval-episodes", "2", "--num-envs", "4", "--steps-per-env", "64"]
     argv = ["--recipe", "ppo", "--env", "CartPole-v1", "--seeds", "1", "--first-seed", "3"]
     argv += ["--out-dir", str(tmp_path), "--runs-dir", str(tmp_path / "runs"), "--tag", "tiny"]
     argv += ["--reps", "200", "--baseline", "HEAD", "--", *tiny]
-    before = _worktrees()
     assert seeds.main(argv) == 0
-    assert _worktrees() == before
+    (tree,) = trees
+    assert str(tree) not in _worktrees() and not tree.exists()
     result = json.loads((tmp_path / "seeds-ppo-CartPole-v1-tiny-vs-HEAD.json").read_text())
     (new,), (old,) = result["records"], result["baseline_records"]
     assert new["returncode"] == old["returncode"] == 0 and new["frames"] == old["frames"] == 512
