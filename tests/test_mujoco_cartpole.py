@@ -49,13 +49,17 @@ def test_thousand_steps_equal_dm_control(task):
             )
             assert out["reward"][i].item() == np.float32(step.reward)
             assert out["truncated"][i].item() == step.last(), t
+            np.testing.assert_array_equal(ours._qpos[i], reference.physics.data.qpos)
+            np.testing.assert_array_equal(ours._qvel[i], reference.physics.data.qvel)
         assert not out["terminated"].any()
         if t == 0:
             np.testing.assert_array_equal(
                 out["observation"].numpy(),
                 torch.cat([out["position"], out["velocity"]], -1).float().numpy(),
             )
-    assert worst <= 1e-9, worst
+    # The physics is dm-control's to the bit; the pole's cosine and sine (from the hinge angle
+    # here, from xmat there) to the last bits of a float64.
+    assert worst <= 1e-12, worst
     assert out["truncated"].all()
 
 
