@@ -5,9 +5,11 @@ gradient step (64 transitions, the default 256x256 Q-network and its frozen copy
 For each it reports the whole step and its parts (targets, loss forward, backward with gradient
 clipping, optimizer step), and a floor: the same arithmetic written as plain torch on tensors
 (two MLPs, log-softmax, the losses, backward, the optimizer), with no TensorDict or module
-plumbing. With ``--baseline REV`` the whole step is also timed with ``rlpipe/losses.py`` and
-``rlpipe/estimators.py`` as they were at git revision REV (the same actor, critic, batch and
-optimizer), interleaved with the current code in the same process, and the ratio is reported.
+plumbing, its blocks taking turns with the whole step's so that their ratio is one
+measurement's (this machine's speed moves by up to 1.5x within an hour). With ``--baseline
+REV`` the whole step is also timed with ``rlpipe/losses.py`` and ``rlpipe/estimators.py`` as
+they were at git revision REV (the same actor, critic, batch and optimizer), interleaved with
+the current code in the same process, and the ratio is reported.
 The floor is also timed with its loss and optimizer step under ``torch.compile`` (inductor, on
 this machine's C++ compiler), with the seconds its first call spends compiling and how far its
 gradients are from eager ones: what compilation could give a plain-tensor hot path
@@ -176,39 +178,29 @@ def backward_clipped(total: torch.Tensor, params: list[nn.Parameter], max_norm: 
 
 
 def plain_floor(
-    cfg: Options,
     plain_loss: Callable[[], torch.Tensor],
     params: list[nn.Parameter],
     optimizer: torch.optim.Optimizer,
     max_norm: float,
+    cfg: Options,
 ) -> dict[str, Any]:
-    """The plain-torch step (``plain_loss``, backward with clipping, ``optimizer``) timed eager
-    and, with ``cfg.compile``, with the loss and the optimizer step under ``torch.compile``: its
-    first call's seconds (the compilation), its step time (blocks taking turns with the eager
-    step's), and how far its gradients are from eager ones at the same weights (largest
-    absolute difference)."""
+    """The plain-torch step (``plain_loss``, backward with clipping, ``optimizer``) with the
+    loss and the optimizer step under ``torch.compile``: its first call's seconds (the
+    compilation), its step time (blocks taking turns with the eager step's), and how far its
+    gradients are from eager ones at the same weights (largest absolute difference)."""
 
     def step_with(loss_fn: Callable[[], torch.Tensor], step: Callable[[], Any]) -> None:
         backward_clipped(loss_fn(), params, max_norm)
         step()
 
-    def eager() -> None:
-        step_with(plain_loss, optimizer.step)
-
-    floor: dict[str, Any] = {}
-    if not cfg.compile:
-        floor["plain_torch_ms"] = median_ms(eager, cfg.repeats, cfg.blocks)
-        return floor
     compiled_loss = torch.compile(plain_loss)
     compiled_step = torch.compile(optimizer.step)
     tick = time.perf_counter()
     try:
         step_with(compiled_loss, compiled_step)
     except Exception as error:  # an unusable compiler (no C++ toolchain) is a result to report
-        floor["compile_error"] = f"{type(error).__name__}: {error}".splitlines()[0]
-        floor["plain_torch_ms"] = median_ms(eager, cfg.repeats, cfg.blocks)
-        return floor
-    floor["compile_s"] = time.perf_counter() - tick
+        return {"compile_error": f"{type(error).__name__}: {error}".splitlines()[0]}
+    floor: dict[str, Any] = {"compile_s": time.perf_counter() - tick}
 
     def grads(loss_fn: Callable[[], torch.Tensor]) -> list[torch.Tensor]:
         backward_clipped(loss_fn(), params, max_norm)
@@ -219,12 +211,42 @@ def plain_floor(
         float((a - b).abs().max()) for a, b in zip(eager_grads, compiled_grads, strict=True)
     )
     times = interleaved_ms(
-        {"eager": eager, "compiled": lambda: step_with(compiled_loss, compiled_step)},
+        {
+            "eager": lambda: step_with(plain_loss, optimizer.step),
+            "compiled": lambda: step_with(compiled_loss, compiled_step),
+        },
         cfg.repeats,
         cfg.blocks,
     )
-    floor["plain_torch_ms"], floor["plain_compiled_ms"] = times["eager"], times["compiled"]
+    floor["plain_compiled_ms"] = times["compiled"]
+    floor["plain_eager_beside_compiled_ms"] = times["eager"]
     return floor
+
+
+def timed(
+    cfg: Options,
+    steps: dict[str, Callable[[], Any]],
+    plain_loss: Callable[[], torch.Tensor],
+    params: list[nn.Parameter],
+    optimizer: torch.optim.Optimizer,
+    max_norm: float,
+) -> dict[str, Any]:
+    """The whole step of each of ``steps`` and of the plain-torch floor (``plain_loss``,
+    backward with clipping, ``optimizer``), their blocks taking turns so that a ratio comes from
+    one measurement; with ``cfg.compile``, the floor under ``torch.compile`` too
+    (``plain_floor``)."""
+
+    def plain() -> None:
+        backward_clipped(plain_loss(), params, max_norm)
+        optimizer.step()
+
+    whole = interleaved_ms({**steps, "plain torch": plain}, cfg.repeats, cfg.blocks)
+    floor = plain_floor(plain_loss, params, optimizer, max_norm, cfg) if cfg.compile else {}
+    return {
+        "whole_ms": {name: ms for name, ms in whole.items() if name != "plain torch"},
+        "plain_torch_ms": whole["plain torch"],
+        **floor,
+    }
 
 
 def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
@@ -272,7 +294,6 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
             nn.utils.clip_grad_norm_(model.parameters(), opts.max_grad_norm)
 
         steps["baseline"] = step_with(old_gradients)
-    whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
 
     prepared = batch.clone()
     prepared.set(("next", "reward"), prepared.get(("next", "reward")) * opts.reward_scale)
@@ -293,17 +314,17 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     obs = batch["observation"].reshape(-1, 5)
     next_obs = batch["next", "observation"].reshape(-1, 5)
     action = batch["action"].reshape(-1)
-    reward = batch["next", "reward"].reshape(opts.envs_per_worker, opts.t_max) * opts.reward_scale
+    scaled = batch["next", "reward"].reshape(opts.envs_per_worker, opts.t_max) * opts.reward_scale
     done = batch["next", "done"].reshape(opts.envs_per_worker, opts.t_max)
 
     def plain_loss() -> torch.Tensor:
         with torch.no_grad():
-            bootstrap = plain_forward(critic_layers, next_obs).reshape(reward.shape)
-            returns = torch.empty_like(reward)
+            bootstrap = plain_forward(critic_layers, next_obs).reshape(scaled.shape)
+            returns = torch.empty_like(scaled)
             running = bootstrap[:, -1]
             for t in range(opts.t_max - 1, -1, -1):
                 running = torch.where(done[:, t], bootstrap[:, t], running)
-                running = reward[:, t] + opts.gamma * running
+                running = scaled[:, t] + opts.gamma * running
                 returns[:, t] = running
         value = plain_forward(critic_layers, obs).reshape(-1)
         target = returns.reshape(-1)
@@ -319,9 +340,8 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
     return {
         "what": "A3C learner update (16 envs x 8 steps = 128 frames)",
-        "whole_ms": whole,
         "parts_ms": parts,
-        **plain_floor(cfg, plain_loss, params, optimizer, opts.max_grad_norm),
+        **timed(cfg, steps, plain_loss, params, optimizer, opts.max_grad_norm),
     }
 
 
@@ -351,7 +371,6 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         steps["baseline"] = step_with(
             baseline.losses.ppo_clip(actor, critic, epsilon=opts.epsilon, **common)
         )
-    whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
 
     forward_ms = median_ms(lambda: loss(minibatch), cfg.repeats, cfg.blocks)
     parts = {
@@ -380,9 +399,8 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
     return {
         "what": "PPO minibatch step (256 frames)",
-        "whole_ms": whole,
         "parts_ms": parts,
-        **plain_floor(cfg, plain_loss, params, optimizer, opts.max_grad_norm),
+        **timed(cfg, steps, plain_loss, params, optimizer, opts.max_grad_norm),
     }
 
 
@@ -409,7 +427,6 @@ def dqn_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         steps["baseline"] = step_with(
             baseline.losses.dqn(qnet, old_target, gamma=opts.gamma, loss=opts.loss)
         )
-    whole = interleaved_ms(steps, cfg.repeats, cfg.blocks)
 
     sample = buffer.sample()
 
@@ -438,9 +455,8 @@ def dqn_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
     return {
         "what": "DQN gradient step (64 transitions)",
-        "whole_ms": whole,
         "parts_ms": parts,
-        **plain_floor(cfg, plain_loss, params, optimizer, opts.max_grad_norm),
+        **timed(cfg, steps, plain_loss, params, optimizer, opts.max_grad_norm),
     }
 
 
@@ -450,8 +466,8 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
     if baseline is not None:
         head += f" losses.py, estimators.py at {baseline} ms | speed-up |"
         rule += " --- | --- |"
-    head += " plain torch ms |"
-    rule += " --- |"
+    head += " plain torch ms | rlpipe / plain torch |"
+    rule += " --- | --- |"
     compiled = any("plain_compiled_ms" in r or "compile_error" in r for r in results)
     if compiled:
         head += " plain torch, torch.compile ms | compilation s |"
@@ -465,7 +481,7 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
         if baseline is not None:
             old = r["whole_ms"]["baseline"]
             row += f" {old:.2f} | {old / new:.2f}x |"
-        row += f" {r['plain_torch_ms']:.2f} |"
+        row += f" {r['plain_torch_ms']:.2f} | {new / r['plain_torch_ms']:.2f}x |"
         if compiled:
             if "plain_compiled_ms" in r:
                 row += f" {r['plain_compiled_ms']:.2f} | {r['compile_s']:.1f} |"
