@@ -253,10 +253,13 @@ def markdown(result: dict[str, Any]) -> str:
     judged = [] if s["goal"] is None else [f"goal: eval >= {s['goal']:g}"]
     if result["recipe"] in CRITERIA:
         judged.append(f"criteria: {CRITERIA[result['recipe']][0]}")
-    columns = ["seeds", "reached goal", "final policy holds it"]
-    if "within_s" in s:
-        columns.append(f"reached within {s['within_s']:g} s")
-    columns += ["time to goal, median [IQR] s", "final return IQM [95% CI]"]
+    columns = ["seeds"]
+    if s["goal"] is not None:
+        columns += ["reached goal", "final policy holds it"]
+        if "within_s" in s:
+            columns.append(f"reached within {s['within_s']:g} s")
+        columns.append("time to goal, median [IQR] s")
+    columns.append("final return IQM [95% CI]")
     if "meets_criteria" in s:
         columns.append("meets the criteria")
     lines = [
@@ -286,13 +289,15 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def _summary_row(s: dict[str, Any]) -> str:
-    row = f"| {s['seeds']} | {s['reached']} / {s['seeds']} | {s['final_holds']} / {s['seeds']} |"
-    if "within_s" in s:
-        row += f" {s['reached_within']} / {s['seeds']} |"
-    row += (
-        f" {_fmt(s['time_to_goal_median_s'])} [{_fmt(s['time_to_goal_q25_s'])}, "
-        f"{_fmt(s['time_to_goal_q75_s'])}] |"
-    )
+    row = f"| {s['seeds']} |"
+    if s["goal"] is not None:
+        row += f" {s['reached']} / {s['seeds']} | {s['final_holds']} / {s['seeds']} |"
+        if "within_s" in s:
+            row += f" {s['reached_within']} / {s['seeds']} |"
+        row += (
+            f" {_fmt(s['time_to_goal_median_s'])} [{_fmt(s['time_to_goal_q25_s'])}, "
+            f"{_fmt(s['time_to_goal_q75_s'])}] |"
+        )
     if "final_iqm" in s:
         low, high = s["final_iqm_ci95"]
         row += f" {s['final_iqm']:.1f} [{low:.1f}, {high:.1f}] |"
