@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 
 
 def done_spec(num_envs: int, device: torch.device) -> Composite:
@@ -118,6 +118,54 @@ class TensorStepEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         entries = self.reset_tensors(reset_ids(tensordict, self.batch_size[0]))
         return TensorDict(entries, batch_size=self.batch_size, device=self.device)
+
+    def _step_and_maybe_reset(
+        self, tensordict: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase]:
+        """TorchRL's ``step``, ``step_mdp`` and partial reset (what its ``Collector`` and
+        ``rollout`` call every step) in one pass over ``step_tensors`` and ``reset_tensors``:
+        the same two TensorDicts as ``EnvBase``'s, to the bit (``tests/test_envs.py``), without
+        its per-step checks and key walks. A step with ``_step`` or a preset ``next`` takes
+        ``EnvBase``'s path."""
+        if "_step" in tensordict or "next" in tensordict:
+            return super()._step_and_maybe_reset(tensordict)
+        if tensordict.device != self.device:
+            tensordict = tensordict.to(self.device)
+        entries = self.step_tensors(tensordict.get("action"))
+        tensordict.set("next", TensorDict(entries, batch_size=self.batch_size, device=self.device))
+        root = tensordict.exclude("next")
+        done = entries["done"].reshape(-1)
+        if not done.any():
+            root.update({key: value for key, value in entries.items() if key != "reward"})
+            return tensordict, root
+        reset = done.cpu().numpy()
+        carried = self.reset_tensors(np.flatnonzero(reset))
+        if not reset.all():
+            # TorchRL's partial reset (``_update_during_reset``) gives zeros, in the envs it
+            # resets, for every entry the reset does not write (the action, the policy's
+            # outputs...), as new tensors: a structure of new TensorDicts, so that the input's
+            # nested ones keep theirs.
+            root = root.clone(recurse=False)
+            for key in [key for key in root.keys(True, True) if key not in carried]:
+                value = root.get(key)
+                rows = done.reshape(-1, *[1] * (value.ndim - 1))
+                root.set(key, value.masked_fill(rows, 0))
+        root.update(carried)
+        return tensordict, root
+
+
+class TensorStepTransformedEnv(TransformedEnv):
+    """The ``TransformedEnv`` that ``envs.make_env`` wraps a ``TensorStepEnv`` in: while it
+    holds no transform, ``step_and_maybe_reset`` is the base env's one-pass step; with one, it
+    is ``TransformedEnv``'s."""
+
+    def _step_and_maybe_reset(
+        self, tensordict: TensorDictBase
+    ) -> tuple[TensorDictBase, TensorDictBase]:
+        base = self.base_env
+        if len(self.transform) == 0 and isinstance(base, TensorStepEnv):
+            return base._step_and_maybe_reset(tensordict)
+        return super()._step_and_maybe_reset(tensordict)
 
 
 def step_flags(terminated: np.ndarray, truncated: np.ndarray) -> dict[str, np.ndarray]:

@@ -25,6 +25,7 @@ from torchrl.envs import (
     TransformedEnv,
 )
 
+from envs._batched import TensorStepTransformedEnv
 from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.mujoco_cartpole import MujocoCartpoleEnv, check_action_repeat
 
@@ -112,7 +113,7 @@ def make_dmc_cartpole(
     if task not in DMC_TASKS:
         raise ValueError(f"unknown cart-pole task {task!r}; known: {', '.join(DMC_TASKS)}")
     if backend == "mujoco":
-        return TransformedEnv(
+        return TensorStepTransformedEnv(
             MujocoCartpoleEnv(
                 task,
                 num_envs=num_envs,
@@ -166,7 +167,7 @@ def make_gym_cartpole(
     (0 push left, 1 push right); ``observation`` float32 ``[4]``.
     """
     if backend == "numpy":
-        return TransformedEnv(
+        return TensorStepTransformedEnv(
             BatchedCartPoleEnv(num_envs=num_envs, max_steps=max_steps, device=device)
         )
     if backend != "gymnasium":

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 from dm_control import suite
-from torchrl.envs import ActionDiscretizer
+from torchrl.envs import ActionDiscretizer, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 from torchrl.modules import MLP, QValueActor
 
@@ -174,3 +174,44 @@ def test_gym_cartpole_terminates_when_the_pole_falls():
     assert always_left["next", "terminated"][0, -1].item()
     assert not always_left["next", "truncated"].any()
     assert always_left.shape[1] < 100
+
+
+@pytest.mark.parametrize(
+    "env_id, options",
+    [
+        ("cartpole-balance", dict(max_steps=7, discrete_actions=3, action_repeat=2)),
+        ("cartpole-swingup", dict(max_steps=9)),
+        ("CartPole-v1", {}),
+    ],
+)
+def test_one_pass_step_and_maybe_reset_gives_torchrls_two_tensordicts(env_id, options):
+    """What TorchRL's Collector calls every step, on the env's arrays, against TransformedEnv's
+    own path on a twin env: the same keys, dtypes and values, to the bit, through episode ends
+    of every env at once (the cart-poles' step limit) and of some (CartPole-v1's falls, where
+    TorchRL zeroes the reset envs' other entries)."""
+    fast, twin = (envs.make_env(env_id, num_envs=6, seed=3, **options) for _ in range(2))
+    state, twin_state = fast.reset(), twin.reset()
+    ends = partial = 0
+    for t in range(60):
+        torch.manual_seed(t)
+        extra = {
+            "action": fast.full_action_spec["action"].rand(),
+            "logits": torch.randn(6, 3),
+            ("collector", "traj_ids"): torch.arange(6) + t,
+        }
+        for key, value in extra.items():
+            state.set(key, value.clone())
+            twin_state.set(key, value.clone())
+        out, state = fast.step_and_maybe_reset(state)
+        twin_out, twin_state = TransformedEnv._step_and_maybe_reset(twin, twin_state)
+        for mine, theirs in ((out, twin_out), (state, twin_state)):
+            keys = set(theirs.keys(True, True))
+            assert set(mine.keys(True, True)) == keys
+            for key in keys:
+                assert mine[key].dtype == theirs[key].dtype, (t, key)
+                assert torch.equal(mine[key], theirs[key]), (t, key)
+        done = out["next", "done"].reshape(-1)
+        ends += int(done.sum())
+        partial += bool(done.any() and not done.all())
+    assert ends >= 10
+    assert partial or env_id != "CartPole-v1", "no partial reset was exercised"
