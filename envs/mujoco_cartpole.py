@@ -2,9 +2,8 @@
 
 TorchRL's ``DMControlEnv`` spends nearly all of its time outside the physics. This env steps N
 copies of dm-control's own cart-pole model (``dm_control.suite.cartpole.get_model_and_assets``)
-with ``mujoco.batch.Batch`` (persistent: one ``MjData`` per simulation), which runs a thread
-pool over the simulations and is bit-identical to a loop over one ``MjData`` each. Everything
-else is dm-control's, vectorised:
+with ``mujoco.batch.Batch``, which runs a thread pool over one state row per simulation and is
+bit-identical to a loop over one ``MjData`` each. Everything else is dm-control's, vectorised:
 
 - reset: ``mj_resetData``, the task's initial-state distribution, then ``mj_forward``
   (``Physics.reset_context``);
@@ -153,9 +152,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self.time_limit_steps = CONTROL_STEPS // action_repeat
         if max_steps is not None:
             self.time_limit_steps = min(self.time_limit_steps, max_steps)
-        self._batch = mujoco_batch.Batch(
-            self.mj_model, nsim=num_envs, nthread=threads, persistent=True
-        )
+        self._batch = mujoco_batch.Batch(self.mj_model, nsim=num_envs, nthread=threads)
         self._qpos = self._batch.bind("qpos")
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
