@@ -11,7 +11,7 @@ bit-identical to a loop over one ``MjData`` each. Everything else is dm-control'
   legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``);
 - observations: ``position`` = (cart position, pole angle cosine, sine), ``velocity`` =
   ``qvel``. dm-control reads the cosine and sine from the pole's ``xmat``, which needs the
-  position stage after every step (a sixth of the step's physics at N = 16); here they are
+  position stage after every step (13% of the step's physics at N = 16); here they are
   ``cos`` and ``sin`` of the hinge's ``qpos``, the same values to 2e-16;
 - rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
 - episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps;
