@@ -458,15 +458,16 @@ def main(argv: list[str] | None = None) -> int:
                             f"{run_dir.name} exited with {run.returncode}:\n{tail}",
                             file=sys.stderr,
                         )
-                    record = seed_record(
-                        seed,
-                        run_dir,
-                        goal,
-                        run.returncode,
-                        recipe=args.recipe,
-                        peak_rss_mb=run.peak_rss_mb,
+                    kept.append(
+                        seed_record(
+                            seed,
+                            run_dir,
+                            goal,
+                            run.returncode,
+                            recipe=args.recipe,
+                            peak_rss_mb=run.peak_rss_mb,
+                        )
                     )
-                    kept.append(record)
                 record = records[-1]
                 write()
                 best, final = record["best_eval_return"], record["final_eval_return"]
