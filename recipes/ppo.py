@@ -19,6 +19,13 @@ stored, so the batch is never re-evaluated under the old weights.
 
 from __future__ import annotations
 
+import sys
+
+from rlpipe.workerserver import start_worker_server
+
+if __name__ == "__main__" and not {"-h", "--help", "--no-pipeline"} & set(sys.argv[1:]):
+    start_worker_server()
+
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -93,6 +100,10 @@ class Options(
 ):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
+    pipeline: bool = True
+    """Collect in a worker process, the next batch while this one learns on the last (each
+    batch is then one update behind the weights that learn on it, which the clipped ratio
+    corrects for; PipelinedCollector)."""
     variant: Literal["clip", "kl"] = "clip"
     """clip: the clipped surrogate; kl: the surrogate with an adaptive KL penalty."""
     num_envs: int = 16
@@ -225,17 +236,19 @@ def main(cfg: Options) -> dict[str, Any]:
             frames_per_batch=frames_per_batch,
             total_frames=whole_batches(trainer.remaining, frames_per_batch),
         )
-        with trainer:
-            for batch in trainer.timed(env_batches(collector), "collect"):
-                fraction = trainer.frames / trainer.total_frames
-                set_lr(optimizer, scheduled_lr(cfg, fraction))
-                with trainer.time("update"):
-                    stats = update(
-                        batch, advantage, loss, model, optimizer, cfg, intrinsic_advantage
-                    )
-                stats["train/lr"] = optimizer.param_groups[0]["lr"]
-                trainer.step(batch, stats, updates=steps(cfg))
-        collector.shutdown()
+        try:
+            with trainer:
+                for batch in trainer.timed(env_batches(collector), "collect"):
+                    fraction = trainer.frames / trainer.total_frames
+                    set_lr(optimizer, scheduled_lr(cfg, fraction))
+                    with trainer.time("update"):
+                        stats = update(
+                            batch, advantage, loss, model, optimizer, cfg, intrinsic_advantage
+                        )
+                    stats["train/lr"] = optimizer.param_groups[0]["lr"]
+                    trainer.step(batch, stats, updates=steps(cfg))
+        finally:
+            collector.shutdown()
     return trainer.finish(lr_schedule=lr_schedule(cfg))
 
 

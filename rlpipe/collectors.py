@@ -20,6 +20,7 @@ Ray is optional: ``pip install -e ".[distributed]"``.
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import functools
 import math
@@ -27,6 +28,7 @@ import multiprocessing.connection
 import os
 import signal
 import threading
+import traceback
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -43,7 +45,7 @@ from envs._batched import TensorStepEnv
 from rlpipe.config import make_run_env
 from rlpipe.models import CategoricalSampler
 from rlpipe.options import OptionError, RunError, check_range, flag
-from rlpipe.workerserver import worker_context
+from rlpipe.workerserver import exit_with, worker_context
 
 RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
 
@@ -66,7 +68,14 @@ class RayWorkersOption:
 
 
 @dataclass
-class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
+class PipelineOption:
+    pipeline: bool = False
+    """Collect in a worker process, the next batch while this one learns on the last (each
+    batch is then one update behind the weights that learn on it; PipelinedCollector)."""
+
+
+@dataclass
+class CollectorOptions(CollectorBackendOptions, RayWorkersOption, PipelineOption):
     """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
     dqn); a3c's workers have batches of their own."""
 
@@ -99,6 +108,11 @@ def check_backend(cfg: CollectorBackendOptions, actors: int | None = None) -> No
     if workers < 1:
         raise OptionError(f"--ray-workers must be >= 1, got {workers}")
     check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
+    if getattr(cfg, "pipeline", False) and cfg.collector_backend != "process":
+        raise OptionError(
+            f"--pipeline applies to --collector-backend process, got {cfg.collector_backend} "
+            "(the Ray actors collect apart from the learner already); pass --no-pipeline"
+        )
     if cfg.collector_backend == "process":
         for name, default in _RAY_DEFAULTS.items():
             value = getattr(cfg, name, default)
@@ -631,14 +645,152 @@ class RolloutCollector:
         """Nothing to stop: no process or thread was started."""
 
 
+def _pipelined_worker(
+    learner: int,
+    make_env: Callable[[], EnvBase],
+    policy: TensorDictModuleBase,
+    weights: list[TensorDictBase],
+    conn: multiprocessing.connection.Connection,
+    frames_per_batch: int,
+    total_frames: int,
+    seed: int,
+    threads: int,
+) -> None:
+    """``PipelinedCollector``'s worker: batch ``k`` into slot ``k % 2``, collected with the
+    weights in buffer ``(k - 1) % 2`` (the first two batches with the first weights)."""
+    exit_with(learner)
+    torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    params = TensorDict.from_module(policy).data
+    try:
+        conn.recv()
+        params.update_(weights[0])
+        collector = local_collector(
+            make_env(), policy, frames_per_batch=frames_per_batch, total_frames=total_frames
+        )
+        slots: list[TensorDictBase] = []
+        for k, batch in enumerate(collector):
+            if not slots:
+                slots = [batch.clone().share_memory_() for _ in range(2)]
+                conn.send(("slots", slots))
+            slots[k % 2].update_(batch)
+            conn.send(("batch", k))
+            if k >= 1:
+                version = conn.recv()
+                params.update_(weights[version % 2])
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        return
+    except BaseException:
+        conn.send(("error", traceback.format_exc()))
+
+
+class PipelinedCollector:
+    """A worker process that collects the next batch while the learner learns on the last one.
+
+    The learner's ``k``-th request for a batch writes its current weights (after learning on
+    batches ``0 .. k-1``) to the worker and returns batch ``k``, which the worker collected
+    meanwhile with the weights of the request before (the first two batches with the first
+    weights): every batch is one update behind the policy that learns on it. Each side waits
+    only on the other's data, so on two cores collection costs the learner nothing, and the
+    batches are the same on every run of a seed. Batches come through two shared-memory slots
+    and weights through two shared-memory copies of the policy's parameters, which the data
+    dependencies keep from being written while read: batch ``k + 2`` waits for the weights of
+    request ``k + 1``, made after batch ``k`` was copied out.
+
+    The worker runs ``local_collector(make_env(), policy)`` on the CPU (a ``RolloutCollector``
+    on the MuJoCo cart-pole and CartPole-v1), seeding torch with ``seed``; it is started the
+    ``worker_context`` way and ends with the learner (``exit_with``). Batches are delivered on
+    ``device``. TorchRL's interface: iterate it, ``update_policy_weights_()`` (nothing to do:
+    every request sends the weights), ``shutdown()``. A worker that dies or raises ends the
+    iteration with ``WorkerDied``.
+    """
+
+    def __init__(
+        self,
+        make_env: Callable[[], EnvBase],
+        policy: TensorDictModuleBase,
+        *,
+        frames_per_batch: int,
+        total_frames: int,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+        threads: int = 1,
+    ) -> None:
+        if total_frames < 1:
+            raise ValueError(f"total_frames must be >= 1, got {total_frames}")
+        self.policy, self.device = policy, torch.device(device)
+        self._params = TensorDict.from_module(policy)
+        self._weights = [self._params.data.cpu().clone().share_memory_() for _ in range(2)]
+        context: Any = worker_context()
+        self._conn, child = context.Pipe()
+        self._process = context.Process(
+            target=_pipelined_worker,
+            args=(
+                os.getpid(),
+                make_env,
+                copy.deepcopy(policy).cpu(),
+                self._weights,
+                child,
+                frames_per_batch,
+                total_frames,
+                seed,
+                threads,
+            ),
+            daemon=True,
+            name="pipelined-collector",
+        )
+        self._process.start()
+        child.close()
+        self._requests, self.frames, self.total_frames = 0, 0, total_frames
+        self._slots: list[TensorDictBase] = []
+
+    def _receive(self) -> tuple[str, Any]:
+        ready = multiprocessing.connection.wait([self._conn, self._process.sentinel])
+        if self._conn in ready:
+            with contextlib.suppress(EOFError):
+                return self._conn.recv()
+        self._process.join(1.0)
+        raise WorkerDied(f"the collector worker died (exit code {exit_code(self._process)})")
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        while self.frames < self.total_frames:
+            k = self._requests
+            self._weights[k % 2].update_(self._params.data)
+            with contextlib.suppress(BrokenPipeError):
+                self._conn.send(k)
+            self._requests += 1
+            kind, value = self._receive()
+            if kind == "slots":
+                self._slots = value
+                kind, value = self._receive()
+            if kind == "error":
+                raise WorkerDied(f"the collector worker raised:\n{value}")
+            slot = self._slots[value % 2]
+            self.frames += slot.numel()
+            yield slot.clone() if self.device.type == "cpu" else slot.to(self.device)
+
+    def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
+        """Nothing to do: each request for a batch sends the learner's weights."""
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Stop the worker: its pipe closed, it returns; one still running after ``timeout``
+        seconds is killed."""
+        self._conn.close()
+        self._process.join(timeout)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join()
+
+
 def make_collector(
     cfg: Any, env: Any, policy: Any, *, frames_per_batch: int, total_frames: int
-) -> BaseCollector | RolloutCollector:
+) -> BaseCollector | RolloutCollector | PipelinedCollector:
     """A recipe's collector: a ``RolloutCollector`` on ``env`` in this process where the env
-    steps on plain tensors, else TorchRL's ``Collector``; or (``--collector-backend ray``) a
-    synchronous Ray collector whose ``--ray-workers`` actors each step ``--num-envs /
-    --ray-workers`` envs and receive the weights before every batch. Iterate it through
-    ``env_batches``."""
+    steps on plain tensors, else TorchRL's ``Collector``; with ``--pipeline`` the same in a
+    ``PipelinedCollector``'s worker process, on training envs of its own seeded as ``env`` is;
+    or (``--collector-backend ray``) a synchronous Ray collector whose ``--ray-workers`` actors
+    each step ``--num-envs / --ray-workers`` envs and receive the weights before every batch.
+    Iterate it through ``env_batches``."""
     if cfg.collector_backend == "ray":
         return ray_collector(
             cfg,
@@ -647,6 +799,16 @@ def make_collector(
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
             sync=True,
+        )
+    if getattr(cfg, "pipeline", False):
+        return PipelinedCollector(
+            functools.partial(make_run_env, cfg, "train", int(env.batch_size.numel())),
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            device=cfg.device,
+            seed=cfg.seed,
+            threads=cfg.threads,
         )
     return local_collector(
         env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames, device=cfg.device
