@@ -23,7 +23,7 @@ import sys
 
 from rlpipe.workerserver import start_worker_server
 
-if __name__ == "__main__" and not {"-h", "--help", "--no-pipeline"} & set(sys.argv[1:]):
+if __name__ == "__main__" and not {"-h", "--help", "process", "ray"} & set(sys.argv[1:]):
     start_worker_server()
 
 from dataclasses import dataclass
@@ -35,6 +35,7 @@ from torchrl.envs import EnvBase
 
 from rlpipe import losses
 from rlpipe.collectors import (
+    Backend,
     CollectorOptions,
     check_backend,
     env_batches,
@@ -100,10 +101,13 @@ class Options(
 ):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
-    pipeline: bool = True
-    """Collect in a worker process, the next batch while this one learns on the last (each
-    batch is then one update behind the weights that learn on it, which the clipped ratio
-    corrects for; PipelinedCollector)."""
+    collector_backend: Backend = "pipelined"
+    """process: collect in this process; pipelined: in one worker process, the next batch while
+    this one learns on the last, so each batch is one update behind the weights that learn on
+    it (the ratio to the behaviour policy's stored log-probabilities accounts for it), and the
+    periodic evaluations in another, at a lower priority; ray:
+    collector workers are Ray actors (TorchRL's Ray backend), on a local Ray instance or the
+    cluster at --ray-address."""
     variant: Literal["clip", "kl"] = "clip"
     """clip: the clipped surrogate; kl: the surrogate with an adaptive KL penalty."""
     num_envs: int = 16
@@ -139,6 +143,12 @@ class Options(
     """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5;
     on cartpole-balance 3 of 3 seeds reached 950 with 5 levels, 1 of 3 with 3); 0: the
     continuous force."""
+
+
+PROXIMAL = "proximal_log_prob"
+"""The batch entry of the policy's log-probabilities at the start of an update, which the
+clipped surrogate clips around when the batch was collected one update before
+(``--collector-backend pipelined``)."""
 
 
 def check(cfg: Options) -> None:
@@ -192,7 +202,8 @@ def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
     actor, critic = model["actor"], model["critic"]
     common = {"value_coef": cfg.value_coef, "entropy_coef": cfg.entropy_coef}
     if cfg.variant == "clip":
-        loss = losses.ppo_clip(actor, critic, epsilon=cfg.epsilon, **common)
+        proximal = PROXIMAL if cfg.collector_backend == "pipelined" else None
+        loss = losses.ppo_clip(actor, critic, epsilon=cfg.epsilon, proximal_key=proximal, **common)
     else:
         loss = losses.ppo_kl(actor, critic, beta=cfg.beta, target_kl=cfg.target_kl, **common)
     if cfg.intrinsic == "rnd":
@@ -226,6 +237,7 @@ def main(cfg: Options) -> dict[str, Any]:
         state={"model": model, "optimizer": optimizer, "loss": loss},
         eval_policy=fast_policy(actor),
         eval_env=eval_env,
+        background_eval=cfg.collector_backend == "pipelined",
     )
     frames_per_batch = cfg.num_envs * cfg.steps_per_env
     if trainer.remaining:
@@ -277,6 +289,8 @@ def update(
             add_intrinsic_advantage(batch, model["rnd"], intrinsic_advantage, cfg.intrinsic_coef)
             intrinsic["train/intrinsic_reward"] = batch.get(INTRINSIC_REWARD).mean().item()
     flat = batch.reshape(-1)
+    if cfg.variant == "clip" and cfg.collector_backend == "pipelined":
+        flat.set(PROXIMAL, losses.action_log_prob(model["actor"], flat))
     if cfg.normalize_advantage:
         adv = flat.get("advantage")
         flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))

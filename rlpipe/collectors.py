@@ -50,11 +50,16 @@ from rlpipe.workerserver import exit_with, worker_context
 RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
 
 
+Backend = Literal["process", "pipelined", "ray"]
+
+
 @dataclass
 class CollectorBackendOptions:
-    collector_backend: Literal["process", "ray"] = "process"
-    """process: collect on this machine; ray: collector workers are Ray actors (TorchRL's Ray
-    backend), on a local Ray instance or the cluster at --ray-address."""
+    collector_backend: Backend = "process"
+    """process: collect on this machine; pipelined (a2c, ppo, dqn): in one worker process, the
+    next batch while the learner learns on the last, so each batch is one update behind the
+    weights that learn on it; ray: collector workers are Ray actors (TorchRL's Ray backend), on
+    a local Ray instance or the cluster at --ray-address."""
     ray_address: str | None = None
     """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
     ray_cpus_per_worker: float = 1.0
@@ -68,14 +73,7 @@ class RayWorkersOption:
 
 
 @dataclass
-class PipelineOption:
-    pipeline: bool = False
-    """Collect in a worker process, the next batch while this one learns on the last (each
-    batch is then one update behind the weights that learn on it; PipelinedCollector)."""
-
-
-@dataclass
-class CollectorOptions(CollectorBackendOptions, RayWorkersOption, PipelineOption):
+class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
     """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
     dqn); a3c's workers have batches of their own."""
 
@@ -97,23 +95,23 @@ def have_ray() -> bool:
     return True
 
 
-def check_backend(cfg: CollectorBackendOptions, actors: int | None = None) -> None:
+def check_backend(
+    cfg: CollectorBackendOptions, actors: int | None = None, *, pipelined: bool = True
+) -> None:
     """Fail on a bad backend option, or on ``ray`` without Ray installed. ``actors``: how many
-    collector actors the recipe starts (default ``--ray-workers``)."""
-    if cfg.collector_backend not in ("process", "ray"):
+    collector actors the recipe starts (default ``--ray-workers``); ``pipelined``: whether the
+    recipe can collect with a ``PipelinedCollector``."""
+    backends = ("process", "pipelined", "ray") if pipelined else ("process", "ray")
+    if cfg.collector_backend not in backends:
         raise OptionError(
-            f"--collector-backend must be process or ray, got {cfg.collector_backend!r}"
+            f"--collector-backend must be {', '.join(backends[:-1])} or {backends[-1]}, "
+            f"got {cfg.collector_backend!r}"
         )
     workers = getattr(cfg, "ray_workers", 1)
     if workers < 1:
         raise OptionError(f"--ray-workers must be >= 1, got {workers}")
     check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
-    if getattr(cfg, "pipeline", False) and cfg.collector_backend != "process":
-        raise OptionError(
-            f"--pipeline applies to --collector-backend process, got {cfg.collector_backend} "
-            "(the Ray actors collect apart from the learner already); pass --no-pipeline"
-        )
-    if cfg.collector_backend == "process":
+    if cfg.collector_backend != "ray":
         for name, default in _RAY_DEFAULTS.items():
             value = getattr(cfg, name, default)
             if value != default:
@@ -645,12 +643,75 @@ class RolloutCollector:
         """Nothing to stop: no process or thread was started."""
 
 
+def shared_weights(module: torch.nn.Module) -> TensorDictBase:
+    """A copy of ``module``'s parameters and buffers, on the CPU, in shared memory: how the
+    learner hands weights to a worker process."""
+    return TensorDict.from_module(module).data.cpu().clone().share_memory_()
+
+
+@contextlib.contextmanager
+def reporting_errors(conn: multiprocessing.connection.Connection) -> Iterator[None]:
+    """A worker's body: the learner gone (its end of ``conn`` closed) ends it quietly, any other
+    error is sent to the learner as ``("error", traceback)`` (``receive`` raises it there)."""
+    try:
+        yield
+    except (EOFError, ConnectionError, KeyboardInterrupt):
+        return
+    except BaseException:
+        conn.send(("error", traceback.format_exc()))
+
+
+def receive(
+    conn: multiprocessing.connection.Connection, process: Any, name: str
+) -> tuple[str, Any]:
+    """The next message from the worker ``process`` (called ``name`` in errors) on ``conn``;
+    ``WorkerDied`` if it ended first or sent an error."""
+    ready = multiprocessing.connection.wait([conn, process.sentinel])
+    if conn in ready:
+        with contextlib.suppress(EOFError, ConnectionError):
+            kind, value = conn.recv()
+            if kind == "error":
+                raise WorkerDied(f"the {name} raised:\n{value}")
+            return kind, value
+    process.join(1.0)
+    raise WorkerDied(f"the {name} died (exit code {exit_code(process)})")
+
+
+def start_worker(
+    name: str, target: Callable[..., None], *args: Any, **kwargs: Any
+) -> tuple[multiprocessing.connection.Connection, Any]:
+    """A daemonic worker process ``name`` running ``target(learner_pid, *args, conn,
+    **kwargs)``, started the ``worker_context`` way; returns this side's end of ``conn`` and
+    the process. ``target`` should call ``exit_with(learner_pid)`` first."""
+    context: Any = worker_context()
+    conn, child = context.Pipe()
+    process = context.Process(
+        target=target, args=(os.getpid(), *args, child), kwargs=kwargs, daemon=True, name=name
+    )
+    process.start()
+    child.close()
+    return conn, process
+
+
+def stop_worker(
+    conn: multiprocessing.connection.Connection, process: Any, timeout: float = 10.0
+) -> None:
+    """Close ``conn`` (the worker ends at its end-of-file) and wait for ``process``; kill it if
+    it is still running after ``timeout`` seconds."""
+    conn.close()
+    process.join(timeout)
+    if process.is_alive():
+        process.kill()
+        process.join()
+
+
 def _pipelined_worker(
     learner: int,
     make_env: Callable[[], EnvBase],
     policy: TensorDictModuleBase,
     weights: list[TensorDictBase],
     conn: multiprocessing.connection.Connection,
+    *,
     frames_per_batch: int,
     total_frames: int,
     seed: int,
@@ -662,7 +723,7 @@ def _pipelined_worker(
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     params = TensorDict.from_module(policy).data
-    try:
+    with reporting_errors(conn):
         conn.recv()
         params.update_(weights[0])
         collector = local_collector(
@@ -678,10 +739,6 @@ def _pipelined_worker(
             if k >= 1:
                 version = conn.recv()
                 params.update_(weights[version % 2])
-    except (EOFError, BrokenPipeError, KeyboardInterrupt):
-        return
-    except BaseException:
-        conn.send(("error", traceback.format_exc()))
 
 
 class PipelinedCollector:
@@ -720,51 +777,35 @@ class PipelinedCollector:
             raise ValueError(f"total_frames must be >= 1, got {total_frames}")
         self.policy, self.device = policy, torch.device(device)
         self._params = TensorDict.from_module(policy)
-        self._weights = [self._params.data.cpu().clone().share_memory_() for _ in range(2)]
-        context: Any = worker_context()
-        self._conn, child = context.Pipe()
-        self._process = context.Process(
-            target=_pipelined_worker,
-            args=(
-                os.getpid(),
-                make_env,
-                copy.deepcopy(policy).cpu(),
-                self._weights,
-                child,
-                frames_per_batch,
-                total_frames,
-                seed,
-                threads,
-            ),
-            daemon=True,
-            name="pipelined-collector",
+        self._weights = [shared_weights(policy) for _ in range(2)]
+        self._conn, self.process = start_worker(
+            "pipelined-collector",
+            _pipelined_worker,
+            make_env,
+            copy.deepcopy(policy).cpu(),
+            self._weights,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            seed=seed,
+            threads=threads,
         )
-        self._process.start()
-        child.close()
         self._requests, self.frames, self.total_frames = 0, 0, total_frames
         self._slots: list[TensorDictBase] = []
 
     def _receive(self) -> tuple[str, Any]:
-        ready = multiprocessing.connection.wait([self._conn, self._process.sentinel])
-        if self._conn in ready:
-            with contextlib.suppress(EOFError):
-                return self._conn.recv()
-        self._process.join(1.0)
-        raise WorkerDied(f"the collector worker died (exit code {exit_code(self._process)})")
+        return receive(self._conn, self.process, "collector worker")
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         while self.frames < self.total_frames:
             k = self._requests
             self._weights[k % 2].update_(self._params.data)
-            with contextlib.suppress(BrokenPipeError):
+            with contextlib.suppress(ConnectionError):
                 self._conn.send(k)
             self._requests += 1
             kind, value = self._receive()
             if kind == "slots":
                 self._slots = value
                 kind, value = self._receive()
-            if kind == "error":
-                raise WorkerDied(f"the collector worker raised:\n{value}")
             slot = self._slots[value % 2]
             self.frames += slot.numel()
             yield slot.clone() if self.device.type == "cpu" else slot.to(self.device)
@@ -773,21 +814,17 @@ class PipelinedCollector:
         """Nothing to do: each request for a batch sends the learner's weights."""
 
     def shutdown(self, timeout: float = 10.0) -> None:
-        """Stop the worker: its pipe closed, it returns; one still running after ``timeout``
-        seconds is killed."""
-        self._conn.close()
-        self._process.join(timeout)
-        if self._process.is_alive():
-            self._process.kill()
-            self._process.join()
+        """Stop the worker (``stop_worker``)."""
+        stop_worker(self._conn, self.process, timeout)
 
 
 def make_collector(
     cfg: Any, env: Any, policy: Any, *, frames_per_batch: int, total_frames: int
 ) -> BaseCollector | RolloutCollector | PipelinedCollector:
     """A recipe's collector: a ``RolloutCollector`` on ``env`` in this process where the env
-    steps on plain tensors, else TorchRL's ``Collector``; with ``--pipeline`` the same in a
-    ``PipelinedCollector``'s worker process, on training envs of its own seeded as ``env`` is;
+    steps on plain tensors, else TorchRL's ``Collector``; with ``--collector-backend pipelined``
+    the same in a ``PipelinedCollector``'s worker process, on training envs of its own seeded as
+    ``env`` is;
     or (``--collector-backend ray``) a synchronous Ray collector whose ``--ray-workers`` actors
     each step ``--num-envs / --ray-workers`` envs and receive the weights before every batch.
     Iterate it through ``env_batches``."""
@@ -800,7 +837,7 @@ def make_collector(
             total_frames=total_frames,
             sync=True,
         )
-    if getattr(cfg, "pipeline", False):
+    if cfg.collector_backend == "pipelined":
         return PipelinedCollector(
             functools.partial(make_run_env, cfg, "train", int(env.batch_size.numel())),
             policy,

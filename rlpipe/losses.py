@@ -271,12 +271,27 @@ class PolicyGradient(LossTerm):
         return self._out(-(log_prob * _advantage(batch, log_prob)).mean())
 
 
+def _log_prob(
+    actor: ProbabilisticTensorDictSequential, batch: TensorDictBase, passes: Passes | None
+) -> torch.Tensor:
+    """``log pi(a|s)`` of the batch's actions under the actor's current parameters, ``[B]``."""
+    return _passes(batch, passes).distribution(actor).log_prob(batch.get("action").detach())
+
+
+def action_log_prob(
+    actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
+) -> torch.Tensor:
+    """``log pi(a|s)`` of the batch's actions under the actor as it is now, without gradient:
+    the proximal policy's entry of ``ClippedSurrogate(proximal_key=...)``."""
+    with torch.no_grad():
+        return _log_prob(actor, batch, None)
+
+
 def _ratio(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase, passes: Passes | None
 ) -> torch.Tensor:
     """``pi(a|s) / pi_old(a|s)`` from the stored behaviour ``action_log_prob``, ``[B]``."""
-    dist = _passes(batch, passes).distribution(actor)
-    log_prob = dist.log_prob(batch.get("action").detach())
+    log_prob = _log_prob(actor, batch, passes)
     old = batch.get("action_log_prob").detach().reshape(log_prob.shape)
     return (log_prob - old).exp()
 
@@ -299,6 +314,18 @@ class ClippedSurrogate(LossTerm):
         -E[min(ratio A, clip(ratio, 1 - epsilon, 1 + epsilon) A)]
 
     ``epsilon``: roughly how far the new policy may move from the old one per update.
+
+    With ``proximal_key``, the decoupled objective of Hilton et al. 2021 ("Batch size-invariance
+    for policy optimization", eq. 3): the ratio is taken to a proximal policy, whose
+    log-probabilities of the batch's actions are that entry (the policy at the start of the
+    update, ``action_log_prob(actor, batch)``), and each sample is weighted by
+    ``pi_prox(a|s) / pi_behaviour(a|s)``:
+
+        -E[(pi_prox / pi_behaviour) min(r A, clip(r, 1 - epsilon, 1 + epsilon) A)],
+        r = pi(a|s) / pi_prox(a|s)
+
+    so that a batch collected by older weights (a pipelined collector's, one update behind) is
+    clipped around the weights the update starts from, not around those that collected it.
     """
 
     def __init__(
@@ -306,20 +333,33 @@ class ClippedSurrogate(LossTerm):
         actor: ProbabilisticTensorDictSequential,
         *,
         epsilon: float = 0.2,
+        proximal_key: str | None = None,
         name: str = "policy",
     ) -> None:
         super().__init__()
         if not 0.0 < epsilon < 1.0:
             raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
         self.actor, self.epsilon, self.name = actor, epsilon, name
+        self.proximal_key = proximal_key
 
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
-        ratio = _ratio(self.actor, batch, passes)
+        if self.proximal_key is None:
+            ratio = _ratio(self.actor, batch, passes)
+            weight = None
+        else:
+            log_prob = _log_prob(self.actor, batch, passes)
+            proximal = batch.get(self.proximal_key).detach().reshape(log_prob.shape)
+            behaviour = batch.get("action_log_prob").detach().reshape(log_prob.shape)
+            ratio, weight = (log_prob - proximal).exp(), (proximal - behaviour).exp()
         advantage = _advantage(batch, ratio)
         clipped = ratio.clamp(1.0 - self.epsilon, 1.0 + self.epsilon)
         objective = torch.minimum(ratio * advantage, clipped * advantage)
         clip_fraction = ((ratio - 1.0).abs() > self.epsilon).float().mean()
-        return self._out(-objective.mean(), clip_fraction=clip_fraction)
+        if weight is None:
+            return self._out(-objective.mean(), clip_fraction=clip_fraction)
+        return self._out(
+            -(weight * objective).mean(), clip_fraction=clip_fraction, proximal_weight=weight.mean()
+        )
 
 
 class KLPenalty(LossTerm):
@@ -598,10 +638,12 @@ def ppo_clip(
     epsilon: float = 0.2,
     value_coef: float = 0.5,
     entropy_coef: float = 0.01,
+    proximal_key: str | None = None,
 ) -> LossSum:
-    """PPO-clip: ``ClippedSurrogate + c_v ValueLoss - c_H Entropy`` (Schulman et al. 2017, eq 9)."""
+    """PPO-clip: ``ClippedSurrogate + c_v ValueLoss - c_H Entropy`` (Schulman et al. 2017, eq 9);
+    ``proximal_key``: the decoupled surrogate (``ClippedSurrogate``)."""
     return (
-        ClippedSurrogate(actor, epsilon=epsilon)
+        ClippedSurrogate(actor, epsilon=epsilon, proximal_key=proximal_key)
         + value_coef * ValueLoss(critic)
         - entropy_coef * Entropy(actor)
     )

@@ -4,8 +4,12 @@ evaluation, ``best.pt``, checkpoints, logs, clean stops, the final evaluation an
 
 from __future__ import annotations
 
+import copy
+import functools
 import json
 import math
+import multiprocessing.connection
+import os
 import signal
 import sys
 import time
@@ -17,7 +21,7 @@ from types import TracebackType
 from typing import Any, Protocol, TypeVar
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -31,10 +35,21 @@ from rlpipe.checkpoint import (
     seed_everything,
     set_rng_state,
 )
-from rlpipe.collectors import RolloutCollector, WorkerDied, finished_returns, tensor_env
+from rlpipe.collectors import (
+    RolloutCollector,
+    WorkerDied,
+    finished_returns,
+    receive,
+    reporting_errors,
+    shared_weights,
+    start_worker,
+    stop_worker,
+    tensor_env,
+)
 from rlpipe.config import GOALS, CommonOptions, env_spec, episode_limit, make_eval_env
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
+from rlpipe.workerserver import exit_with
 
 T = TypeVar("T")
 
@@ -89,6 +104,88 @@ def evaluate(
     return episode.mean().item(), std
 
 
+EVAL_NICENESS = 5
+"""How much lower than the learner's an evaluation worker's scheduling priority is: on a busy
+machine it takes the cores' spare time rather than the learner's."""
+
+
+def _eval_worker(
+    learner: int,
+    make_env: Callable[[], EnvBase],
+    policy: TensorDictModuleBase,
+    weights: TensorDictBase,
+    conn: multiprocessing.connection.Connection,
+    *,
+    max_steps: int,
+    threads: int,
+) -> None:
+    """``EvalWorker``'s process: for each frame count received, ``evaluate`` the weights in
+    ``weights`` and send back ``("evaluated", (frames, mean, std))``."""
+    exit_with(learner)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the learner stops it, after its last result
+    os.nice(EVAL_NICENESS)
+    torch.set_num_threads(threads)
+    params = TensorDict.from_module(policy).data
+    with reporting_errors(conn):
+        env = make_env()
+        while True:
+            frames = conn.recv()
+            params.update_(weights)
+            conn.send(("evaluated", (frames, *evaluate(policy, env, max_steps=max_steps))))
+
+
+class EvalWorker:
+    """Evaluations in a process of their own, on a copy of ``policy`` and envs of their own
+    (``make_env()``): ``submit(frames)`` hands it the policy's current weights, and
+    ``results()`` gives the ``(frames, mean, std)`` of the evaluations that have finished
+    since. One runs at a time: ``submit`` waits for the one before (``pending``). The process
+    runs at a lower priority (``EVAL_NICENESS``) and ends with the learner."""
+
+    def __init__(
+        self,
+        make_env: Callable[[], EnvBase],
+        policy: TensorDictModuleBase,
+        *,
+        max_steps: int,
+        threads: int = 1,
+    ) -> None:
+        self._params = TensorDict.from_module(policy)
+        self._weights = shared_weights(policy)
+        self._conn, self.process = start_worker(
+            "evaluation",
+            _eval_worker,
+            make_env,
+            copy.deepcopy(policy).cpu(),
+            self._weights,
+            max_steps=max_steps,
+            threads=threads,
+        )
+        self.pending: int | None = None
+        self._done: list[tuple[int, float, float]] = []
+
+    def submit(self, frames: int) -> None:
+        if self.pending is not None:
+            self._take()
+        self._weights.update_(self._params.data)
+        self._conn.send(frames)
+        self.pending = frames
+
+    def _take(self) -> None:
+        _, result = receive(self._conn, self.process, "evaluation worker")
+        self._done.append(result)
+        self.pending = None
+
+    def results(self, *, wait: bool = False) -> list[tuple[int, float, float]]:
+        """The evaluations finished since the last call; ``wait``: the pending one too."""
+        if self.pending is not None and (wait or self._conn.poll()):
+            self._take()
+        done, self._done = self._done, []
+        return done
+
+    def close(self, timeout: float = 10.0) -> None:
+        stop_worker(self._conn, self.process, timeout)
+
+
 def _device_of(module: TensorDictModuleBase) -> torch.device:
     """Where ``module``'s parameters are (the CPU for a module without any)."""
     parameter = next(iter(module.parameters()), None)
@@ -137,6 +234,7 @@ class Trainer:
         counters: dict[str, float] | None = None,
         extra_eval: Callable[[], dict[str, float]] | None = None,
         tags: dict[str, str] | None = None,
+        background_eval: bool = False,
     ) -> None:
         if cfg.total_frames is None:
             raise ValueError(
@@ -191,6 +289,11 @@ class Trainer:
         self._next_video = 0 if every is None else (self.frames // every + 1) * every
         self._video_frames = -1
         self._previous_sigterm: Any = None
+        self.background_eval = (
+            background_eval and eval_env is not None and extra_eval is None and every is None
+        )
+        self._evaluator: EvalWorker | None = None
+        self._snapshots: dict[int, dict[str, Any]] = {}
 
     def record_restart(self, died: str, max_restarts: int) -> int:
         """Count the replacement of a worker that ``died`` (``train/worker_restarts``, logged
@@ -229,6 +332,13 @@ class Trainer:
         trace: TracebackType | None,
     ) -> bool:
         signal.signal(signal.SIGTERM, self._previous_sigterm)
+        if self._evaluator is not None:
+            try:
+                if kind is None or issubclass(kind, KeyboardInterrupt):
+                    self._record(self._evaluator.results(wait=True))
+            finally:
+                self._evaluator.close()
+                self._evaluator = None
         if kind is not None and issubclass(kind, KeyboardInterrupt):
             self.interrupted = True
             return True
@@ -292,9 +402,14 @@ class Trainer:
             logged.update({f"time/{k}_s": v for k, v in self.timers.items()})
             logged["time/fps"] = self.frames / max(self.run.elapsed(), 1e-9)
             self.run.log(self.frames, logged)
+        if self._evaluator is not None:
+            self._record(self._evaluator.results())
         self.run.progress(self.frames, ret=self.last_return, eval=self.eval[0])
         if self.frames >= self._next_eval:
-            self.evaluate()
+            if self.background_eval:
+                self._submit()
+            else:
+                self.evaluate()
             self._next_eval = (self.frames // self.cfg.eval_every + 1) * self.cfg.eval_every
         if self.frames >= self._next_checkpoint:
             self.save()
@@ -318,20 +433,49 @@ class Trainer:
                 logged = {"eval/return_mean": mean, "eval/return_std": std}
             if self.extra_eval is not None:
                 logged.update({f"eval/{k}": v for k, v in self.extra_eval().items()})
-        self.eval_frames = self.frames
-        wall = self.run.elapsed()
-        goal_met = self.goal is not None and self.eval[0] >= self.goal
-        if self.goal_frames is None and goal_met:
-            self.goal_frames, self.time_to_goal = self.frames, wall
-        self.run.log(self.frames, {**logged, "time/wall_s": wall})
-        if self.eval[0] > self.best_return:
-            self.best_return, self.best_frames = self.eval[0], self.frames
-            self.save(self.best_path)
+        self._evaluated(self.frames, logged)
         every = self.cfg.video_every
         if every is not None and self._video_due():
             self.record_video()
             self._next_video = (self.frames // every + 1) * every
         return self.eval
+
+    def _evaluated(
+        self, frames: int, logged: dict[str, float], payload: dict[str, Any] | None = None
+    ) -> None:
+        """Log an evaluation of the policy at ``frames`` (``self.eval`` holds its return), note
+        the goal if it is the first to reach it, and write ``best.pt`` if it is the best yet:
+        ``payload``, the state at ``frames``, or (None) the current state."""
+        self.eval_frames = frames
+        wall = self.run.elapsed()
+        goal_met = self.goal is not None and self.eval[0] >= self.goal
+        if self.goal_frames is None and goal_met:
+            self.goal_frames, self.time_to_goal = frames, wall
+        self.run.log(frames, {**logged, "time/wall_s": wall})
+        if self.eval[0] > self.best_return:
+            self.best_return, self.best_frames = self.eval[0], frames
+            self.save(self.best_path, payload)
+
+    def _submit(self) -> None:
+        """Start an evaluation of the current policy in the ``EvalWorker`` (started at the
+        first), keeping a copy of the state to write as ``best.pt`` if it is the best."""
+        if self._evaluator is None:
+            self._evaluator = EvalWorker(
+                functools.partial(make_eval_env, self.cfg, self.cfg.eval_episodes),
+                self.eval_policy,
+                max_steps=episode_limit(self.cfg),
+                threads=self.cfg.threads,
+            )
+        self._snapshots[self.frames] = copy.deepcopy(self._payload())
+        self._evaluator.submit(self.frames)
+
+    def _record(self, results: list[tuple[int, float, float]]) -> None:
+        """Log the ``EvalWorker``'s finished evaluations, as ``evaluate`` logs its own; their
+        wall time (and a goal's time) is when the result came back."""
+        for frames, mean, std in results:
+            self.eval = (mean, std)
+            logged = {"eval/return_mean": mean, "eval/return_std": std}
+            self._evaluated(frames, logged, self._snapshots.pop(frames))
 
     def _video_due(self) -> bool:
         """At the first evaluation at or after each multiple of ``--video-every``, and at the
@@ -358,13 +502,35 @@ class Trainer:
         self.run.log(self.frames, {"eval/video_return": total})
         return path
 
-    def save(self, path: Path | None = None) -> None:
-        """Write ``checkpoint.pt`` (or ``path``) in the run directory, atomically. A write that
-        fails (a full disk, say) leaves the previous file intact, warns once and the run goes
-        on."""
+    def save(self, path: Path | None = None, payload: dict[str, Any] | None = None) -> None:
+        """Write ``checkpoint.pt`` (or ``path``) in the run directory, atomically: the current
+        state, or ``payload`` (an earlier ``_payload()``) with the best evaluation and the goal
+        as they are now. A write that fails (a full disk, say) leaves the previous file
+        intact, warns once and the run goes on."""
         path = self.run.checkpoint_path if path is None else path
-        self._check_parameters()
-        payload = {
+        if payload is None:
+            self._check_parameters()
+            payload = self._payload()
+        else:
+            payload = {
+                **payload,
+                "best": (self.best_return, self.best_frames),
+                "goal_reached": (self.goal_frames, self.time_to_goal),
+                "eval_return": self.eval[0],
+            }
+        try:
+            save_checkpoint(path, payload)
+        except OSError as error:
+            if not self._warned_save:
+                print(
+                    f"warning: could not write {path} ({error}); kept the previous one",
+                    file=sys.stderr,
+                )
+                self._warned_save = True
+
+    def _payload(self) -> dict[str, Any]:
+        """What a checkpoint holds: the state's objects, the counters, the RNG."""
+        return {
             "recipe": self.recipe,
             "tags": self.tags,
             "shapes": self.shapes,
@@ -378,15 +544,6 @@ class Trainer:
             "wall_time_s": self.run.elapsed(),
             "rng": rng_state(),
         }
-        try:
-            save_checkpoint(path, payload)
-        except OSError as error:
-            if not self._warned_save:
-                print(
-                    f"warning: could not write {path} ({error}); kept the previous one",
-                    file=sys.stderr,
-                )
-                self._warned_save = True
 
     def _check_parameters(self) -> None:
         """Raise ``NonFiniteError`` if any module's parameter holds a NaN or an infinity."""

@@ -40,6 +40,7 @@ def test_ppo_logs_what_it_logged_when_recorded(root, tmp_path):
         eval_every=256,
         lr_schedule="constant",  # recorded before CartPole-v1's default became linear
         reward_scale=1.0,  # and before PPO's default became 0.1
+        collector_backend="process",  # and before PPO collected in a worker process
         log_dir=tmp_path,
     )
     summary = ppo.main(cfg)

@@ -1,4 +1,10 @@
-"""rlpipe.collectors.RolloutCollector: TorchRL Collector's batches, to the bit, on tensors."""
+"""rlpipe.collectors: RolloutCollector gives TorchRL Collector's batches, to the bit, on tensors;
+PipelinedCollector gives them one update behind, from a worker process."""
+
+import functools
+import os
+import re
+import signal
 
 import pytest
 import torch
@@ -8,7 +14,14 @@ from torchrl.envs.utils import ExplorationType
 
 import envs
 from rlpipe import collectors
-from rlpipe.collectors import ON_CPU, RolloutCollector, make_collector, tensor_env
+from rlpipe.collectors import (
+    ON_CPU,
+    PipelinedCollector,
+    RolloutCollector,
+    WorkerDied,
+    make_collector,
+    tensor_env,
+)
 from rlpipe.models import fast_policy, make_policy
 from rlpipe.trainer import evaluate
 
@@ -131,3 +144,79 @@ def test_worker_counts_add_per_worker_and_the_learner_takes_what_came_since():
     counts.add_seconds(1, 2.0, 0.5)
     assert counts.times() == {"time_collect_s": 3.0, "time_update_s": 1.0}, "a worker's mean"
     assert collectors.finished_returns(batch(4, [3.0])).tolist() == [3.0]
+
+
+
+def _lagged_batches(env_id, batches, *, pipelined, moves=True, seed=7):
+    """Batches of a categorical policy whose weights the learner moves after each batch it
+    gets (by 0.01 times the batch's index + 1), through a ``PipelinedCollector``; with
+    ``pipelined=False``, collected in this process with the weights each batch should have:
+    the first two batches the first weights, batch ``k`` those after the learner's move on
+    batch ``k - 2``. ``moves=False``: the weights never move."""
+    make = functools.partial(envs.make_env, env_id, num_envs=5, seed=seed, max_steps=9)
+    torch.manual_seed(0)
+    actor = make_policy(make(), hidden=(8,))
+    kwargs = dict(frames_per_batch=5 * 7, total_frames=batches * 5 * 7)
+    if pipelined:
+        collector = PipelinedCollector(make, fast_policy(actor), seed=seed, **kwargs)
+    else:
+        torch.manual_seed(seed)
+        collector = RolloutCollector(make(), fast_policy(actor), **kwargs)
+    out = []
+    try:
+        for k, batch in enumerate(collector):
+            out.append(batch)
+            # In this process a move shows in the next batch; there, one batch later.
+            shift = k + 1 if pipelined else k
+            if moves and shift:
+                with torch.no_grad():
+                    for parameter in actor.parameters():
+                        parameter.add_(0.01 * shift)
+    finally:
+        collector.shutdown()
+    return out
+
+
+@pytest.mark.parametrize("env_id", ["cartpole-balance", "CartPole-v1"])
+def test_pipelined_collector_gives_each_batch_one_update_behind_to_the_bit(env_id):
+    """Five batches across autoresets (episodes of 9 steps, batches of 7), of a Gaussian policy
+    and of a categorical one: each equals, key by key, the batch collected in this process with
+    the weights one update behind."""
+    ours = _lagged_batches(env_id, 5, pipelined=True)
+    reference = _lagged_batches(env_id, 5, pipelined=False)
+    assert len(ours) == len(reference) == 5
+    for k, (mine, theirs) in enumerate(zip(ours, reference, strict=True)):
+        assert set(mine.keys(True, True)) == set(theirs.keys(True, True))
+        for key in theirs.keys(True, True):
+            torch.testing.assert_close(mine[key], theirs[key], rtol=0, atol=0, msg=f"{k} {key}")
+    frozen = _lagged_batches(env_id, 5, pipelined=False, moves=False)
+    output = "logits" if "logits" in ours[0].keys() else "loc"
+    same_outputs = [torch.equal(o[output], f[output]) for o, f in zip(ours, frozen, strict=True)]
+    assert same_outputs == [True, True, False, False, False], "the weights came at another time"
+    assert torch.cat([b["next", "done"] for b in ours]).sum() >= 5, "no autoreset"
+
+
+def test_pipelined_collector_reports_a_worker_that_raises_or_dies():
+    env = envs.make_env("CartPole-v1", num_envs=2)
+    policy = fast_policy(make_policy(env, hidden=(8,)))
+    failing = functools.partial(envs.make_env, "no-such-env", num_envs=2)
+    collector = PipelinedCollector(failing, policy, frames_per_batch=8, total_frames=80)
+    try:
+        with pytest.raises(WorkerDied, match="raised:(.|\n)*no-such-env"):
+            next(iter(collector))
+    finally:
+        collector.shutdown()
+    assert collector.process.exitcode is not None
+
+    make = functools.partial(envs.make_env, "CartPole-v1", num_envs=2)
+    collector = PipelinedCollector(make, policy, frames_per_batch=8, total_frames=8_000)
+    try:
+        batches = iter(collector)
+        assert next(batches).batch_size == (2, 4)
+        os.kill(collector.process.pid, signal.SIGKILL)
+        with pytest.raises(WorkerDied, match=re.escape("died (exit code -9)")):
+            for _ in range(3):
+                next(batches)
+    finally:
+        collector.shutdown()
+    assert collector.process.exitcode == -signal.SIGKILL

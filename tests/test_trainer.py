@@ -12,6 +12,7 @@ from torch import nn
 import envs
 from rlpipe import checkpoint, config
 from rlpipe import trainer as training
+from rlpipe.models import fast_policy, make_policy
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 
@@ -215,3 +216,57 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, s
     with pytest.raises(training.NonFiniteError, match=r"parameter model\.weight is not finite"):
         trainer.save()
     assert (tmp_path / "checkpoint.pt").read_bytes() == good
+
+
+def _perturbed_run(directory, *, background):
+    """A Trainer over CartPole-v1 whose policy's weights move by a seeded random step after
+    every 5 frames, evaluated every 10 frames in this process or in its ``EvalWorker``."""
+    cfg = config.EnvOptions(
+        env="CartPole-v1",
+        total_frames=40,
+        eval_every=10,
+        eval_episodes=3,
+        final_eval_episodes=4,
+        log_dir=directory,
+        no_progress=True,
+    )
+    torch.manual_seed(0)
+    actor = make_policy(config.make_eval_env(cfg, 1), hidden=(8,))
+    trainer = training.Trainer(
+        "test",
+        cfg,
+        state={"model": actor},
+        eval_policy=fast_policy(actor),
+        eval_env=config.make_eval_env(cfg, cfg.eval_episodes),
+        background_eval=background,
+    )
+    steps = torch.Generator().manual_seed(1)
+    with trainer:
+        for _ in range(8):
+            trainer.step(None, {"loss/x": 1.0}, frames=5, updates=1)
+            if trainer._evaluator is not None:
+                process = trainer._evaluator.process
+            with torch.no_grad():
+                for parameter in actor.parameters():
+                    parameter.add_(torch.randn(parameter.shape, generator=steps))
+    summary = trainer.finish()
+    evals = [(f, v) for f, _, v in read_metrics(directory)["eval/return_mean"]]
+    best = torch.load(directory / "best.pt", weights_only=True)
+    return evals, best, summary, process if background else None
+
+
+def test_background_evaluations_log_what_evaluations_in_this_process_log(tmp_path):
+    """The same returns at the same frames, and the same best.pt: the weights of the frames
+    it was evaluated at, not those of when its result came back; its process ends with the
+    with block."""
+    here, best_here, summary_here, _ = _perturbed_run(tmp_path / "here", background=False)
+    there, best_there, summary_there, process = _perturbed_run(tmp_path / "bg", background=True)
+    assert [f for f, _ in here] == [10, 20, 30, 40, 40]
+    assert len({v for _, v in here}) > 2, "the weights' moves never changed a return"
+    assert there == here
+    assert best_there["frames"] == best_here["frames"] == summary_here["best_eval_frames"]
+    for key, value in best_here["state"]["model"].items():
+        assert torch.equal(best_there["state"]["model"][key], value), key
+    assert summary_there["best_eval_return"] == summary_here["best_eval_return"]
+    assert summary_there["time_to_goal_s"] is None
+    assert process.exitcode is not None
