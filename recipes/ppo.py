@@ -26,6 +26,7 @@ from rlpipe.workerserver import start_worker_server
 if __name__ == "__main__" and not {"-h", "--help", "process", "ray"} & set(sys.argv[1:]):
     start_worker_server()
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -102,9 +103,10 @@ class Options(
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
     collector_backend: Backend = "pipelined"
-    """process: collect in this process; pipelined: in one worker process, the next batch while
-    this one learns on the last, so each batch is one update behind the weights that learn on
-    it (the ratio to the behaviour policy's stored log-probabilities accounts for it), and the
+    """process: collect in this process; pipelined: in one worker process, the next batch with
+    the weights halfway through the epochs on the last, while this one finishes them (each
+    batch is then half an update behind the weights that learn on it, and the clipped
+    surrogate is the decoupled one, clipped around the update's starting policy), and the
     periodic evaluations in another, at a lower priority; ray:
     collector workers are Ray actors (TorchRL's Ray backend), on a local Ray instance or the
     cluster at --ray-address."""
@@ -231,13 +233,14 @@ def main(cfg: Options) -> dict[str, Any]:
             gamma=cfg.intrinsic_gamma, lmbda=cfg.lmbda, critic=model["critic_int"]
         )
     loss = make_loss(model, cfg)
+    pipelined = cfg.collector_backend == "pipelined"
     trainer = Trainer(
         RECIPE,
         cfg,
         state={"model": model, "optimizer": optimizer, "loss": loss},
         eval_policy=fast_policy(actor),
         eval_env=eval_env,
-        background_eval=cfg.collector_backend == "pipelined",
+        background_eval=pipelined,
     )
     frames_per_batch = cfg.num_envs * cfg.steps_per_env
     if trainer.remaining:
@@ -255,7 +258,14 @@ def main(cfg: Options) -> dict[str, Any]:
                     set_lr(optimizer, scheduled_lr(cfg, fraction))
                     with trainer.time("update"):
                         stats = update(
-                            batch, advantage, loss, model, optimizer, cfg, intrinsic_advantage
+                            batch,
+                            advantage,
+                            loss,
+                            model,
+                            optimizer,
+                            cfg,
+                            intrinsic_advantage,
+                            halfway=collector.update_policy_weights_ if pipelined else None,
                         )
                     stats["train/lr"] = optimizer.param_groups[0]["lr"]
                     trainer.step(batch, stats, updates=steps(cfg))
@@ -277,10 +287,12 @@ def update(
     optimizer: torch.optim.Optimizer,
     cfg: Options,
     intrinsic_advantage: Any = None,
+    halfway: Callable[[], None] | None = None,
 ) -> dict[str, float]:
     """GAE on the batch (with ``--intrinsic rnd`` plus the intrinsic advantage), then
-    ``epochs`` passes of minibatch steps, then the KL penalty's adaptation (``--variant kl``);
-    the last step's metrics."""
+    ``epochs`` passes of minibatch steps (``halfway()`` called after half of them: a pipelined
+    collector then collects the next batch with these weights while the rest run), then the KL
+    penalty's adaptation (``--variant kl``); the last step's metrics."""
     scale_rewards(batch, cfg.reward_scale)
     intrinsic: dict[str, float] = {}
     with torch.no_grad():
@@ -294,7 +306,9 @@ def update(
     if cfg.normalize_advantage:
         adv = flat.get("advantage")
         flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
-    for _ in range(cfg.epochs):
+    for epoch in range(cfg.epochs):
+        if halfway is not None and epoch == cfg.epochs // 2:
+            halfway()
         # One gather of the batch per epoch; each minibatch is then a slice of it (the same
         # rows as indexing the batch per minibatch, at a third of the cost).
         shuffled = flat[torch.randperm(flat.numel(), device=flat.device)]

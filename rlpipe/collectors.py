@@ -718,14 +718,13 @@ def _pipelined_worker(
     threads: int,
 ) -> None:
     """``PipelinedCollector``'s worker: batch ``k`` into slot ``k % 2``, collected with the
-    weights in buffer ``(k - 1) % 2`` (the first two batches with the first weights)."""
+    ``k``-th weights the learner sent (in buffer ``k % 2``)."""
     exit_with(learner)
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     params = TensorDict.from_module(policy).data
     with reporting_errors(conn):
-        conn.recv()
-        params.update_(weights[0])
+        params.update_(weights[conn.recv() % 2])
         collector = local_collector(
             make_env(), policy, frames_per_batch=frames_per_batch, total_frames=total_frames
         )
@@ -736,30 +735,30 @@ def _pipelined_worker(
                 conn.send(("slots", slots))
             slots[k % 2].update_(batch)
             conn.send(("batch", k))
-            if k >= 1:
-                version = conn.recv()
-                params.update_(weights[version % 2])
+            if collector.frames < total_frames:
+                params.update_(weights[conn.recv() % 2])
 
 
 class PipelinedCollector:
-    """A worker process that collects the next batch while the learner learns on the last one.
+    """A worker process that collects the next batch while the learner is still learning on the
+    last one.
 
-    The learner's ``k``-th request for a batch writes its current weights (after learning on
-    batches ``0 .. k-1``) to the worker and returns batch ``k``, which the worker collected
-    meanwhile with the weights of the request before (the first two batches with the first
-    weights): every batch is one update behind the policy that learns on it. Each side waits
-    only on the other's data, so on two cores collection costs the learner nothing, and the
-    batches are the same on every run of a seed. Batches come through two shared-memory slots
-    and weights through two shared-memory copies of the policy's parameters, which the data
-    dependencies keep from being written while read: batch ``k + 2`` waits for the weights of
-    request ``k + 1``, made after batch ``k`` was copied out.
+    Batch ``k + 1`` is collected with the weights the learner sends during its update on batch
+    ``k``, by calling ``update_policy_weights_()`` (PPO does halfway through its epochs): from
+    then on the worker collects while the learner finishes its update, and the batch is that
+    part of an update behind the weights that learn on it. A learner that never calls it sends
+    its weights when it asks for the next batch, and waits for the whole batch (no overlap).
+    Each side waits only on the other's data, so the batches are the same on every run of a
+    seed. Batches come through two shared-memory slots and weights through two shared-memory
+    copies of the policy's parameters, which the data dependencies keep from being written
+    while read: the weights for batch ``k + 2`` are sent after batch ``k + 1`` has come, and
+    batch ``k + 2`` is written after its weights came, after batch ``k`` was copied out.
 
     The worker runs ``local_collector(make_env(), policy)`` on the CPU (a ``RolloutCollector``
     on the MuJoCo cart-pole and CartPole-v1), seeding torch with ``seed``; it is started the
     ``worker_context`` way and ends with the learner (``exit_with``). Batches are delivered on
-    ``device``. TorchRL's interface: iterate it, ``update_policy_weights_()`` (nothing to do:
-    every request sends the weights), ``shutdown()``. A worker that dies or raises ends the
-    iteration with ``WorkerDied``.
+    ``device``. TorchRL's interface: iterate it, ``update_policy_weights_()``, ``shutdown()``.
+    A worker that dies or raises ends the iteration with ``WorkerDied``.
     """
 
     def __init__(
@@ -789,7 +788,8 @@ class PipelinedCollector:
             seed=seed,
             threads=threads,
         )
-        self._requests, self.frames, self.total_frames = 0, 0, total_frames
+        self._sent, self.frames, self.total_frames = 0, 0, total_frames
+        self._frames_per_batch = frames_per_batch
         self._slots: list[TensorDictBase] = []
 
     def _receive(self) -> tuple[str, Any]:
@@ -797,11 +797,7 @@ class PipelinedCollector:
 
     def __iter__(self) -> Iterator[TensorDictBase]:
         while self.frames < self.total_frames:
-            k = self._requests
-            self._weights[k % 2].update_(self._params.data)
-            with contextlib.suppress(ConnectionError):
-                self._conn.send(k)
-            self._requests += 1
+            self.update_policy_weights_()
             kind, value = self._receive()
             if kind == "slots":
                 self._slots = value
@@ -811,7 +807,14 @@ class PipelinedCollector:
             yield slot.clone() if self.device.type == "cpu" else slot.to(self.device)
 
     def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
-        """Nothing to do: each request for a batch sends the learner's weights."""
+        """Send the policy's current weights for the next batch, which the worker then starts;
+        once per batch (a second call before the next batch has come does nothing)."""
+        if self._sent > self.frames // self._frames_per_batch or self.frames >= self.total_frames:
+            return
+        self._weights[self._sent % 2].update_(self._params.data)
+        with contextlib.suppress(ConnectionError):
+            self._conn.send(self._sent)
+        self._sent += 1
 
     def shutdown(self, timeout: float = 10.0) -> None:
         """Stop the worker (``stop_worker``)."""

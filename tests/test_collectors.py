@@ -146,13 +146,13 @@ def test_worker_counts_add_per_worker_and_the_learner_takes_what_came_since():
     assert collectors.finished_returns(batch(4, [3.0])).tolist() == [3.0]
 
 
-
-def _lagged_batches(env_id, batches, *, pipelined, moves=True, seed=7):
-    """Batches of a categorical policy whose weights the learner moves after each batch it
-    gets (by 0.01 times the batch's index + 1), through a ``PipelinedCollector``; with
-    ``pipelined=False``, collected in this process with the weights each batch should have:
-    the first two batches the first weights, batch ``k`` those after the learner's move on
-    batch ``k - 2``. ``moves=False``: the weights never move."""
+def _lagged_batches(env_id, batches, *, pipelined, push=True, seed=7):
+    """Batches of a policy whose weights the learner moves in two steps after each batch ``k``
+    it gets (by ``0.01 (k + 1)``, then by ``0.001 (k + 1)``), through a ``PipelinedCollector``
+    to which it sends its weights between the two steps (``push``, as PPO does halfway through
+    its epochs) or not; with ``pipelined=False``, collected in this process with the weights
+    each batch should have when pushed: batch ``k + 1`` those after the first step on batch
+    ``k``."""
     make = functools.partial(envs.make_env, env_id, num_envs=5, seed=seed, max_steps=9)
     torch.manual_seed(0)
     actor = make_policy(make(), hidden=(8,))
@@ -162,38 +162,47 @@ def _lagged_batches(env_id, batches, *, pipelined, moves=True, seed=7):
     else:
         torch.manual_seed(seed)
         collector = RolloutCollector(make(), fast_policy(actor), **kwargs)
+
+    def move(by):
+        with torch.no_grad():
+            for parameter in actor.parameters():
+                parameter.add_(by)
+
     out = []
     try:
         for k, batch in enumerate(collector):
             out.append(batch)
-            # In this process a move shows in the next batch; there, one batch later.
-            shift = k + 1 if pipelined else k
-            if moves and shift:
-                with torch.no_grad():
-                    for parameter in actor.parameters():
-                        parameter.add_(0.01 * shift)
+            if not pipelined and k >= 1:
+                move(0.001 * k)  # the second step on batch k - 1, before batch k + 1
+            move(0.01 * (k + 1))
+            if pipelined and push:
+                collector.update_policy_weights_()
+                collector.update_policy_weights_()  # a second call sends nothing
+            if pipelined:
+                move(0.001 * (k + 1))
     finally:
         collector.shutdown()
-    return out
+    return out, collector
 
 
 @pytest.mark.parametrize("env_id", ["cartpole-balance", "CartPole-v1"])
-def test_pipelined_collector_gives_each_batch_one_update_behind_to_the_bit(env_id):
+def test_pipelined_collector_collects_with_the_weights_sent_during_the_update(env_id):
     """Five batches across autoresets (episodes of 9 steps, batches of 7), of a Gaussian policy
     and of a categorical one: each equals, key by key, the batch collected in this process with
-    the weights one update behind."""
-    ours = _lagged_batches(env_id, 5, pipelined=True)
-    reference = _lagged_batches(env_id, 5, pipelined=False)
-    assert len(ours) == len(reference) == 5
+    the weights the learner sent while it was still updating; without a send, a batch has the
+    weights of the learner's request."""
+    ours, collector = _lagged_batches(env_id, 5, pipelined=True)
+    reference, _ = _lagged_batches(env_id, 5, pipelined=False)
+    assert len(ours) == len(reference) == 5 and collector.frames == 5 * 35
     for k, (mine, theirs) in enumerate(zip(ours, reference, strict=True)):
         assert set(mine.keys(True, True)) == set(theirs.keys(True, True))
         for key in theirs.keys(True, True):
             torch.testing.assert_close(mine[key], theirs[key], rtol=0, atol=0, msg=f"{k} {key}")
-    frozen = _lagged_batches(env_id, 5, pipelined=False, moves=False)
-    output = "logits" if "logits" in ours[0].keys() else "loc"
-    same_outputs = [torch.equal(o[output], f[output]) for o, f in zip(ours, frozen, strict=True)]
-    assert same_outputs == [True, True, False, False, False], "the weights came at another time"
     assert torch.cat([b["next", "done"] for b in ours]).sum() >= 5, "no autoreset"
+    unpushed, _ = _lagged_batches(env_id, 5, pipelined=True, push=False)
+    output = "logits" if "logits" in ours[0] else "loc"
+    same = [torch.equal(o[output], u[output]) for o, u in zip(ours, unpushed, strict=True)]
+    assert same == [True, False, False, False, False], "the weights came at another time"
 
 
 def test_pipelined_collector_reports_a_worker_that_raises_or_dies():
@@ -202,7 +211,7 @@ def test_pipelined_collector_reports_a_worker_that_raises_or_dies():
     failing = functools.partial(envs.make_env, "no-such-env", num_envs=2)
     collector = PipelinedCollector(failing, policy, frames_per_batch=8, total_frames=80)
     try:
-        with pytest.raises(WorkerDied, match="raised:(.|\n)*no-such-env"):
+        with pytest.raises(WorkerDied, match=r"raised:(.|\n)*no-such-env"):
             next(iter(collector))
     finally:
         collector.shutdown()
