@@ -109,10 +109,6 @@ class Options(CooldownOption, EnvOptions, CollectorBackendOptions, ActorCriticOp
     """hogwild: workers compute gradients and step a shared optimizer on the shared weights
     (the paper's); collector: TorchRL collector workers (processes or Ray actors) send batches
     to one learner."""
-    collector_backend: Literal["process", "ray"] = "process"
-    """With --mode collector: process: the collector workers are processes on this machine;
-    ray: they are Ray actors (TorchRL's Ray backend), on a local Ray instance or the cluster at
-    --ray-address."""
     workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
     """Worker processes (default: one per CPU core, at least 2)."""
     envs_per_worker: int = 16
@@ -159,7 +155,7 @@ def check(cfg: Options) -> None:
             "weights in CPU memory; ppo.py and a2c.py train on a GPU"
         )
     check_literals(cfg, ("mode", "optimizer", "weight_sync", "lr_schedule"))
-    check_backend(cfg, actors=cfg.workers, pipelined=False)
+    check_backend(cfg, actors=cfg.workers)
     check_env_options(cfg)
     if cfg.collector_backend == "ray" and cfg.mode == "hogwild":
         raise OptionError(

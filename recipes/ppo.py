@@ -36,7 +36,6 @@ from torchrl.envs import EnvBase
 
 from rlpipe import losses
 from rlpipe.collectors import (
-    Backend,
     CollectorOptions,
     check_backend,
     env_batches,
@@ -102,7 +101,7 @@ class Options(
 ):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
-    collector_backend: Backend = "pipelined"
+    collector_backend: Literal["process", "pipelined", "ray"] = "pipelined"
     """process: collect in this process; pipelined: in one worker process, the next batch with
     the weights halfway through the epochs on the last, while this one finishes them (each
     batch is then half an update behind the weights that learn on it, and the clipped
@@ -154,7 +153,7 @@ clipped surrogate clips around when the batch was collected one update before
 
 
 def check(cfg: Options) -> None:
-    check_backend(cfg)
+    check_backend(cfg, pipelined=True)
     check_env_options(cfg)
     check_positive(cfg, "num_envs", "steps_per_env", "epochs", "minibatch_size")
     batch = cfg.num_envs * cfg.steps_per_env

@@ -50,16 +50,11 @@ from rlpipe.workerserver import exit_with, worker_context
 RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
 
 
-Backend = Literal["process", "pipelined", "ray"]
-
-
 @dataclass
 class CollectorBackendOptions:
-    collector_backend: Backend = "process"
-    """process: collect on this machine; pipelined (a2c, ppo, dqn): in one worker process, the
-    next batch while the learner learns on the last, so each batch is one update behind the
-    weights that learn on it; ray: collector workers are Ray actors (TorchRL's Ray backend), on
-    a local Ray instance or the cluster at --ray-address."""
+    collector_backend: Literal["process", "ray"] = "process"
+    """process: collect on this machine; ray: collector workers are Ray actors (TorchRL's Ray
+    backend), on a local Ray instance or the cluster at --ray-address."""
     ray_address: str | None = None
     """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
     ray_cpus_per_worker: float = 1.0
@@ -96,11 +91,11 @@ def have_ray() -> bool:
 
 
 def check_backend(
-    cfg: CollectorBackendOptions, actors: int | None = None, *, pipelined: bool = True
+    cfg: CollectorBackendOptions, actors: int | None = None, *, pipelined: bool = False
 ) -> None:
     """Fail on a bad backend option, or on ``ray`` without Ray installed. ``actors``: how many
     collector actors the recipe starts (default ``--ray-workers``); ``pipelined``: whether the
-    recipe can collect with a ``PipelinedCollector``."""
+    recipe can collect with a ``PipelinedCollector`` (``--collector-backend pipelined``)."""
     backends = ("process", "pipelined", "ray") if pipelined else ("process", "ray")
     if cfg.collector_backend not in backends:
         raise OptionError(

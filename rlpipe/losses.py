@@ -20,6 +20,7 @@ for the KL penalty.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import inspect
 from collections.abc import Iterator, Sequence
@@ -230,7 +231,10 @@ class LossSum(nn.Module):
         passes = Passes(batch)
         entries: dict[str, torch.Tensor] = {}
         for weight, term, shares in zip(self.weights, self.terms, self._shares, strict=True):
-            out = term(batch, passes=passes) if shares else term(batch)
+            # A term of weight 0 (PPO's default entropy bonus) is only logged: outside the
+            # graph, its backward pass, which would add zeros to the gradients, is not run.
+            with torch.no_grad() if weight == 0.0 else contextlib.nullcontext():
+                out = term(batch, passes=passes) if shares else term(batch)
             for key, value in out.items():
                 name = str(key)
                 entries[name] = weight * value if name.startswith("loss_") else value

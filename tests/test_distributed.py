@@ -31,6 +31,7 @@ a3c = load_recipe("a3c")
 ON_RAY = {"env": "CartPole-v1", "collector_backend": "ray", "ray_workers": 2}
 """tiny_options' overrides of a run on two Ray actors."""
 ppo = load_recipe("ppo")
+a2c = load_recipe("a2c")
 
 needs_ray = pytest.mark.skipif(not collectors.have_ray(), reason='pip install -e ".[distributed]"')
 
@@ -91,10 +92,25 @@ RAY = {"collector_backend": "ray"}
             {"ray_cpus_per_worker": 0.5},
             "--ray-cpus-per-worker 0.5 applies to --collector-backend ray only",
         ),
+        (
+            "ppo",
+            {"collector_backend": "pipelined", "ray_workers": 4},
+            "--ray-workers 4 applies to --collector-backend ray only",
+        ),
+        (
+            "a2c",
+            {"collector_backend": "pipelined"},
+            "--collector-backend must be process or ray, got 'pipelined'",
+        ),
+        (
+            "a3c",
+            {"collector_backend": "pipelined"},
+            "--collector-backend must be process or ray, got 'pipelined'",
+        ),
     ],
 )
 def test_bad_backend_options_are_named(recipe, options, message, tmp_path):
-    module = a3c if recipe == "a3c" else ppo
+    module = {"a3c": a3c, "a2c": a2c, "ppo": ppo}[recipe]
     cfg = module.Options(
         log_dir=tmp_path, total_frames=256, no_progress=True, **{"env": "CartPole-v1", **options}
     )

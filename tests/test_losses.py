@@ -198,6 +198,29 @@ def test_surrogates_by_hand():
     assert clipped["clip_fraction"].item() == pytest.approx(2 / 3)
 
 
+def test_decoupled_surrogate_by_hand():
+    """Hilton et al.'s decoupled objective: the ratio to the proximal policy is clipped, and each
+    sample weighted by pi_prox / pi_behaviour; with the proximal policy the behaviour one, it
+    is PPO's clipped surrogate."""
+    # proximal log-probs chosen so that r = pi / pi_prox = 1.5, 0.5, 1.0, and behaviour ones so
+    # that the weights pi_prox / pi_behaviour are 2, 1, 0.5
+    proximal = torch.tensor([LN_P[1] - math.log(1.5), LN_P[0] - math.log(0.5), LN_P[1]])
+    behaviour = proximal - torch.tensor([math.log(2.0), 0.0, math.log(0.5)])
+    td = _policy_batch(action_log_prob=behaviour, proximal=proximal)
+    td["advantage"] = torch.tensor([[1.0], [1.0], [-1.0]])
+    decoupled = losses.ClippedSurrogate(fixed_actor(), epsilon=0.2, proximal_key="proximal")(td)
+    assert decoupled["loss_policy"].item() == pytest.approx(-(2 * 1.2 + 1 * 0.5 - 0.5 * 1.0) / 3)
+    assert decoupled["clip_fraction"].item() == pytest.approx(2 / 3)
+    assert decoupled["proximal_weight"].item() == pytest.approx(3.5 / 3)
+    td["proximal"] = td["action_log_prob"].clone()
+    same = losses.ClippedSurrogate(fixed_actor(), epsilon=0.2, proximal_key="proximal")(td)
+    plain = losses.ClippedSurrogate(fixed_actor(), epsilon=0.2)(td)
+    assert same["loss_policy"].item() == pytest.approx(plain["loss_policy"].item())
+    current = losses.action_log_prob(fixed_actor(), td)
+    assert torch.allclose(current, torch.tensor([LN_P[1], LN_P[0], LN_P[1]]))
+    assert not current.requires_grad
+
+
 def test_entropy_and_kl_by_hand():
     entropy = -(0.25 * LN_P[0] + 0.75 * LN_P[1])
     out = losses.Entropy(fixed_actor())(_policy_batch())
@@ -512,3 +535,30 @@ def test_tabular_update_moves_a_pair_once_towards_its_mean_target():
     assert weight[2, 3].item() == pytest.approx(2.0 + 0.3 * (1.0 - 2.0))
     assert (weight.detach() == 2.0).sum().item() == weight.numel() - 1, "no other pair moved"
     assert stats["train/epsilon"] == pytest.approx(0.5 - 0.4 * 2 / 10)
+
+
+def test_a_term_of_weight_zero_is_logged_and_adds_nothing_to_the_gradients():
+    """PPO's default entropy weight is 0: the term's entries are still in the output, outside
+    the graph, and the gradients are those of the sum without it, to the bit."""
+    torch.manual_seed(0)
+    env = envs.make_env("CartPole-v1", num_envs=4, seed=0)
+    actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
+    batch = env.rollout(6, actor, break_when_any_done=False).reshape(-1)
+    batch["advantage"] = torch.randn(24, 1)
+    batch["value_target"] = torch.randn(24, 1)
+    params = [*actor.parameters(), *critic.parameters()]
+
+    def gradients(loss):
+        out = loss(batch)
+        grads = torch.autograd.grad(losses.total(out), params)
+        return out, grads
+
+    surrogate = losses.ClippedSurrogate(actor, epsilon=0.2) + 0.5 * losses.ValueLoss(critic)
+    with_zero, grads = gradients(surrogate - 0.0 * losses.Entropy(actor))
+    _, without = gradients(surrogate)
+    assert not with_zero["loss_entropy"].requires_grad
+    assert with_zero["entropy"] > 0
+    for a, b in zip(grads, without, strict=True):
+        assert torch.equal(a, b)
+    weighted, _ = gradients(surrogate - 0.01 * losses.Entropy(actor))
+    assert weighted["loss_entropy"].requires_grad

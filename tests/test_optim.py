@@ -26,15 +26,19 @@ def test_shared_state_steps_as_the_optimizers_own(kind):
             _grads(step, list(model.parameters()))
             optimizer.step()
     for a, b in zip(own_model.parameters(), shared_model.parameters(), strict=True):
-        assert torch.equal(a, b)
+        if kind == "adam":  # its own state takes the fused kernel, shared state the foreach one
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+        else:
+            assert torch.equal(a, b)
     assert [float(s["step"]) for s in state.tensors] == [3.0, 3.0]
     assert all(t.is_shared() for s in state.tensors for t in s.values())
 
 
 @pytest.mark.parametrize("kind", ["rmsprop", "adam"])
-def test_the_multi_tensor_step_is_the_per_parameter_loops_to_the_bit(kind):
-    """make_optimizer takes torch's foreach implementation for speed; over 50 steps of a real
-    loss it must give exactly what the for-loop one (the CPU default) gives."""
+def test_the_fast_steps_are_the_per_parameter_loops(kind):
+    """make_optimizer takes torch's foreach RMSprop and fused Adam for speed; over 50 steps of
+    a real loss they must give what the for-loop ones (the CPU default) give: RMSprop exactly,
+    Adam to float32's rounding (its fused kernel orders the arithmetic its own way)."""
     torch.manual_seed(0)
     fast = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
     slow = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
@@ -52,7 +56,11 @@ def test_the_multi_tensor_step_is_the_per_parameter_loops_to_the_bit(kind):
             model(x).pow(2).mean().backward()
             optimizer.step()
     for a, b, before in zip(fast.parameters(), slow.parameters(), start, strict=True):
-        assert torch.equal(a, b)
+        if kind == "adam":
+            assert not torch.equal(a, b), "not the fused kernel"
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        else:
+            assert torch.equal(a, b)
         assert not torch.equal(a, before)
 
 
