@@ -21,11 +21,17 @@ from __future__ import annotations
 
 import sys
 
-from rlpipe.workerserver import start_worker_server
+from rlpipe.workerserver import option_value, start_worker_server
 
-if __name__ == "__main__" and not {"-h", "--help", "process", "ray"} & set(sys.argv[1:]):
-    start_worker_server()
+if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
+    # The worker server's imports overlap this process's own where the run will use it: on the
+    # pipelined backend, the default on the envs that ENV_DEFAULTS names.
+    backend = option_value(sys.argv[1:], "--collector-backend")
+    env = option_value(sys.argv[1:], "--env") or "cartpole-balance"
+    if backend == "pipelined" or (backend is None and env in ("cartpole-balance", "CartPole-v1")):
+        start_worker_server()
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -68,14 +74,18 @@ RECIPE = "ppo"
 
 ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 1_000_000, "discrete_actions": 5, "lr_schedule": "constant"},
-    "cartpole-balance": {"total_frames": 500_000},
+    "cartpole-balance": {"total_frames": 500_000, "collector_backend": "pipelined"},
     "cartpole-swingup": {"total_frames": 800_000, "action_repeat": 4, "lr_schedule": "cooldown"},
     "cartpole-swingup_sparse": {
         "total_frames": 2_000_000,
         "action_repeat": 4,
         "lr_schedule": "cooldown",
     },
-    "CartPole-v1": {"total_frames": 150_000, "lr_schedule": "linear"},
+    "CartPole-v1": {
+        "total_frames": 150_000,
+        "lr_schedule": "linear",
+        "collector_backend": "pipelined",
+    },
     "maze": {"total_frames": 50_000, "lr_schedule": "constant"},
 }
 """Budgets: on cartpole-balance every seed of 10 reached 950 within 500k frames, 4 of 5 within
@@ -101,12 +111,13 @@ class Options(
 ):
     eval_every: int = 20_000
     """Evaluate the deterministic policy every this many frames."""
-    collector_backend: Literal["process", "pipelined", "ray"] = "pipelined"
+    collector_backend: Literal["process", "pipelined", "ray"] | None = None
     """process: collect in this process; pipelined: in one worker process, the next batch with
     the weights halfway through the epochs on the last, while this one finishes them (each
     batch is then half an update behind the weights that learn on it, and the clipped
     surrogate is the decoupled one, clipped around the update's starting policy), and the
-    periodic evaluations in another, at a lower priority; ray:
+    periodic evaluations in another, at a lower priority (default: per env, below: pipelined
+    on cartpole-balance and CartPole-v1, process elsewhere); ray:
     collector workers are Ray actors (TorchRL's Ray backend), on a local Ray instance or the
     cluster at --ray-address."""
     variant: Literal["clip", "kl"] = "clip"
@@ -218,6 +229,8 @@ def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
 def main(cfg: Options) -> dict[str, Any]:
     """Train PPO; return the summary (also written to summary.json in the run directory)."""
     cfg = with_env_defaults(cfg, ENV_DEFAULTS)
+    if cfg.collector_backend is None:
+        cfg = dataclasses.replace(cfg, collector_backend="process")
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)

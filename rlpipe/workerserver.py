@@ -74,6 +74,19 @@ def start_worker_server() -> None:
         multiprocessing.forkserver.ensure_running()
 
 
+def option_value(argv: list[str], flag: str) -> str | None:
+    """The value of ``flag`` (``--flag value`` or ``--flag=value``) on a command line, the last
+    one given, or None: what a recipe reads of its options before it imports torch, to decide
+    whether to start the worker server then."""
+    value = None
+    for i, word in enumerate(argv):
+        if word.startswith(f"{flag}="):
+            value = word.split("=", 1)[1]
+        elif word == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+    return value
+
+
 def _reap(pid: int, timeout: float) -> bool:
     """Wait up to ``timeout`` seconds for child ``pid`` to exit; whether it did."""
     deadline = time.monotonic() + timeout
