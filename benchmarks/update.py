@@ -355,7 +355,7 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     minibatch["advantage"] = torch.randn(256, 1)
     minibatch["value_target"] = torch.randn(256, 1)
     params = list(model.parameters())
-    optimizer = torch.optim.Adam(params, lr=opts.lr)
+    optimizer = make_optimizer(params, "adam", lr=opts.lr, eps=1e-8)
 
     def step_with(loss: Any) -> Callable[[], None]:
         def step() -> None:
@@ -394,8 +394,11 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
         clipped = ratio.clamp(1 - opts.epsilon, 1 + opts.epsilon)
         surrogate = -torch.min(ratio * advantage, clipped * advantage).mean()
         value = plain_forward(critic_layers, obs).reshape(-1)
+        total = surrogate + opts.value_coef * F.mse_loss(value, target)
+        if opts.entropy_coef == 0.0:  # PPO's default: plain code would leave the term out
+            return total
         entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-        return surrogate + opts.value_coef * F.mse_loss(value, target) - opts.entropy_coef * entropy
+        return total - opts.entropy_coef * entropy
 
     return {
         "what": "PPO minibatch step (256 frames)",
@@ -411,7 +414,7 @@ def dqn_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     buffer = dqn.make_buffer(opts, Path(tempfile.mkdtemp()))
     buffer.extend(dqn.transitions(env.rollout(256, break_when_any_done=False)))
     params = list(qnet.parameters())
-    optimizer = torch.optim.Adam(params, lr=opts.lr)
+    optimizer = make_optimizer(params, "adam", lr=opts.lr, eps=1e-8)
 
     def step_with(loss: Any) -> Callable[[], None]:
         def step() -> None:

@@ -31,7 +31,6 @@ if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     if backend == "pipelined" or (backend is None and env in ("cartpole-balance", "CartPole-v1")):
         start_worker_server()
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -73,7 +72,12 @@ from rlpipe.trainer import Trainer, prepare
 RECIPE = "ppo"
 
 ENV_DEFAULTS: EnvDefaults = {
-    "cartpole": {"total_frames": 1_000_000, "discrete_actions": 5, "lr_schedule": "constant"},
+    "cartpole": {
+        "total_frames": 1_000_000,
+        "discrete_actions": 5,
+        "lr_schedule": "constant",
+        "collector_backend": "process",
+    },
     "cartpole-balance": {"total_frames": 500_000, "collector_backend": "pipelined"},
     "cartpole-swingup": {"total_frames": 800_000, "action_repeat": 4, "lr_schedule": "cooldown"},
     "cartpole-swingup_sparse": {
@@ -86,7 +90,7 @@ ENV_DEFAULTS: EnvDefaults = {
         "lr_schedule": "linear",
         "collector_backend": "pipelined",
     },
-    "maze": {"total_frames": 50_000, "lr_schedule": "constant"},
+    "maze": {"total_frames": 50_000, "lr_schedule": "constant", "collector_backend": "process"},
 }
 """Budgets: on cartpole-balance every seed of 10 reached 950 within 500k frames, 4 of 5 within
 300k; on cartpole-swingup 9 of 10 reached 850 within 560k, and the cooldown of the learning rate
@@ -97,8 +101,10 @@ was at 482 after 400k frames, with 1 at 205 after 440k; on cartpole-swingup_spar
 seeds never passed 30 in 1M. Learning-rate schedules: linear on CartPole-v1 (10 of 10 seeds held
 475 with it, 9 of 10 constant), cooldown on cartpole-swingup and cartpole-swingup_sparse (with a
 constant rate 9 of 10 seeds reached 850 on the first, 5 of 10 final policies held it), constant
-elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant). All in
-docs/experiments.md."""
+elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant). The
+pipelined collector where it was counted: on cartpole-balance 10 of 10 seeds reached and held
+950 at a median 250k frames, as in one process, in 16.4 s against 23-28 s; on CartPole-v1 10 of
+10 held 475, at 2.5 s against 2.8 s. All in docs/experiments.md."""
 
 
 @dataclass
@@ -116,8 +122,7 @@ class Options(
     the weights halfway through the epochs on the last, while this one finishes them (each
     batch is then half an update behind the weights that learn on it, and the clipped
     surrogate is the decoupled one, clipped around the update's starting policy), and the
-    periodic evaluations in another, at a lower priority (default: per env, below: pipelined
-    on cartpole-balance and CartPole-v1, process elsewhere); ray:
+    periodic evaluations in another, at a lower priority (default: per env, below); ray:
     collector workers are Ray actors (TorchRL's Ray backend), on a local Ray instance or the
     cluster at --ray-address."""
     variant: Literal["clip", "kl"] = "clip"
@@ -229,8 +234,6 @@ def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
 def main(cfg: Options) -> dict[str, Any]:
     """Train PPO; return the summary (also written to summary.json in the run directory)."""
     cfg = with_env_defaults(cfg, ENV_DEFAULTS)
-    if cfg.collector_backend is None:
-        cfg = dataclasses.replace(cfg, collector_backend="process")
     check(cfg)
     prepare(cfg)
     env, eval_env = make_envs(cfg, cfg.num_envs)

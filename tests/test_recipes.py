@@ -318,3 +318,14 @@ def test_env_defaults_take_the_id_over_the_family_and_never_override_an_option_g
         config.with_env_defaults(ppo.Options(), {"cartpole": {"lr": 0.1}})
     with pytest.raises(ValueError, match="no option 'learning_rate'"):
         config.with_env_defaults(ppo.Options(), {"maze": {"learning_rate": 0.1}})
+
+
+def test_ppo_collects_pipelined_by_default_where_that_was_counted():
+    ppo = load_recipe("ppo")
+
+    def backend(**options):
+        return config.with_env_defaults(ppo.Options(**options), ppo.ENV_DEFAULTS).collector_backend
+
+    assert backend(env="cartpole-balance") == backend(env="CartPole-v1") == "pipelined"
+    assert backend(env="cartpole-swingup") == backend(env="maze") == "process"
+    assert backend(env="CartPole-v1", collector_backend="process") == "process"
