@@ -4,6 +4,7 @@ evaluation, ``best.pt``, checkpoints, logs, clean stops, the final evaluation an
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import functools
 import json
@@ -334,8 +335,12 @@ class Trainer:
         signal.signal(signal.SIGTERM, self._previous_sigterm)
         if self._evaluator is not None:
             try:
-                if kind is None or issubclass(kind, KeyboardInterrupt):
+                if kind is None:
                     self._record(self._evaluator.results(wait=True))
+                elif issubclass(kind, KeyboardInterrupt):
+                    # A stop signal sent to the whole process group may have ended it too.
+                    with contextlib.suppress(WorkerDied):
+                        self._record(self._evaluator.results(wait=True))
             finally:
                 self._evaluator.close()
                 self._evaluator = None
