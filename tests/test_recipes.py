@@ -108,13 +108,18 @@ def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, mes
 
 
 def test_same_seed_same_metrics(tmp_path):
+    """PPO on CartPole-v1 collects in a worker process and evaluates in another: the same
+    seed still logs the same numbers (NaN included: no episode had ended at the first log)."""
     runs = []
     for i in range(2):
         recipe, cfg = tiny_options("ppo", tmp_path, env="CartPole-v1", log_dir=tmp_path / f"run{i}")
         recipe.main(cfg)
-        runs.append({k: v for k, v in logged(cfg.log_dir).items() if not k.startswith("time/")})
+        config_json = json.loads((cfg.log_dir / "config.json").read_text())
+        assert config_json["collector_backend"] == "pipelined"
+        metrics = logged(cfg.log_dir).items()
+        runs.append({k: repr(v) for k, v in metrics if not k.startswith("time/")})
     assert runs[0] == runs[1]
-    assert runs[0]["loss/policy"]
+    assert "loss/policy" in runs[0] and "eval/return_mean" in runs[0]
 
 
 def test_resume_continues_frames_optimizer_and_log(tmp_path):
