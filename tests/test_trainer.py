@@ -17,7 +17,7 @@ from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 
 
-def options(tmp_path, **changes):
+def options(tmp_path, kind=config.CommonOptions, **changes):
     fields = dict(
         env="maze",
         total_frames=40,
@@ -28,7 +28,7 @@ def options(tmp_path, **changes):
         log_dir=tmp_path,
         no_progress=True,
     )
-    return config.CommonOptions(**{**fields, **changes})
+    return kind(**{**fields, **changes})
 
 
 @pytest.fixture
@@ -221,14 +221,8 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, s
 def _perturbed_run(directory, *, background):
     """A Trainer over CartPole-v1 whose policy's weights move by a seeded random step after
     every 5 frames, evaluated every 10 frames in this process or in its ``EvalWorker``."""
-    cfg = config.EnvOptions(
-        env="CartPole-v1",
-        total_frames=40,
-        eval_every=10,
-        eval_episodes=3,
-        final_eval_episodes=4,
-        log_dir=directory,
-        no_progress=True,
+    cfg = options(
+        directory, config.EnvOptions, env="CartPole-v1", eval_episodes=3, final_eval_episodes=4
     )
     torch.manual_seed(0)
     actor = make_policy(config.make_eval_env(cfg, 1), hidden=(8,))
