@@ -715,6 +715,7 @@ def _pipelined_worker(
     """``PipelinedCollector``'s worker: batch ``k`` into slot ``k % 2``, collected with the
     ``k``-th weights the learner sent (in buffer ``k % 2``)."""
     exit_with(learner)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the learner, which stops this
     torch.set_num_threads(threads)
     torch.manual_seed(seed)
     params = TensorDict.from_module(policy).data

@@ -14,6 +14,7 @@ import torch
 import envs
 from rlpipe import config
 from rlpipe.options import OptionError
+from rlpipe.processes import group_members
 from rlpipe.runs import load_run
 from tests.conftest import TINY, load_recipe, logged, spawn, tiny_options
 
@@ -191,6 +192,8 @@ def test_memmap_buffer_past_its_capacity_lives_on_disk(tmp_path):
 
 
 def test_ctrl_c_checkpoints_summarises_and_exits_cleanly(tmp_path, root):
+    """Ctrl-C as a terminal sends it, to the whole process group: PPO on CartPole-v1, whose
+    collector and evaluation workers are in the group too, stops cleanly and leaves none."""
     log_dir = tmp_path / "stopped"
     command = [
         sys.executable,
@@ -208,10 +211,15 @@ def test_ctrl_c_checkpoints_summarises_and_exits_cleanly(tmp_path, root):
     while not (log_dir / "metrics.csv").exists() or (log_dir / "metrics.csv").stat().st_size < 500:
         assert time.monotonic() < deadline, "the run never logged"
         time.sleep(0.2)
-    process.send_signal(signal.SIGINT)
+    assert len(group_members(process.pid)) >= 4, "no worker beside forkserver and tracker"
+    os.killpg(process.pid, signal.SIGINT)
     assert process.wait(timeout=60) == 0
     summary = json.loads((log_dir / "summary.json").read_text())
     assert summary["interrupted"] is True and 0 < summary["frames"] < 100_000_000
+    deadline = time.monotonic() + 10
+    while group_members(process.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert group_members(process.pid) == []
     saved = torch.load(log_dir / "checkpoint.pt", weights_only=True)
     assert saved["frames"] == summary["frames"]
 
