@@ -355,7 +355,7 @@ def ppo_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     minibatch["advantage"] = torch.randn(256, 1)
     minibatch["value_target"] = torch.randn(256, 1)
     params = list(model.parameters())
-    optimizer = make_optimizer(params, "adam", lr=opts.lr, eps=1e-8)
+    optimizer = make_optimizer(params, "adam", lr=opts.lr, eps=1e-8, fused=True)
 
     def step_with(loss: Any) -> Callable[[], None]:
         def step() -> None:

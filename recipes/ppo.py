@@ -240,7 +240,7 @@ def main(cfg: Options) -> dict[str, Any]:
     model = make_model(env, cfg)
     actor, critic = model["actor"], model["critic"]
     trained = [p for p in model.parameters() if p.requires_grad]
-    optimizer = make_optimizer(trained, "adam", lr=cfg.lr, eps=1e-8)
+    optimizer = make_optimizer(trained, "adam", lr=cfg.lr, eps=1e-8, fused=True)
     advantage = gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)
     intrinsic_advantage = None
     if cfg.intrinsic == "rnd":

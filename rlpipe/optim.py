@@ -43,21 +43,24 @@ def make_optimizer(
     lr: float,
     eps: float = 1e-5,
     shared: SharedOptimizerState | None = None,
+    fused: bool = False,
 ) -> torch.optim.Optimizer:
     """RMSProp with A3C's smoothing (alpha 0.99), or Adam; both with ``eps`` added to the root
-    mean square they divide by (torch's Adam default is 1e-8). RMSProp, and Adam on shared
-    state, are torch's multi-tensor implementation (``foreach=True``): the same values as its
-    per-parameter loop, to the bit, in 0.6-0.7x its time on these small networks, where the CPU
-    default is the loop. Adam's own state is its fused kernel (``fused=True``): 0.4x the
-    multi-tensor step's time on PPO's networks (0.13 against 0.35 ms), the same values to
-    float32's rounding (2.4e-7 apart after 100 steps). With ``shared``, the optimizer's state is
-    those tensors, which it updates in place, so hogwild workers step one state in shared memory
-    (``tests/test_optim.py``)."""
+    mean square they divide by (torch's Adam default is 1e-8). Both are torch's multi-tensor
+    implementation (``foreach=True``): the same values as its per-parameter loop, to the bit,
+    in 0.6-0.7x its time on these small networks, where the CPU default is the loop. ``fused``
+    (Adam on its own state): torch's fused kernel, 0.4x the multi-tensor step's time on PPO's
+    networks (0.13 against 0.35 ms), the same values to float32's rounding (2.4e-7 apart after
+    100 steps), which sends a seed's run elsewhere: PPO, whose defaults were counted with it,
+    takes it. With ``shared``, the optimizer's state is those tensors, which it updates in
+    place, so hogwild workers step one state in shared memory (``tests/test_optim.py``)."""
     params = list(params)
     optimizer: torch.optim.Optimizer
     if kind == "rmsprop":
         optimizer = torch.optim.RMSprop(params, lr=lr, alpha=0.99, eps=eps, foreach=True)
-    elif kind == "adam" and shared is None:
+    elif kind == "adam" and fused:
+        if shared is not None:
+            raise ValueError("fused Adam keeps its own state; shared state takes foreach")
         optimizer = torch.optim.Adam(params, lr=lr, eps=eps, fused=True)
     elif kind == "adam":
         optimizer = torch.optim.Adam(params, lr=lr, eps=eps, foreach=True)

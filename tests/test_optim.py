@@ -26,25 +26,25 @@ def test_shared_state_steps_as_the_optimizers_own(kind):
             _grads(step, list(model.parameters()))
             optimizer.step()
     for a, b in zip(own_model.parameters(), shared_model.parameters(), strict=True):
-        if kind == "adam":  # its own state takes the fused kernel, shared state the foreach one
-            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
-        else:
-            assert torch.equal(a, b)
+        assert torch.equal(a, b)
     assert [float(s["step"]) for s in state.tensors] == [3.0, 3.0]
     assert all(t.is_shared() for s in state.tensors for t in s.values())
 
 
-@pytest.mark.parametrize("kind", ["rmsprop", "adam"])
+@pytest.mark.parametrize("kind", ["rmsprop", "adam", "fused adam"])
 def test_the_fast_steps_are_the_per_parameter_loops(kind):
-    """make_optimizer takes torch's foreach RMSprop and fused Adam for speed; over 50 steps of
-    a real loss they must give what the for-loop ones (the CPU default) give: RMSprop exactly,
-    Adam to float32's rounding (its fused kernel orders the arithmetic its own way)."""
+    """make_optimizer takes torch's foreach implementations for speed, and with ``fused`` Adam's
+    fused kernel; over 50 steps of a real loss they must give what the for-loop ones (the CPU
+    default) give: foreach exactly, fused Adam to float32's rounding (its kernel orders the
+    arithmetic its own way)."""
+    fused = kind == "fused adam"
+    kind = "adam" if fused else kind
     torch.manual_seed(0)
     fast = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
     slow = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
     slow.load_state_dict(fast.state_dict())
     start = [p.detach().clone() for p in fast.parameters()]
-    ours = make_optimizer(fast.parameters(), kind, lr=0.01, eps=1e-5)
+    ours = make_optimizer(fast.parameters(), kind, lr=0.01, eps=1e-5, fused=fused)
     options = {"alpha": 0.99} if kind == "rmsprop" else {}
     loop = {"rmsprop": torch.optim.RMSprop, "adam": torch.optim.Adam}[kind](
         slow.parameters(), lr=0.01, eps=1e-5, foreach=False, **options
@@ -56,7 +56,7 @@ def test_the_fast_steps_are_the_per_parameter_loops(kind):
             model(x).pow(2).mean().backward()
             optimizer.step()
     for a, b, before in zip(fast.parameters(), slow.parameters(), start, strict=True):
-        if kind == "adam":
+        if fused:
             assert not torch.equal(a, b), "not the fused kernel"
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
         else:
