@@ -414,7 +414,7 @@ def dqn_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     buffer = dqn.make_buffer(opts, Path(tempfile.mkdtemp()))
     buffer.extend(dqn.transitions(env.rollout(256, break_when_any_done=False)))
     params = list(qnet.parameters())
-    optimizer = make_optimizer(params, "adam", lr=opts.lr, eps=1e-8)
+    optimizer = torch.optim.Adam(params, lr=opts.lr)
 
     def step_with(loss: Any) -> Callable[[], None]:
         def step() -> None:
