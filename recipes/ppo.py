@@ -103,8 +103,8 @@ seeds never passed 30 in 1M. Learning-rate schedules: linear on CartPole-v1 (10 
 constant rate 9 of 10 seeds reached 850 on the first, 5 of 10 final policies held it), constant
 elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant). The
 pipelined collector where it was counted: on cartpole-balance 10 of 10 seeds reached and held
-950 at a median 250k frames, as in one process, in 16.4 s against 23-28 s; on CartPole-v1 10 of
-10 held 475, at 2.5 s against 2.8 s. All in docs/experiments.md."""
+950 (median 201k frames, 250k in one process), in 12.7 s against 22.6 s; on CartPole-v1 10 of
+10 held 475, at 2.7 s against 3.0 s. All in docs/experiments.md."""
 
 
 @dataclass
@@ -164,7 +164,7 @@ class Options(
 
 PROXIMAL = "proximal_log_prob"
 """The batch entry of the policy's log-probabilities at the start of an update, which the
-clipped surrogate clips around when the batch was collected one update before
+clipped surrogate clips around when the batch was collected half an update before
 (``--collector-backend pipelined``)."""
 
 
@@ -316,8 +316,7 @@ def update(
             add_intrinsic_advantage(batch, model["rnd"], intrinsic_advantage, cfg.intrinsic_coef)
             intrinsic["train/intrinsic_reward"] = batch.get(INTRINSIC_REWARD).mean().item()
     flat = batch.reshape(-1)
-    if cfg.variant == "clip" and cfg.collector_backend == "pipelined":
-        flat.set(PROXIMAL, losses.action_log_prob(model["actor"], flat))
+    losses.set_proximal(loss, flat)
     if cfg.normalize_advantage:
         adv = flat.get("advantage")
         flat.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))

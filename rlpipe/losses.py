@@ -291,6 +291,15 @@ def action_log_prob(
         return _log_prob(actor, batch, None)
 
 
+def set_proximal(loss: LossSum, batch: TensorDictBase) -> None:
+    """Write the entry each decoupled ``ClippedSurrogate`` of ``loss`` reads (its
+    ``proximal_key``: ``action_log_prob`` under the actor as it is now) into ``batch``; once per
+    policy update, before its epochs. Nothing for a loss without one."""
+    for _, term in loss:
+        if isinstance(term, ClippedSurrogate) and term.proximal_key is not None:
+            batch.set(term.proximal_key, action_log_prob(term.actor, batch))
+
+
 def _ratio(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase, passes: Passes | None
 ) -> torch.Tensor:
@@ -322,13 +331,14 @@ class ClippedSurrogate(LossTerm):
     With ``proximal_key``, the decoupled objective of Hilton et al. 2021 ("Batch size-invariance
     for policy optimization", eq. 3): the ratio is taken to a proximal policy, whose
     log-probabilities of the batch's actions are that entry (the policy at the start of the
-    update, ``action_log_prob(actor, batch)``), and each sample is weighted by
+    update, ``set_proximal(loss, batch)``), and each sample is weighted by
     ``pi_prox(a|s) / pi_behaviour(a|s)``:
 
         -E[(pi_prox / pi_behaviour) min(r A, clip(r, 1 - epsilon, 1 + epsilon) A)],
         r = pi(a|s) / pi_prox(a|s)
 
-    so that a batch collected by older weights (a pipelined collector's, one update behind) is
+    so that a batch collected by older weights (a pipelined collector's, part of an update
+    behind) is
     clipped around the weights the update starts from, not around those that collected it.
     """
 

@@ -219,6 +219,14 @@ def test_decoupled_surrogate_by_hand():
     current = losses.action_log_prob(fixed_actor(), td)
     assert torch.allclose(current, torch.tensor([LN_P[1], LN_P[0], LN_P[1]]))
     assert not current.requires_grad
+    plain_sum = losses.ClippedSurrogate(fixed_actor(), epsilon=0.2) + losses.Entropy(fixed_actor())
+    losses.set_proximal(plain_sum, td)
+    assert torch.equal(td["proximal"], td["action_log_prob"]), "a plain loss wrote an entry"
+    decoupled_sum = plain_sum + losses.ClippedSurrogate(
+        fixed_actor(), epsilon=0.2, proximal_key="proximal", name="decoupled"
+    )
+    losses.set_proximal(decoupled_sum, td)
+    assert torch.equal(td["proximal"], current)
 
 
 def test_entropy_and_kl_by_hand():
