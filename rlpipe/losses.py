@@ -338,8 +338,8 @@ class ClippedSurrogate(LossTerm):
         r = pi(a|s) / pi_prox(a|s)
 
     so that a batch collected by older weights (a pipelined collector's, part of an update
-    behind) is
-    clipped around the weights the update starts from, not around those that collected it.
+    behind) is clipped around the weights the update starts from, not around those that
+    collected it.
     """
 
     def __init__(
