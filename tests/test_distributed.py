@@ -98,6 +98,11 @@ RAY = {"collector_backend": "ray"}
             "--ray-workers 4 applies to --collector-backend ray only",
         ),
         (
+            "ppo",
+            {"collector_backend": "fast"},
+            "--collector-backend must be process, pipelined or ray, got 'fast'",
+        ),
+        (
             "a2c",
             {"collector_backend": "pipelined"},
             "--collector-backend must be process or ray, got 'pipelined'",

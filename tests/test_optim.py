@@ -64,6 +64,13 @@ def test_the_fast_steps_are_the_per_parameter_loops(kind):
         assert not torch.equal(a, before)
 
 
+def test_fused_adam_on_shared_state_is_refused():
+    model = torch.nn.Linear(3, 2)
+    state = SharedOptimizerState(model.parameters(), "adam")
+    with pytest.raises(ValueError, match="fused Adam keeps its own state"):
+        make_optimizer(model.parameters(), "adam", lr=0.01, shared=state, fused=True)
+
+
 def test_two_optimizers_on_one_shared_state_count_each_others_steps():
     """Hogwild: each worker's optimizer steps the same statistics and step count."""
     model = torch.nn.Linear(3, 2)
