@@ -156,9 +156,12 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self._qpos = self._batch.bind("qpos")
         self._qvel = self._batch.bind("qvel")
         self._ctrl = self._batch.bind("ctrl")
-        self._substeps = np.zeros((3, action_repeat, num_envs))
-        """After each control step of the current step: cart position, pole angle, pole
-        angular velocity (what the reward reads)."""
+        self._substeps = {
+            "qpos": np.zeros((num_envs, action_repeat, self.mj_model.nq)),
+            "qvel": np.zeros((num_envs, action_repeat, self.mj_model.nv)),
+        }
+        """``qpos`` and ``qvel`` after each control step of the current step (the reward reads
+        them), written by ``Batch.rollout``."""
         self._steps = np.zeros(num_envs, dtype=np.int64)
         self._returns = np.zeros(num_envs, dtype=np.float64)
         self._rng = np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
@@ -252,13 +255,14 @@ class MujocoCartpoleEnv(TensorStepEnv):
         """Apply ``action`` (``[N, 1]``: forces, or level indices) for ``action_repeat`` control
         steps; count the step and its reward. The step's reward, ``[N]`` float64."""
         self._ctrl[:] = action if self._levels is None else self._levels[action]
-        substeps = self._substeps
-        for k in range(self.action_repeat):
-            self._batch.step()
-            substeps[0, k] = self._qpos[:, 0]
-            substeps[1, k] = self._qpos[:, 1]
-            substeps[2, k] = self._qvel[:, 1]
-        reward = self._reward(*substeps).sum(0)
+        # The K control steps in one call into MuJoCo, recording the states the reward reads.
+        substeps = self._batch.rollout(
+            self.action_repeat, record=("qpos", "qvel"), out=self._substeps
+        )
+        qpos, qvel = substeps["qpos"], substeps["qvel"]
+        rewards = self._reward(qpos[..., 0].T, qpos[..., 1].T, qvel[..., 1].T)
+        # Summed as C-ordered [K, N] rows: in the order of the control steps, whatever K is.
+        reward = np.ascontiguousarray(rewards).sum(0)
         # In place: ``self._steps += 1`` would go through nn.Module.__setattr__ on every step.
         np.add(self._steps, 1, out=self._steps)
         np.add(self._returns, reward, out=self._returns)

@@ -60,7 +60,7 @@ from rlpipe.config import (
     with_env_defaults,
 )
 from rlpipe.models import is_discrete, make_q_network
-from rlpipe.optim import make_optimizer, set_lr
+from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
@@ -267,7 +267,7 @@ def gradient_step(
     out = loss(sample)
     optimizer.zero_grad(set_to_none=True)
     losses.total(out).backward()
-    torch.nn.utils.clip_grad_norm_(qnet.parameters(), cfg.max_grad_norm)
+    clip_grad_norm(qnet.parameters(), cfg.max_grad_norm)
     optimizer.step()
     if cfg.prioritized:
         sample.set("td_error", out["sample_td_error"])

@@ -64,7 +64,7 @@ from rlpipe.config import (
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
 from rlpipe.models import fast_policy, make_critic, make_policy, observation_size
-from rlpipe.optim import make_optimizer, set_lr
+from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
 from rlpipe.schedules import learning_rate
 from rlpipe.trainer import Trainer, prepare
@@ -330,7 +330,7 @@ def update(
             out = loss(shuffled[start : start + cfg.minibatch_size])
             optimizer.zero_grad(set_to_none=True)
             losses.total(out).backward()
-            grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            grad_norm = clip_grad_norm(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
     adapted = losses.adapt_penalties(loss, flat)
     return {**losses.metrics(out), "train/grad_norm": float(grad_norm), **adapted, **intrinsic}

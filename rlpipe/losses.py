@@ -36,6 +36,7 @@ from torchrl.modules import QValueActor
 from rlpipe.estimators import scale_rewards
 from rlpipe.exploration import RND
 from rlpipe.models import categorical_network, tensor_network
+from rlpipe.optim import clip_grad_norm
 
 
 def total(out: TensorDictBase) -> torch.Tensor:
@@ -70,7 +71,7 @@ def actor_critic_gradients(
     for parameter in parameters:
         parameter.grad = None
     total(out).backward()
-    return out, nn.utils.clip_grad_norm_(parameters, cfg.max_grad_norm)
+    return out, clip_grad_norm(parameters, cfg.max_grad_norm)
 
 
 def metrics(out: TensorDictBase) -> dict[str, float]:
