@@ -4,7 +4,7 @@ rlpipe.schedules.learning_rate, the schedule every recipe's --lr-schedule names.
 import pytest
 import torch
 
-from rlpipe.optim import SharedOptimizerState, make_optimizer
+from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer
 from rlpipe.schedules import learning_rate
 
 
@@ -62,6 +62,33 @@ def test_the_fast_steps_are_the_per_parameter_loops(kind):
         else:
             assert torch.equal(a, b)
         assert not torch.equal(a, before)
+
+
+@pytest.mark.parametrize("max_norm", [1e-3, 100.0])
+def test_clip_grad_norm_is_torchs_to_the_bit(max_norm):
+    """The lean clip against ``nn.utils.clip_grad_norm_`` on a real loss's gradients, clipping
+    (a small bound) and not; a parameter without a gradient takes torch's own function."""
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(5, 64), torch.nn.Tanh(), torch.nn.Linear(64, 3))
+    params = list(net.parameters())
+    net(torch.randn(32, 5)).pow(2).mean().backward()
+    grads = [p.grad.clone() for p in params]
+    reference = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    clipped = [p.grad.clone() for p in params]
+    for param, grad in zip(params, grads, strict=True):
+        param.grad = grad.clone()
+    norm = clip_grad_norm(params, max_norm)
+    assert torch.equal(norm, reference)
+    assert all(torch.equal(p.grad, c) for p, c in zip(params, clipped, strict=True))
+    changed = not all(torch.equal(p.grad, g) for p, g in zip(params, grads, strict=True))
+    assert changed == (max_norm < float(reference)), "the bound did not decide the clipping"
+    for param, grad in zip(params, grads, strict=True):
+        param.grad = grad.clone()
+    params[0].grad = None
+    partial = clip_grad_norm(params, max_norm)
+    for param, grad in zip(params[1:], grads[1:], strict=True):
+        param.grad = grad.clone()
+    assert torch.equal(partial, torch.nn.utils.clip_grad_norm_(params[1:], max_norm))
 
 
 def test_fused_adam_on_shared_state_is_refused():
