@@ -13,7 +13,6 @@ import math
 from collections.abc import Callable, Sequence
 from typing import Literal, get_args
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
@@ -226,26 +225,12 @@ class CategoricalSampler(TensorDictModuleBase):
 
     def act(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
         """The out_keys' values for an ``observation`` tensor, on plain tensors. A sample is the
-        inverse of the distribution's CDF at one uniform draw per row (torch's RNG): the same
-        distribution as ``torch.multinomial``'s, in half its time on a small batch. On the CPU
-        the draw is made on NumPy views of the log-probabilities: five NumPy calls in place of
-        seven torch operations, about 40 us less a step of A3C's 16-env batch inside a
-        collector's loop."""
+        inverse of the distribution's CDF at one uniform draw per row: the same distribution
+        as ``torch.multinomial``'s, in half its time on a small batch."""
         logits = self.net(observation)
         log_probs = F.log_softmax(logits, -1)
         if exploration_type() == ExplorationType.DETERMINISTIC:
             action = logits.argmax(-1)
-        elif log_probs.device.type == "cpu" and log_probs.ndim == 2 and not logits.requires_grad:
-            values = log_probs.detach().numpy()
-            uniform = torch.rand(len(values), 1).numpy()
-            cdf = np.exp(values).cumsum(-1)[:, :-1]
-            chosen = np.count_nonzero(cdf < uniform, -1)
-            action = torch.from_numpy(chosen)
-            return {
-                "logits": logits,
-                "action": action,
-                "action_log_prob": torch.from_numpy(values[np.arange(len(chosen)), chosen]),
-            }
         else:
             cdf = log_probs.exp().cumsum(-1)[..., :-1]
             action = (cdf < torch.rand((*cdf.shape[:-1], 1), device=cdf.device)).sum(-1)
