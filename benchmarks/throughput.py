@@ -442,8 +442,6 @@ def measure(method: str, n: int, threads: int, min_time: float, code: Path | Non
 
 
 def main(cfg: Options) -> list[dict[str, Any]]:
-    from benchmarks._runs import baseline_tree
-
     for name, values in (("sizes", cfg.sizes), ("threads", cfg.threads)):
         if not values or any(v < 1 for v in values):
             raise SystemExit(f"error: --{name} must be integers >= 1, got {values}")
@@ -466,6 +464,10 @@ def main(cfg: Options) -> list[dict[str, Any]]:
         torch.set_num_threads(1)
         print(json.dumps(layers(cfg.layer_envs, cfg.min_time)))
         return []
+    # Here, not at the top: a measuring child runs with a baseline tree first on its path,
+    # whose benchmarks package may predate baseline_tree.
+    from benchmarks._runs import baseline_tree
+
     unknown = [method for method in cfg.methods or [] if method not in METHODS]
     if unknown:
         raise SystemExit(f"error: unknown --methods {unknown}; known: {list(METHODS)}")
