@@ -76,7 +76,7 @@ def clip_grad_norm(parameters: Iterable[torch.Tensor], max_norm: float) -> torch
     """``torch.nn.utils.clip_grad_norm_(parameters, max_norm)``: the gradients scaled by
     ``min(1, max_norm / (norm + 1e-6))`` in place, the norm (before clipping) returned. Where
     every gradient is on one device with one dtype, the same four foreach operations that
-    torch runs, without its per-call grouping and checks (60 against 130 us on A3C's networks
+    torch runs, without its per-call grouping and checks (56 against 100 us on A3C's networks
     on this project's CPUs; the same values to the bit, ``tests/test_optim.py``); otherwise
     torch's own function."""
     parameters = list(parameters)
