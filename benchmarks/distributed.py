@@ -59,7 +59,7 @@ def transport(backend: str, batches: int) -> dict[str, float]:
     from torchrl.collectors import Collector, MultiAsyncCollector
 
     from recipes import a3c
-    from rlpipe.collectors import ray_collector
+    from rlpipe.collectors.ray import ray_collector
 
     torch.set_num_threads(1)
     cfg = a3c.Options(collector_backend=backend, workers=1)

@@ -273,7 +273,7 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
     loss = a3c.make_loss(model, opts)
     steps = {
         "rlpipe": step_with(
-            lambda b: losses.actor_critic_gradients(params, b, estimator, loss, opts)
+            lambda b: a3c.gradients(params, b, estimator, loss, opts)
         )
     }
     if baseline is not None:

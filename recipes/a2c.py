@@ -16,36 +16,19 @@ collected with the new weights.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from torch import nn
-
 from rlpipe import losses
-from rlpipe.collectors import (
-    CollectorOptions,
-    check_backend,
-    env_batches,
-    make_collector,
-)
-from rlpipe.config import (
-    ActorCriticOptions,
-    EnvDefaults,
-    EnvOptions,
-    check_actor_critic,
-    check_env_options,
-    env_defaults_help,
-    make_envs,
-    whole_batches,
-    with_env_defaults,
-)
-from rlpipe.estimators import NStepEstimator, gae
-from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.optim import make_optimizer
-from rlpipe.options import check_positive, check_range, cli
-from rlpipe.trainer import Trainer, prepare
-
-RECIPE = "a2c"
+from rlpipe.collectors import CollectorOptions, make_collector
+from rlpipe.config import ActorCriticOptions, EnvDefaults, EnvOptions, make_envs
+from rlpipe.estimators import NStepEstimator, gae, scale_rewards
+from rlpipe.harness import cli, setup
+from rlpipe.models import ActorCritic, fast_policy
+from rlpipe.optim import clip_grad_norm, make_optimizer
+from rlpipe.options import check_positive, check_range
+from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 1_000_000, "action_repeat": 2},
@@ -55,8 +38,8 @@ ENV_DEFAULTS: EnvDefaults = {
     "CartPole-v1": {"total_frames": 200_000},
     "maze": {"total_frames": 50_000},
 }
-"""On the cart-pole tasks each action holds for 2 control steps, as in a3c.py. On
-cartpole-balance_sparse seed 0 held 1000 from 100k frames to 540k (docs/experiments.md)."""
+"""On the cart-pole tasks each action holds for 2 control steps, as in a3c.py; the evidence
+for each value is in docs/experiments.md (A2C)."""
 
 
 @dataclass
@@ -74,43 +57,32 @@ class Options(EnvOptions, CollectorOptions, ActorCriticOptions):
     lr: float = 2e-3
     """Learning rate."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
-    """rmsprop (alpha 0.99) or adam, both with eps 1e-5 (rlpipe.optim, as a3c.py's)."""
+    """rmsprop (alpha 0.99, as a3c.py's) or adam."""
     entropy_coef: float = 0.01
-    """Weight of the entropy bonus (0.01, as a3c.py: without it seeds 0 and 2 of
-    cartpole-balance stalled at 543 and 575; with it they reached 950; 0.02 ended lower,
-    960-975 instead of 985-992: docs/experiments.md)."""
+    """Weight of the entropy bonus, as in a3c.py: it keeps the policy exploring until the
+    critic is useful."""
     init: Literal["default", "orthogonal"] = "orthogonal"
     """How the actor's and critic's weights start: orthogonal (gain sqrt(2), the policy's last
     layer 0.01 so that it starts near uniform, the critic's 1; zero biases) or default
-    (PyTorch's). On cartpole-balance 10 of 10 seeds reached 950 within 30 s with orthogonal
-    weights (median 140k frames), 9 of 10 with default ones (180k): docs/experiments.md."""
+    (PyTorch's)."""
     reward_scale: float = 0.1
-    """Multiply rewards by this before forming the targets, so the critic fits values of 10-20
-    rather than 100-200 (as a3c.py's; with it and the action repeat of 2, 9 of 10 seeds of
-    cartpole-balance reached 950 within 30 s, where 7 of 10 reached it at all before; on
-    CartPole-v1 10 of 10 reached 475 within 7 s, 7 of 10 before: docs/experiments.md); logged
-    returns are unscaled."""
+    """Multiply rewards by this before forming the targets, so the critic fits values of order
+    10 rather than 100 (as a3c.py's); logged returns are unscaled."""
 
-
-def check(cfg: Options) -> None:
-    check_backend(cfg)
-    check_env_options(cfg)
-    check_positive(cfg, "num_envs", "t_max")
-    check_actor_critic(cfg)
-    check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
+    def check(self) -> None:
+        super().check()
+        check_positive(self, "num_envs", "t_max")
+        check_range("lmbda", self.lmbda, low=0.0, high=1.0)
 
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train A2C; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
-    check(cfg)
-    prepare(cfg)
+    cfg = setup(cfg, ENV_DEFAULTS)
     env, eval_env = make_envs(cfg, cfg.num_envs)
-    actor = make_policy(env, hidden=cfg.hidden, init=cfg.init)
-    critic = make_critic(env, hidden=cfg.hidden, init=cfg.init)
-    model = nn.ModuleDict({"actor": actor, "critic": critic}).to(cfg.device)
+    model = ActorCritic(env, cfg.hidden, cfg.init).to(cfg.device)
+    actor, critic = model.actor, model.critic
     params = list(model.parameters())
-    optimizer = make_optimizer(params, cfg.optimizer, lr=cfg.lr)
+    optimizer = make_optimizer(params, cfg.optimizer, lr=cfg.lr, eps=cfg.eps)
     estimator = (
         NStepEstimator(gamma=cfg.gamma, critic=critic)
         if cfg.targets == "nstep"
@@ -118,27 +90,24 @@ def main(cfg: Options) -> dict[str, Any]:
     )
     loss = losses.a2c(actor, critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef)
     state = {"model": model, "optimizer": optimizer}
-    trainer = Trainer(RECIPE, cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env)
-    if trainer.remaining:
-        collector = make_collector(
-            cfg,
-            env,
-            fast_policy(actor),
-            frames_per_batch=cfg.num_envs * cfg.t_max,
-            total_frames=whole_batches(trainer.remaining, cfg.num_envs * cfg.t_max),
-        )
-        with trainer:
-            for batch in trainer.timed(env_batches(collector), "collect"):
-                with trainer.time("update"):
-                    out, grad_norm = losses.actor_critic_gradients(
-                        params, batch, estimator, loss, cfg
-                    )
-                    optimizer.step()
-                stats = {**losses.metrics(out), "train/grad_norm": float(grad_norm)}
-                trainer.step(batch, stats, updates=1)
-        collector.shutdown()
+    trainer = Trainer("a2c", cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env)
+    frames_per_batch = cfg.num_envs * cfg.t_max
+    collector = functools.partial(
+        make_collector, cfg, env, fast_policy(actor), frames_per_batch=frames_per_batch
+    )
+    with trainer:
+        for batch in trainer.batches(collector, frames_per_batch):
+            with trainer.time("update"):
+                estimator(scale_rewards(batch, cfg.reward_scale))  # R_t or GAE, A_t
+                out = loss(batch)
+                optimizer.zero_grad(set_to_none=True)
+                losses.total(out).backward()
+                grad_norm = clip_grad_norm(params, cfg.max_grad_norm)
+                optimizer.step()
+            stats = {**losses.metrics(out), "train/grad_norm": float(grad_norm)}
+            trainer.step(batch, stats, updates=1)
     return trainer.finish()
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")
+    cli(main, Options, ENV_DEFAULTS, __doc__)

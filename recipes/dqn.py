@@ -24,6 +24,7 @@ reward and terminated (53 bytes for a cart-pole transition). The buffer is not c
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -40,34 +41,17 @@ from torchrl.data import (
 from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
-from rlpipe.collectors import (
-    CollectorOptions,
-    check_backend,
-    env_batches,
-    make_collector,
-)
-from rlpipe.config import (
-    CooldownOption,
-    EnvDefaults,
-    EnvOptions,
-    LearnerOptions,
-    check_cooldown,
-    check_env_options,
-    check_learner,
-    env_defaults_help,
-    make_envs,
-    whole_batches,
-    with_env_defaults,
-)
+from rlpipe.collectors import CollectorOptions, make_collector
+from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptions, make_envs
+from rlpipe.harness import cli, setup
 from rlpipe.models import is_discrete, make_q_network
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
-from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
-from rlpipe.schedules import learning_rate
-from rlpipe.trainer import Trainer, prepare
-
-RECIPE = "dqn"
+from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.schedules import LearningRate
+from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
+    "*": {"lr_schedule": "cooldown"},
     "cartpole": {"total_frames": 300_000},
     "cartpole-balance": {"total_frames": 150_000},
     "CartPole-v1": {"total_frames": 60_000},
@@ -85,7 +69,7 @@ STORED_KEYS = (
 
 
 @dataclass
-class Options(CooldownOption, EnvOptions, CollectorOptions, LearnerOptions):
+class Options(ScheduleOptions, EnvOptions, CollectorOptions, LearnerOptions):
     eval_every: int = 20_000
     """Evaluate the greedy policy every this many frames."""
     num_envs: int = 8
@@ -109,11 +93,6 @@ class Options(CooldownOption, EnvOptions, CollectorOptions, LearnerOptions):
     """Frames collected before the first gradient step."""
     lr: float = 2.3e-3
     """Adam's learning rate."""
-    lr_schedule: Literal["constant", "cooldown"] = "cooldown"
-    """cooldown: constant, then linearly to 0 over the last --lr-cooldown of the run; constant.
-    On cartpole-balance 3 of 10 final policies held 900 at a constant rate: the others fell
-    from 930-986 in the last 20-40k frames; with the cooldown 10 of 10 held it
-    (docs/experiments.md)."""
     target_period: int = 128
     """Copy the online network into the target every this many updates."""
     tau: float | None = None
@@ -135,38 +114,33 @@ class Options(CooldownOption, EnvOptions, CollectorOptions, LearnerOptions):
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes of the Q-network."""
 
-
-def check(cfg: Options) -> None:
-    check_backend(cfg)
-    check_env_options(cfg)
-    if cfg.env.startswith("cartpole-") and cfg.discrete_actions == 0:
-        raise OptionError(
-            "DQN needs discrete actions: --discrete-actions must be >= 2 for the cart-pole "
-            "tasks, got 0 (the continuous force)"
+    def check(self) -> None:
+        super().check()
+        if self.env.startswith("cartpole-") and self.discrete_actions == 0:
+            raise OptionError(
+                "DQN needs discrete actions: --discrete-actions must be >= 2 for the cart-pole "
+                "tasks, got 0 (the continuous force)"
+            )
+        check_positive(
+            self,
+            "num_envs",
+            "updates_per_batch",
+            "batch_size",
+            "buffer_size",
+            "target_period",
+            "eps_frames",
         )
-    check_positive(
-        cfg,
-        "num_envs",
-        "updates_per_batch",
-        "batch_size",
-        "buffer_size",
-        "target_period",
-        "eps_frames",
-    )
-    if cfg.learning_starts < 0:
-        raise OptionError(f"--learning-starts must be >= 0, got {cfg.learning_starts}")
-    if cfg.batch_size > cfg.buffer_size:
-        raise OptionError(
-            f"--batch-size {cfg.batch_size} cannot exceed --buffer-size {cfg.buffer_size}"
-        )
-    check_learner(cfg)
-    check_literals(cfg, ("lr_schedule",))
-    check_cooldown(cfg)
-    check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
-    for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
-        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
-    if cfg.tau is not None:
-        check_range("tau", cfg.tau, low=0.0, high=1.0, low_open=True)
+        if self.learning_starts < 0:
+            raise OptionError(f"--learning-starts must be >= 0, got {self.learning_starts}")
+        if self.batch_size > self.buffer_size:
+            raise OptionError(
+                f"--batch-size {self.batch_size} cannot exceed --buffer-size {self.buffer_size}"
+            )
+        check_range("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
+        for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
+            check_range(name, getattr(self, name), low=0.0, high=1.0)
+        if self.tau is not None:
+            check_range("tau", self.tau, low=0.0, high=1.0, low_open=True)
 
 
 def make_buffer(cfg: Options, run_dir: Path) -> TensorDictReplayBuffer:
@@ -192,9 +166,7 @@ def transitions(batch: TensorDictBase) -> TensorDictBase:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train DQN; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
-    check(cfg)
-    prepare(cfg)
+    cfg = setup(cfg, ENV_DEFAULTS)
     env, eval_env = make_envs(cfg, cfg.num_envs)
     if not is_discrete(env):
         raise OptionError(f"DQN needs discrete actions; {cfg.env} has a continuous action space")
@@ -208,9 +180,10 @@ def main(cfg: Options) -> dict[str, Any]:
     ).to(cfg.device)
     policy = TensorDictSequential(qnet, exploration)
     loss = losses.dqn(qnet, target, gamma=cfg.gamma, double=cfg.double, loss=cfg.loss)
-    optimizer = make_optimizer(qnet.parameters(), "adam", lr=cfg.lr, eps=1e-8)
+    optimizer = make_optimizer(qnet.parameters(), "adam", lr=cfg.lr, eps=cfg.eps)
+    lr = LearningRate.of(cfg)
     trainer = Trainer(
-        RECIPE,
+        "dqn",
         cfg,
         state={"qnet": qnet, "target": target, "exploration": exploration, "optimizer": optimizer},
         eval_policy=qnet,
@@ -219,37 +192,28 @@ def main(cfg: Options) -> dict[str, Any]:
     buffer = make_buffer(cfg, trainer.run.dir)
     learning_starts = trainer.frames + cfg.learning_starts if cfg.resume else cfg.learning_starts
     out: TensorDictBase | None = None
-    if trainer.remaining:
-        collector = make_collector(
-            cfg,
-            env,
-            policy,
-            frames_per_batch=cfg.num_envs,
-            total_frames=whole_batches(trainer.remaining, cfg.num_envs),
-        )
-        with trainer:
-            for batch in trainer.timed(env_batches(collector), "collect"):
-                with trainer.time("buffer"):
-                    buffer.extend(transitions(batch))
-                exploration.step(batch.numel())
-                updates = 0
-                fraction = trainer.frames / trainer.total_frames
-                set_lr(optimizer, learning_rate(cfg.lr_schedule, cfg.lr, fraction, cfg.lr_cooldown))
-                if trainer.frames + batch.numel() >= learning_starts:
-                    with trainer.time("update"):
-                        for _ in range(cfg.updates_per_batch):
-                            out = gradient_step(buffer, loss, qnet, optimizer, cfg)
-                            target.update(qnet)
-                            updates += 1
-                stats = {
-                    "train/epsilon": exploration.eps.item(),
-                    "train/buffer": len(buffer),
-                    "train/lr": optimizer.param_groups[0]["lr"],
-                }
-                if out is not None:
-                    stats.update(losses.metrics(out))
-                trainer.step(batch, stats, updates=updates)
-        collector.shutdown()
+    collector = functools.partial(make_collector, cfg, env, policy, frames_per_batch=cfg.num_envs)
+    with trainer:
+        for batch in trainer.batches(collector, cfg.num_envs):
+            with trainer.time("buffer"):
+                buffer.extend(transitions(batch))
+            exploration.step(batch.numel())
+            updates = 0
+            set_lr(optimizer, lr(trainer.frames))
+            if trainer.frames + batch.numel() >= learning_starts:
+                with trainer.time("update"):
+                    for _ in range(cfg.updates_per_batch):
+                        out = gradient_step(buffer, loss, qnet, optimizer, cfg)
+                        target.update(qnet)
+                        updates += 1
+            stats = {
+                "train/epsilon": exploration.eps.item(),
+                "train/buffer": len(buffer),
+                "train/lr": optimizer.param_groups[0]["lr"],
+            }
+            if out is not None:
+                stats.update(losses.metrics(out))
+            trainer.step(batch, stats, updates=updates)
     return trainer.finish(
         buffer_bytes_per_transition=bytes_per_transition(buffer),
     )
@@ -284,4 +248,4 @@ def bytes_per_transition(buffer: TensorDictReplayBuffer) -> float | None:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")
+    cli(main, Options, ENV_DEFAULTS, __doc__)

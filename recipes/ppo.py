@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import sys
 
-from rlpipe.workerserver import option_value, start_worker_server
+from rlpipe.forkserver import option_value, start_worker_server
 
 if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     # The worker server's imports overlap this process's own where the run will use it: on the
@@ -31,6 +31,7 @@ if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     if backend == "pipelined" or (backend is None and env in ("cartpole-balance", "CartPole-v1")):
         start_worker_server()
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -40,44 +41,27 @@ from torch import nn
 from torchrl.envs import EnvBase
 
 from rlpipe import losses
-from rlpipe.collectors import (
-    CollectorOptions,
-    check_backend,
-    env_batches,
-    make_collector,
-)
+from rlpipe.collectors import CollectorOptions, make_collector
 from rlpipe.config import (
     ActorCriticOptions,
-    CooldownOption,
     EnvDefaults,
     EnvOptions,
     IntrinsicOptions,
-    check_actor_critic,
-    check_cooldown,
-    check_env_options,
-    check_intrinsic,
-    env_defaults_help,
+    ScheduleOptions,
     make_envs,
-    whole_batches,
-    with_env_defaults,
 )
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
+from rlpipe.harness import cli, setup
 from rlpipe.models import fast_policy, make_critic, make_policy, observation_size
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
-from rlpipe.options import OptionError, check_literals, check_positive, check_range, cli
-from rlpipe.schedules import learning_rate
-from rlpipe.trainer import Trainer, prepare
-
-RECIPE = "ppo"
+from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.schedules import LearningRate
+from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
-    "cartpole": {
-        "total_frames": 1_000_000,
-        "discrete_actions": 5,
-        "lr_schedule": "constant",
-        "collector_backend": "process",
-    },
+    "*": {"total_frames": 50_000, "lr_schedule": "constant", "collector_backend": "process"},
+    "cartpole": {"total_frames": 1_000_000, "discrete_actions": 5},
     "cartpole-balance": {"total_frames": 500_000, "collector_backend": "pipelined"},
     "cartpole-swingup": {"total_frames": 800_000, "action_repeat": 4, "lr_schedule": "cooldown"},
     "cartpole-swingup_sparse": {
@@ -90,27 +74,15 @@ ENV_DEFAULTS: EnvDefaults = {
         "lr_schedule": "linear",
         "collector_backend": "pipelined",
     },
-    "maze": {"total_frames": 50_000, "lr_schedule": "constant", "collector_backend": "process"},
 }
-"""Budgets: on cartpole-balance every seed of 10 reached 950 within 500k frames, 4 of 5 within
-300k; on cartpole-swingup 9 of 10 reached 850 within 560k, and the cooldown of the learning rate
-starts at 600k; on cartpole-swingup_sparse with action repeat 4, 2M frames and the cooldown from
-1.5M every seed of 10 ended above 500 (1.5M at a constant rate: 7 of 10). Action repeat 4 on
-cartpole-swingup (40 ms): seed 0 reached 850 at 380k frames and held 852-859 to 1M; with 2 it
-was at 482 after 400k frames, with 1 at 205 after 440k; on cartpole-swingup_sparse with 1, 5
-seeds never passed 30 in 1M. Learning-rate schedules: linear on CartPole-v1 (10 of 10 seeds held
-475 with it, 9 of 10 constant), cooldown on cartpole-swingup and cartpole-swingup_sparse (with a
-constant rate 9 of 10 seeds reached 850 on the first, 5 of 10 final policies held it), constant
-elsewhere (on cartpole-balance 0 of 3 seeds reached 950 with linear, 3 of 3 constant). The
-pipelined collector where it was counted: on cartpole-balance 10 of 10 seeds reached and held
-950 (median 201k frames, 250k in one process), in 12.7 s against 22.6 s; on CartPole-v1 10 of
-10 held 475, at 2.7 s against 3.0 s. All in docs/experiments.md."""
+"""Budgets, action repeats, learning-rate schedules and where the pipelined collector is the
+default: the evidence for each is in docs/experiments.md (PPO)."""
 
 
 @dataclass
 class Options(
     IntrinsicOptions,
-    CooldownOption,
+    ScheduleOptions,
     EnvOptions,
     CollectorOptions,
     ActorCriticOptions,
@@ -139,10 +111,6 @@ class Options(
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
-    lr_schedule: Literal["constant", "linear", "cooldown"] | None = None
-    """linear: decay the learning rate to 0 over --total-frames; cooldown: constant, then
-    linearly to 0 over the last --lr-cooldown of the run; constant (default: per env, below:
-    linear on CartPole-v1, cooldown on cartpole-swingup, constant elsewhere)."""
     epsilon: float = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
     beta: float = 1.0
@@ -152,50 +120,31 @@ class Options(
     normalize_advantage: bool = True
     """Standardise the advantages of each batch (mean 0, std 1)."""
     reward_scale: float = 0.1
-    """Multiply rewards by this before GAE, so the critic fits values of 5-10 rather than
-    50-100 (cartpole-balance: 10 of 10 seeds reached 950 with 0.1 or 1, at a median 260k
-    frames with 0.1 and 281k with 1; CartPole-v1: 10 of 10 reached 475 within 7 s with 0.1,
-    5 of 10 with 1: docs/experiments.md); logged returns are unscaled."""
+    """Multiply rewards by this before GAE, so the critic fits values of order 10 rather than
+    100; logged returns are unscaled."""
     discrete_actions: int | None = None
-    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5;
-    on cartpole-balance 3 of 3 seeds reached 950 with 5 levels, 1 of 3 with 3); 0: the
-    continuous force."""
+    """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (PPO's default: 5 on
+    every task); 0: the continuous force."""
+
+    def check(self) -> None:
+        super().check()
+        check_positive(self, "num_envs", "steps_per_env", "epochs", "minibatch_size")
+        batch = self.num_envs * self.steps_per_env
+        if batch % self.minibatch_size:
+            raise OptionError(
+                f"--minibatch-size {self.minibatch_size} must divide the batch of --num-envs * "
+                f"--steps-per-env = {batch} frames"
+            )
+        check_range("lmbda", self.lmbda, low=0.0, high=1.0)
+        check_range("epsilon", self.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
+        check_range("target_kl", self.target_kl, low=0.0, low_open=True)
+        check_range("beta", self.beta, low=0.0)
 
 
 PROXIMAL = "proximal_log_prob"
 """The batch entry of the policy's log-probabilities at the start of an update, which the
 clipped surrogate clips around when the batch was collected half an update before
 (``--collector-backend pipelined``)."""
-
-
-def check(cfg: Options) -> None:
-    check_backend(cfg, pipelined=True)
-    check_env_options(cfg)
-    check_positive(cfg, "num_envs", "steps_per_env", "epochs", "minibatch_size")
-    batch = cfg.num_envs * cfg.steps_per_env
-    if batch % cfg.minibatch_size:
-        raise OptionError(
-            f"--minibatch-size {cfg.minibatch_size} must divide the batch of --num-envs * "
-            f"--steps-per-env = {batch} frames"
-        )
-    check_actor_critic(cfg)
-    check_range("lmbda", cfg.lmbda, low=0.0, high=1.0)
-    check_range("epsilon", cfg.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
-    check_range("target_kl", cfg.target_kl, low=0.0, low_open=True)
-    check_range("beta", cfg.beta, low=0.0)
-    check_literals(cfg, ("lr_schedule",))
-    check_cooldown(cfg)
-    check_intrinsic(cfg)
-
-
-def lr_schedule(cfg: Options) -> str:
-    """``--lr-schedule``, or the env's default (``ENV_DEFAULTS``) where it was left unset."""
-    return with_env_defaults(cfg, ENV_DEFAULTS).lr_schedule or "constant"
-
-
-def scheduled_lr(cfg: Options, fraction: float) -> float:
-    """The learning rate with ``fraction`` of the run's frames done."""
-    return learning_rate(lr_schedule(cfg), cfg.lr, fraction, cfg.lr_cooldown)
 
 
 def make_model(env: EnvBase, cfg: Options) -> nn.ModuleDict:
@@ -233,14 +182,13 @@ def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train PPO; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
-    check(cfg)
-    prepare(cfg)
+    cfg = setup(cfg, ENV_DEFAULTS)
     env, eval_env = make_envs(cfg, cfg.num_envs)
     model = make_model(env, cfg)
     actor, critic = model["actor"], model["critic"]
     trained = [p for p in model.parameters() if p.requires_grad]
-    optimizer = make_optimizer(trained, "adam", lr=cfg.lr, eps=1e-8, fused=True)
+    optimizer = make_optimizer(trained, "adam", lr=cfg.lr, eps=cfg.eps, fused=True)
+    lr = LearningRate.of(cfg)
     advantage = gae(gamma=cfg.gamma, lmbda=cfg.lmbda, critic=critic)
     intrinsic_advantage = None
     if cfg.intrinsic == "rnd":
@@ -250,7 +198,7 @@ def main(cfg: Options) -> dict[str, Any]:
     loss = make_loss(model, cfg)
     pipelined = cfg.collector_backend == "pipelined"
     trainer = Trainer(
-        RECIPE,
+        "ppo",
         cfg,
         state={"model": model, "optimizer": optimizer, "loss": loss},
         eval_policy=fast_policy(actor),
@@ -258,35 +206,26 @@ def main(cfg: Options) -> dict[str, Any]:
         background_eval=pipelined,
     )
     frames_per_batch = cfg.num_envs * cfg.steps_per_env
-    if trainer.remaining:
-        collector = make_collector(
-            cfg,
-            env,
-            fast_policy(actor),
-            frames_per_batch=frames_per_batch,
-            total_frames=whole_batches(trainer.remaining, frames_per_batch),
-        )
-        try:
-            with trainer:
-                for batch in trainer.timed(env_batches(collector), "collect"):
-                    fraction = trainer.frames / trainer.total_frames
-                    set_lr(optimizer, scheduled_lr(cfg, fraction))
-                    with trainer.time("update"):
-                        stats = update(
-                            batch,
-                            advantage,
-                            loss,
-                            model,
-                            optimizer,
-                            cfg,
-                            intrinsic_advantage,
-                            halfway=collector.update_policy_weights_ if pipelined else None,
-                        )
-                    stats["train/lr"] = optimizer.param_groups[0]["lr"]
-                    trainer.step(batch, stats, updates=steps(cfg))
-        finally:
-            collector.shutdown()
-    return trainer.finish(lr_schedule=lr_schedule(cfg))
+    collector = functools.partial(
+        make_collector, cfg, env, fast_policy(actor), frames_per_batch=frames_per_batch
+    )
+    with trainer:
+        for batch in trainer.batches(collector, frames_per_batch):
+            set_lr(optimizer, lr(trainer.frames))
+            with trainer.time("update"):
+                stats = update(
+                    batch,
+                    advantage,
+                    loss,
+                    model,
+                    optimizer,
+                    cfg,
+                    intrinsic_advantage,
+                    halfway=trainer.collector.update_policy_weights_ if pipelined else None,
+                )
+            stats["train/lr"] = optimizer.param_groups[0]["lr"]
+            trainer.step(batch, stats, updates=steps(cfg))
+    return trainer.finish(lr_schedule=cfg.lr_schedule)
 
 
 def steps(cfg: Options) -> int:
@@ -337,4 +276,4 @@ def update(
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")
+    cli(main, Options, ENV_DEFAULTS, __doc__)

@@ -26,24 +26,13 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from rlpipe import losses
-from rlpipe.config import (
-    EnvDefaults,
-    EnvOptions,
-    LearnerOptions,
-    check_env_options,
-    check_learner,
-    env_defaults_help,
-    episode_limit,
-    make_envs,
-    with_env_defaults,
-)
+from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, episode_limit, make_envs
 from rlpipe.estimators import MonteCarloEstimator
+from rlpipe.harness import cli, setup
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
-from rlpipe.options import check_positive, check_range, cli
-from rlpipe.trainer import Trainer, prepare
-
-RECIPE = "reinforce"
+from rlpipe.options import check_positive, check_range
+from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
     "CartPole-v1": {"total_frames": 500_000},
@@ -71,12 +60,10 @@ class Options(EnvOptions, LearnerOptions):
     """Divide each batch's advantages by their standard deviation (a step size, not a
     baseline: the mean is left in)."""
 
-
-def check(cfg: Options) -> None:
-    check_env_options(cfg)
-    check_positive(cfg, "num_envs")
-    check_learner(cfg)
-    check_range("value_coef", cfg.value_coef, low=0.0)
+    def check(self) -> None:
+        super().check()
+        check_positive(self, "num_envs")
+        check_range("value_coef", self.value_coef, low=0.0)
 
 
 def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
@@ -87,9 +74,7 @@ def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Train REINFORCE; return the summary (also written to summary.json in the run directory)."""
-    cfg = with_env_defaults(cfg, ENV_DEFAULTS)
-    check(cfg)
-    prepare(cfg)
+    cfg = setup(cfg, ENV_DEFAULTS)
     env, eval_env = make_envs(cfg, cfg.num_envs)
     actor = make_policy(env, hidden=cfg.hidden)
     modules = {"actor": actor}
@@ -102,9 +87,11 @@ def main(cfg: Options) -> dict[str, Any]:
         estimator = MonteCarloEstimator(gamma=cfg.gamma, baseline=cfg.baseline, mask_key="valid")
         loss = losses.reinforce(actor)
     model = nn.ModuleDict(modules).to(cfg.device)
-    optimizer = make_optimizer(model.parameters(), "adam", lr=cfg.lr, eps=1e-8)
+    optimizer = make_optimizer(model.parameters(), "adam", lr=cfg.lr, eps=cfg.eps)
     state = {"model": model, "optimizer": optimizer}
-    trainer = Trainer(RECIPE, cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env)
+    trainer = Trainer(
+        "reinforce", cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env
+    )
     with trainer:
         while trainer.remaining:
             with trainer.time("collect"), torch.no_grad():
@@ -131,4 +118,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=f"{__doc__}\n{env_defaults_help(ENV_DEFAULTS)}")
+    cli(main, Options, ENV_DEFAULTS, __doc__)

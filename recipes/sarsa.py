@@ -26,7 +26,7 @@ from tensordict.nn import TensorDictSequential
 
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions
-from rlpipe.options import cli
+from rlpipe.harness import cli
 from rlpipe.tabular_control import tabular_control, tabular_update
 
 RECIPE = "sarsa"
@@ -66,4 +66,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, doc=__doc__)

@@ -35,14 +35,15 @@ from torch import nn
 from torchrl.modules import ValueOperator
 
 from rlpipe import losses
-from rlpipe.config import MazeOptions, check_maze_options, make_run_env
+from rlpipe.config import MazeOptions, make_run_env
 from rlpipe.estimators import MonteCarloEstimator, td0
+from rlpipe.harness import cli, setup
 from rlpipe.models import observation_size
 from rlpipe.optim import set_lr
-from rlpipe.options import check_positive, check_range, cli
+from rlpipe.options import check_positive, check_range
 from rlpipe.schedules import linear
 from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
-from rlpipe.trainer import Trainer, prepare
+from rlpipe.trainer import Trainer
 
 RECIPE = "td_evaluation"
 
@@ -73,15 +74,14 @@ class Options(MazeOptions):
     alpha_end: float = 0.005
     """Step size at the end of the run, in (0, 1] (--alpha-schedule linear)."""
 
-
-def check(cfg: Options) -> None:
-    check_maze_options(cfg, RECIPE)
-    check_positive(cfg, "num_envs", "max_steps")
-    for name in ("mc_power", "td_power"):
-        check_range(name, getattr(cfg, name), low=0.5, high=1.0, low_open=True)
-    check_range("epsilon", cfg.epsilon, low=0.0, high=1.0)
-    for name in ("alpha", "alpha_end"):
-        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
+    def check(self) -> None:
+        super().check()
+        check_positive(self, "num_envs", "max_steps")
+        for name in ("mc_power", "td_power"):
+            check_range(name, getattr(self, name), low=0.5, high=1.0, low_open=True)
+        check_range("epsilon", self.epsilon, low=0.0, high=1.0)
+        for name in ("alpha", "alpha_end"):
+            check_range(name, getattr(self, name), low=0.0, high=1.0, low_open=True)
 
 
 class TablePolicy(nn.Module):
@@ -136,8 +136,7 @@ def values(table: ValueOperator) -> torch.Tensor:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Evaluate the fixed policy by MC and TD(0); return the summary (also in summary.json)."""
-    check(cfg)
-    prepare(cfg)
+    cfg = setup(cfg)
     env = make_run_env(cfg, "train", cfg.num_envs, max_steps=cfg.max_steps)
     model = env.base_env.model
     pi = fixed_policy(cfg, model)
@@ -220,4 +219,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, doc=__doc__)

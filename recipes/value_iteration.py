@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 from envs.maze import ACTIONS, ARROWS, MazeModel
-from rlpipe.options import OptionError, check_range, cli
+from rlpipe.harness import cli
+from rlpipe.options import OptionError, check_range
 from rlpipe.tabular import bellman_optimality_residual, policy_iteration, value_iteration
 from rlpipe.video import write_video
 
@@ -121,4 +122,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, description=__doc__)
+    cli(main, Options, doc=__doc__)

@@ -2,10 +2,10 @@
 
 ``CommonOptions`` (budget, seed, device, logging, evaluation, checkpoints), ``EnvOptions`` (the
 env's backend, discrete force levels, action repeat), ``MazeOptions`` and
-``TabularControlOptions`` for the tabular recipes; ``check_*`` refuse a bad value before any
-work, naming the option; ``make_run_env`` (seeded by ``env_seed``'s one table), ``make_envs``
-and ``make_eval_env`` turn options into TorchRL envs; ``env_spec`` is what a run writes to
-``env.json``.
+``TabularControlOptions`` for the tabular recipes, each with a ``check()`` that refuses a bad
+value before any work, naming the option; ``make_run_env`` (seeded by ``env_seed``'s one
+table), ``make_envs`` and ``make_eval_env`` turn options into TorchRL envs; ``env_spec`` is
+what a run writes to ``env.json``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from torchrl.envs import EnvBase
 
 import envs
 from envs.gl import RenderingUnavailable, require_backend
-from rlpipe.options import OptionError, check_literals, check_positive, check_range, flag
+from rlpipe.options import Checked, OptionError, check_positive, check_range
 
 C = TypeVar("C", bound="CommonOptions")
 
@@ -39,7 +39,7 @@ GOALS: dict[str, float] = {
 
 
 @dataclass
-class CommonOptions:
+class CommonOptions(Checked):
     env: str = "cartpole-balance"
     """Environment id: maze, cartpole-balance, cartpole-balance_sparse, cartpole-swingup,
     cartpole-swingup_sparse or CartPole-v1."""
@@ -79,15 +79,53 @@ class CommonOptions:
     evaluation at or after each multiple, and at the end) into videos/eval-<frames>.gif in the
     run directory (default: no videos; a finished run plays with python -m rlpipe.play)."""
 
+    def check(self) -> None:
+        if self.env not in envs.ENV_IDS:
+            raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {self.env!r}")
+        check_positive(
+            self,
+            "total_frames",
+            "eval_every",
+            "eval_episodes",
+            "final_eval_episodes",
+            "checkpoint_every",
+            "log_every",
+            "threads",
+        )
+        if self.video_every is not None:
+            check_positive(self, "video_every")
+            try:
+                if self.env.startswith("cartpole-"):
+                    require_backend()
+            except RenderingUnavailable as error:
+                raise OptionError(f"--video-every: {error}") from None
+        try:
+            device = torch.device(self.device)
+        except RuntimeError:
+            raise OptionError(
+                f"--device must be cpu, cuda or cuda:N, got {self.device!r}"
+            ) from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise OptionError(f"--device {self.device}: CUDA is not available on this machine")
+        if self.resume is not None and not self.resume.is_file():
+            raise OptionError(f"--resume {str(self.resume)!r}: no such file")
+        if self.logger != "csv" and importlib.util.find_spec(self.logger) is None:
+            raise OptionError(
+                f"--logger {self.logger} needs the {self.logger} package: pip install {self.logger}"
+            )
+        super().check()
+
 
 EnvDefaults = dict[str, dict[str, Any]]
-"""A recipe's per-env defaults: option values keyed by env id, or by ``"cartpole"`` for every
-cart-pole task (``{"cartpole": {"total_frames": 400_000}, "cartpole-swingup_sparse": {...}}``)."""
+"""A recipe's per-env defaults: option values keyed by env id, by ``"cartpole"`` for every
+cart-pole task, or by ``"*"`` for every env (``{"*": {"total_frames": 400_000},
+"cartpole-swingup_sparse": {...}}``)."""
 
 
 def with_env_defaults(cfg: C, defaults: EnvDefaults) -> C:
     """``cfg`` with every option left at None that ``defaults`` names for ``--env`` set: the
-    env id's entry, then its family's (``"cartpole"``), the id's winning. The one way a recipe
+    env id's entry, then its family's (``"cartpole"``), then every env's (``"*"``), the most
+    specific winning. The one way a recipe
     gives an option a per-env default; ``env_defaults_help`` lists them for ``--help``, and the
     values chosen are what ``config.json`` records. An entry may only name options whose
     default is None (one given on the command line, or any other, would be overridden or
@@ -101,7 +139,7 @@ def with_env_defaults(cfg: C, defaults: EnvDefaults) -> C:
                     f"{name!r} whose default is None"
                 )
     family = _family(cfg.env)
-    merged = {**defaults.get(family, {}), **defaults.get(cfg.env, {})}
+    merged = {**defaults.get("*", {}), **defaults.get(family, {}), **defaults.get(cfg.env, {})}
     unset = {name: value for name, value in merged.items() if getattr(cfg, name) is None}
     return dataclasses.replace(cfg, **unset) if unset else cfg
 
@@ -115,46 +153,16 @@ def env_defaults_help(defaults: EnvDefaults) -> str:
         )
 
     lines = [
-        f"  {'cartpole-*' if key == 'cartpole' else key}: "
+        f"  {_SHOWN_KEYS.get(key, key)}: "
         + ", ".join(f"--{name.replace('_', '-')} {shown(v)}" for name, v in entry.items())
         for key, entry in defaults.items()
     ]
-    return "Defaults per env (an env id's entry over cartpole-*'s):\n" + "\n".join(lines)
-
-
-def check_common(cfg: CommonOptions) -> None:
-    """Validate the common options before any work; each error names its option."""
-    if cfg.env not in envs.ENV_IDS:
-        raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {cfg.env!r}")
-    check_positive(
-        cfg,
-        "total_frames",
-        "eval_every",
-        "eval_episodes",
-        "final_eval_episodes",
-        "checkpoint_every",
-        "log_every",
-        "threads",
+    return "Defaults per env (an env id's entry over cartpole-*'s, both over every env's):\n" + (
+        "\n".join(lines)
     )
-    if cfg.video_every is not None:
-        check_positive(cfg, "video_every")
-        try:
-            if cfg.env.startswith("cartpole-"):
-                require_backend()
-        except RenderingUnavailable as error:
-            raise OptionError(f"--video-every: {error}") from None
-    try:
-        device = torch.device(cfg.device)
-    except RuntimeError:
-        raise OptionError(f"--device must be cpu, cuda or cuda:N, got {cfg.device!r}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise OptionError(f"--device {cfg.device}: CUDA is not available on this machine")
-    if cfg.resume is not None and not cfg.resume.is_file():
-        raise OptionError(f"--resume {str(cfg.resume)!r}: no such file")
-    if cfg.logger != "csv" and importlib.util.find_spec(cfg.logger) is None:
-        raise OptionError(
-            f"--logger {cfg.logger} needs the {cfg.logger} package: pip install {cfg.logger}"
-        )
+
+
+_SHOWN_KEYS = {"cartpole": "cartpole-*", "*": "every env"}
 
 
 @dataclass
@@ -174,45 +182,46 @@ class EnvOptions(CommonOptions):
     cartpole-swingup_sparse and in ppo.py on cartpole-swingup and swingup_sparse, 1
     elsewhere)."""
 
+    def check(self) -> None:
+        super().check()
+        family = _family(self.env)
+        if self.backend is not None:
+            accepted = _BACKENDS.get(family)
+            if accepted is None:
+                raise OptionError(
+                    f"--backend applies to the cartpole-* envs and CartPole-v1, not {self.env!r}"
+                )
+            if self.backend not in accepted:
+                raise OptionError(
+                    f"--backend for {self.env} must be one of {', '.join(accepted)}, "
+                    f"got {self.backend!r}"
+                )
+        if self.discrete_actions is not None:
+            if family != "cartpole":
+                raise OptionError(
+                    f"--discrete-actions applies to the cartpole-* envs only, not {self.env!r}"
+                )
+            if self.discrete_actions == 1 or self.discrete_actions < 0:
+                raise OptionError(
+                    f"--discrete-actions must be 0 or >= 2, got {self.discrete_actions}"
+                )
+        if self.action_repeat is not None:
+            if family != "cartpole":
+                raise OptionError(
+                    f"--action-repeat applies to the cartpole-* envs only, not {self.env!r}"
+                )
+            if self.action_repeat < 1 or envs.CONTROL_STEPS % self.action_repeat:
+                raise OptionError(
+                    f"--action-repeat must divide the cart-pole's {envs.CONTROL_STEPS}-step "
+                    f"episode (1, 2, 4, 5, 8, 10...), got {self.action_repeat}"
+                )
+
 
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
 
 
 def _family(env_id: str) -> str:
     return "cartpole" if env_id.startswith("cartpole-") else env_id
-
-
-def check_env_options(cfg: EnvOptions) -> None:
-    """``check_common`` plus ``--backend`` and ``--discrete-actions`` against the chosen env."""
-    check_common(cfg)
-    family = _family(cfg.env)
-    if cfg.backend is not None:
-        accepted = _BACKENDS.get(family)
-        if accepted is None:
-            raise OptionError(
-                f"--backend applies to the cartpole-* envs and CartPole-v1, not {cfg.env!r}"
-            )
-        if cfg.backend not in accepted:
-            raise OptionError(
-                f"--backend for {cfg.env} must be one of {', '.join(accepted)}, got {cfg.backend!r}"
-            )
-    if cfg.discrete_actions is not None:
-        if family != "cartpole":
-            raise OptionError(
-                f"--discrete-actions applies to the cartpole-* envs only, not {cfg.env!r}"
-            )
-        if cfg.discrete_actions == 1 or cfg.discrete_actions < 0:
-            raise OptionError(f"--discrete-actions must be 0 or >= 2, got {cfg.discrete_actions}")
-    if cfg.action_repeat is not None:
-        if family != "cartpole":
-            raise OptionError(
-                f"--action-repeat applies to the cartpole-* envs only, not {cfg.env!r}"
-            )
-        if cfg.action_repeat < 1 or envs.CONTROL_STEPS % cfg.action_repeat:
-            raise OptionError(
-                f"--action-repeat must divide the cart-pole's {envs.CONTROL_STEPS}-step "
-                f"episode (1, 2, 4, 5, 8, 10...), got {cfg.action_repeat}"
-            )
 
 
 def action_repeat(cfg: EnvOptions) -> int:
@@ -253,39 +262,48 @@ def whole_batches(frames: int, batch: int) -> int:
 
 
 @dataclass
-class LearnerOptions:
+class LearnerOptions(Checked):
     """The options of every recipe that trains a network: discount, learning rate, layers."""
 
     gamma: float = 0.99
     """Discount factor in [0, 1]."""
     lr: float = 1e-3
     """Learning rate."""
+    eps: float | None = None
+    """The optimizer's epsilon, added to the root mean square it divides by (default: 1e-5 for
+    rmsprop, as in A3C; 1e-8, torch's, for adam)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of the networks."""
 
-
-def check_learner(cfg: LearnerOptions) -> None:
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
-    check_range("lr", cfg.lr, low=0.0, low_open=True)
-    if not cfg.hidden or min(cfg.hidden) < 1:
-        raise OptionError(f"--hidden must be positive layer sizes, got {cfg.hidden}")
+    def check(self) -> None:
+        check_range("gamma", self.gamma, low=0.0, high=1.0)
+        check_range("lr", self.lr, low=0.0, low_open=True)
+        if self.eps is not None:
+            check_range("eps", self.eps, low=0.0, low_open=True)
+        if not self.hidden or min(self.hidden) < 1:
+            raise OptionError(f"--hidden must be positive layer sizes, got {self.hidden}")
+        super().check()
 
 
 @dataclass
-class CooldownOption:
-    """The length of the learning-rate cooldown, for recipes with ``--lr-schedule cooldown``."""
+class ScheduleOptions(Checked):
+    """The learning rate's schedule over a run (``rlpipe.schedules.LearningRate``)."""
 
+    lr_schedule: Literal["constant", "linear", "cooldown"] | None = None
+    """constant; linear: to 0 over the run (Mnih et al. 2016); cooldown: constant, then linearly
+    to 0 over the last --lr-cooldown of the run, so the final policy keeps what it reached
+    (default: the recipe's, per env, below)."""
     lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
 
-
-def check_cooldown(cfg: CooldownOption) -> None:
-    check_range("lr_cooldown", cfg.lr_cooldown, low=0.0, high=1.0, low_open=True)
+    def check(self) -> None:
+        check_range("lr_cooldown", self.lr_cooldown, low=0.0, high=1.0, low_open=True)
+        super().check()
 
 
 @dataclass
-class IntrinsicOptions:
+class IntrinsicOptions(Checked):
     """An exploration bonus added to the advantage (``rlpipe.exploration``)."""
 
     intrinsic: Literal["none", "rnd"] = "none"
@@ -298,12 +316,11 @@ class IntrinsicOptions:
     rnd_coef: float = 1.0
     """Weight of the predictor's regression in the loss."""
 
-
-def check_intrinsic(cfg: IntrinsicOptions) -> None:
-    check_literals(cfg, ("intrinsic",))
-    check_range("intrinsic_coef", cfg.intrinsic_coef, low=0.0)
-    check_range("intrinsic_gamma", cfg.intrinsic_gamma, low=0.0, high=1.0)
-    check_range("rnd_coef", cfg.rnd_coef, low=0.0)
+    def check(self) -> None:
+        check_range("intrinsic_coef", self.intrinsic_coef, low=0.0)
+        check_range("intrinsic_gamma", self.intrinsic_gamma, low=0.0, high=1.0)
+        check_range("rnd_coef", self.rnd_coef, low=0.0)
+        super().check()
 
 
 @dataclass
@@ -322,18 +339,14 @@ class ActorCriticOptions(LearnerOptions):
     init: Literal["default", "orthogonal"] = "default"
     """How the actor's and critic's weights start: default (PyTorch's) or orthogonal (gain
     sqrt(2), the policy's last layer 0.01 so it starts near uniform, the critic's 1; zero
-    biases). PPO's default: with orthogonal weights 9 of 10 seeds reached 850 on
-    cartpole-swingup and 8 held it, 10 and 10 with PyTorch's (faster on cartpole-balance, equal
-    on CartPole-v1: docs/experiments.md)."""
+    biases)."""
 
-
-def check_actor_critic(cfg: ActorCriticOptions) -> None:
-    check_learner(cfg)
-    check_literals(cfg, ("init",))
-    check_range("max_grad_norm", cfg.max_grad_norm, low=0.0, low_open=True)
-    check_range("reward_scale", cfg.reward_scale, low=0.0, low_open=True)
-    for name in ("value_coef", "entropy_coef"):
-        check_range(name, getattr(cfg, name), low=0.0)
+    def check(self) -> None:
+        check_range("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
+        check_range("reward_scale", self.reward_scale, low=0.0, low_open=True)
+        for name in ("value_coef", "entropy_coef"):
+            check_range(name, getattr(self, name), low=0.0)
+        super().check()
 
 
 @dataclass
@@ -342,25 +355,21 @@ class MazeOptions(CommonOptions):
     """Environment id: only maze (tabular methods need a finite state space)."""
     slip: float = 0.0
     """Probability of slipping to a perpendicular cell, in [0, 1]."""
-    start: str = "nonterminal"
+    start: Literal["nonterminal", "uniform", "layout"] = "nonterminal"
     """Where episodes start: nonterminal (any non-terminal cell, so every cell gets visited),
     uniform (any cell) or layout (the S cells)."""
     gamma: float = 0.9
     """Discount factor in [0, 1] (the exact solution uses the same)."""
 
-
-def check_maze_options(cfg: MazeOptions, recipe: str) -> None:
-    check_common(cfg)
-    if cfg.env != "maze":
-        raise OptionError(
-            f"--env {cfg.env}: tabular {recipe} needs the maze's finite state space; use --env maze"
-        )
-    if cfg.start not in ("nonterminal", "uniform", "layout"):
-        raise OptionError(f"--start must be one of nonterminal, uniform, layout, got {cfg.start!r}")
-    for name in ("slip", "gamma"):
-        value = getattr(cfg, name)
-        if not isinstance(value, int | float) or not 0.0 <= value <= 1.0:
-            raise OptionError(f"{flag(name)} must be in [0, 1], got {value!r}")
+    def check(self) -> None:
+        super().check()
+        if self.env != "maze":
+            raise OptionError(
+                f"--env {self.env}: tabular methods need the maze's finite state space; use "
+                "--env maze"
+            )
+        for name in ("slip", "gamma"):
+            check_range(name, getattr(self, name), low=0.0, high=1.0)
 
 
 @dataclass
@@ -382,14 +391,13 @@ class TabularControlOptions(MazeOptions):
     eps_frames: int = 100_000
     """Frames over which epsilon decays linearly."""
 
-
-def check_tabular_control(cfg: TabularControlOptions, recipe: str) -> None:
-    check_maze_options(cfg, recipe)
-    check_positive(cfg, "num_envs", "eps_frames")
-    for name in ("alpha", "alpha_end"):
-        check_range(name, getattr(cfg, name), low=0.0, high=1.0, low_open=True)
-    for name in ("eps_start", "eps_end"):
-        check_range(name, getattr(cfg, name), low=0.0, high=1.0)
+    def check(self) -> None:
+        super().check()
+        check_positive(self, "num_envs", "eps_frames")
+        for name in ("alpha", "alpha_end"):
+            check_range(name, getattr(self, name), low=0.0, high=1.0, low_open=True)
+        for name in ("eps_start", "eps_end"):
+            check_range(name, getattr(self, name), low=0.0, high=1.0)
 
 
 EnvRole = Literal["train", "eval", "worker"]

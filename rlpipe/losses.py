@@ -23,8 +23,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import inspect
-from collections.abc import Iterator, Sequence
-from typing import Protocol
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
@@ -33,10 +32,8 @@ from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBas
 from torch import nn
 from torchrl.modules import QValueActor
 
-from rlpipe.estimators import scale_rewards
 from rlpipe.exploration import RND
 from rlpipe.models import categorical_network, tensor_network
-from rlpipe.optim import clip_grad_norm
 
 
 def total(out: TensorDictBase) -> torch.Tensor:
@@ -45,33 +42,6 @@ def total(out: TensorDictBase) -> torch.Tensor:
     if not losses:
         raise ValueError(f"no loss_* entry in {list(out.keys())}")
     return torch.stack(losses).sum()
-
-
-class GradientOptions(Protocol):
-    """What ``actor_critic_gradients`` reads of a recipe's options."""
-
-    reward_scale: float
-    max_grad_norm: float
-
-
-def actor_critic_gradients(
-    parameters: Sequence[torch.Tensor],
-    batch: TensorDictBase,
-    estimator: TensorDictModuleBase,
-    loss: LossSum,
-    cfg: GradientOptions,
-) -> tuple[TensorDict, torch.Tensor]:
-    """A2C's and A3C's update up to the optimizer step: the ``estimator``'s targets on
-    ``batch`` with its rewards times ``cfg.reward_scale`` (in place), ``loss`` on it, and the
-    gradients of the total in ``parameters`` (the model's, as a list: earlier gradients
-    dropped), clipped to ``cfg.max_grad_norm``. Returns the loss output and the gradients'
-    norm before clipping."""
-    estimator(scale_rewards(batch, cfg.reward_scale))
-    out = loss(batch)
-    for parameter in parameters:
-        parameter.grad = None
-    total(out).backward()
-    return out, clip_grad_norm(parameters, cfg.max_grad_norm)
 
 
 def metrics(out: TensorDictBase) -> dict[str, float]:

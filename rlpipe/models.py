@@ -23,7 +23,6 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, exploration_type
 from torchrl.modules import (
     MLP,
-    ActorValueOperator,
     IndependentNormal,
     ProbabilisticActor,
     QValueActor,
@@ -262,28 +261,6 @@ def make_critic(
     ``orthogonal_init`` with a last layer of gain 1."""
     net = _initialised(mlp(observation_size(env), 1, hidden), init, 1.0)
     return ValueOperator(net, in_keys=["observation"])
-
-
-def make_actor_critic(
-    env: EnvBase, *, hidden: Hidden = (64, 64), continuous: str = "tanh_normal"
-) -> ActorValueOperator:
-    """Policy and critic heads on one shared trunk (``hidden``), as in the A3C paper.
-
-    ``.get_policy_operator()`` and ``.get_value_operator()`` give the two halves.
-    """
-    if not hidden:
-        raise ValueError("a shared trunk needs at least one hidden layer")
-    width = hidden[-1]
-    trunk = TensorDictModule(
-        nn.Sequential(mlp(observation_size(env), width, hidden[:-1]), nn.Tanh()),
-        in_keys=["observation"],
-        out_keys=["hidden"],
-    )
-    spec = env.action_spec_unbatched
-    out = int(spec.n) if isinstance(spec, Categorical) else 2 * int(spec.shape[-1])
-    policy = _policy_head(env, nn.Linear(width, out), "hidden", continuous)
-    value = ValueOperator(nn.Linear(width, 1), in_keys=["hidden"])
-    return ActorValueOperator(trunk, policy, value)
 
 
 class DuelingHead(nn.Module):

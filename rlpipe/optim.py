@@ -41,20 +41,22 @@ def make_optimizer(
     kind: str,
     *,
     lr: float,
-    eps: float = 1e-5,
+    eps: float | None = None,
     shared: SharedOptimizerState | None = None,
     fused: bool = False,
 ) -> torch.optim.Optimizer:
     """RMSProp with A3C's smoothing (alpha 0.99), or Adam; both with ``eps`` added to the root
-    mean square they divide by (torch's Adam default is 1e-8). Both are torch's multi-tensor
-    implementation (``foreach=True``): the same values as its per-parameter loop, to the bit,
-    in 0.6-0.7x its time on these small networks, where the CPU default is the loop. ``fused``
-    (Adam on its own state): torch's fused kernel, 0.4x the multi-tensor step's time on PPO's
-    networks (0.13 against 0.35 ms), the same values to float32's rounding (2.4e-7 apart after
-    100 steps), which sends a seed's run elsewhere: PPO, whose defaults were counted with it,
-    takes it. With ``shared``, the optimizer's state is those tensors, which it updates in
-    place, so hogwild workers step one state in shared memory (``tests/test_optim.py``)."""
+    mean square they divide by (default: 1e-5 for RMSProp, A3C's; 1e-8 for Adam, torch's).
+    Both are torch's multi-tensor implementation (``foreach=True``), the same values as its
+    per-parameter loop to the bit and faster on small networks, where the CPU default is the
+    loop. ``fused`` (Adam on its own
+    state): torch's fused kernel, faster still, equal to float32's rounding only (so a seed's
+    run goes elsewhere); PPO, whose defaults were counted with it, takes it. With ``shared``,
+    the optimizer's state is those tensors, which it updates in place, so hogwild workers step
+    one state in shared memory (``tests/test_optim.py``)."""
     params = list(params)
+    if eps is None:
+        eps = 1e-5 if kind == "rmsprop" else 1e-8
     optimizer: torch.optim.Optimizer
     if kind == "rmsprop":
         optimizer = torch.optim.RMSprop(params, lr=lr, alpha=0.99, eps=eps, foreach=True)
@@ -76,9 +78,8 @@ def clip_grad_norm(parameters: Iterable[torch.Tensor], max_norm: float) -> torch
     """``torch.nn.utils.clip_grad_norm_(parameters, max_norm)``: the gradients scaled by
     ``min(1, max_norm / (norm + 1e-6))`` in place, the norm (before clipping) returned. Where
     every gradient is on one device with one dtype, the same four foreach operations that
-    torch runs, without its per-call grouping and checks (56 against 100 us on A3C's networks
-    on this project's CPUs; the same values to the bit, ``tests/test_optim.py``); otherwise
-    torch's own function."""
+    torch runs, without its per-call grouping and checks (the same values to the bit,
+    ``tests/test_optim.py``; the cost in ``benchmarks/update.py``); otherwise torch's own."""
     parameters = list(parameters)
     grads = [p.grad for p in parameters if p.grad is not None]
     kinds = {(g.device, g.dtype, g.layout) for g in grads}

@@ -7,6 +7,7 @@ the option (as spelled on the command line), the bad value and what would be acc
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import signal
@@ -67,18 +68,40 @@ def check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> None:
 
 def check_literals(cfg: Any, names: tuple[str, ...]) -> None:
     """``check_choice`` for each option in ``names``, against the values its ``Literal[...]``
-    annotation in ``cfg``'s dataclass admits (tyro enforces them only on the command line)."""
+    annotation (optionally ``| None``, then None is accepted too) in ``cfg``'s dataclass admits."""
     hints = typing.get_type_hints(type(cfg))
     for name in names:
-        hint, optional = hints[name], False
-        members = typing.get_args(hint)
-        if typing.get_origin(hint) is not Literal and type(None) in members:
-            (hint,) = [member for member in members if member is not type(None)]
-            optional = True
-        if typing.get_origin(hint) is not Literal:
+        values = _literal_values(hints[name])
+        if values is None:
             raise TypeError(f"option {name!r} is not annotated with a Literal")
-        if not (optional and getattr(cfg, name) is None):
-            check_choice(name, getattr(cfg, name), typing.get_args(hint))
+        if getattr(cfg, name) is not None or type(None) not in typing.get_args(hints[name]):
+            check_choice(name, getattr(cfg, name), values)
+
+
+class Checked:
+    """A dataclass of options that validates itself: ``check()`` refuses a bad value before any
+    work, naming the option. Every option annotated with a ``Literal`` is checked against its
+    values (tyro enforces them only on the command line); each options class adds its own
+    checks in a ``check`` that calls ``super().check()``."""
+
+    def check(self) -> None:
+        hints = typing.get_type_hints(type(self))
+        literal = tuple(
+            field.name
+            for field in dataclasses.fields(self)  # type: ignore[arg-type]
+            if _literal_values(hints[field.name]) is not None
+        )
+        check_literals(self, literal)
+
+
+def _literal_values(hint: Any) -> tuple[Any, ...] | None:
+    """The values of ``Literal[...]`` or ``Literal[...] | None``; None for any other hint."""
+    if typing.get_origin(hint) is Literal:
+        return typing.get_args(hint)
+    members = [m for m in typing.get_args(hint) if m is not type(None)]
+    if len(members) == 1 and typing.get_origin(members[0]) is Literal:
+        return typing.get_args(members[0])
+    return None
 
 
 def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:

@@ -61,7 +61,7 @@ def alive(pid: int) -> bool:
 
 def worker_pids(pid: int) -> list[int]:
     """The multiprocessing workers of process ``pid``: its spawned children, or the children of
-    its forkserver (``rlpipe.workerserver.worker_context``)."""
+    its forkserver (``rlpipe.forkserver.worker_context``)."""
     found = []
     for child in child_pids(pid):
         try:

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+from typing import Any
+
 
 def linear(start: float, end: float, fraction: float) -> float:
     """``start`` moved linearly to ``end`` as ``fraction`` goes from 0 to 1 (clamped)."""
@@ -30,3 +34,37 @@ def learning_rate(schedule: str, lr: float, fraction: float, cooldown_length: fl
     if schedule == "constant":
         return lr
     raise ValueError(f"schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
+
+
+@dataclass(frozen=True)
+class LearningRate:
+    """A run's learning rate: ``lr`` on ``schedule`` (``learning_rate``) over ``total_frames``,
+    times ``at_goal`` once an evaluation has returned ``drop_at`` (None: never). Called with the
+    frames so far and the best evaluation return so far."""
+
+    lr: float
+    total_frames: int
+    schedule: str = "constant"
+    cooldown: float = 0.25
+    drop_at: float | None = None
+    at_goal: float = 1.0
+
+    @classmethod
+    def of(cls, cfg: Any) -> LearningRate:
+        """The schedule a recipe's options describe: ``--lr``, ``--total-frames``,
+        ``--lr-schedule`` and ``--lr-cooldown``, ``--lr-drop-at`` and ``--lr-at-goal`` where
+        the recipe has them."""
+        return cls(
+            lr=cfg.lr,
+            total_frames=cfg.total_frames,
+            schedule=getattr(cfg, "lr_schedule", None) or "constant",
+            cooldown=getattr(cfg, "lr_cooldown", 0.25),
+            drop_at=getattr(cfg, "lr_drop_at", None),
+            at_goal=getattr(cfg, "lr_at_goal", 1.0),
+        )
+
+    def __call__(self, frames: int, best_return: float = -math.inf) -> float:
+        lr = learning_rate(self.schedule, self.lr, frames / self.total_frames, self.cooldown)
+        if self.drop_at is not None and best_return >= self.drop_at:
+            return lr * self.at_goal
+        return lr

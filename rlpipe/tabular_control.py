@@ -13,17 +13,13 @@ from torchrl.envs import EnvBase
 from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
-from rlpipe.config import (
-    TabularControlOptions,
-    check_tabular_control,
-    make_eval_env,
-    make_run_env,
-)
+from rlpipe.config import TabularControlOptions, make_eval_env, make_run_env
+from rlpipe.harness import setup as setup_run
 from rlpipe.models import make_q_table
 from rlpipe.optim import set_lr
 from rlpipe.schedules import linear
 from rlpipe.tabular import TabularSolution, compare_q, pair_weights, q_table, value_iteration
-from rlpipe.trainer import Trainer, prepare
+from rlpipe.trainer import Trainer
 
 
 @dataclass
@@ -52,8 +48,7 @@ class TabularControl:
 def tabular_control(cfg: TabularControlOptions, recipe: str) -> TabularControl:
     """Check ``cfg`` (an ``OptionError`` naming a bad value), seed every RNG and build what
     ``recipe``'s run starts from."""
-    check_tabular_control(cfg, recipe)
-    prepare(cfg)
+    cfg = setup_run(cfg)
     env = make_run_env(cfg, "train", cfg.num_envs)
     model = env.base_env.model
     qnet = make_q_table(env)

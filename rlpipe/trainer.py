@@ -1,6 +1,5 @@
 """``Trainer``: everything around a recipe's training loop but the algorithm itself (resume,
-evaluation, ``best.pt``, checkpoints, logs, clean stops, the final evaluation and summary), and
-``evaluate``, the deterministic policy's mean return on a batch of envs."""
+evaluation, ``best.pt``, checkpoints, logs, clean stops, the final evaluation and summary)."""
 
 from __future__ import annotations
 
@@ -9,8 +8,6 @@ import copy
 import functools
 import json
 import math
-import multiprocessing.connection
-import os
 import signal
 import sys
 import time
@@ -22,10 +19,9 @@ from types import TracebackType
 from typing import Any, Protocol, TypeVar
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 import envs
 from rlpipe.checkpoint import (
@@ -33,164 +29,23 @@ from rlpipe.checkpoint import (
     parameter_shapes,
     rng_state,
     save_checkpoint,
-    seed_everything,
     set_rng_state,
 )
-from rlpipe.collectors import (
-    RolloutCollector,
-    WorkerDied,
-    finished_returns,
-    receive,
-    reporting_errors,
-    shared_weights,
-    start_worker,
-    stop_worker,
-    tensor_env,
+from rlpipe.collectors import env_batches, finished_returns
+from rlpipe.config import (
+    GOALS,
+    CommonOptions,
+    env_spec,
+    episode_limit,
+    make_eval_env,
+    whole_batches,
 )
-from rlpipe.config import GOALS, CommonOptions, env_spec, episode_limit, make_eval_env
+from rlpipe.evaluation import EvalWorker, evaluate
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
-from rlpipe.workerserver import exit_with
+from rlpipe.workers import WorkerDied
 
 T = TypeVar("T")
-
-
-def prepare(cfg: CommonOptions) -> None:
-    """Set torch's thread count and seed every RNG, before anything is built."""
-    torch.set_num_threads(cfg.threads)
-    seed_everything(cfg.seed)
-
-
-def evaluate(
-    policy: TensorDictModuleBase,
-    env: EnvBase,
-    *,
-    max_steps: int,
-    episodes: int | None = None,
-    tensor_path: bool = True,
-) -> tuple[float, float]:
-    """Mean and standard deviation of the deterministic policy's episode returns.
-
-    ``env`` holds a batch of envs, and each rollout counts each env's first episode; rollouts
-    are repeated until ``episodes`` returns are in (default: one rollout, one episode per env).
-    Episodes still running after ``max_steps`` count with their return so far. Where the env
-    steps on plain tensors the returns are a ``RolloutCollector``'s ``first_returns()`` (the
-    same values as TorchRL's ``env.rollout``, several times faster, no step stored);
-    ``tensor_path=False`` takes TorchRL's rollout.
-    """
-    wanted = env.batch_size.numel() if episodes is None else episodes
-    found: list[torch.Tensor] = []
-    fast = tensor_path and tensor_env(env) is not None
-    while sum(len(e) for e in found) < wanted:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            if fast:
-                collector = RolloutCollector(
-                    env,
-                    policy,
-                    frames_per_batch=env.batch_size.numel() * max_steps,
-                    exploration_type=ExplorationType.DETERMINISTIC,
-                    device=_device_of(policy),
-                )
-                found.append(collector.first_returns().reshape(-1))
-                continue
-            rollout = env.rollout(
-                max_steps, policy, break_when_any_done=False, auto_cast_to_device=True
-            )
-        done = rollout["next", "done"].squeeze(-1)
-        returns = rollout["next", "episode_reward"].squeeze(-1)
-        first = torch.where(done.any(-1), done.float().argmax(-1), done.shape[-1] - 1)
-        found.append(returns.gather(-1, first.unsqueeze(-1)).reshape(-1).double().cpu())
-    episode = torch.cat(found)[:wanted]
-    std = episode.std(unbiased=False).item() if episode.numel() > 1 else 0.0
-    return episode.mean().item(), std
-
-
-EVAL_NICENESS = 5
-"""How much lower than the learner's an evaluation worker's scheduling priority is: on a busy
-machine it takes the cores' spare time rather than the learner's."""
-
-
-def _eval_worker(
-    learner: int,
-    make_env: Callable[[], EnvBase],
-    policy: TensorDictModuleBase,
-    weights: TensorDictBase,
-    conn: multiprocessing.connection.Connection,
-    *,
-    max_steps: int,
-    threads: int,
-) -> None:
-    """``EvalWorker``'s process: for each frame count received, ``evaluate`` the weights in
-    ``weights`` and send back ``("evaluated", (frames, mean, std))``."""
-    exit_with(learner)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the learner stops it, after its last result
-    os.nice(EVAL_NICENESS)
-    torch.set_num_threads(threads)
-    params = TensorDict.from_module(policy).data
-    with reporting_errors(conn):
-        env = make_env()
-        while True:
-            frames = conn.recv()
-            params.update_(weights)
-            conn.send(("evaluated", (frames, *evaluate(policy, env, max_steps=max_steps))))
-
-
-class EvalWorker:
-    """Evaluations in a process of their own, on a copy of ``policy`` and envs of their own
-    (``make_env()``): ``submit(frames)`` hands it the policy's current weights, and
-    ``results()`` gives the ``(frames, mean, std)`` of the evaluations that have finished
-    since. One runs at a time: ``submit`` waits for the one before (``pending``). The process
-    runs at a lower priority (``EVAL_NICENESS``) and ends with the learner."""
-
-    def __init__(
-        self,
-        make_env: Callable[[], EnvBase],
-        policy: TensorDictModuleBase,
-        *,
-        max_steps: int,
-        threads: int = 1,
-    ) -> None:
-        self._params = TensorDict.from_module(policy)
-        self._weights = shared_weights(policy)
-        self._conn, self.process = start_worker(
-            "evaluation",
-            _eval_worker,
-            make_env,
-            copy.deepcopy(policy).cpu(),
-            self._weights,
-            max_steps=max_steps,
-            threads=threads,
-        )
-        self.pending: int | None = None
-        self._done: list[tuple[int, float, float]] = []
-
-    def submit(self, frames: int) -> None:
-        if self.pending is not None:
-            self._take()
-        self._weights.update_(self._params.data)
-        self._conn.send(frames)
-        self.pending = frames
-
-    def _take(self) -> None:
-        _, result = receive(self._conn, self.process, "evaluation worker")
-        self._done.append(result)
-        self.pending = None
-
-    def results(self, *, wait: bool = False) -> list[tuple[int, float, float]]:
-        """The evaluations finished since the last call; ``wait``: the pending one too."""
-        if self.pending is not None and (wait or self._conn.poll()):
-            self._take()
-        done, self._done = self._done, []
-        return done
-
-    def close(self, timeout: float = 10.0) -> None:
-        stop_worker(self._conn, self.process, timeout)
-
-
-def _device_of(module: TensorDictModuleBase) -> torch.device:
-    """Where ``module``'s parameters are (the CPU for a module without any)."""
-    parameter = next(iter(module.parameters()), None)
-    return torch.device("cpu") if parameter is None else parameter.device
 
 
 class NonFiniteError(RunError):
@@ -295,6 +150,7 @@ class Trainer:
         )
         self._evaluator: EvalWorker | None = None
         self._snapshots: dict[int, dict[str, Any]] = {}
+        self.collector: Any = None
 
     def record_restart(self, died: str, max_restarts: int) -> int:
         """Count the replacement of a worker that ``died`` (``train/worker_restarts``, logged
@@ -333,6 +189,7 @@ class Trainer:
         trace: TracebackType | None,
     ) -> bool:
         signal.signal(signal.SIGTERM, self._previous_sigterm)
+        self._shutdown_collector()
         if self._evaluator is not None:
             try:
                 if kind is None:
@@ -359,6 +216,29 @@ class Trainer:
             yield
         finally:
             self.timers[name] += time.perf_counter() - tick
+
+    def batches(
+        self, make_collector: Callable[..., Any], frames_per_batch: int, timer: str = "collect"
+    ) -> Iterator[TensorDictBase]:
+        """The batches, ``[envs, time]``, of the collector that ``make_collector(total_frames)``
+        builds for the frames still to collect (whole batches of ``frames_per_batch``; none once
+        the budget is spent), their collection timed as ``time/<timer>_s``. The collector is
+        ``self.collector`` meanwhile (for ``update_policy_weights_``), and is shut down however
+        the loop ends (inside ``with trainer:``)."""
+        if not self.remaining:
+            return
+        self.collector = make_collector(
+            total_frames=whole_batches(self.remaining, frames_per_batch)
+        )
+        try:
+            yield from self.timed(env_batches(self.collector), timer)
+        finally:
+            self._shutdown_collector()
+
+    def _shutdown_collector(self) -> None:
+        collector, self.collector = self.collector, None
+        if collector is not None:
+            collector.shutdown()
 
     def timed(self, items: Iterable[T], name: str) -> Iterator[T]:
         """``items``, with the time spent producing each one added to ``time/<name>_s``."""

@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlpipe import collectors, config, losses
+from rlpipe import collectors, config, losses, workers
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 from rlpipe.processes import alive, group_members, worker_pids
+from rlpipe.schedules import LearningRate
 from tests.conftest import (
     force_second_action,
     load_recipe,
@@ -156,7 +157,7 @@ def test_the_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
     estimator = a3c.NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     params = list(model.parameters())
     loss = a3c.make_loss(model, cfg)
-    out, _ = losses.actor_critic_gradients(params, batch.clone(), estimator, loss, cfg)
+    out, _ = a3c.gradients(params, batch.clone(), estimator, loss, cfg)
     ours = [p.grad.clone() for p in model.parameters()]
     reference = _a2c_loss_by_hand(model, batch, cfg)
     assert losses.total(out).item() == pytest.approx(reference.item(), rel=1e-5)
@@ -166,7 +167,7 @@ def test_the_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
     scale = min(1.0, cfg.max_grad_norm / (unclipped.norm().item() + 1e-6))
     for g, p in zip(ours, model.parameters(), strict=True):
         torch.testing.assert_close(g, p.grad * scale, rtol=1e-4, atol=1e-6)
-    losses.actor_critic_gradients(params, batch.clone(), estimator, loss, cfg)
+    a3c.gradients(params, batch.clone(), estimator, loss, cfg)
     for g, p in zip(ours, model.parameters(), strict=True):
         torch.testing.assert_close(g, p.grad)
 
@@ -174,8 +175,9 @@ def test_the_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
 def test_linear_schedule_anneals_the_learning_rate_to_zero(tmp_path):
     cfg = a3c.Options(**{**TINY, "lr": 1e-3, "total_frames": 1000, "lr_schedule": "linear"})
     for frames, expected in ((0, 1e-3), (250, 7.5e-4), (1000, 0.0), (1200, 0.0)):
-        assert a3c.scheduled_lr(cfg, frames, False) == pytest.approx(expected)
-    assert a3c.scheduled_lr(a3c.Options(**{**TINY, "lr": 1e-3}), 250, False) == 1e-3
+        assert LearningRate.of(cfg)(frames) == pytest.approx(expected)
+    constant = a3c.Options(**{**TINY, "lr": 1e-3, "lr_schedule": "constant"})
+    assert LearningRate.of(constant)(250) == 1e-3
     a3c.main(a3c.Options(**{**TINY, "lr_schedule": "linear", "log_dir": tmp_path}))
     logged = logged_values(tmp_path)["train/lr"]
     assert (
@@ -189,15 +191,16 @@ def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
     changes = {"lr": 1.0, "total_frames": 100, "lr_schedule": "cooldown", "lr_cooldown": 0.4}
     cfg = a3c.Options(**{**TINY, **changes})
     for frames, expected in ((0, 1.0), (60, 1.0), (70, 0.75), (90, 0.25), (100, 0.0)):
-        assert a3c.scheduled_lr(cfg, frames, False) == pytest.approx(expected)
+        assert LearningRate.of(cfg)(frames) == pytest.approx(expected)
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
 def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path):
     changes = {"lr": 1.0, "total_frames": 100, "lr_cooldown": 0.4, "lr_at_goal": 0.3}
     cfg = a3c.Options(**{**TINY, **changes})
-    for frames, reached, expected in ((10, False, 1.0), (10, True, 0.3), (90, True, 0.075)):
-        assert a3c.scheduled_lr(cfg, frames, reached) == pytest.approx(expected)
+    cfg = config.with_env_defaults(cfg, a3c.ENV_DEFAULTS)
+    for frames, best, expected in ((10, 900.0, 1.0), (10, 950.0, 0.3), (90, 960.0, 0.075)):
+        assert LearningRate.of(cfg)(frames, best) == pytest.approx(expected)
     # hogwild's learner counts frames every 0.2 s: a budget of a few polls after the first
     # evaluation, so that some are logged after it however fast the workers are; any
     # evaluation returns more than -1e9
@@ -220,8 +223,9 @@ def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(mode, tmp_pa
 
 
 def test_lr_drop_at_is_its_own_option_not_the_benchmarks_goal(monkeypatch):
-    class Evaluated:
-        best_return = 960.0
+    def dropped(cfg, best_return=960.0):
+        lr = LearningRate.of(cfg)
+        return lr(0, best_return) < lr(0)
 
     def resolved(**changes):
         return config.with_env_defaults(a3c.Options(**{**TINY, **changes}), a3c.ENV_DEFAULTS)
@@ -229,13 +233,12 @@ def test_lr_drop_at_is_its_own_option_not_the_benchmarks_goal(monkeypatch):
     monkeypatch.setitem(config.GOALS, "cartpole-balance", 990.0)
     cfg = resolved()
     assert cfg.lr_drop_at == 950.0
-    assert a3c.lr_dropped(cfg, Evaluated()), "960 >= a3c's 950 on cartpole-balance"
-    assert not a3c.lr_dropped(resolved(lr_drop_at=970.0), Evaluated())
-    assert a3c.lr_dropped(resolved(lr_drop_at=960.0), Evaluated())
+    assert dropped(cfg), "960 >= a3c's 950 on cartpole-balance"
+    assert not dropped(resolved(lr_drop_at=970.0))
+    assert dropped(resolved(lr_drop_at=960.0))
     assert resolved(env="CartPole-v1").lr_drop_at == 475.0
-    assert not a3c.lr_dropped(resolved(env="maze"), Evaluated()), "no threshold on the maze"
-    Evaluated.best_return = -math.inf
-    assert not a3c.lr_dropped(cfg, Evaluated()), "no evaluation yet"
+    assert not dropped(resolved(env="maze")), "no threshold on the maze"
+    assert not dropped(cfg, -math.inf), "no evaluation yet"
 
 
 def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
@@ -439,9 +442,9 @@ def test_the_watchdog_names_a_worker_whose_process_torchrl_has_closed():
     process = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(0,))
     process.start()
     process.join()
-    assert collectors.exit_code(process) == 0
+    assert workers.exit_code(process) == 0
     process.close()
-    watchdog = collectors.Watchdog([process])
+    watchdog = workers.Watchdog([process])
     try:
         assert watchdog.check() == "collector worker 0 died (exit code unknown)"
     finally:

@@ -18,12 +18,13 @@ from rlpipe.collectors import (
     ON_CPU,
     PipelinedCollector,
     RolloutCollector,
-    WorkerDied,
     make_collector,
     tensor_env,
 )
+from rlpipe.evaluation import evaluate
+from rlpipe.hogwild import WorkerCounts
 from rlpipe.models import fast_policy, make_policy
-from rlpipe.trainer import evaluate
+from rlpipe.workers import WorkerDied
 
 CASES = {
     # (env id, make_env options, policy: fast (CategoricalSampler) or the actor as it is)
@@ -130,18 +131,15 @@ def test_worker_counts_add_per_worker_and_the_learner_takes_what_came_since():
         reward[: len(finished), 0] = torch.tensor(finished)
         return TensorDict({"next": {"done": done, "episode_reward": reward}}, batch_size=[frames])
 
-    counts = collectors.WorkerCounts.create(workers=2, start_frames=1000)
-    counts.add(0, batch(8, []))
+    counts = WorkerCounts.create(workers=2, start_frames=1000)
+    counts.add(0, batch(8, []), seconds=(3.0, 1.0))
     assert counts.take() == (8, 1, [])
-    counts.add(1, batch(16, [10.0, 20.0]))
-    counts.add(0, batch(8, [4.0]), updates=2)
+    counts.add(1, batch(16, [10.0, 20.0]), seconds=(1.0, 0.5))
+    counts.add(0, batch(8, [4.0]), seconds=(0.0, 0.0), updates=2)
     assert counts.frames() == 1032
     assert counts.take() == (24, 3, [4.0, 15.0])
     assert counts.take() == (0, 0, [4.0, 15.0]), "returns stay each worker's last"
-    assert counts.times() == {"time_collect_s": 0.0, "time_update_s": 0.0}
-    counts.add_seconds(0, 3.0, 1.0)
-    counts.add_seconds(1, 1.0, 0.5)
-    counts.add_seconds(1, 2.0, 0.5)
+    counts.add(1, batch(8, []), seconds=(2.0, 0.5))
     assert counts.times() == {"time_collect_s": 3.0, "time_update_s": 1.0}, "a worker's mean"
     assert collectors.finished_returns(batch(4, [3.0])).tolist() == [3.0]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rlpipe import collectors
+from rlpipe.collectors import ray as ray_backend
 from rlpipe.options import OptionError
 from tests.conftest import (
     force_second_action,
@@ -33,7 +33,7 @@ ON_RAY = {"env": "CartPole-v1", "collector_backend": "ray", "ray_workers": 2}
 ppo = load_recipe("ppo")
 a2c = load_recipe("a2c")
 
-needs_ray = pytest.mark.skipif(not collectors.have_ray(), reason='pip install -e ".[distributed]"')
+needs_ray = pytest.mark.skipif(not ray_backend.have_ray(), reason='pip install -e ".[distributed]"')
 
 
 def _ray_workers():
@@ -179,7 +179,7 @@ def test_recipes_collect_on_ray_actors(name, tmp_path):
 def test_weights_reach_the_ray_actors():
     cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
-    collector = collectors.ray_collector(
+    collector = ray_backend.ray_collector(
         cfg,
         [lambda: a3c.make_worker_env(cfg, 0)],
         a3c.VersionedPolicy(model),
@@ -205,7 +205,7 @@ def test_any_error_while_a_ray_actor_is_dead_is_a_worker_death():
     before Ray reports the death; that error, too, must end as WorkerDied (CI saw it escape)."""
     cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
-    collector = collectors.ray_collector(
+    collector = ray_backend.ray_collector(
         cfg,
         [functools.partial(a3c.make_worker_env, cfg, rank) for rank in range(2)],
         a3c.VersionedPolicy(model),
@@ -216,13 +216,13 @@ def test_any_error_while_a_ray_actor_is_dead_is_a_worker_death():
     gloo_error = RuntimeError("[gloo] Connection closed by peer [127.0.0.1]:40000")
     try:
         next(iter(collector))
-        assert collectors.ray_worker_death(gloo_error, collector) == ""
+        assert ray_backend.ray_worker_death(gloo_error, collector) == ""
         os.kill(_ray_workers()[0], signal.SIGKILL)
         deadline = time.time() + 30
         died = ""
         while not died and time.time() < deadline:
             time.sleep(0.2)
-            died = collectors.ray_worker_death(gloo_error, collector)
+            died = ray_backend.ray_worker_death(gloo_error, collector)
         assert died.startswith("a Ray collector worker died (actor ")
         assert died.endswith("Connection closed by peer [127.0.0.1]:40000")
     finally:

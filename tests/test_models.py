@@ -10,7 +10,6 @@ from rlpipe.models import (
     DuelingHead,
     PlainMLP,
     fast_policy,
-    make_actor_critic,
     make_critic,
     make_policy,
     make_q_network,
@@ -31,17 +30,6 @@ def test_policy_and_critic_from_specs(env_id):
         a = policy(rollout[:, :1].clone())["action"]
         b = policy(rollout[:, :1].clone())["action"]
     assert torch.equal(a, b)
-
-
-def test_shared_trunk_actor_critic():
-    env = envs.make_env("cartpole-balance", num_envs=2, seed=0)
-    model = make_actor_critic(env, hidden=(16, 8))
-    policy, value = model.get_policy_operator(), model.get_value_operator()
-    td = env.rollout(3, policy)
-    assert value(td)["state_value"].shape == (2, 3, 1)
-    shared = {id(p) for p in model.module[0].parameters()}
-    assert shared <= {id(p) for p in policy.parameters()}
-    assert shared <= {id(p) for p in value.parameters()}
 
 
 def test_dueling_head_by_hand():

@@ -1,4 +1,4 @@
-"""rlpipe.workerserver starts the workers' forkserver without importing torch."""
+"""rlpipe.forkserver starts the workers' forkserver without importing torch."""
 
 import subprocess
 import sys
@@ -6,9 +6,9 @@ import sys
 CHECK = """
 import os, sys
 from pathlib import Path
-import rlpipe.workerserver as server
+import rlpipe.forkserver as server
 from rlpipe.processes import child_pids
-assert "torch" not in sys.modules, "importing rlpipe.workerserver imported torch"
+assert "torch" not in sys.modules, "importing rlpipe.forkserver imported torch"
 server.start_worker_server()
 assert "torch" not in sys.modules, "starting the server imported torch in this process"
 import time
@@ -38,7 +38,7 @@ def test_the_forkserver_starts_before_torch_is_imported_and_forks_a_worker():
 
 
 def test_option_value_reads_a_flag_before_the_command_line_is_parsed():
-    from rlpipe.workerserver import option_value
+    from rlpipe.forkserver import option_value
 
     argv = ["--env", "CartPole-v1", "--seed=3", "--env=maze", "--no-progress"]
     assert option_value(argv, "--env") == "maze", "the last one given counts"

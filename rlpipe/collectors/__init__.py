@@ -1,0 +1,263 @@
+"""Where collection runs, chosen by ``--collector-backend``: in this process (``local_collector``:
+a ``RolloutCollector`` where the env steps on plain tensors, else TorchRL's ``Collector``), in a
+``PipelinedCollector``'s worker process, in worker processes that deliver batches first-ready,
+first-served (``async_workers``: TorchRL's ``MultiAsyncCollector``), or in Ray actors
+(``rlpipe.collectors.ray``). Every one has TorchRL's interface: iterate it,
+``update_policy_weights_()``, ``shutdown()``."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import os
+import typing
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from tensordict import TensorDictBase
+from torchrl.collectors import BaseCollector, MultiAsyncCollector
+
+from rlpipe.collectors.pipelined import PipelinedCollector
+from rlpipe.collectors.ray import (
+    RAY_MISSING,
+    have_ray,
+    ray_collector,
+    ray_worker_death,
+    ray_worker_envs,
+)
+from rlpipe.collectors.rollout import (
+    RolloutCollector,
+    finished_returns,
+    local_collector,
+    tensor_env,
+)
+from rlpipe.config import make_run_env
+from rlpipe.forkserver import worker_context
+from rlpipe.options import Checked, OptionError, check_range, flag
+from rlpipe.workers import Watchdog, WorkerDied
+
+__all__ = [
+    "CollectorBackendOptions",
+    "CollectorOptions",
+    "PipelinedCollector",
+    "RayWorkersOption",
+    "RolloutCollector",
+    "async_workers",
+    "check_backend",
+    "env_batches",
+    "finished_returns",
+    "local_collector",
+    "make_collector",
+    "tensor_env",
+]
+
+
+@dataclass
+class CollectorBackendOptions(Checked):
+    collector_backend: Literal["process", "ray"] = "process"
+    """process: collect on this machine; ray: collector workers are Ray actors (TorchRL's Ray
+    backend), on a local Ray instance or the cluster at --ray-address."""
+    ray_address: str | None = None
+    """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
+    ray_cpus_per_worker: float = 1.0
+    """CPUs Ray reserves for each collector actor."""
+
+    def check(self) -> None:
+        check_backend(self)
+        super().check()
+
+
+@dataclass
+class RayWorkersOption:
+    ray_workers: int = 2
+    """Ray collector actors with --collector-backend ray; --num-envs is split among them."""
+
+
+@dataclass
+class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
+    """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
+    dqn); a3c's workers have batches of their own."""
+
+
+_RAY_DEFAULTS = {
+    field.name: field.default
+    for options in (CollectorBackendOptions, RayWorkersOption)
+    for field in dataclasses.fields(options)
+    if field.name.startswith("ray_")
+}
+"""The ``--ray-*`` options' defaults: any other value is refused with the process backend."""
+
+
+def check_backend(cfg: CollectorBackendOptions) -> None:
+    """Fail on a bad backend option, or on ``ray`` without Ray installed. The backends a recipe
+    accepts are its ``--collector-backend``'s ``Literal``; its Ray actors are ``--ray-workers``,
+    or ``--workers`` where it has no such option (a3c.py)."""
+    hint = typing.get_type_hints(type(cfg))["collector_backend"]
+    backends = tuple(
+        value
+        for member in (hint, *typing.get_args(hint))
+        if typing.get_origin(member) is Literal
+        for value in typing.get_args(member)
+    )
+    actors = getattr(cfg, "ray_workers", None) or getattr(cfg, "workers", 1)
+    if cfg.collector_backend not in backends:
+        raise OptionError(
+            f"--collector-backend must be {', '.join(backends[:-1])} or {backends[-1]}, "
+            f"got {cfg.collector_backend!r}"
+        )
+    workers = getattr(cfg, "ray_workers", 1)
+    if workers < 1:
+        raise OptionError(f"--ray-workers must be >= 1, got {workers}")
+    check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
+    if cfg.collector_backend != "ray":
+        for name, default in _RAY_DEFAULTS.items():
+            value = getattr(cfg, name, default)
+            if value != default:
+                raise OptionError(f"{flag(name)} {value} applies to --collector-backend ray only")
+        return
+    device = getattr(cfg, "device", "cpu")
+    if device != "cpu":
+        raise OptionError(
+            f"--device {device} with --collector-backend ray: the Ray workers and "
+            "the weights they receive are on the CPU; run the learner with --device cpu"
+        )
+    num_envs = getattr(cfg, "num_envs", None)
+    if num_envs is not None and num_envs % workers:
+        raise OptionError(
+            f"--num-envs {num_envs} must be a multiple of --ray-workers {workers}: each Ray "
+            "worker steps the same number of envs"
+        )
+    cpus = os.cpu_count() or 1
+    if cfg.ray_address is None and actors * cfg.ray_cpus_per_worker > cpus:
+        raise OptionError(
+            f"{actors} Ray workers x --ray-cpus-per-worker {cfg.ray_cpus_per_worker:g} need more "
+            f"than the local instance's {cpus} CPUs, and would wait for them for ever; lower "
+            "--ray-cpus-per-worker or the number of workers"
+        )
+    if not have_ray():
+        raise OptionError(RAY_MISSING)
+
+
+ON_CPU: dict[str, str] = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
+"""A TorchRL collector's devices, all named: left unnamed, the collector casts each step's
+TensorDict to the device it is already on."""
+
+
+def async_collector(
+    env_fns: Sequence[Callable[[], Any]], policy: Any, *, frames_per_batch: int, total_frames: int
+) -> MultiAsyncCollector:
+    """TorchRL's ``MultiAsyncCollector``, one worker process per env constructor, started the
+    ``worker_context`` way, its devices ``ON_CPU``; a worker that dies before it reports ready
+    raises ``WorkerDied``."""
+    worker_context()
+    try:
+        return MultiAsyncCollector(
+            list(env_fns),
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            auto_register_policy_transforms=False,
+            **ON_CPU,
+        )
+    except RuntimeError as error:
+        # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
+        # worker dies before it reports ready (it has shut the others down by then).
+        if isinstance(error.__cause__, EOFError):
+            raise WorkerDied("a collector worker died while starting") from error
+        raise
+
+
+@contextlib.contextmanager
+def async_workers(
+    cfg: CollectorBackendOptions,
+    env_fns: Sequence[Callable[[], Any]],
+    policy: Any,
+    *,
+    frames_per_batch: int,
+    total_frames: int,
+) -> Iterator[BaseCollector]:
+    """Worker processes, one per env constructor, whose batches come first-ready,
+    first-served: TorchRL's ``MultiAsyncCollector`` (``async_collector``, watched by a
+    ``Watchdog``) or, with ``--collector-backend ray``, TorchRL's Ray collector. An error in
+    the ``with`` block while a worker is dead leaves it as ``WorkerDied``; on leaving the block
+    the workers are shut down (after a death, the survivors are killed first)."""
+    on_ray = cfg.collector_backend == "ray"
+    collector: Any
+    if on_ray:
+        collector = ray_collector(
+            cfg,
+            env_fns,
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            sync=False,
+        )
+    else:
+        collector = async_collector(
+            env_fns, policy, frames_per_batch=frames_per_batch, total_frames=total_frames
+        )
+    watchdog = None if on_ray else Watchdog(collector.procs)
+    try:
+        yield collector
+    except Exception as error:
+        dead = watchdog.check() if watchdog is not None else ray_worker_death(error, collector)
+        if dead:
+            raise WorkerDied(dead) from error
+        raise
+    finally:
+        if watchdog is None:
+            collector.shutdown(timeout=10)
+        else:
+            watchdog.stop()
+            if watchdog.dead:
+                watchdog.kill_survivors()
+            collector.shutdown(timeout=10, raise_on_error=False)
+
+
+def make_collector(
+    cfg: Any, env: Any, policy: Any, *, frames_per_batch: int, total_frames: int
+) -> BaseCollector | RolloutCollector | PipelinedCollector:
+    """A recipe's collector: a ``RolloutCollector`` on ``env`` in this process where the env
+    steps on plain tensors, else TorchRL's ``Collector``; with ``--collector-backend pipelined``
+    the same in a ``PipelinedCollector``'s worker process, on training envs of its own seeded as
+    ``env`` is;
+    or (``--collector-backend ray``) a synchronous Ray collector whose ``--ray-workers`` actors
+    each step ``--num-envs / --ray-workers`` envs and receive the weights before every batch.
+    Iterate it through ``env_batches``."""
+    if cfg.collector_backend == "ray":
+        return ray_collector(
+            cfg,
+            ray_worker_envs(cfg, cfg.num_envs, cfg.ray_workers),
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            sync=True,
+        )
+    if cfg.collector_backend == "pipelined":
+        return PipelinedCollector(
+            functools.partial(make_run_env, cfg, "train", int(env.batch_size.numel())),
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            device=cfg.device,
+            seed=cfg.seed,
+            threads=cfg.threads,
+        )
+    return local_collector(
+        env, policy, frames_per_batch=frames_per_batch, total_frames=total_frames, device=cfg.device
+    )
+
+
+def env_batches(collector: Any) -> Iterator[TensorDictBase]:
+    """The collector's batches as ``[envs, time]``: a synchronous Ray collector stacks one
+    ``[envs / workers, time]`` batch per worker. A dead Ray worker raises ``WorkerDied``."""
+    try:
+        for batch in collector:
+            yield batch.reshape(-1, batch.shape[-1]) if batch.ndim > 2 else batch
+    except Exception as error:
+        died = ray_worker_death(error, collector)
+        if died:
+            raise WorkerDied(died) from error
+        raise

@@ -1,0 +1,276 @@
+"""Worker processes and their supervision: starting one with a pipe to the learner, receiving
+its messages, stopping it; a pool of ranked workers that the learner replaces when one dies; a
+watchdog that turns a collector worker's death into ``WorkerDied``; and the counters hogwild
+workers report through in shared memory. Every worker starts from ``rlpipe.forkserver`` and ends
+with its learner."""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing.connection
+import os
+import signal
+import threading
+import traceback
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, Protocol
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from rlpipe.checkpoint import seed_everything
+from rlpipe.forkserver import exit_with, worker_context
+from rlpipe.options import RunError
+
+
+class WorkerDied(RunError):
+    """A collector worker (process or Ray actor) ended unexpectedly and the run cannot go on."""
+
+
+def process_alive(process: Any) -> bool:
+    """``process.is_alive()``, False for a process object TorchRL has already closed."""
+    try:
+        return bool(process.is_alive())
+    except ValueError:
+        return False
+
+
+def exit_code(process: Any) -> int | str:
+    """``process.exitcode``, or "unknown" once TorchRL has closed the process object (it does
+    when its own check finds a dead worker first)."""
+    try:
+        return int(process.exitcode)
+    except (ValueError, TypeError):
+        return "unknown"
+
+
+class Watchdog:
+    """Interrupts the main thread with ``WorkerDied`` when a collector worker process ends.
+
+    TorchRL 0.14.1's weight push waits for every worker's acknowledgement without a timeout,
+    so a dead worker would hang the learner; a signal (SIGUSR1) to the main thread breaks that
+    wait. Build it in the main thread; ``stop()`` restores SIGUSR1's previous handler.
+    """
+
+    def __init__(self, processes: Sequence[Any]) -> None:
+        self.processes, self.dead = list(processes), ""
+        self._stopping = threading.Event()
+        self._main = threading.main_thread().ident
+        self._previous = signal.signal(signal.SIGUSR1, self._raise)
+        self._thread = threading.Thread(target=self._watch, daemon=True)
+        self._thread.start()
+
+    def _raise(self, signum: int, frame: object) -> None:
+        raise WorkerDied(self.dead or "a collector worker died")
+
+    def check(self) -> str:
+        """Which worker has ended, and its exit code ("" while all live)."""
+        for index, process in enumerate(self.processes):
+            if not self.dead and not process_alive(process):
+                self.dead = f"collector worker {index} died (exit code {exit_code(process)})"
+        return self.dead
+
+    def _watch(self) -> None:
+        while not self._stopping.wait(0.5):
+            if self.check():
+                assert self._main is not None
+                signal.pthread_kill(self._main, signal.SIGUSR1)
+                return
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._thread.join()
+        signal.signal(signal.SIGUSR1, self._previous)
+
+    def kill_survivors(self) -> None:
+        """SIGKILL the workers still alive (after one died, TorchRL's shutdown would wait on
+        the dead one's pipe for each of them)."""
+        for process in self.processes:
+            if process_alive(process):
+                process.kill()
+
+
+START_FAILURES: tuple[type[BaseException], ...] = (EOFError, OSError)
+"""What starting a worker raises when the machinery under it fails (the forkserver killed while
+it forks, a pipe that ends): a worker death, not the end of the run."""
+
+
+def _worker_main(
+    target: Callable[..., None],
+    args: tuple[Any, ...],
+    *,
+    seed: int,
+    learner: int,
+    **kwargs: Any,
+) -> None:
+    """Every pool worker's prologue: end with the ``learner``, leave Ctrl-C to it (it stops the
+    workers), one torch thread, every RNG seeded with ``seed``; then ``target``."""
+    exit_with(learner)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    seed_everything(seed)
+    target(*args, **kwargs)
+
+
+class WorkerPool:
+    """One daemonic process per rank running ``target(*args, rank=, generation=, stop=)``
+    after ``_worker_main``'s prologue (seeded with ``seed(rank, generation)``), started the
+    ``worker_context`` way: ``generation`` counts the workers replaced before it, ``stop`` is an
+    event that asks every worker to end. ``start_all(generation)`` starts every rank,
+    ``start(rank, generation)`` one replacement; ``ended(timeout)`` waits up to ``timeout`` s
+    for any worker to end and returns ``(rank, exit code)`` of those that have; ``close()``
+    sets ``stop``, joins each worker for up to 10 s and kills those still running."""
+
+    def __init__(
+        self,
+        target: Callable[..., None],
+        args: tuple[Any, ...],
+        *,
+        workers: int,
+        seed: Callable[[int, int], int],
+    ) -> None:
+        self._ctx: Any = worker_context()
+        self.stop = self._ctx.Event()
+        self._target, self._args, self._seed = target, args, seed
+        self.processes: list[Any] = [None] * workers
+
+    def start_all(self, generation: int) -> None:
+        for rank in range(len(self.processes)):
+            self.start(rank, generation)
+
+    def start(self, rank: int, generation: int) -> None:
+        kwargs = {
+            "rank": rank,
+            "generation": generation,
+            "stop": self.stop,
+            "learner": os.getpid(),
+            "seed": self._seed(rank, generation),
+        }
+        process = self._ctx.Process(
+            target=_worker_main, args=(self._target, self._args), kwargs=kwargs, daemon=True
+        )
+        process.start()
+        self.processes[rank] = process
+
+    def _started(self) -> list[Any]:
+        return [p for p in self.processes if p is not None]
+
+    def ended(self, timeout: float) -> list[tuple[int, int | None]]:
+        multiprocessing.connection.wait([p.sentinel for p in self._started()], timeout=timeout)
+        return [
+            (rank, p.exitcode)
+            for rank, p in enumerate(self.processes)
+            if p is not None and p.exitcode is not None
+        ]
+
+    def kill_all(self) -> None:
+        """SIGKILL every worker and forget them (before the pool is started again)."""
+        for process in self._started():
+            process.kill()
+            process.join()
+        self.processes = [None] * len(self.processes)
+
+    def close(self, timeout: float = 10.0) -> None:
+        self.stop.set()
+        for process in self._started():
+            process.join(timeout=timeout)
+            if process.is_alive():
+                process.kill()
+
+
+def shared_weights(module: torch.nn.Module) -> TensorDictBase:
+    """A copy of ``module``'s parameters and buffers, on the CPU, in shared memory: how the
+    learner hands weights to a worker process."""
+    return TensorDict.from_module(module).data.cpu().clone().share_memory_()
+
+
+@contextlib.contextmanager
+def reporting_errors(conn: multiprocessing.connection.Connection) -> Iterator[None]:
+    """A worker's body: the learner gone (its end of ``conn`` closed) ends it quietly, any other
+    error is sent to the learner as ``("error", traceback)`` (``receive`` raises it there)."""
+    try:
+        yield
+    except (EOFError, ConnectionError, KeyboardInterrupt):
+        return
+    except BaseException:
+        conn.send(("error", traceback.format_exc()))
+
+
+def receive(
+    conn: multiprocessing.connection.Connection, process: Any, name: str
+) -> tuple[str, Any]:
+    """The next message from the worker ``process`` (called ``name`` in errors) on ``conn``;
+    ``WorkerDied`` if it ended first or sent an error."""
+    ready = multiprocessing.connection.wait([conn, process.sentinel])
+    if conn in ready:
+        with contextlib.suppress(EOFError, ConnectionError):
+            kind, value = conn.recv()
+            if kind == "error":
+                raise WorkerDied(f"the {name} raised:\n{value}")
+            return kind, value
+    process.join(1.0)
+    raise WorkerDied(f"the {name} died (exit code {exit_code(process)})")
+
+
+def start_worker(
+    name: str, target: Callable[..., None], *args: Any, **kwargs: Any
+) -> tuple[multiprocessing.connection.Connection, Any]:
+    """A daemonic worker process ``name`` running ``target(learner_pid, *args, conn,
+    **kwargs)``, started the ``worker_context`` way; returns this side's end of ``conn`` and
+    the process. ``target`` should call ``exit_with(learner_pid)`` first."""
+    context: Any = worker_context()
+    conn, child = context.Pipe()
+    process = context.Process(
+        target=target, args=(os.getpid(), *args, child), kwargs=kwargs, daemon=True, name=name
+    )
+    process.start()
+    child.close()
+    return conn, process
+
+
+def stop_worker(
+    conn: multiprocessing.connection.Connection, process: Any, timeout: float = 10.0
+) -> None:
+    """Close ``conn`` (the worker ends at its end-of-file) and wait for ``process``; kill it if
+    it is still running after ``timeout`` seconds."""
+    conn.close()
+    process.join(timeout)
+    if process.is_alive():
+        process.kill()
+        process.join()
+
+
+class Supervised(Protocol):
+    """What ``supervise`` needs of the trainer: the frames still to collect, and a way to
+    count a restart (``Trainer.record_restart``)."""
+
+    @property
+    def remaining(self) -> int: ...
+
+    counters: dict[str, float]
+
+    def record_restart(self, died: str, max_restarts: int) -> int: ...
+
+
+def supervise(
+    trainer: Supervised,
+    max_restarts: int,
+    start: Callable[[int], contextlib.AbstractContextManager[Any]],
+    learn: Callable[[Any], None],
+) -> None:
+    """Train until the budget is spent: ``learn(collector)`` on ``start(generation)``'s
+    collector, a context manager whose workers are replaced by a new one whenever one dies or
+    the machinery under them fails (``WorkerDied`` or ``START_FAILURES``), counted against
+    ``max_restarts``. TorchRL's collectors cannot restart one worker, so the whole collector
+    starts again, from the learner's current weights."""
+    while trainer.remaining:
+        generation = int(trainer.counters.get("worker_restarts", 0))
+        try:
+            with start(generation) as collector:
+                learn(collector)
+        except WorkerDied as died:
+            trainer.record_restart(str(died), max_restarts)
+        except START_FAILURES as error:
+            trainer.record_restart(
+                f"the collector's workers failed ({type(error).__name__}: {error})", max_restarts
+            )
