@@ -100,8 +100,15 @@ class BatchedCartPoleEnv(TensorStepEnv):
     def step_numpy(self, action: np.ndarray) -> dict[str, np.ndarray]:
         p = self.physics
         actions = np.asarray(action).reshape(-1)
+        right = actions == 1
+        if not (right | (actions == 0)).all():
+            copy = int(np.flatnonzero(~(right | (actions == 0)))[0])
+            raise ValueError(
+                f"CartPole-v1 copy {copy} of {len(actions)}: the action is {actions[copy]}, "
+                "not 0 (push left) or 1 (push right)"
+            )
         x, x_dot, theta, theta_dot = self._state.T
-        force = np.where(actions == 1, p["force_mag"], -p["force_mag"])
+        force = np.where(right, p["force_mag"], -p["force_mag"])
         costheta, sintheta = np.cos(theta), np.sin(theta)
         temp = (force + p["polemass_length"] * np.square(theta_dot) * sintheta) / p["total_mass"]
         thetaacc = (p["gravity"] * sintheta - costheta * temp) / (

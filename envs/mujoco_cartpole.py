@@ -254,7 +254,17 @@ class MujocoCartpoleEnv(TensorStepEnv):
     def _advance(self, action: np.ndarray) -> np.ndarray:
         """Apply ``action`` (``[N, 1]``: forces, or level indices) for ``action_repeat`` control
         steps; count the step and its reward. The step's reward, ``[N]`` float64."""
-        self._ctrl[:] = action if self._levels is None else self._levels[action]
+        if self._levels is None:
+            if not np.isfinite(action).all():
+                copy = int(np.flatnonzero(~np.isfinite(action).reshape(-1))[0])
+                raise ValueError(
+                    f"cart-pole copy {copy} of {len(action)}: the action (force) is "
+                    f"{action.reshape(-1)[copy]}, not a finite number; MuJoCo would reset that "
+                    "copy (dm-control raises PhysicsError on it)"
+                )
+            self._ctrl[:] = action
+        else:
+            self._ctrl[:] = self._levels[action]
         # The K control steps in one call into MuJoCo, recording the states the reward reads.
         substeps = self._batch.rollout(
             self.action_repeat, record=("qpos", "qvel"), out=self._substeps

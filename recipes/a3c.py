@@ -113,16 +113,16 @@ class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticO
     acknowledgement. Ray actors get the weights before each batch either way."""
 
     def check(self) -> None:
-        super().check()
         if self.device.split(":")[0] == "cuda":
             raise OptionError(
-                f"--device {self.device}: A3C's learner and workers share the weights in CPU "
-                "memory; ppo.py and a2c.py train on a GPU"
+                f"--device {self.device}: A3C's learner and workers run on the CPU and share "
+                "the weights in CPU memory; ppo.py and a2c.py train on a GPU"
             )
+        super().check()
         if self.collector_backend == "ray" and self.mode == "hogwild":
             raise OptionError(
-                "--collector-backend ray applies to --mode collector, got --mode hogwild (add "
-                "--mode collector): hogwild workers share memory with the learner"
+                "--collector-backend ray applies to --mode collector, got --mode hogwild (the "
+                "default; add --mode collector): hogwild workers share memory with the learner"
             )
         if self.weight_sync == "push" and (self.mode, self.collector_backend) != (
             "collector",
@@ -133,7 +133,8 @@ class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticO
                 f"--mode {self.mode} --collector-backend {self.collector_backend}"
             )
         check_range("lr_at_goal", self.lr_at_goal, low=0.0, high=1.0, low_open=True)
-        check_range("max_restarts", self.max_restarts, low=0)
+        if self.max_restarts < 0:
+            raise OptionError(f"--max-restarts must be >= 0, got {self.max_restarts}")
         check_positive(self, "workers", "envs_per_worker", "t_max")
 
 

@@ -3,6 +3,7 @@ another network shape, and the Python, NumPy and torch RNG states in a ``weights
 
 from __future__ import annotations
 
+import json
 import os
 import random
 from pathlib import Path
@@ -69,8 +70,12 @@ def fsync_directory(directory: Path) -> None:
         os.close(fd)
 
 
-def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[str, Any]:
-    """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``."""
+def load_checkpoint(
+    path: Path, *, recipe: str, shapes: dict[str, Any], env: str = ""
+) -> dict[str, Any]:
+    """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``;
+    ``env`` describes the env these options make (``env_description``), for the error when
+    the checkpoint's networks were made for another."""
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except Exception:
@@ -84,11 +89,30 @@ def load_checkpoint(path: Path, *, recipe: str, shapes: dict[str, Any]) -> dict[
             f"--resume {path}: written by recipe {payload['recipe']!r}, not {recipe!r}"
         )
     if payload.get("shapes") != shapes:
+        saved = payload.get("env") or _env_of_run(path.parent)
         raise OptionError(
-            f"--resume {path}: its networks do not match these options (checkpoint "
-            f"{payload.get('shapes')}, options {shapes})"
+            f"--resume {path}: its networks do not match these options: made for {saved}, "
+            f"these options make {env or 'other networks'} (a different --env, "
+            "--discrete-actions or --hidden)"
         )
     return payload
+
+
+def _env_of_run(run_dir: Path) -> str:
+    """The env id that ``run_dir``'s ``env.json`` names (checkpoints before ``env`` was
+    stored), or "another env"."""
+    try:
+        return str(json.loads((run_dir / "env.json").read_text())["env_id"])
+    except (OSError, ValueError, KeyError):
+        return "another env"
+
+
+def env_description(env_id: str, env: Any) -> str:
+    """``cartpole-balance (observation 5, 3 actions)``: what a run's networks are made for."""
+    spec = env.action_spec_unbatched
+    actions = f"{int(spec.n)} actions" if hasattr(spec, "n") else f"action {tuple(spec.shape)}"
+    observation = int(env.observation_spec["observation"].shape[-1])
+    return f"{env_id} (observation {observation}, {actions})"
 
 
 def parameter_shapes(module: torch.nn.Module) -> dict[str, list[int]]:

@@ -66,7 +66,8 @@ class CommonOptions(Checked):
     no_progress: bool = False
     """Hide the progress bar (it is hidden anyway when stderr is not a terminal)."""
     resume: Path | None = None
-    """Continue from this checkpoint (.pt), in its run directory unless --log-dir is given."""
+    """Continue from this run directory (its checkpoint.pt) or checkpoint file (.pt), in its
+    run directory unless --log-dir is given."""
     checkpoint_every: int = 200_000
     """Write a checkpoint every this many frames (also at the end and on Ctrl-C)."""
     log_every: int = 5_000
@@ -80,6 +81,7 @@ class CommonOptions(Checked):
     run directory (default: no videos; a finished run plays with python -m rlpipe.play)."""
 
     def check(self) -> None:
+        super().check()
         if self.env not in envs.ENV_IDS:
             raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {self.env!r}")
         check_positive(
@@ -107,13 +109,24 @@ class CommonOptions(Checked):
             ) from None
         if device.type == "cuda" and not torch.cuda.is_available():
             raise OptionError(f"--device {self.device}: CUDA is not available on this machine")
+        if self.resume is not None and self.resume.is_dir():
+            self.resume = self.resume / "checkpoint.pt"
+            if not self.resume.is_file():
+                raise OptionError(
+                    f"--resume {str(self.resume.parent)!r}: the run directory holds no "
+                    "checkpoint.pt yet (one is written every --checkpoint-every frames and at "
+                    "the end)"
+                )
         if self.resume is not None and not self.resume.is_file():
-            raise OptionError(f"--resume {str(self.resume)!r}: no such file")
+            raise OptionError(f"--resume {str(self.resume)!r}: no such file or run directory")
+        if self.log_dir is not None and self.log_dir.exists() and not self.log_dir.is_dir():
+            raise OptionError(
+                f"--log-dir {str(self.log_dir)!r} is a file; name a directory (new or existing)"
+            )
         if self.logger != "csv" and importlib.util.find_spec(self.logger) is None:
             raise OptionError(
                 f"--logger {self.logger} needs the {self.logger} package: pip install {self.logger}"
             )
-        super().check()
 
 
 EnvDefaults = dict[str, dict[str, Any]]
@@ -365,7 +378,7 @@ class MazeOptions(CommonOptions):
         super().check()
         if self.env != "maze":
             raise OptionError(
-                f"--env {self.env}: tabular methods need the maze's finite state space; use "
+                f"--env {self.env}: a tabular method needs the maze's finite state space; use "
                 "--env maze"
             )
         for name in ("slip", "gamma"):

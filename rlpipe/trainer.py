@@ -11,6 +11,7 @@ import math
 import signal
 import sys
 import time
+import traceback
 from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -25,6 +26,7 @@ from torchrl.envs import EnvBase
 
 import envs
 from rlpipe.checkpoint import (
+    env_description,
     load_checkpoint,
     parameter_shapes,
     rng_state,
@@ -66,7 +68,8 @@ class Trainer:
     deterministic policy every ``--eval-every`` frames on its own envs and keeps the state of
     the best evaluation in ``best.pt``, checkpoints every ``--checkpoint-every`` frames, logs,
     drives the progress bar, turns Ctrl-C and SIGTERM into a clean stop (inside
-    ``with trainer:``; a ``RunError`` such as a dead worker is let through after a checkpoint),
+    ``with trainer:``; any other error leaves a checkpoint, ``summary.json`` with the error and
+    ``traceback.txt``, and comes out as a one-line ``RunError``),
     and ``finish()`` writes the last checkpoint, evaluates the final policy on
     ``--final-eval-episodes`` episodes and writes ``summary.json``. ``tags`` (say, the mode of
     a recipe) are stored in the checkpoints, and a resumed run must have the same::
@@ -105,13 +108,16 @@ class Trainer:
         self.tags = dict(tags or {})
         modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
         self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
+        self.env_description = "" if eval_env is None else env_description(cfg.env, eval_env)
         self.best_return, self.best_frames = -math.inf, -1
         self.goal_frames: int | None = None
         """Frames at the first evaluation that reached the env's goal (None until one has)."""
         self.time_to_goal: float | None = None
         wall = 0.0
         if cfg.resume is not None:
-            payload = load_checkpoint(cfg.resume, recipe=recipe, shapes=self.shapes)
+            payload = load_checkpoint(
+                cfg.resume, recipe=recipe, shapes=self.shapes, env=self.env_description
+            )
             for key, value in self.tags.items():
                 saved = payload.get("tags", {}).get(key)
                 if saved != value:
@@ -204,9 +210,33 @@ class Trainer:
         if kind is not None and issubclass(kind, KeyboardInterrupt):
             self.interrupted = True
             return True
-        if kind is not None and issubclass(kind, RunError) and not issubclass(kind, NonFiniteError):
-            self.save()
-        return False
+        if error is None or not isinstance(error, Exception):
+            return False
+        self._fail(error)
+        if isinstance(error, RunError):
+            return False
+        raise RunError(
+            f"{type(error).__name__}: {error} (checkpoint, summary.json and traceback.txt in "
+            f"{self.run.dir}; --resume {self.run.dir} continues the run)"
+        ) from error
+
+    def _fail(self, error: Exception) -> None:
+        """After an error out of the loop: the checkpoint (unless the state is not finite),
+        the traceback in ``traceback.txt`` and ``summary.json`` with the error."""
+        if not isinstance(error, NonFiniteError):
+            with contextlib.suppress(NonFiniteError):
+                self.save()
+        (self.run.dir / "traceback.txt").write_text("".join(traceback.format_exception(error)))
+        self.run.finish(
+            {
+                "env": self.cfg.env,
+                "frames": self.frames,
+                "updates": self.updates,
+                "wall_time_s": self.run.elapsed(),
+                "best_eval_return": _finite(self.best_return),
+                "error": f"{type(error).__name__}: {error}",
+            }
+        )
 
     @contextmanager
     def time(self, name: str) -> Iterator[None]:
@@ -419,6 +449,7 @@ class Trainer:
             "recipe": self.recipe,
             "tags": self.tags,
             "shapes": self.shapes,
+            "env": self.env_description,
             "state": {name: obj.state_dict() for name, obj in self.state.items()},
             "frames": self.frames,
             "updates": self.updates,

@@ -13,9 +13,11 @@ import torch
 
 import envs
 from rlpipe import config
+from rlpipe.config import with_env_defaults
 from rlpipe.options import OptionError
 from rlpipe.processes import group_members
 from rlpipe.runs import load_run
+from rlpipe.schedules import LearningRate
 from tests.conftest import TINY, load_recipe, logged, spawn, tiny_options
 
 CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
@@ -87,7 +89,7 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("a2c", {"threads": 0}, r"--threads must be an int >= 1"),
         ("ppo", {"target_kl": 0.0}, r"--target-kl must be in \(0, inf\), got 0.0"),
         ("dqn", {"tau": 0.0}, r"--tau must be in \(0, 1\], got 0.0"),
-        ("dqn", {"lr_schedule": "linear"}, "--lr-schedule must be one of constant, cooldown"),
+        ("dqn", {"lr_schedule": "cosine"}, "--lr-schedule must be one of constant, linear"),
         ("dqn", {"lr_cooldown": 1.5}, r"--lr-cooldown must be in \(0, 1\], got 1.5"),
         ("q_learning", {"eps_end": 2.0}, r"--eps-end must be in \[0, 1\], got 2.0"),
         ("td_evaluation", {"mc_power": 0.3}, r"--mc-power must be in \(0.5, 1\], got 0.3"),
@@ -286,12 +288,15 @@ def test_ppo_schedules_its_learning_rate_by_env(tmp_path):
     ppo, cfg = tiny_options("ppo", tmp_path / "maze", env="maze")
     assert ppo.main(cfg)["lr_schedule"] == "constant"
     assert {v for _, v in logged(cfg.log_dir)["train/lr"]} == {cfg.lr}
-    swingup = ppo.Options(env="cartpole-swingup", lr=1.0, lr_cooldown=0.4)
-    assert ppo.lr_schedule(swingup) == "cooldown"
-    for fraction, expected in ((0.0, 1.0), (0.6, 1.0), (0.7, 0.75), (0.9, 0.25), (1.0, 0.0)):
-        assert ppo.scheduled_lr(swingup, fraction) == pytest.approx(expected)
+    swingup = with_env_defaults(
+        ppo.Options(env="cartpole-swingup", lr=1.0, lr_cooldown=0.4, total_frames=100),
+        ppo.ENV_DEFAULTS,
+    )
+    assert swingup.lr_schedule == "cooldown"
+    for frames, expected in ((0, 1.0), (60, 1.0), (70, 0.75), (90, 0.25), (100, 0.0)):
+        assert LearningRate.of(swingup)(frames) == pytest.approx(expected)
     constant = ppo.Options(env="cartpole-swingup", lr_schedule="constant")
-    assert ppo.lr_schedule(constant) == "constant"
+    assert with_env_defaults(constant, ppo.ENV_DEFAULTS).lr_schedule == "constant"
     match = "--lr-schedule must be one of constant, linear, cooldown, got 'cosine'"
     with pytest.raises(OptionError, match=match):
         ppo.main(ppo.Options(lr_schedule="cosine"))
@@ -305,7 +310,7 @@ def test_every_recipes_env_defaults_name_its_unset_options_and_resolve_on_every_
     for env_id in envs.ENV_IDS:
         cfg = config.with_env_defaults(recipe.Options(env=env_id), recipe.ENV_DEFAULTS)
         assert isinstance(cfg.total_frames, int) and cfg.total_frames > 0, (name, env_id)
-        recipe.check(cfg)
+        cfg.check()
     assert "Defaults per env" in config.env_defaults_help(recipe.ENV_DEFAULTS)
 
 
