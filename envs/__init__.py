@@ -22,7 +22,7 @@ from envs.cartpole import (
 )
 from envs.cartpole_gym import GYM_IDS, CartpoleGymEnv, CartpoleVectorEnv
 from envs.cartpole_gym import register as register_cartpoles
-from envs.gym_cartpole import BatchedCartPoleEnv
+from envs.cartpole_v1 import BatchedCartPoleEnv
 from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
 from envs.maze_gym import GYM_ID, MazeGymEnv, register
 from envs.mujoco_cartpole import CONTROL_STEPS, MujocoCartpoleEnv

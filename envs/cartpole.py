@@ -26,7 +26,7 @@ from torchrl.envs import (
 )
 
 from envs._batched import TensorStepTransformedEnv
-from envs.gym_cartpole import BatchedCartPoleEnv
+from envs.cartpole_v1 import BatchedCartPoleEnv
 from envs.mujoco_cartpole import MujocoCartpoleEnv, check_action_repeat
 
 DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
@@ -161,9 +161,9 @@ def make_gym_cartpole(
 ) -> TransformedEnv:
     """Gymnasium's CartPole-v1, batch ``[num_envs]``.
 
-    ``backend="numpy"`` (default): ``envs.gym_cartpole.BatchedCartPoleEnv``, gymnasium's
+    ``backend="numpy"`` (default): ``envs.cartpole_v1.BatchedCartPoleEnv``, gymnasium's
     equations on all states at once; ``"gymnasium"``: one gymnasium env per row through TorchRL's
-    ``GymEnv`` in a ``SerialEnv`` (about 30x slower at 16 envs). ``action`` is an int64 index
+    ``GymEnv`` in a ``SerialEnv`` (far slower). ``action`` is an int64 index
     (0 push left, 1 push right); ``observation`` float32 ``[4]``.
     """
     if backend == "numpy":

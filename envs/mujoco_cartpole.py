@@ -1,4 +1,5 @@
-"""dm-control's cart-pole stepped in batches directly with MuJoCo: same physics, ~60x faster.
+"""dm-control's cart-pole stepped in batches directly with MuJoCo: same physics, far faster
+(``benchmarks/results/throughput.md``).
 
 TorchRL's ``DMControlEnv`` spends nearly all of its time outside the physics. This env steps N
 copies of dm-control's own cart-pole model (``dm_control.suite.cartpole.get_model_and_assets``)
@@ -11,7 +12,7 @@ bit-identical to a loop over one ``MjData`` each. Everything else is dm-control'
   legacy ``Physics.step``, ``mj_step2`` then ``mj_step1``);
 - observations: ``position`` = (cart position, pole angle cosine, sine), ``velocity`` =
   ``qvel``. dm-control reads the cosine and sine from the pole's ``xmat``, which needs the
-  position stage after every step (13% of the step's physics at N = 16); here they are
+  position stage after every step (a share of the step's physics); here they are
   ``cos`` and ``sin`` of the hinge's ``qpos``, the same values to 2e-16;
 - rewards: ``Balance.get_reward`` through dm-control's own ``tolerance``;
 - episodes: truncated (never terminated) after ``time_limit / timestep`` = 1000 steps;
@@ -22,8 +23,8 @@ bit-identical to a loop over one ``MjData`` each. Everything else is dm-control'
   ``envs.DiscreteActions`` gives on the dm-control backend.
 
 It also counts steps, sums the episode's reward and maps discrete actions itself
-(``step_count``, ``episode_reward``), so ``envs.make_env`` adds no transform to it: TorchRL
-transforms cost 70-200 us a step each (``benchmarks/throughput.py`` measures one).
+(``step_count``, ``episode_reward``), so ``envs.make_env`` adds no transform to it: a TorchRL
+transform costs more a step than the physics (``benchmarks/throughput.py`` measures one).
 
 ``tests/test_mujoco_cartpole.py`` checks observations and rewards against ``dm_control.suite``
 for 1000 steps of every task.
@@ -69,7 +70,7 @@ _ANGLE_COSINE_RANGE = (0.995, 1)
 def model_and_assets() -> tuple[bytes, dict[str, bytes]]:
     """``dm_control.suite.cartpole.get_model_and_assets()``: the model XML and the suite's
     common assets, read from dm-control's package files without importing ``dm_control.suite``
-    (which imports every domain of the suite: about 0.8 s of each process's start)."""
+    (which imports every domain of the suite, a large part of each process's start)."""
     assets = {
         f"./common/{name}": (_SUITE / "common" / name).read_bytes()
         for name in ("materials.xml", "skybox.xml", "visual.xml")
@@ -291,7 +292,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
         """The gymnasium step (``envs.CartpoleVectorEnv``): the new float32 ``observation``
         ``[N, 5]``, float32 ``reward`` ``[N]`` and ``truncated`` ``[N]``, the values
         ``step_numpy`` gives, without the entries gymnasium does not use (taking them from
-        ``step_numpy`` measured 20-40 us slower a call at N = 8). ``action``: ``[N]`` or
+        ``step_numpy`` is slower). ``action``: ``[N]`` or
         ``[N, 1]``, float forces or (with ``discrete_actions``) integer levels."""
         reward = self._advance(np.asarray(action).reshape(self.batch_size[0], 1))
         truncated = self._steps >= self.time_limit_steps

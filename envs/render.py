@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from torchrl.envs import EnvBase, TransformedEnv
 
+from envs.cartpole_v1 import BatchedCartPoleEnv
 from envs.gl import RenderingUnavailable, require_backend
-from envs.gym_cartpole import BatchedCartPoleEnv
 from envs.maze import MazeEnv
 from envs.mujoco_cartpole import MujocoCartpoleEnv
 

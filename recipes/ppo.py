@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
-from torch import nn
 from torchrl.envs import EnvBase
 
 from rlpipe import losses
@@ -53,7 +52,7 @@ from rlpipe.config import (
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
 from rlpipe.harness import cli, setup
-from rlpipe.models import fast_policy, make_critic, make_policy, observation_size
+from rlpipe.models import ActorCritic, fast_policy, make_critic, observation_size
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_positive, check_range
 from rlpipe.schedules import LearningRate
@@ -147,25 +146,20 @@ clipped surrogate clips around when the batch was collected half an update befor
 (``--collector-backend pipelined``)."""
 
 
-def make_model(env: EnvBase, cfg: Options) -> nn.ModuleDict:
+def make_model(env: EnvBase, cfg: Options) -> ActorCritic:
     """The actor and the critic on ``--device``; with ``--intrinsic rnd`` also the RND networks
-    (``model["rnd"]``) and the intrinsic returns' critic (``model["critic_int"]``)."""
-    model = nn.ModuleDict(
-        {
-            "actor": make_policy(env, hidden=cfg.hidden, init=cfg.init),
-            "critic": make_critic(env, hidden=cfg.hidden, init=cfg.init),
-        }
-    )
+    (``model.rnd``) and the intrinsic returns' critic (``model.critic_int``)."""
+    model = ActorCritic(env, cfg.hidden, cfg.init)
     if cfg.intrinsic == "rnd":
-        model["rnd"] = RND(observation_size(env), hidden=cfg.hidden, gamma=cfg.intrinsic_gamma)
-        model["critic_int"] = make_critic(env, hidden=cfg.hidden, init=cfg.init)
+        model.rnd = RND(observation_size(env), hidden=cfg.hidden, gamma=cfg.intrinsic_gamma)
+        model.critic_int = make_critic(env, hidden=cfg.hidden, init=cfg.init)
     return model.to(cfg.device)
 
 
-def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
-    """PPO's loss on ``model["actor"]`` and ``model["critic"]``; with ``--intrinsic rnd`` plus
-    the regressions of ``model["critic_int"]`` and of ``model["rnd"]``'s predictor."""
-    actor, critic = model["actor"], model["critic"]
+def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
+    """PPO's loss on ``model.actor`` and ``model.critic``; with ``--intrinsic rnd`` plus the
+    regressions of ``model.critic_int`` and of ``model.rnd``'s predictor."""
+    actor, critic = model.actor, model.critic
     common = {"value_coef": cfg.value_coef, "entropy_coef": cfg.entropy_coef}
     if cfg.variant == "clip":
         proximal = PROXIMAL if cfg.collector_backend == "pipelined" else None
@@ -174,9 +168,9 @@ def make_loss(model: nn.ModuleDict, cfg: Options) -> losses.LossSum:
         loss = losses.ppo_kl(actor, critic, beta=cfg.beta, target_kl=cfg.target_kl, **common)
     if cfg.intrinsic == "rnd":
         value_int = losses.ValueLoss(
-            model["critic_int"], name="value_int", target_key="value_target_int"
+            model.critic_int, name="value_int", target_key="value_target_int"
         )
-        loss = loss + cfg.value_coef * value_int + cfg.rnd_coef * losses.Distillation(model["rnd"])
+        loss = loss + cfg.value_coef * value_int + cfg.rnd_coef * losses.Distillation(model.rnd)
     return loss
 
 
@@ -185,7 +179,7 @@ def main(cfg: Options) -> dict[str, Any]:
     cfg = setup(cfg, ENV_DEFAULTS)
     env, eval_env = make_envs(cfg, cfg.num_envs)
     model = make_model(env, cfg)
-    actor, critic = model["actor"], model["critic"]
+    actor, critic = model.actor, model.critic
     trained = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(trained, "adam", lr=cfg.lr, eps=cfg.eps, fused=True)
     lr = LearningRate.of(cfg)
@@ -193,7 +187,7 @@ def main(cfg: Options) -> dict[str, Any]:
     intrinsic_advantage = None
     if cfg.intrinsic == "rnd":
         intrinsic_advantage = gae(
-            gamma=cfg.intrinsic_gamma, lmbda=cfg.lmbda, critic=model["critic_int"]
+            gamma=cfg.intrinsic_gamma, lmbda=cfg.lmbda, critic=model.critic_int
         )
     loss = make_loss(model, cfg)
     pipelined = cfg.collector_backend == "pipelined"
@@ -237,7 +231,7 @@ def update(
     batch: Any,
     advantage: Any,
     loss: losses.LossSum,
-    model: nn.Module,
+    model: ActorCritic,
     optimizer: torch.optim.Optimizer,
     cfg: Options,
     intrinsic_advantage: Any = None,
@@ -252,7 +246,7 @@ def update(
     with torch.no_grad():
         advantage(batch)
         if intrinsic_advantage is not None:
-            add_intrinsic_advantage(batch, model["rnd"], intrinsic_advantage, cfg.intrinsic_coef)
+            add_intrinsic_advantage(batch, model.rnd, intrinsic_advantage, cfg.intrinsic_coef)
             intrinsic["train/intrinsic_reward"] = batch.get(INTRINSIC_REWARD).mean().item()
     flat = batch.reshape(-1)
     losses.set_proximal(loss, flat)

@@ -27,7 +27,7 @@ from torchrl.collectors import Collector
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions, whole_batches
 from rlpipe.harness import cli
-from rlpipe.tabular_control import tabular_control, tabular_update
+from rlpipe.td_control import tabular_control, tabular_update
 
 RECIPE = "q_learning"
 

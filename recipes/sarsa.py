@@ -27,7 +27,7 @@ from tensordict.nn import TensorDictSequential
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions
 from rlpipe.harness import cli
-from rlpipe.tabular_control import tabular_control, tabular_update
+from rlpipe.td_control import tabular_control, tabular_update
 
 RECIPE = "sarsa"
 

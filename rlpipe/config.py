@@ -182,8 +182,9 @@ _SHOWN_KEYS = {"cartpole": "cartpole-*", "*": "every env"}
 class EnvOptions(CommonOptions):
     backend: Literal["mujoco", "dm_control", "numpy", "gymnasium"] | None = None
     """How the env is stepped. cartpole-*: mujoco (default: rlpipe's batched MuJoCo) or
-    dm_control (TorchRL's DMControlEnv, same physics, 20-30x slower); CartPole-v1: numpy
-    (default: gymnasium's equations batched) or gymnasium (TorchRL's GymEnv, ~5x slower)."""
+    dm_control (TorchRL's DMControlEnv, same physics, far slower); CartPole-v1: numpy
+    (default: gymnasium's equations batched) or gymnasium (TorchRL's GymEnv, slower; see
+    benchmarks/results/throughput.md)."""
     discrete_actions: int | None = None
     """cartpole-* only: act with K evenly spaced force levels in [-1, 1] (default: 3 on the
     balance tasks, 5 on swing-up, which learn far faster here than a continuous force); 0: the

@@ -4,21 +4,16 @@ latest weights, while the learner goes on)."""
 
 from __future__ import annotations
 
-import copy
 import multiprocessing.connection
-import os
-import signal
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from rlpipe.collectors.rollout import RolloutCollector, tensor_env
-from rlpipe.forkserver import exit_with
-from rlpipe.workers import receive, reporting_errors, shared_weights, start_worker, stop_worker
+from rlpipe.workers import PolicyWorker
 
 
 def evaluate(
@@ -70,37 +65,29 @@ EVAL_NICENESS = 5
 machine it takes the cores' spare time rather than the learner's."""
 
 
-def _eval_worker(
-    learner: int,
-    make_env: Callable[[], EnvBase],
+def _evaluations(
     policy: TensorDictModuleBase,
-    weights: TensorDictBase,
+    load: Callable[[int], None],
     conn: multiprocessing.connection.Connection,
     *,
+    make_env: Callable[[], EnvBase],
     max_steps: int,
-    threads: int,
 ) -> None:
-    """``EvalWorker``'s process: for each frame count received, ``evaluate`` the weights in
-    ``weights`` and send back ``("evaluated", (frames, mean, std))``."""
-    exit_with(learner)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the learner stops it, after its last result
-    os.nice(EVAL_NICENESS)
-    torch.set_num_threads(threads)
-    params = TensorDict.from_module(policy).data
-    with reporting_errors(conn):
-        env = make_env()
-        while True:
-            frames = conn.recv()
-            params.update_(weights)
-            conn.send(("evaluated", (frames, *evaluate(policy, env, max_steps=max_steps))))
+    """``EvalWorker``'s process: for each frame count received, ``evaluate`` the weights the
+    learner pushed and send back ``("evaluated", (frames, mean, std))``."""
+    env = make_env()
+    while True:
+        frames = conn.recv()
+        load(0)
+        conn.send(("evaluated", (frames, *evaluate(policy, env, max_steps=max_steps))))
 
 
 class EvalWorker:
-    """Evaluations in a process of their own, on a copy of ``policy`` and envs of their own
-    (``make_env()``): ``submit(frames)`` hands it the policy's current weights, and
-    ``results()`` gives the ``(frames, mean, std)`` of the evaluations that have finished
-    since. One runs at a time: ``submit`` waits for the one before (``pending``). The process
-    runs at a lower priority (``EVAL_NICENESS``) and ends with the learner."""
+    """Evaluations in a process of their own (a ``PolicyWorker``), on a copy of ``policy`` and
+    envs of their own (``make_env()``): ``submit(frames)`` hands it the policy's current
+    weights, and ``results()`` gives the ``(frames, mean, std)`` of the evaluations that have
+    finished since. One runs at a time: ``submit`` waits for the one before (``pending``). The
+    process runs at a lower priority (``EVAL_NICENESS``) and ends with the learner."""
 
     def __init__(
         self,
@@ -110,41 +97,40 @@ class EvalWorker:
         max_steps: int,
         threads: int = 1,
     ) -> None:
-        self._params = TensorDict.from_module(policy)
-        self._weights = shared_weights(policy)
-        self._conn, self.process = start_worker(
-            "evaluation",
-            _eval_worker,
-            make_env,
-            copy.deepcopy(policy).cpu(),
-            self._weights,
-            max_steps=max_steps,
+        self.worker = PolicyWorker(
+            "evaluation worker",
+            _evaluations,
+            policy,
             threads=threads,
+            niceness=EVAL_NICENESS,
+            make_env=make_env,
+            max_steps=max_steps,
         )
+        self.process = self.worker.process
         self.pending: int | None = None
         self._done: list[tuple[int, float, float]] = []
 
     def submit(self, frames: int) -> None:
         if self.pending is not None:
             self._take()
-        self._weights.update_(self._params.data)
-        self._conn.send(frames)
+        self.worker.push()
+        self.worker.conn.send(frames)
         self.pending = frames
 
     def _take(self) -> None:
-        _, result = receive(self._conn, self.process, "evaluation worker")
+        _, result = self.worker.receive()
         self._done.append(result)
         self.pending = None
 
     def results(self, *, wait: bool = False) -> list[tuple[int, float, float]]:
         """The evaluations finished since the last call; ``wait``: the pending one too."""
-        if self.pending is not None and (wait or self._conn.poll()):
+        if self.pending is not None and (wait or self.worker.conn.poll()):
             self._take()
         done, self._done = self._done, []
         return done
 
     def close(self, timeout: float = 10.0) -> None:
-        stop_worker(self._conn, self.process, timeout)
+        self.worker.close(timeout)
 
 
 def _device_of(module: TensorDictModuleBase) -> torch.device:

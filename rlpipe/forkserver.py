@@ -42,7 +42,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
     """The start method of worker processes (A3C's workers, TorchRL's multiprocess collectors).
 
     On Linux: a forkserver that has imported ``WORKER_PRELOAD``. A spawned worker imports torch,
-    torchrl and dm-control itself, about 8 s of CPU on a 2-core machine, so a replaced worker or
+    torchrl and dm-control itself, seconds of CPU, so a replaced worker or
     a short run waits for it; a forked one starts at once, and from a process that has run no
     torch code, so none of the parent's threads or CUDA state is copied. It becomes the global
     start method, which TorchRL's collectors read: importing torchrl sets spawn there, and that
@@ -68,7 +68,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
 
 def start_worker_server() -> None:
     """Start ``worker_context``'s forkserver now rather than at the first worker. Called before
-    a recipe imports torch, the server's imports (about 6 s of CPU on a 2-core machine) overlap
+    a recipe imports torch, the server's imports (seconds of CPU) overlap
     the recipe's, instead of delaying its first worker after the run's clock has started."""
     if worker_context().get_start_method() == "forkserver":
         multiprocessing.forkserver.ensure_running()
@@ -110,7 +110,7 @@ def stop_helpers(timeout: float = 5.0) -> None:
     for it, holds the write end of; closing ours is multiprocessing's own way to stop them (its
     private ``_stop``, which would wait without a bound for a worker still running). The
     forkserver is also sent SIGTERM: it has nothing to clean up, and the interpreter's exit
-    with torch loaded would take it about 1.3 s. Call it once the workers have ended."""
+    with torch loaded would take it over a second. Call it once the workers have ended."""
     server = multiprocessing.forkserver._forkserver
     tracker = multiprocessing.resource_tracker._resource_tracker
     helpers = ((server, "_forkserver_alive_fd", "_forkserver_pid"), (tracker, "_fd", "_pid"))

@@ -109,10 +109,10 @@ def _current_distribution(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase
 ) -> torch.distributions.Distribution:
     """``actor.get_dist`` on the batch's inputs; for a categorical ``make_policy`` actor, the
-    same ``Categorical(logits=net(observation))`` built on the tensor directly (half the cost
-    of the TensorDict path on A3C's 128-frame batches), without argument checks: the logits
-    are the network's and the actions the batch's, and the checks (finite logits at
-    construction, actions in range at ``log_prob``) cost about 100 us a call."""
+    same ``Categorical(logits=net(observation))`` built on the tensor directly (cheaper than
+    the TensorDict path on A3C's small batches), without argument checks: the logits are the
+    network's and the actions the batch's, and the checks (finite logits at construction,
+    actions in range at ``log_prob``) would cost more than the loss itself."""
     network = categorical_network(actor)
     if network is not None:
         net, key = network

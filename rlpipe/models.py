@@ -148,8 +148,8 @@ def make_policy(
 class PlainMLP:
     """``net``'s forward as plain torch calls, where ``net`` is a stack of ``nn.Linear`` and
     ``nn.Tanh`` layers (every ``make_policy`` and ``make_critic`` network): the same operations
-    on the same parameters, without ``nn.Module.__call__`` around each layer (about 8 us a
-    layer on this project's CPUs, a third of a 3-layer MLP's call on A3C's 16-row batches).
+    on the same parameters, without ``nn.Module.__call__`` around each layer, whose hooks and
+    checks cost as much as the layer itself on A3C's small batches (``benchmarks/update.py``).
     It holds ``net``'s parameter objects, which ``load_state_dict``, ``to`` and
     ``share_memory`` update in place, so it follows them."""
 
@@ -204,8 +204,8 @@ def categorical_network(actor: TensorDictModuleBase) -> tuple[Network, str] | No
 
 class CategoricalSampler(TensorDictModuleBase):
     """What a categorical ``make_policy`` actor writes (``logits``, ``action``,
-    ``action_log_prob``), computed directly from its network: about 5x cheaper per call than
-    the ``ProbabilisticActor`` path, which matters when a collector calls it every step.
+    ``action_log_prob``), computed directly from its network: several times cheaper per call
+    than the ``ProbabilisticActor`` path, which matters when a collector calls it every step.
 
     It shares the actor's parameters; samples under exploration, takes the argmax under
     ``ExplorationType.DETERMINISTIC`` (the distribution's mode, as the actor does). Losses keep

@@ -59,6 +59,18 @@ def alive(pid: int) -> bool:
         return False
 
 
+def forkserver_pid(pid: int) -> int | None:
+    """The live forkserver process ``pid`` started (``rlpipe.forkserver``), or None."""
+    for child in child_pids(pid):
+        try:
+            cmdline = Path(f"/proc/{child}/cmdline").read_text()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if "multiprocessing.forkserver" in cmdline and alive(child):
+            return child
+    return None
+
+
 def worker_pids(pid: int) -> list[int]:
     """The multiprocessing workers of process ``pid``: its spawned children, or the children of
     its forkserver (``rlpipe.forkserver.worker_context``)."""

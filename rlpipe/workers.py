@@ -7,6 +7,7 @@ with its learner."""
 from __future__ import annotations
 
 import contextlib
+import copy
 import multiprocessing.connection
 import os
 import signal
@@ -156,17 +157,26 @@ class WorkerPool:
         return [p for p in self.processes if p is not None]
 
     def ended(self, timeout: float) -> list[tuple[int, int | None]]:
+        """Wait up to ``timeout`` s; the ``(rank, exit code)`` of the workers that have ended.
+        A worker whose forkserver died reads as ended (exit code 255) though it may still run:
+        it is killed, so that its replacement is the rank's only process."""
         multiprocessing.connection.wait([p.sentinel for p in self._started()], timeout=timeout)
-        return [
+        ended = [
             (rank, p.exitcode)
             for rank, p in enumerate(self.processes)
             if p is not None and p.exitcode is not None
         ]
+        for rank, _ in ended:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.processes[rank].pid, signal.SIGKILL)
+        return ended
 
     def kill_all(self) -> None:
-        """SIGKILL every worker and forget them (before the pool is started again)."""
+        """SIGKILL every worker (those a dead forkserver left running too) and forget them,
+        before the pool is started again."""
         for process in self._started():
-            process.kill()
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGKILL)
             process.join()
         self.processes = [None] * len(self.processes)
 
@@ -274,3 +284,75 @@ def supervise(
             trainer.record_restart(
                 f"the collector's workers failed ({type(error).__name__}: {error})", max_restarts
             )
+
+
+def _policy_worker_main(
+    learner: int,
+    target: Callable[..., None],
+    policy: Any,
+    weights: list[TensorDictBase],
+    conn: multiprocessing.connection.Connection,
+    *,
+    threads: int,
+    niceness: int,
+    kwargs: dict[str, Any],
+) -> None:
+    """``PolicyWorker``'s prologue: end with the ``learner``, leave Ctrl-C to it (it stops
+    this worker after its last message), lower the priority by ``niceness``, ``threads``
+    torch threads; then ``target(policy, load, conn, **kwargs)``, whose ``load(i)`` copies
+    the weights in buffer ``i`` into ``policy``, with its errors sent to the learner."""
+    exit_with(learner)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if niceness:
+        os.nice(niceness)
+    torch.set_num_threads(threads)
+    params = TensorDict.from_module(policy).data
+
+    def load(slot: int) -> None:
+        params.update_(weights[slot])
+
+    with reporting_errors(conn):
+        target(policy, load, conn, **kwargs)
+
+
+class PolicyWorker:
+    """A worker process that acts with a copy of ``policy`` (``target``, run after
+    ``_policy_worker_main``'s prologue): the learner writes the policy's current weights into
+    one of ``copies`` shared-memory buffers (``push(i)``) and tells the worker which to load,
+    over ``conn``; ``receive()`` is the worker's next message (``WorkerDied`` if it died or
+    raised), ``close()`` stops it. What pipelined collection and background evaluation
+    share."""
+
+    def __init__(
+        self,
+        name: str,
+        target: Callable[..., None],
+        policy: Any,
+        *,
+        copies: int = 1,
+        threads: int = 1,
+        niceness: int = 0,
+        **kwargs: Any,
+    ) -> None:
+        self.name = name
+        self._params = TensorDict.from_module(policy)
+        self._weights = [shared_weights(policy) for _ in range(copies)]
+        self.conn, self.process = start_worker(
+            name,
+            _policy_worker_main,
+            target,
+            copy.deepcopy(policy).cpu(),
+            self._weights,
+            threads=threads,
+            niceness=niceness,
+            kwargs=kwargs,
+        )
+
+    def push(self, slot: int = 0) -> None:
+        self._weights[slot].update_(self._params.data)
+
+    def receive(self) -> tuple[str, Any]:
+        return receive(self.conn, self.process, self.name)
+
+    def close(self, timeout: float = 10.0) -> None:
+        stop_worker(self.conn, self.process, timeout)

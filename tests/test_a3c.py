@@ -1,5 +1,6 @@
 """recipes/a3c.py: both modes on a tiny budget, shared optimizer, versions, faults and resume."""
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -16,7 +17,7 @@ import torch
 from rlpipe import collectors, config, losses, workers
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
-from rlpipe.processes import alive, group_members, worker_pids
+from rlpipe.processes import alive, forkserver_pid, group_members, worker_pids
 from rlpipe.schedules import LearningRate
 from tests.conftest import (
     force_second_action,
@@ -381,6 +382,48 @@ def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_pat
     stdout, summary = _stop_and_check(process, signal.SIGINT, tmp_path)
     assert summary["worker_restarts"] == 1
     assert "died (exit code -9)" in stdout
+
+
+def _trains_after_restart(process, tmp_path, restarts, timeout=120.0):
+    """Wait until ``restarts`` restarts are logged and frames are logged after the last one;
+    the restart count seen."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        metrics = read_metrics(tmp_path)
+        restarts_logged = metrics.get("train/worker_restarts", [])
+        if restarts_logged and restarts_logged[-1][2] >= restarts:
+            last = restarts_logged[-1][0]
+            frames = max(f for f, _, _ in metrics["time/fps"])
+            if frames > last + 4096:
+                return int(restarts_logged[-1][2])
+        assert process.poll() is None, process.communicate()[1]
+        time.sleep(0.2)
+    raise AssertionError("the run did not train again after its workers were replaced")
+
+
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_the_forkserver_killed_and_killed_again_while_restarting_is_survived(mode, tmp_path):
+    """The forkserver's death, and a new one's while the learner starts workers from it, are
+    worker deaths: the workers are replaced from another forkserver and the run goes on. A
+    worker is killed too, since hogwild's workers outlive their forkserver."""
+    process = _start(tmp_path, "--mode", mode, "--max-restarts", "8")
+    first, workers = forkserver_pid(process.pid), worker_pids(process.pid)
+    assert first is not None and len(workers) == 2
+    os.kill(first, signal.SIGKILL)
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(workers[0], signal.SIGKILL)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        second = forkserver_pid(process.pid)
+        if second not in (None, first):
+            os.kill(second, signal.SIGKILL)
+            break
+        time.sleep(0.005)
+    else:
+        raise AssertionError("no new forkserver was started")
+    restarts = _trains_after_restart(process, tmp_path, restarts=2)
+    _, summary = _stop_and_check(process, signal.SIGINT, tmp_path)
+    assert summary["worker_restarts"] >= restarts >= 2
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])

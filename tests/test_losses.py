@@ -523,7 +523,7 @@ def test_tabular_update_moves_a_pair_once_towards_its_mean_target():
     from torchrl.modules import EGreedyModule
 
     from rlpipe.config import TabularControlOptions
-    from rlpipe.tabular_control import tabular_update
+    from rlpipe.td_control import tabular_update
 
     env = envs.make_env("maze")
     table = make_q_table(env)

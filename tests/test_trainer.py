@@ -264,3 +264,44 @@ def test_background_evaluations_log_what_evaluations_in_this_process_log(tmp_pat
     assert summary_there["best_eval_return"] == summary_here["best_eval_return"]
     assert summary_there["time_to_goal_s"] is None
     assert process.exitcode is not None
+
+
+def test_an_unexpected_error_leaves_a_checkpoint_a_summary_and_one_line(
+    tmp_path, monkeypatch, capsys
+):
+    """Any exception out of a run's loop: checkpoint, summary.json with the error, the
+    traceback in the run directory, one line on stderr, a nonzero exit; --resume RUN_DIR goes
+    on from the checkpoint."""
+    from rlpipe import harness
+    from tests.conftest import load_recipe, tiny_settings
+
+    a2c = load_recipe("a2c")
+    real, calls = a2c.losses.metrics, []
+
+    def failing(out):
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device")
+        return real(out)
+
+    monkeypatch.setattr(a2c.losses, "metrics", failing)
+    settings = tiny_settings("a2c", env="CartPole-v1", total_frames=2048, log_dir=tmp_path)
+    argv = ["a2c.py"]
+    for name, value in settings.items():
+        flag = "--" + name.replace("_", "-")
+        if value is True:
+            argv.append(flag)
+        else:
+            argv += [flag, *(map(str, value) if isinstance(value, tuple) else [str(value)])]
+    monkeypatch.setattr("sys.argv", argv)
+    with pytest.raises(SystemExit) as stopped:
+        harness.cli(a2c.main, a2c.Options, a2c.ENV_DEFAULTS, a2c.__doc__)
+    assert stopped.value.code == 1
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "OSError" in lines[0] and "--resume" in lines[0], lines
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert "No space left on device" in summary["error"] and summary["frames"] == 64
+    assert "OSError" in (tmp_path / "traceback.txt").read_text()
+    monkeypatch.setattr(a2c.losses, "metrics", real)
+    resumed = a2c.main(a2c.Options(**{**settings, "resume": tmp_path, "log_dir": None}))
+    assert resumed["frames"] >= 2048 and "error" not in resumed

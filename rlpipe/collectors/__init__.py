@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector, MultiAsyncCollector
 
 from rlpipe.collectors.pipelined import PipelinedCollector
@@ -150,8 +150,12 @@ def async_collector(
 ) -> MultiAsyncCollector:
     """TorchRL's ``MultiAsyncCollector``, one worker process per env constructor, started the
     ``worker_context`` way, its devices ``ON_CPU``; a worker that dies before it reports ready
-    raises ``WorkerDied``."""
+    raises ``WorkerDied``. A start that fails leaves ``policy`` with its own parameters: TorchRL
+    0.14.1 swaps them for meta tensors while it starts the workers and, when starting one
+    fails, does not swap them back (``tests/test_a3c.py``, the forkserver killed while it
+    starts), which would leave the learner's networks without data."""
     worker_context()
+    own = TensorDict.from_module(policy, as_module=True)
     try:
         return MultiAsyncCollector(
             list(env_fns),
@@ -161,10 +165,11 @@ def async_collector(
             auto_register_policy_transforms=False,
             **ON_CPU,
         )
-    except RuntimeError as error:
+    except BaseException as error:
+        own.to_module(policy)
         # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
         # worker dies before it reports ready (it has shut the others down by then).
-        if isinstance(error.__cause__, EOFError):
+        if isinstance(error, RuntimeError) and isinstance(error.__cause__, EOFError):
             raise WorkerDied("a collector worker died while starting") from error
         raise
 

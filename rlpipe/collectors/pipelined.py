@@ -4,55 +4,45 @@ learning on the last one."""
 from __future__ import annotations
 
 import contextlib
-import copy
 import multiprocessing.connection
-import signal
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from rlpipe.collectors.rollout import local_collector
-from rlpipe.forkserver import exit_with
-from rlpipe.workers import receive, reporting_errors, shared_weights, start_worker, stop_worker
+from rlpipe.workers import PolicyWorker
 
 
-def _pipelined_worker(
-    learner: int,
-    make_env: Callable[[], EnvBase],
+def _collect_pipelined(
     policy: TensorDictModuleBase,
-    weights: list[TensorDictBase],
+    load: Callable[[int], None],
     conn: multiprocessing.connection.Connection,
     *,
+    make_env: Callable[[], EnvBase],
     frames_per_batch: int,
     total_frames: int,
     seed: int,
-    threads: int,
 ) -> None:
     """``PipelinedCollector``'s worker: batch ``k`` into slot ``k % 2``, collected with the
     ``k``-th weights the learner sent (in buffer ``k % 2``)."""
-    exit_with(learner)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the learner, which stops this
-    torch.set_num_threads(threads)
     torch.manual_seed(seed)
-    params = TensorDict.from_module(policy).data
-    with reporting_errors(conn):
-        params.update_(weights[conn.recv() % 2])
-        collector = local_collector(
-            make_env(), policy, frames_per_batch=frames_per_batch, total_frames=total_frames
-        )
-        slots: list[TensorDictBase] = []
-        for k, batch in enumerate(collector):
-            if not slots:
-                slots = [batch.clone().share_memory_() for _ in range(2)]
-                conn.send(("slots", slots))
-            slots[k % 2].update_(batch)
-            conn.send(("batch", k))
-            if collector.frames < total_frames:
-                params.update_(weights[conn.recv() % 2])
+    load(conn.recv() % 2)
+    collector = local_collector(
+        make_env(), policy, frames_per_batch=frames_per_batch, total_frames=total_frames
+    )
+    slots: list[TensorDictBase] = []
+    for k, batch in enumerate(collector):
+        if not slots:
+            slots = [batch.clone().share_memory_() for _ in range(2)]
+            conn.send(("slots", slots))
+        slots[k % 2].update_(batch)
+        conn.send(("batch", k))
+        if collector.frames < total_frames:
+            load(conn.recv() % 2)
 
 
 class PipelinedCollector:
@@ -72,7 +62,7 @@ class PipelinedCollector:
 
     The worker runs ``local_collector(make_env(), policy)`` on the CPU (a ``RolloutCollector``
     on the MuJoCo cart-pole and CartPole-v1), seeding torch with ``seed``; it is started the
-    ``worker_context`` way and ends with the learner (``exit_with``). Batches are delivered on
+    ``worker_context`` way (a ``PolicyWorker``) and ends with the learner. Batches are delivered on
     ``device``. TorchRL's interface: iterate it, ``update_policy_weights_()``, ``shutdown()``.
     A worker that dies or raises ends the iteration with ``WorkerDied``.
     """
@@ -91,33 +81,29 @@ class PipelinedCollector:
         if total_frames < 1:
             raise ValueError(f"total_frames must be >= 1, got {total_frames}")
         self.policy, self.device = policy, torch.device(device)
-        self._params = TensorDict.from_module(policy)
-        self._weights = [shared_weights(policy) for _ in range(2)]
-        self._conn, self.process = start_worker(
-            "pipelined-collector",
-            _pipelined_worker,
-            make_env,
-            copy.deepcopy(policy).cpu(),
-            self._weights,
+        self.worker = PolicyWorker(
+            "collector worker",
+            _collect_pipelined,
+            policy,
+            copies=2,
+            threads=threads,
+            make_env=make_env,
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
             seed=seed,
-            threads=threads,
         )
+        self.process = self.worker.process
         self._sent, self.frames, self.total_frames = 0, 0, total_frames
         self._frames_per_batch = frames_per_batch
         self._slots: list[TensorDictBase] = []
 
-    def _receive(self) -> tuple[str, Any]:
-        return receive(self._conn, self.process, "collector worker")
-
     def __iter__(self) -> Iterator[TensorDictBase]:
         while self.frames < self.total_frames:
             self.update_policy_weights_()
-            kind, value = self._receive()
+            kind, value = self.worker.receive()
             if kind == "slots":
                 self._slots = value
-                kind, value = self._receive()
+                kind, value = self.worker.receive()
             slot = self._slots[value % 2]
             self.frames += slot.numel()
             yield slot.clone() if self.device.type == "cpu" else slot.to(self.device)
@@ -127,11 +113,11 @@ class PipelinedCollector:
         once per batch (a second call before the next batch has come does nothing)."""
         if self._sent > self.frames // self._frames_per_batch or self.frames >= self.total_frames:
             return
-        self._weights[self._sent % 2].update_(self._params.data)
+        self.worker.push(self._sent % 2)
         with contextlib.suppress(ConnectionError):
-            self._conn.send(self._sent)
+            self.worker.conn.send(self._sent)
         self._sent += 1
 
     def shutdown(self, timeout: float = 10.0) -> None:
-        """Stop the worker (``stop_worker``)."""
-        stop_worker(self._conn, self.process, timeout)
+        """Stop the worker (``PolicyWorker.close``)."""
+        self.worker.close(timeout)

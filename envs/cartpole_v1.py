@@ -1,15 +1,14 @@
 """Gymnasium's CartPole-v1 stepped in batches: the same equations on N states at once.
 
-Through TorchRL's ``GymEnv`` (one gymnasium env per batch row, in a ``SerialEnv``) CartPole-v1
-delivers about 3,600 steps/s here; the physics is a few float operations, so nearly all of that
-is per-step wrapper overhead. This env keeps ``[N, 4]`` float64 states in NumPy and applies
-gymnasium's ``CartPoleEnv.step`` to all of them at once: the constants are read from a gymnasium
-``CartPoleEnv`` instance, the integrator is its Euler step, reset draws each state from
-U(-0.05, 0.05), reward is 1 on every step (the terminating one included), termination at
-|x| > 2.4 or |theta| > 12 degrees, truncation after 500 steps (``CartPole-v1``'s
-``max_episode_steps``).
+Through TorchRL's ``GymEnv`` (one gymnasium env per batch row, in a ``SerialEnv``) nearly all of
+CartPole-v1's step is per-step wrapper overhead: the physics is a few float operations. This
+env keeps ``[N, 4]`` float64 states in NumPy and applies gymnasium's ``CartPoleEnv.step`` to
+all of them at once: the constants are read from a gymnasium ``CartPoleEnv`` instance, the
+integrator is its Euler step, reset draws each state from U(-0.05, 0.05), reward is 1 on every
+step (the terminating one included), termination at |x| > 2.4 or |theta| > 12 degrees,
+truncation after 500 steps (``CartPole-v1``'s ``max_episode_steps``).
 
-``tests/test_gym_cartpole.py`` checks trajectories against gymnasium's own env, step for step.
+``tests/test_cartpole_v1.py`` checks trajectories against gymnasium's own env, step for step.
 """
 
 from __future__ import annotations
