@@ -44,7 +44,9 @@ MEASUREMENT = re.compile(
 MONTHS = (
     "January|February|March|April|May|June|July|August|September|October|November|December"
 )
-CITATION = re.compile(rf"(?!(?:{MONTHS})\b)[A-Z][\w-]+(?:\s+et al\.|\s+&\s+[A-Z][\w-]+)?,?\s+(?:19|20)\d\d")
+CITATION = re.compile(
+    rf"(?!(?:{MONTHS})\b)[A-Z][\w-]+(?:\s+et al\.|\s+&\s+[A-Z][\w-]+)?,?\s+(?:19|20)\d\d"
+)
 
 
 def measurements(text: str) -> list[str]:
