@@ -42,7 +42,11 @@ def cli(
 ) -> None:
     """Run ``main`` on the options parsed from the command line; ``--help`` shows ``doc`` (the
     recipe's docstring) and the per-env defaults."""
-    description = doc
-    if env_defaults is not None:
-        description = f"{doc or ''}\n{env_defaults_help(env_defaults)}"
-    run_cli(main, options, description=description)
+    run_cli(main, options, description=help_text(env_defaults, doc))
+
+
+def help_text(env_defaults: EnvDefaults | None, doc: str | None) -> str | None:
+    """What ``--help`` shows above the options: the recipe's docstring, its per-env defaults."""
+    if env_defaults is None:
+        return doc
+    return f"{doc or ''}\n{env_defaults_help(env_defaults)}"

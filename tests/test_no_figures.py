@@ -18,12 +18,14 @@ from __future__ import annotations
 import ast
 import io
 import re
-import subprocess
-import sys
 import tokenize
 from pathlib import Path
 
 import pytest
+import tyro
+
+from rlpipe.harness import help_text
+from tests.conftest import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,14 +99,11 @@ RECIPES = sorted(p.stem for p in (ROOT / "recipes").glob("*.py") if p.stem != "_
 
 
 @pytest.mark.parametrize("recipe", RECIPES)
-def test_no_measured_figure_in_a_recipes_help(recipe):
-    shown = subprocess.run(
-        [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), "--help"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-        env={"COLUMNS": "200", "PATH": "/usr/bin:/bin"},
-    )
-    assert shown.returncode == 0, shown.stderr
-    assert not measurements(shown.stdout), measurements(shown.stdout)
+def test_no_measured_figure_in_a_recipes_help(recipe, capsys):
+    module = load_recipe(recipe)
+    description = help_text(getattr(module, "ENV_DEFAULTS", None), module.__doc__)
+    with pytest.raises(SystemExit):
+        tyro.cli(module.Options, args=["--help"], description=description)
+    shown = capsys.readouterr().out
+    assert "--" in shown, shown
+    assert not measurements(shown), measurements(shown)
