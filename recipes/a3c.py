@@ -280,6 +280,7 @@ def main(cfg: Options) -> dict[str, Any]:
                     workers=cfg.workers,
                     max_restarts=cfg.max_restarts,
                     seed=functools.partial(env_seed, cfg, "worker"),
+                    version=model.version,
                     metrics=lambda: {"train/lr": lr(counts.frames(), trainer.best_return)},
                 )
             else:

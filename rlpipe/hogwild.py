@@ -90,19 +90,25 @@ def train_hogwild(
     workers: int,
     max_restarts: int,
     seed: Callable[[int, int], int],
+    version: torch.Tensor | None = None,
     metrics: Callable[[], dict[str, float]] | None = None,
 ) -> None:
     """Run ``workers`` processes of ``worker(*args, rank=, generation=, stop=)`` (``WorkerPool``)
     until the trainer's budget is spent, every 0.2 s stepping the trainer by what they report
-    to ``counts`` (and logging ``metrics()`` when due). A worker that dies, or a pool that
+    to ``counts`` (and logging ``metrics()`` when due); ``version`` (the shared model's) is the
+    update count its weights come from. A worker that dies, or a pool that
     cannot start one (its forkserver killed, say), is replaced, counted against
     ``max_restarts``; past it the run stops with ``WorkerDied``."""
 
     def count() -> None:
         frames, updates, returns = counts.take()
+        if version is not None:
+            version.fill_(trainer.updates + updates)
         logged = None
         if trainer.log_due:
-            logged = {"train/updates": float(trainer.updates + updates), **(metrics or dict)()}
+            logged = {"train/updates": float(trainer.updates + updates)}
+            if metrics is not None:
+                logged.update(metrics())
         trainer.step(None, logged, frames=frames, updates=updates, returns=returns)
         counts.best_return.fill_(trainer.best_return)
 

@@ -71,7 +71,7 @@ def check_literals(cfg: Any, names: tuple[str, ...]) -> None:
     annotation (optionally ``| None``, then None is accepted too) in ``cfg``'s dataclass admits."""
     hints = typing.get_type_hints(type(cfg))
     for name in names:
-        values = _literal_values(hints[name])
+        values = literal_values(hints[name])
         if values is None:
             raise TypeError(f"option {name!r} is not annotated with a Literal")
         if getattr(cfg, name) is not None or type(None) not in typing.get_args(hints[name]):
@@ -89,12 +89,12 @@ class Checked:
         literal = tuple(
             field.name
             for field in dataclasses.fields(self)  # type: ignore[arg-type]
-            if _literal_values(hints[field.name]) is not None
+            if literal_values(hints[field.name]) is not None
         )
         check_literals(self, literal)
 
 
-def _literal_values(hint: Any) -> tuple[Any, ...] | None:
+def literal_values(hint: Any) -> tuple[Any, ...] | None:
     """The values of ``Literal[...]`` or ``Literal[...] | None``; None for any other hint."""
     if typing.get_origin(hint) is Literal:
         return typing.get_args(hint)

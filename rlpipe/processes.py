@@ -59,14 +59,18 @@ def alive(pid: int) -> bool:
         return False
 
 
+def _cmdline(pid: int) -> str:
+    """Process ``pid``'s command line ("" once it has ended)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return ""
+
+
 def forkserver_pid(pid: int) -> int | None:
     """The live forkserver process ``pid`` started (``rlpipe.forkserver``), or None."""
     for child in child_pids(pid):
-        try:
-            cmdline = Path(f"/proc/{child}/cmdline").read_text()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        if "multiprocessing.forkserver" in cmdline and alive(child):
+        if "multiprocessing.forkserver" in _cmdline(child) and alive(child):
             return child
     return None
 
@@ -76,10 +80,7 @@ def worker_pids(pid: int) -> list[int]:
     its forkserver (``rlpipe.forkserver.worker_context``)."""
     found = []
     for child in child_pids(pid):
-        try:
-            cmdline = Path(f"/proc/{child}/cmdline").read_text()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
+        cmdline = _cmdline(child)
         if "multiprocessing.forkserver" in cmdline:
             found.extend(child_pids(child))
         elif "spawn_main" in cmdline:

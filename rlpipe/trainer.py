@@ -210,7 +210,7 @@ class Trainer:
         if kind is not None and issubclass(kind, KeyboardInterrupt):
             self.interrupted = True
             return True
-        if error is None or not isinstance(error, Exception):
+        if not isinstance(error, Exception):
             return False
         self._fail(error)
         if isinstance(error, RunError):
@@ -248,11 +248,11 @@ class Trainer:
             self.timers[name] += time.perf_counter() - tick
 
     def batches(
-        self, make_collector: Callable[..., Any], frames_per_batch: int, timer: str = "collect"
+        self, make_collector: Callable[..., Any], frames_per_batch: int
     ) -> Iterator[TensorDictBase]:
         """The batches, ``[envs, time]``, of the collector that ``make_collector(total_frames)``
         builds for the frames still to collect (whole batches of ``frames_per_batch``; none once
-        the budget is spent), their collection timed as ``time/<timer>_s``. The collector is
+        the budget is spent), their collection timed as ``time/collect_s``. The collector is
         ``self.collector`` meanwhile (for ``update_policy_weights_``), and is shut down however
         the loop ends (inside ``with trainer:``)."""
         if not self.remaining:
@@ -261,7 +261,7 @@ class Trainer:
             total_frames=whole_batches(self.remaining, frames_per_batch)
         )
         try:
-            yield from self.timed(env_batches(self.collector), timer)
+            yield from self.timed(env_batches(self.collector), "collect")
         finally:
             self._shutdown_collector()
 

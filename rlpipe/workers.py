@@ -1,8 +1,9 @@
 """Worker processes and their supervision: starting one with a pipe to the learner, receiving
-its messages, stopping it; a pool of ranked workers that the learner replaces when one dies; a
-watchdog that turns a collector worker's death into ``WorkerDied``; and the counters hogwild
-workers report through in shared memory. Every worker starts from ``rlpipe.forkserver`` and ends
-with its learner."""
+its messages, stopping it; a worker that acts with a copy of the learner's policy
+(``PolicyWorker``); a pool of ranked workers that the learner replaces when one dies; a watchdog
+that turns a collector worker's death into ``WorkerDied``; ``supervise``, which restarts a
+collector whose workers died. Every worker starts from ``rlpipe.forkserver`` and ends with its
+learner."""
 
 from __future__ import annotations
 
@@ -96,6 +97,16 @@ START_FAILURES: tuple[type[BaseException], ...] = (EOFError, OSError)
 it forks, a pipe that ends): a worker death, not the end of the run."""
 
 
+def _prologue(learner: int, *, threads: int, niceness: int = 0) -> None:
+    """Every worker's first steps: end with the ``learner``, leave Ctrl-C to it (it stops its
+    workers), a priority lower by ``niceness``, ``threads`` torch threads."""
+    exit_with(learner)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if niceness:
+        os.nice(niceness)
+    torch.set_num_threads(threads)
+
+
 def _worker_main(
     target: Callable[..., None],
     args: tuple[Any, ...],
@@ -104,11 +115,9 @@ def _worker_main(
     learner: int,
     **kwargs: Any,
 ) -> None:
-    """Every pool worker's prologue: end with the ``learner``, leave Ctrl-C to it (it stops the
-    workers), one torch thread, every RNG seeded with ``seed``; then ``target``."""
-    exit_with(learner)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(1)
+    """A pool worker: the ``_prologue`` with one torch thread, every RNG seeded with ``seed``;
+    then ``target``."""
+    _prologue(learner, threads=1)
     seed_everything(seed)
     target(*args, **kwargs)
 
@@ -297,15 +306,10 @@ def _policy_worker_main(
     niceness: int,
     kwargs: dict[str, Any],
 ) -> None:
-    """``PolicyWorker``'s prologue: end with the ``learner``, leave Ctrl-C to it (it stops
-    this worker after its last message), lower the priority by ``niceness``, ``threads``
-    torch threads; then ``target(policy, load, conn, **kwargs)``, whose ``load(i)`` copies
-    the weights in buffer ``i`` into ``policy``, with its errors sent to the learner."""
-    exit_with(learner)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if niceness:
-        os.nice(niceness)
-    torch.set_num_threads(threads)
+    """A ``PolicyWorker``: the ``_prologue``, then ``target(policy, load, conn, **kwargs)``,
+    whose ``load(i)`` copies the weights in buffer ``i`` into ``policy``, with its errors sent
+    to the learner."""
+    _prologue(learner, threads=threads, niceness=niceness)
     params = TensorDict.from_module(policy).data
 
     def load(slot: int) -> None:

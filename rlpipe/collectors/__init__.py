@@ -35,7 +35,7 @@ from rlpipe.collectors.rollout import (
 )
 from rlpipe.config import make_run_env
 from rlpipe.forkserver import worker_context
-from rlpipe.options import Checked, OptionError, check_range, flag
+from rlpipe.options import Checked, OptionError, check_range, flag, literal_values
 from rlpipe.workers import Watchdog, WorkerDied
 
 __all__ = [
@@ -94,13 +94,7 @@ def check_backend(cfg: CollectorBackendOptions) -> None:
     """Fail on a bad backend option, or on ``ray`` without Ray installed. The backends a recipe
     accepts are its ``--collector-backend``'s ``Literal``; its Ray actors are ``--ray-workers``,
     or ``--workers`` where it has no such option (a3c.py)."""
-    hint = typing.get_type_hints(type(cfg))["collector_backend"]
-    backends = tuple(
-        value
-        for member in (hint, *typing.get_args(hint))
-        if typing.get_origin(member) is Literal
-        for value in typing.get_args(member)
-    )
+    backends = literal_values(typing.get_type_hints(type(cfg))["collector_backend"]) or ()
     actors = getattr(cfg, "ray_workers", None) or getattr(cfg, "workers", 1)
     if cfg.collector_backend not in backends:
         raise OptionError(
