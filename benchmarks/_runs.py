@@ -33,7 +33,14 @@ def parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
 
 
 def machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} CPUs"
+    """The CPU model (from ``/proc/cpuinfo`` where there is one) and how many CPUs."""
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return f"{model}, {os.cpu_count()} CPUs"
 
 
 @contextlib.contextmanager

@@ -1,44 +1,50 @@
-"""Fault benchmark: the default A3C run while its workers are killed, then stopped by SIGINT;
-or (``--fault learner``) its learner SIGKILLed, then the run resumed from its checkpoint.
+"""Fault benchmark: the default A3C run while processes of it are killed, then stopped by
+SIGINT; or its loop raising an unexpected error, or its learner SIGKILLed, then resumed.
 
-    python benchmarks/faults.py                       # 10 runs of each mode
-    python benchmarks/faults.py --mode hogwild --runs 3
-    python benchmarks/faults.py --runs 2 -- --workers 4
-    python benchmarks/faults.py --fault learner       # 10 learner kills of each mode
+    python benchmarks/faults.py                       # 10 runs of each mode, workers killed
+    python benchmarks/faults.py --fault forkserver    # the forkserver, then its replacement
+    python benchmarks/faults.py --fault random        # any process below the learner, 5 times
+    python benchmarks/faults.py --fault exception     # an error raised in the loop, then resume
+    python benchmarks/faults.py --fault learner       # the learner SIGKILLed, then resume
+    python benchmarks/faults.py --mode hogwild --runs 3 -- --workers 4
 
 Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000 --total-frames
 2000000`` (plus the options after ``--``) in a process group of its own, with SIGINT at its
-default. Once the run has logged its first frames, every ``--kill-every`` seconds (5) a killer
-SIGKILLs one of its worker processes, chosen at random (each kill's moment and frame count go into
-the JSON); once an evaluation has reached 950 and at least ``--min-kills`` (6) kills are done, the
-kills stop and it sends SIGINT at a random moment within the next ``--kill-every`` seconds, once
-the run has logged frames past its last kill. ``--max-restarts`` is raised from its default 3 so
-that the kills do not end the run, and the budget from its default 400k frames so that the run
-lasts until the SIGINT (a run on a 2-core machine spends its 400k frames in about 50 s, before 6
-kills and a SIGINT after 950 are sure to have come; the budget only moves the learning-rate
-cooldown of its last 25% later).
+default. ``--max-restarts`` is raised from its default so that the kills do not end the run, and
+the budget so that the run lasts until the SIGINT (it only moves the learning-rate cooldown of
+the last 25% later).
 
-A run passes when:
-- it kept going after every kill (frames were logged after the kill's moment),
+Kill faults (``workers``, ``random``, ``forkserver``; see ``Killer`` for which process dies
+when; each kill's moment, frame count and victim go into the JSON): once an evaluation has
+reached 950 and the kills are done, the benchmark sends SIGINT at a random moment within the
+next ``--kill-every`` seconds, once the run has logged frames past its last kill. A run passes
+when:
+- it kept going after the kills (frames were logged after the last one),
 - an evaluation reached 950,
 - it exited with status 0 within ``--stop-within`` seconds (10) of the SIGINT,
 - its ``checkpoint.pt`` loads (``rlpipe.runs.load_run``) and its ``summary.json`` says
   ``interrupted``,
 - no process of its group, worker or forkserver, is left 5 s after it has exited.
 
-With ``--fault learner`` each run starts the same command with ``--checkpoint-every 25000``;
-at a random moment within ``--kill-every`` seconds of its first checkpoint the learner's own
-process (not its group) is SIGKILLed, as the kernel's OOM killer would end it, and the run's
-processes still alive 0, 1, 2 and 5 s later are counted. Then ``--resume`` from its
-``checkpoint.pt`` starts it again, in the same directory; once the resumed run has logged an
-evaluation >= 950 it gets SIGINT. A learner run passes when:
+``--fault exception``: the run's ``Trainer.step`` raises a ``RuntimeError`` at a random frame
+count (``INJECT``). It passes when the run exits nonzero with the error as the one line of its
+stderr, leaves a loadable ``checkpoint.pt``, ``summary.json`` with the error and
+``traceback.txt``, and ``--resume RUN_DIR`` goes on from the checkpoint to 950 and stops on
+SIGINT as above.
+
+``--fault learner``: each run starts with ``--checkpoint-every 25000``; at a random moment
+within ``--kill-every`` seconds of its first checkpoint the learner's own process (not its
+group) is SIGKILLed, as the kernel's OOM killer would end it, and the run's processes still
+alive 0, 1, 2 and 5 s later are counted. Then ``--resume`` from its ``checkpoint.pt`` starts it
+again, in the same directory; once the resumed run has logged an evaluation >= 950 it gets
+SIGINT. A learner run passes when:
 - no process of the killed run is left 5 s after the kill,
 - the resumed run went on from the checkpoint's frames and an evaluation reached 950,
 - it exited with status 0 within ``--stop-within`` seconds of the SIGINT, and no process of it
   was left at that moment.
 
-Writes ``benchmarks/results/faults.md`` and ``.json`` (``faults-learner.*`` for the learner
-fault), anew after every run. Runs of both modes alternate, so a change of the machine's load
+Writes ``benchmarks/results/faults.md`` and ``.json`` (``faults-FAULT.*`` for the other
+faults), anew after every run. Runs of both modes alternate, so a change of the machine's load
 during the benchmark falls on both.
 """
 
@@ -65,7 +71,15 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._runs import machine, runs_folder, split_recipe_options, with_code  # noqa: E402
 from benchmarks._runs import parser as make_parser  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
-from rlpipe.processes import alive, group_members, kill_group, start_group, worker_pids  # noqa: E402
+from rlpipe.processes import (  # noqa: E402
+    alive,
+    child_pids,
+    forkserver_pid,
+    group_members,
+    kill_group,
+    start_group,
+    worker_pids,
+)
 from rlpipe.trainer import raise_interrupt  # noqa: E402
 
 GOAL = GOALS["cartpole-balance"]
@@ -153,13 +167,72 @@ def a3c_options(mode: str, seed: int, run_dir: Path, extra: list[str], *more: st
     ]
 
 
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid``: its children, theirs, and so on."""
+    found, queue = [], child_pids(pid)
+    while queue:
+        child = queue.pop()
+        if alive(child):
+            found.append(child)
+        queue.extend(child_pids(child))
+    return found
+
+
+class Killer:
+    """When, and which process of a run, the benchmark SIGKILLs.
+
+    - ``workers``: one of the run's workers every ``--kill-every`` s from its first logged
+      frames, ``--kills`` times (6);
+    - ``random``: any process below the learner (a worker, the forkserver, the evaluation
+      worker, the resource tracker), every 4 to 8 s, ``--kills`` times (5);
+    - ``forkserver``: the forkserver ``--kill-every`` s after the first logged frames, then the
+      forkserver started in its place, 0.1 to 1 s after it appears (during the restart).
+    """
+
+    def __init__(self, fault: str, kills: int, kill_every: float, rng: random.Random) -> None:
+        self.fault, self.kills, self.kill_every, self.rng = fault, kills, kill_every, rng
+        self.next_at: float | None = None
+        self.done_pids: set[int] = set()
+        self.new_server: tuple[int, float] | None = None
+
+    def _wait(self, now: float) -> float:
+        if self.fault == "random":
+            return now + self.rng.uniform(4.0, 8.0)
+        return now + self.kill_every
+
+    def victim(self, now: float, learner: int, frames: int, count: int) -> int | None:
+        """The process to kill at monotonic moment ``now`` (after ``count`` kills), or None."""
+        if count >= self.kills or frames == 0:
+            return None
+        if self.next_at is None:
+            self.next_at = self._wait(now)
+        if self.fault == "forkserver" and count == 1:
+            server = forkserver_pid(learner)
+            if server is None or server in self.done_pids:
+                return None
+            if self.new_server is None or self.new_server[0] != server:
+                self.new_server = (server, now + self.rng.uniform(0.1, 1.0))
+            return server if now >= self.new_server[1] else None
+        if now < self.next_at:
+            return None
+        self.next_at = self._wait(now)
+        if self.fault == "forkserver":
+            candidates = [pid for pid in [forkserver_pid(learner)] if pid is not None]
+        elif self.fault == "random":
+            candidates = descendants(learner)
+        else:
+            candidates = worker_pids(learner)
+        return self.rng.choice(candidates) if candidates else None
+
+
 def fault_run(
     mode: str, seed: int, run_dir: Path, extra: list[str], limits: Namespace, rng: random.Random
 ) -> dict[str, Any]:
-    """One run of ``recipes/a3c.py`` under the killer; what happened, and whether it passed.
-    ``limits``: the parsed ``--kill-every``, ``--min-kills``, ``--stop-within``, ``--timeout``."""
-    kill_every, min_kills = limits.kill_every, limits.min_kills
+    """One run of ``recipes/a3c.py`` under the ``Killer`` of ``limits.fault``; what happened,
+    and whether it passed. ``limits``: the parsed ``--kill-every``, ``--kills``,
+    ``--stop-within``, ``--timeout``."""
     stop_within, timeout = limits.stop_within, limits.timeout
+    killer = Killer(limits.fault, limits.kills, limits.kill_every, rng)
     options = a3c_options(mode, seed, run_dir, extra, "--max-restarts", "1000")
     command = [sys.executable, A3C, *options]
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
@@ -170,7 +243,6 @@ def fault_run(
     seen: set[int] = set()
     reached_at: float | None = None
     sigint_at: float | None = None
-    next_kill: float | None = None
     stopped_s: float | None = None
     failures: list[str] = []
     try:
@@ -179,25 +251,25 @@ def fault_run(
             if now - start > timeout:
                 failures.append(f"still running after {timeout:.0f} s")
                 break
-            workers = worker_pids(process.pid)
-            seen.update(workers)
+            seen.update(descendants(process.pid))
             frames, best = tail.update()
             if reached_at is None and best >= GOAL:
                 reached_at = now
             went_on = not kills or frames > kills[-1]["frames"]
-            if next_kill is None and frames > 0:
-                next_kill = now + kill_every
-            if sigint_at is None and reached_at is not None and len(kills) >= min_kills:
-                sigint_at = now + rng.uniform(0.0, kill_every)
+            if sigint_at is None and reached_at is not None and len(kills) >= killer.kills:
+                sigint_at = now + rng.uniform(0.0, limits.kill_every)
             if sigint_at is not None and now >= sigint_at and went_on:
                 stopped_s = interrupt(process, stop_within)
                 break
-            if sigint_at is None and next_kill is not None and now >= next_kill and workers:
-                victim = rng.choice(workers)
+            victim = None if sigint_at else killer.victim(now, process.pid, frames, len(kills))
+            if victim is not None:
+                what = command_line(victim)
                 os.kill(victim, signal.SIGKILL)
-                kills.append({"at_s": round(now - start, 2), "pid": victim, "frames": frames})
-                next_kill = now + kill_every
-            time.sleep(0.1)
+                killer.done_pids.add(victim)
+                kills.append(
+                    {"at_s": round(now - start, 2), "pid": victim, "frames": frames, "what": what}
+                )
+            time.sleep(0.05)
     finally:
         code = exit_status(process)
         log.close()
@@ -213,15 +285,13 @@ def fault_run(
     config = run_dir / "config.json"
     total = json.loads(config.read_text())["total_frames"] if config.is_file() else math.inf
     during = [kill for kill in kills if kill["frames"] < total]
-    after = [kill["frames"] for kill in during[1:]] + [frames]
-    kept_going = all(later > kill["frames"] for kill, later in zip(during, after, strict=True))
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     checkpoint_error = loadable(run_dir) if (run_dir / "checkpoint.pt").is_file() else "missing"
-    if len(kills) < min_kills:
+    if len(kills) < killer.kills:
         failures.append(f"only {len(kills)} kills")
-    if not kept_going:
-        failures.append("no frames after a kill")
+    if during and frames <= during[-1]["frames"]:
+        failures.append("no frames after the last kill")
     if reached_at is None:
         failures.append(f"never reached {GOAL:.0f}")
     if sigint_at is None:
@@ -235,6 +305,7 @@ def fault_run(
     if left:
         failures.append(f"processes left: {', '.join(left_commands)}")
     return {
+        "fault": limits.fault,
         "mode": mode,
         "seed": seed,
         "kills": len(kills),
@@ -245,6 +316,84 @@ def fault_run(
         "time_to_goal_s": None if reached_at is None else round(reached_at - start, 1),
         "stop_s": None if stopped_s is None else round(stopped_s, 2),
         "returncode": code,
+        "passed": not failures,
+        "failures": failures,
+    }
+
+
+INJECT = """
+import runpy, sys
+script, at = sys.argv[1], int(sys.argv[2])
+sys.argv = [script, *sys.argv[3:]]
+sys.path.insert(0, script.rsplit("/", 1)[0])
+from rlpipe.trainer import Trainer
+step = Trainer.step
+def faulty_step(self, *args, **kwargs):
+    step(self, *args, **kwargs)
+    if self.frames >= at:
+        raise RuntimeError(f"fault injected by benchmarks/faults.py at frame {self.frames}")
+Trainer.step = faulty_step
+runpy.run_path(script, run_name="__main__")
+"""
+"""``python -c INJECT SCRIPT FRAMES OPTIONS...`` runs the recipe ``SCRIPT`` with a
+``Trainer.step`` that raises a ``RuntimeError`` once the run has counted ``FRAMES`` frames."""
+
+
+def exception_run(
+    mode: str, seed: int, run_dir: Path, extra: list[str], limits: Namespace, rng: random.Random
+) -> dict[str, Any]:
+    """One run of ``recipes/a3c.py`` whose loop raises an unexpected ``RuntimeError`` at a random
+    frame count, then ``--resume``d to the goal (``limits`` as ``fault_run``'s)."""
+    at = rng.randrange(20_000, 120_000)
+    options = a3c_options(mode, seed, run_dir, extra, "--checkpoint-every", "200000")
+    failures: list[str] = []
+    with open(run_dir.with_suffix(".log"), "w") as log:
+        first = start_group(
+            [sys.executable, "-c", INJECT, A3C, str(at), *options],
+            stdout=log,
+            stderr=subprocess.PIPE,
+            env=with_code(os.environ),
+            text=True,
+        )
+        try:
+            _, stderr = first.communicate(timeout=limits.timeout)
+        except subprocess.TimeoutExpired:
+            stderr = ""
+            failures.append(f"still running after {limits.timeout:.0f} s")
+        finally:
+            code = exit_status(first)
+            kill_group(first.pid)
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    checkpoint_error = loadable(run_dir) if (run_dir / "checkpoint.pt").is_file() else "missing"
+    if code == 0:
+        failures.append("exit status 0")
+    if len(lines) != 1 or "fault injected" not in lines[0]:
+        failures.append(f"stderr is {len(lines)} lines, not the error in one")
+    if "fault injected" not in str(summary.get("error")):
+        failures.append("summary.json has no error")
+    if not (run_dir / "traceback.txt").is_file():
+        failures.append("no traceback.txt")
+    if checkpoint_error:
+        failures.append(f"checkpoint: {checkpoint_error}")
+    resumed = _resume_to_goal(
+        A3C,
+        options,
+        run_dir,
+        failures,
+        stop_within=limits.stop_within,
+        timeout=limits.timeout,
+        resume=run_dir,
+    )
+    return {
+        "fault": "exception",
+        "mode": mode,
+        "seed": seed,
+        "raised_at_frames": at,
+        "returncode": code,
+        "stderr": lines[-3:],
+        **resumed,
         "passed": not failures,
         "failures": failures,
     }
@@ -325,9 +474,11 @@ def _resume_to_goal(
     *,
     stop_within: float,
     timeout: float,
+    resume: Path | None = None,
 ) -> dict[str, Any]:
-    """``--resume`` the run in ``run_dir`` until it logs an evaluation >= the goal, then SIGINT
-    it; what it did (its failures appended to ``failures``)."""
+    """``--resume`` the run in ``run_dir`` (``--resume resume``, default its checkpoint file)
+    until it logs an evaluation >= the goal, then SIGINT it; what it did (its failures appended
+    to ``failures``)."""
     checkpoint = run_dir / "checkpoint.pt"
     if not checkpoint.is_file():
         failures.append("no checkpoint to resume from")
@@ -340,7 +491,7 @@ def _resume_to_goal(
     tail.best, tail.frames = -math.inf, 0
     with open(run_dir.with_suffix(".resumed.log"), "w") as log:
         process = start_group(
-            [sys.executable, script, *options, "--resume", str(checkpoint)],
+            [sys.executable, script, *options, "--resume", str(resume or checkpoint)],
             stdout=log,
             stderr=log,
             env=with_code(os.environ),
@@ -437,13 +588,22 @@ def learner_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+KILLS = {
+    "workers": "one of its workers SIGKILLed every {every:g} s from its first logged frames, "
+    "{kills} times",
+    "random": "a random process below the learner (worker, forkserver, evaluation worker, "
+    "resource tracker) SIGKILLed every 4 to 8 s, {kills} times",
+    "forkserver": "its forkserver SIGKILLed {every:g} s after its first logged frames, then the "
+    "forkserver started in its place 0.1 to 1 s after it appeared",
+}
+
+
 def markdown(result: dict[str, Any]) -> str:
+    what = KILLS[result["fault"]].format(every=result["kill_every_s"], kills=result["kills"])
     lines = heading(
         result,
-        "A3C under worker kills, then SIGINT",
-        f"A worker SIGKILLed every {result['kill_every_s']:g} s from the run's first logged "
-        f"frames, SIGINT once an evaluation reached {GOAL:.0f} and at least "
-        f"{result['min_kills']} kills were done.",
+        f"A3C under kills ({result['fault']}), then SIGINT",
+        f"Each run: {what}; SIGINT once an evaluation reached {GOAL:.0f} and the kills were done.",
     )
     lines += [
         "| mode | runs | passed |",
@@ -457,18 +617,69 @@ def markdown(result: dict[str, Any]) -> str:
             )
     lines += [
         "",
-        "| mode | seed | kills | restarts | frames | best eval | goal at s | stopped in s | exit "
-        "| passed | why not |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| mode | seed | kills | killed | restarts | frames | best eval | goal at s "
+        "| stopped in s | exit | passed | why not |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in result["records"]:
         best = "-" if r["best_eval_return"] is None else f"{r['best_eval_return']:.1f}"
+        killed = ", ".join(_role(kill.get("what", "")) for kill in r["kill_log"])
         lines.append(
-            f"| {r['mode']} | {r['seed']} | {r['kills']} | {r['worker_restarts']} | "
+            f"| {r['mode']} | {r['seed']} | {r['kills']} | {killed} | {r['worker_restarts']} | "
             f"{r['frames']:,} | {best} | {r['time_to_goal_s']} | {r['stop_s']} | "
             f"{r['returncode']} | {'yes' if r['passed'] else 'no'} | {'; '.join(r['failures'])} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _role(command: str) -> str:
+    """What a killed process was, from its command line."""
+    for needle, role in (
+        ("forkserver", "forkserver"),
+        ("resource_tracker", "resource tracker"),
+        ("spawn_main", "worker"),
+    ):
+        if needle in command:
+            return role
+    return "worker" if command else "?"
+
+
+def exception_markdown(result: dict[str, Any]) -> str:
+    lines = heading(
+        result,
+        "A3C's loop raises an unexpected error, then the run is resumed",
+        "Each run's `Trainer.step` raises a `RuntimeError` at a random frame count (20k-120k); "
+        "the run must exit nonzero with the error in one line of stderr, leave `checkpoint.pt`, "
+        "`summary.json` with the error and `traceback.txt`; then `--resume RUN_DIR` until an "
+        f"evaluation reached {GOAL:.0f}, and SIGINT.",
+    )
+    lines += ["| mode | runs | passed |", "| --- | --- | --- |"]
+    for mode in MODES:
+        runs = [r for r in result["records"] if r["mode"] == mode]
+        if runs:
+            lines.append(
+                f"| {mode} | {len(runs)} | {sum(r['passed'] for r in runs)} / {len(runs)} |"
+            )
+    lines += [
+        "",
+        "| mode | seed | raised at frames | exit | stderr's last line | checkpoint frames "
+        "| resumed best eval | stopped in s | passed | why not |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in result["records"]:
+        best = r.get("resumed_best_eval_return")
+        last = (r["stderr"] or [""])[-1].replace("|", "\\|")
+        lines.append(
+            f"| {r['mode']} | {r['seed']} | {r['raised_at_frames']} | {r['returncode']} | "
+            f"`{last[:90]}` | {r.get('checkpoint_frames')} | "
+            f"{'-' if best is None else f'{best:.1f}'} | {r.get('resumed_stop_s')} | "
+            f"{'yes' if r['passed'] else 'no'} | {'; '.join(r['failures'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+FAULTS = ("workers", "random", "forkserver", "exception", "learner")
+DEFAULT_KILLS = {"workers": 6, "random": 5, "forkserver": 2}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -478,16 +689,19 @@ def main(argv: list[str] | None = None) -> int:
     parser = make_parser("faults", __doc__)
     parser.add_argument(
         "--fault",
-        choices=("workers", "learner"),
+        choices=FAULTS,
         default="workers",
-        help="workers: SIGKILL a worker every --kill-every s, then SIGINT (default); learner: "
-        "SIGKILL the learner, then resume",
+        help="workers (default), random, forkserver: SIGKILL processes of the run (see Killer), "
+        "then SIGINT; exception: raise an error in the loop, then resume; learner: SIGKILL the "
+        "learner, then resume",
     )
     parser.add_argument("--mode", choices=(*MODES, "both"), default="both", help="A3C's mode")
     parser.add_argument("--runs", type=int, default=10, help="runs per mode (default 10)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--kill-every", type=float, default=5.0, help="seconds between kills")
-    parser.add_argument("--min-kills", type=int, default=6, help="kills before the SIGINT")
+    parser.add_argument(
+        "--kills", type=int, default=None, help="kills before the SIGINT (6 workers, 5 random)"
+    )
     parser.add_argument(
         "--stop-within", type=float, default=10.0, help="seconds a run may take to stop"
     )
@@ -497,7 +711,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
     parser.add_argument("--runs-dir", type=Path, default=None, help="keep the run directories here")
     args = parser.parse_args(argv)
-    for name in ("runs", "min_kills"):
+    args.kills = args.kills or DEFAULT_KILLS.get(args.fault, 0)
+    if args.fault == "forkserver" and args.kills != 2:
+        parser.error(f"--fault forkserver kills twice, got --kills {args.kills}")
+    for name in ("runs",) + (("kills",) if args.fault in DEFAULT_KILLS else ()):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     for name in ("kill_every", "stop_within", "timeout"):
@@ -509,34 +726,37 @@ def main(argv: list[str] | None = None) -> int:
         "command": shlex.join(["python", "benchmarks/faults.py", *given]),
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
+        "fault": args.fault,
         "kill_every_s": args.kill_every,
-        "min_kills": args.min_kills,
+        "kills": args.kills,
         "stop_within_s": args.stop_within,
         "records": records,
     }
     args.out_dir.mkdir(parents=True, exist_ok=True)
 
-    name = "faults" if args.fault == "workers" else "faults-learner"
+    name = "faults" if args.fault == "workers" else f"faults-{args.fault}"
+    pages = {"learner": learner_markdown, "exception": exception_markdown}
 
     def write() -> str:
-        text = markdown(result) if args.fault == "workers" else learner_markdown(result)
+        text = pages.get(args.fault, markdown)(result)
         (args.out_dir / f"{name}.md").write_text(text)
         (args.out_dir / f"{name}.json").write_text(json.dumps(result, indent=2))
         return text
 
     signal.signal(signal.SIGTERM, raise_interrupt)
     rng = random.Random(0)
-    run = fault_run if args.fault == "workers" else learner_fault_run
+    run = {"learner": learner_fault_run, "exception": exception_run}.get(args.fault, fault_run)
     with runs_folder(args.runs_dir, "rlpipe-faults-") as scratch:
         for seed in range(args.first_seed, args.first_seed + args.runs):
             for mode in modes:
                 run_dir = scratch / f"{args.fault}-{mode}-seed{seed}"
                 record = run(mode, seed, run_dir, extra, args, rng)
-                what = (
-                    f"{record['kills']} kills"
-                    if args.fault == "workers"
-                    else f"learner killed at {record['killed_at_frames']} frames"
-                )
+                if args.fault == "learner":
+                    what = f"learner killed at {record['killed_at_frames']} frames"
+                elif args.fault == "exception":
+                    what = f"raised at {record['raised_at_frames']} frames"
+                else:
+                    what = f"{record['kills']} kills"
                 records.append(record)
                 write()
                 verdict = (

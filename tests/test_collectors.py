@@ -23,7 +23,7 @@ from rlpipe.collectors import (
 )
 from rlpipe.evaluation import evaluate
 from rlpipe.hogwild import WorkerCounts
-from rlpipe.models import fast_policy, make_policy
+from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy, make_policy
 from rlpipe.workers import WorkerDied
 
 CASES = {
@@ -227,3 +227,25 @@ def test_pipelined_collector_reports_a_worker_that_raises_or_dies():
     finally:
         collector.shutdown()
     assert collector.process.exitcode == -signal.SIGKILL
+
+
+def test_a_failed_torchrl_start_gives_the_policy_back_the_tensors_its_optimizer_holds(monkeypatch):
+    """TorchRL 0.14.1 puts meta tensors in the policy while it starts its workers and leaves
+    them there when a start fails; a copy of the weights put back would still cut the model
+    off from its optimizer (it steps tensors the model no longer uses, so learning stops)."""
+    from torchrl.collectors.utils import _make_meta_policy
+
+    model = ActorCritic(envs.make_env("cartpole-balance"), (8,))
+    optimizer = torch.optim.Adam(model.parameters())
+    policy = VersionedPolicy(model)
+
+    def failing_start(env_fns, policy, **kwargs):
+        _make_meta_policy(policy).__enter__()
+        raise RuntimeError("worker 0 failed to initialize") from EOFError("unexpected EOF")
+
+    monkeypatch.setattr(collectors, "MultiAsyncCollector", failing_start)
+    with pytest.raises(WorkerDied):
+        collectors.async_collector([], policy, frames_per_batch=8, total_frames=8)
+    held = optimizer.param_groups[0]["params"]
+    assert all(p is q for p, q in zip(model.parameters(), held, strict=True))
+    assert policy.version is model.version

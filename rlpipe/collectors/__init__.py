@@ -16,7 +16,9 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from tensordict import TensorDict, TensorDictBase
+import torch
+from tensordict import TensorDictBase
+from torch import nn
 from torchrl.collectors import BaseCollector, MultiAsyncCollector
 
 from rlpipe.collectors.pipelined import PipelinedCollector
@@ -149,7 +151,7 @@ def async_collector(
     fails, does not swap them back (``tests/test_a3c.py``, the forkserver killed while it
     starts), which would leave the learner's networks without data."""
     worker_context()
-    own = TensorDict.from_module(policy, as_module=True)
+    own = _tensors_of(policy)
     try:
         return MultiAsyncCollector(
             list(env_fns),
@@ -160,12 +162,31 @@ def async_collector(
             **ON_CPU,
         )
     except BaseException as error:
-        own.to_module(policy)
+        _put_back(policy, own)
         # TorchRL raises RuntimeError from the EOFError of a worker's closed pipe when a
         # worker dies before it reports ready (it has shut the others down by then).
         if isinstance(error, RuntimeError) and isinstance(error.__cause__, EOFError):
             raise WorkerDied("a collector worker died while starting") from error
         raise
+
+
+def _tensors_of(module: nn.Module) -> dict[str, torch.Tensor]:
+    """``module``'s parameters and buffers by name, each name of a shared one included."""
+    return {
+        **dict(module.named_parameters(remove_duplicate=False)),
+        **dict(module.named_buffers(remove_duplicate=False)),
+    }
+
+
+def _put_back(module: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
+    """Give ``module`` back the very tensors ``_tensors_of`` took: the optimizer and the other
+    modules that share them hold these objects, so a copy with the same values would be cut
+    off from both (``TensorDict.to_module`` puts copies where TorchRL has left meta tensors)."""
+    for name, tensor in tensors.items():
+        owner, _, attribute = name.rpartition(".")
+        submodule = module.get_submodule(owner)
+        slots = submodule._parameters if attribute in submodule._parameters else submodule._buffers
+        slots[attribute] = tensor
 
 
 @contextlib.contextmanager
