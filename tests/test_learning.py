@@ -17,18 +17,48 @@ from tests.conftest import load_recipe
 QUIET = {"no_progress": True, "final_eval_episodes": 10, "log_every": 10_000, "seed": 1}
 
 CASES: dict[str, tuple[str, dict[str, Any], str, float]] = {
-    "a2c": ("a2c", {"env": "CartPole-v1", "total_frames": 20_000, "eval_every": 5000},
-            "best_eval_return", 150.0),
-    "ppo": ("ppo", {"env": "CartPole-v1", "collector_backend": "process",
-                    "total_frames": 16_384, "eval_every": 4096}, "best_eval_return", 150.0),
-    "reinforce": ("reinforce", {"total_frames": 25_000, "eval_every": 5000},
-                  "best_eval_return", 100.0),
-    "dqn": ("dqn", {"env": "CartPole-v1", "total_frames": 3000, "eval_every": 1000,
-                    "learning_starts": 500, "hidden": (64, 64)}, "best_eval_return", 100.0),
-    "a3c": ("a3c", {"total_frames": 120_000, "eval_every": 20_000, "workers": 2},
-            "best_eval_return", 450.0),
-    "q_learning": ("q_learning", {"total_frames": 8000, "eval_every": 4000},
-                   "greedy_optimal", 1.0),
+    "a2c": (
+        "a2c",
+        {"env": "CartPole-v1", "total_frames": 20_000, "eval_every": 5000},
+        "best_eval_return",
+        150.0,
+    ),
+    "ppo": (
+        "ppo",
+        {
+            "env": "CartPole-v1",
+            "collector_backend": "process",
+            "total_frames": 16_384,
+            "eval_every": 4096,
+        },
+        "best_eval_return",
+        150.0,
+    ),
+    "reinforce": (
+        "reinforce",
+        {"total_frames": 25_000, "eval_every": 5000},
+        "best_eval_return",
+        100.0,
+    ),
+    "dqn": (
+        "dqn",
+        {
+            "env": "CartPole-v1",
+            "total_frames": 3000,
+            "eval_every": 1000,
+            "learning_starts": 500,
+            "hidden": (64, 64),
+        },
+        "best_eval_return",
+        100.0,
+    ),
+    "a3c": (
+        "a3c",
+        {"total_frames": 120_000, "eval_every": 20_000, "workers": 2},
+        "best_eval_return",
+        450.0,
+    ),
+    "q_learning": ("q_learning", {"total_frames": 8000, "eval_every": 4000}, "greedy_optimal", 1.0),
     "sarsa": ("sarsa", {"total_frames": 16_000, "eval_every": 4000}, "greedy_optimal", 1.0),
 }
 """Per test: the recipe, its options, the summary entry judged and the value it must reach."""

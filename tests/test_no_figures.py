@@ -43,9 +43,7 @@ MEASUREMENT = re.compile(
         ]
     )
 )
-MONTHS = (
-    "January|February|March|April|May|June|July|August|September|October|November|December"
-)
+MONTHS = "January|February|March|April|May|June|July|August|September|October|November|December"
 CITATION = re.compile(
     rf"(?!(?:{MONTHS})\b)[A-Z][\w-]+(?:\s+et al\.|\s+&\s+[A-Z][\w-]+)?,?\s+(?:19|20)\d\d"
 )
@@ -76,11 +74,25 @@ def prose(path: Path) -> list[tuple[int, str]]:
 
 
 def test_the_rule_catches_measurements_and_spares_constants_and_citations():
-    for text in ("about 8 s of CPU", "0.6-0.7x its time", "13% of the step", "56 us a call",
-                 "9 of 10 seeds", "seed 4 stalled", "in December 2026", "on machine C"):
+    for text in (
+        "about 8 s of CPU",
+        "0.6-0.7x its time",
+        "13% of the step",
+        "56 us a call",
+        "9 of 10 seeds",
+        "seed 4 stalled",
+        "in December 2026",
+        "on machine C",
+    ):
         assert measurements(text), text
-    for text in ("(Mnih et al. 2016)", "dm-control's 10 ms control step", "every 0.5 s",
-                 "Rummery & Niranjan 1994", "default 400,000 frames", "gain 0.01"):
+    for text in (
+        "(Mnih et al. 2016)",
+        "dm-control's 10 ms control step",
+        "every 0.5 s",
+        "Rummery & Niranjan 1994",
+        "default 400,000 frames",
+        "gain 0.01",
+    ):
         assert not measurements(text), text
 
 
