@@ -44,7 +44,8 @@ def _interval(low: float | None, high: float | None) -> str:
 
 
 def row(result: dict[str, Any], page: str) -> str:
-    """One table row of a seed count."""
+    """One table row of a seed count (its time flagged when the page carries a note on how it
+ran)."""
     s, seeds = result["summary"], result["summary"]["seeds"]
     recipe = result["recipe"] + (", one core busy" if result["load"] else "")
     iqm = s.get("final_iqm")
@@ -58,6 +59,8 @@ def row(result: dict[str, Any], page: str) -> str:
         time = "-" if median is None else f"{median:.1f} "
         time += _interval(s["time_to_goal_q25_s"], s["time_to_goal_q75_s"])
         goal = f"{s['goal']:g}"
+        if "note" in result:
+            time += " (see its note)"
     cells = [recipe, result["env"], reached, held, time, final, goal, f"[seeds]({page})"]
     return "| " + " | ".join(cells) + " |"
 
