@@ -598,6 +598,18 @@ KILLS = {
 }
 
 
+def passed_by_mode(records: list[dict[str, Any]]) -> list[str]:
+    """The table of runs and passes per mode."""
+    lines = ["| mode | runs | passed |", "| --- | --- | --- |"]
+    for mode in MODES:
+        runs = [r for r in records if r["mode"] == mode]
+        if runs:
+            lines.append(
+                f"| {mode} | {len(runs)} | {sum(r['passed'] for r in runs)} / {len(runs)} |"
+            )
+    return lines
+
+
 def markdown(result: dict[str, Any]) -> str:
     what = KILLS[result["fault"]].format(every=result["kill_every_s"], kills=result["kills"])
     lines = heading(
@@ -606,16 +618,7 @@ def markdown(result: dict[str, Any]) -> str:
         f"Each run: {what}; SIGINT once an evaluation reached {GOAL:.0f} and the kills were done.",
     )
     lines += [
-        "| mode | runs | passed |",
-        "| --- | --- | --- |",
-    ]
-    for mode in MODES:
-        runs = [r for r in result["records"] if r["mode"] == mode]
-        if runs:
-            lines.append(
-                f"| {mode} | {len(runs)} | {sum(r['passed'] for r in runs)} / {len(runs)} |"
-            )
-    lines += [
+        *passed_by_mode(result["records"]),
         "",
         "| mode | seed | kills | killed | restarts | frames | best eval | goal at s "
         "| stopped in s | exit | passed | why not |",
@@ -653,14 +656,8 @@ def exception_markdown(result: dict[str, Any]) -> str:
         "`summary.json` with the error and `traceback.txt`; then `--resume RUN_DIR` until an "
         f"evaluation reached {GOAL:.0f}, and SIGINT.",
     )
-    lines += ["| mode | runs | passed |", "| --- | --- | --- |"]
-    for mode in MODES:
-        runs = [r for r in result["records"] if r["mode"] == mode]
-        if runs:
-            lines.append(
-                f"| {mode} | {len(runs)} | {sum(r['passed'] for r in runs)} / {len(runs)} |"
-            )
     lines += [
+        *passed_by_mode(result["records"]),
         "",
         "| mode | seed | raised at frames | exit | stderr's last line | checkpoint frames "
         "| resumed best eval | stopped in s | passed | why not |",

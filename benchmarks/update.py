@@ -7,7 +7,7 @@ clipping, optimizer step), and a floor: the same arithmetic written as plain tor
 (two MLPs, log-softmax, the losses, backward, the optimizer), with no TensorDict or module
 plumbing, its blocks taking turns with the whole step's so that their ratio is one
 measurement's (this machine's speed moves by up to 1.5x within an hour). With ``--baseline
-REV`` the whole step is also timed with ``rlpipe/losses.py`` and ``rlpipe/estimators.py`` as
+REV`` the whole step is also timed with ``rlpipe``'s losses and ``rlpipe/estimators.py`` as
 they were at git revision REV (the same actor, critic, batch and optimizer), interleaved with
 the current code in the same process, and the ratio is reported.
 The floor is also timed with its loss and optimizer step under ``torch.compile`` (inductor, on
@@ -60,7 +60,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 @dataclass
 class Options:
     baseline: str | None = None
-    """Also time the whole step with rlpipe/losses.py at this git revision (for a ratio)."""
+    """Also time the whole step with rlpipe's losses at this git revision (for a ratio)."""
     repeats: int = 300
     """Steps per timed block."""
     blocks: int = 7
@@ -73,13 +73,19 @@ class Options:
 
 
 def load_from(tree: Path, name: str) -> ModuleType:
-    """``rlpipe/<name>.py`` of the checkout ``tree`` (a ``--baseline`` worktree), imported as a
-    module of its own: its rlpipe imports are this checkout's."""
-    spec = importlib.util.spec_from_file_location(
-        f"baseline_{name}", tree / "rlpipe" / f"{name}.py"
-    )
+    """``rlpipe/<name>.py`` (or the package ``rlpipe/<name>/``) of the checkout ``tree`` (a
+    ``--baseline`` worktree), imported as a module of its own: its absolute rlpipe imports are
+    this checkout's, a package's relative ones its own."""
+    package = tree / "rlpipe" / name
+    if package.is_dir():
+        spec = importlib.util.spec_from_file_location(
+            f"baseline_{name}", package / "__init__.py", submodule_search_locations=[str(package)]
+        )
+    else:
+        spec = importlib.util.spec_from_file_location(f"baseline_{name}", f"{package}.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
 
