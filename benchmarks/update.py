@@ -469,7 +469,7 @@ def table(results: list[dict[str, Any]], baseline: str | None) -> str:
     head = "| step | rlpipe ms |"
     rule = "| --- | --- |"
     if baseline is not None:
-        head += f" losses.py, estimators.py at {baseline} ms | speed-up |"
+        head += f" losses, estimators at {baseline} ms | speed-up |"
         rule += " --- | --- |"
     head += " plain torch ms | rlpipe / plain torch |"
     rule += " --- | --- |"

@@ -47,7 +47,7 @@ def test_update_benchmark_times_every_step_against_a_baseline(tmp_path, monkeypa
         assert all(v > 0 for v in [*r["whole_ms"].values(), *r["parts_ms"].values()])
         assert r["plain_torch_ms"] > 0
     text = (tmp_path / "update.md").read_text()
-    assert "losses.py, estimators.py at HEAD ms" in text and "rlpipe / plain torch" in text
+    assert "losses, estimators at HEAD ms" in text and "rlpipe / plain torch" in text
     assert text.count("x |") == 6, "a speed-up and a ratio to plain torch per step"
     saved = json.loads((tmp_path / "update.json").read_text())
     assert saved["options"]["baseline"] == "HEAD" and len(saved["results"]) == 3
