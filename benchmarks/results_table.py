@@ -45,7 +45,7 @@ def _interval(low: float | None, high: float | None) -> str:
 
 def row(result: dict[str, Any], page: str) -> str:
     """One table row of a seed count (its time flagged when the page carries a note on how it
-ran)."""
+    ran)."""
     s, seeds = result["summary"], result["summary"]["seeds"]
     recipe = result["recipe"] + (", one core busy" if result["load"] else "")
     iqm = s.get("final_iqm")

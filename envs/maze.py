@@ -22,17 +22,17 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs import EnvBase
 
+from envs import maze_drawing
 from envs._batched import done_spec, reward_spec, transition
+from envs.maze_drawing import ARROWS as ARROWS
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
 
 DEFAULT_LAYOUT = "...G\n.#.P\n...."
 """The chapter's 3x4 maze: wall at (2,2), pit at (4,2), goal at (4,3)."""
 
 ACTIONS: tuple[str, ...] = ("up", "down", "left", "right")
-ARROWS: tuple[str, ...] = ("↑", "↓", "←", "→")
 _DELTAS: tuple[tuple[int, int], ...] = ((0, 1), (0, -1), (-1, 0), (1, 0))
 _PERPENDICULAR: tuple[tuple[int, int], ...] = ((2, 3), (2, 3), (0, 1), (0, 1))
 _CELL_KINDS = {"#": "wall", ".": "free", "S": "start", "G": "goal", "P": "pit"}
@@ -236,7 +236,8 @@ class MazeModel:
             grid[self.height - y][x - 1] = flat[s]
         return grid
 
-    def _greedy(self, policy: torch.Tensor) -> list[int]:
+    def greedy(self, policy: torch.Tensor) -> list[int]:
+        """The greedy actions of ``[S]`` actions or ``[S, A]`` values or probabilities."""
         if policy.dim() == 2:
             policy = policy.argmax(-1)
         return [int(a) for a in policy.tolist()]
@@ -247,73 +248,13 @@ class MazeModel:
         policy: torch.Tensor | None = None,
         agent: int | None = None,
     ) -> str:
-        """The maze as text.
+        """The maze as text: the layout (``A`` on cell ``agent``), a table of ``values`` or the
+        greedy ``policy``'s arrows (``envs.maze_drawing.render_text``)."""
+        return maze_drawing.render_text(self, values, policy, agent)
 
-        With nothing given: the layout, with ``A`` at cell index ``agent`` if given. With ``values``
-        (``[S]``): a table of numbers, walls blank. With ``policy`` (``[S]`` actions or ``[S, A]``
-        probabilities): arrows on non-terminal cells, ``G``/``P`` on terminal ones.
-        """
-        if values is None and policy is None:
-            grid = [list(row) for row in self.rows]
-            if agent is not None:
-                x, y = self.cells[agent]
-                grid[self.height - y][x - 1] = "A"
-            return "\n".join("".join(row) for row in grid)
-        columns: list[list[str]] = [[] for _ in range(self.num_states)]
-        if values is not None:
-            for s, v in enumerate(values.tolist()):
-                columns[s].append(f"{v:.3f}")
-        if policy is not None:
-            for s, a in enumerate(self._greedy(policy)):
-                terminal_mark = "G" if self.kinds[s] == "goal" else "P"
-                columns[s].append(terminal_mark if self.terminal[s] else ARROWS[a])
-        labels = [" ".join(parts) for parts in columns]
-        width = max(len(label) for label in labels)
-        grid = self.to_grid([label.rjust(width) for label in labels])
-        return "\n".join(
-            "  ".join(" " * width if cell is None else cell for cell in row) for row in grid
-        )
-
-    def plot(
-        self,
-        values: torch.Tensor,
-        policy: torch.Tensor | None = None,
-        *,
-        ax: Axes | None = None,
-        title: str | None = None,
-        cmap: str = "RdYlGn",
-    ) -> Axes:
-        """Draw ``values`` (``[S]``) as a coloured grid, walls black, with greedy-policy arrows.
-
-        Returns the matplotlib Axes (a new figure's when ``ax`` is None).
-        """
-        import matplotlib.pyplot as plt
-
-        if ax is None:
-            _, ax = plt.subplots(figsize=(1.3 * self.width + 1, 1.3 * self.height))
-        grid = np.array(
-            [[np.nan if v is None else v for v in row] for row in self.to_grid(values)],
-            dtype=float,
-        )
-        cmap_obj = plt.get_cmap(cmap).with_extremes(bad="black")
-        image = ax.imshow(np.ma.masked_invalid(grid), cmap=cmap_obj)
-        ax.figure.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
-        arrows = self._greedy(policy) if policy is not None else None
-        for s, (x, y) in enumerate(self.cells):
-            row, col = self.height - y, x - 1
-            label = f"{float(values[s]):.2f}"
-            if self.terminal[s]:
-                label = f"{'G' if self.kinds[s] == 'goal' else 'P'}\n{label}"
-            elif arrows is not None:
-                label = f"{ARROWS[arrows[s]]}\n{label}"
-            ax.text(col, row, label, ha="center", va="center", fontsize=11)
-        ax.set_xticks(range(self.width), [str(x) for x in range(1, self.width + 1)])
-        ax.set_yticks(range(self.height), [str(y) for y in range(self.height, 0, -1)])
-        ax.set_xlabel("x")
-        ax.set_ylabel("y")
-        if title is not None:
-            ax.set_title(title)
-        return ax
+    def plot(self, values: torch.Tensor, policy: torch.Tensor | None = None, **kwargs: Any) -> Axes:
+        """``values`` as a coloured grid with greedy-policy arrows (``envs.maze_drawing.plot``)."""
+        return maze_drawing.plot(self, values, policy, **kwargs)
 
     def greedy_path(self, policy: torch.Tensor, start: int, *, max_steps: int = 100) -> list[int]:
         """The cells a greedy agent visits from cell ``start`` without slipping, ``start``
@@ -321,58 +262,17 @@ class MazeModel:
         ``policy``: ``[S]`` actions or ``[S, A]`` action values or probabilities."""
         if not 0 <= start < self.num_states:
             raise ValueError(f"start must be a cell index in 0..{self.num_states - 1}, got {start}")
-        actions = self._greedy(policy)
+        actions = self.greedy(policy)
         path = [start]
         while not self.terminal[path[-1]] and len(path) <= max_steps:
             path.append(int(self.next_cell[path[-1], actions[path[-1]]]))
         return path
 
-    def frame(
-        self,
-        *,
-        agent: int | None = None,
-        values: torch.Tensor | None = None,
-        policy: torch.Tensor | None = None,
-        path: list[int] | None = None,
-        title: str | None = None,
-        height: int = 240,
-        width: int = 320,
-    ) -> np.ndarray:
-        """The maze as an RGB image ``[height, width, 3]`` (uint8): walls black, goal green, pit
-        red; ``values`` and greedy ``policy`` arrows as ``plot`` draws them; the cells of
-        ``path`` joined by a line; a blue disc on cell ``agent``."""
-        import matplotlib.pyplot as plt
-        from matplotlib.figure import Figure
+    def frame(self, **kwargs: Any) -> np.ndarray:
+        """The maze as an RGB image (``envs.maze_drawing.frame``)."""
+        return maze_drawing.frame(self, **kwargs)
 
-        figure = Figure(figsize=(width / 100, height / 100), dpi=100)
-        ax = figure.add_subplot()
-        if values is not None:
-            self.plot(values, policy, ax=ax, title=title)
-        else:
-            kind_value = {"wall": np.nan, "goal": 1.0, "pit": -1.0}
-            grid = np.array(
-                [[kind_value.get(k, 0.0) for k in row] for row in self._kind_grid()], dtype=float
-            )
-            cmap = plt.get_cmap("RdYlGn").with_extremes(bad="black")
-            ax.imshow(np.ma.masked_invalid(grid), cmap=cmap, vmin=-1.5, vmax=1.5)
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if title is not None:
-                ax.set_title(title)
-        if path:
-            cols = [x - 1 for x, _ in (self.cells[s] for s in path)]
-            rows = [self.height - y for _, y in (self.cells[s] for s in path)]
-            ax.plot(cols, rows, color="tab:blue", linewidth=2, alpha=0.6)
-        if agent is not None:
-            x, y = self.cells[agent]
-            ax.scatter(
-                [x - 1], [self.height - y], s=500, color="tab:blue", alpha=0.45, edgecolors="white"
-            )
-        figure.tight_layout()
-        image = _figure_to_array(figure)
-        return image[:height, :width]
-
-    def _kind_grid(self) -> list[list[str]]:
+    def kind_grid(self) -> list[list[str]]:
         grid: list[list[str]] = [["wall"] * self.width for _ in range(self.height)]
         for (x, y), kind in zip(self.cells, self.kinds, strict=True):
             grid[self.height - y][x - 1] = kind
@@ -514,12 +414,3 @@ class MazeEnv(EnvBase):
     def render_text(self, index: int = 0) -> str:
         """The layout with ``A`` where environment ``index`` of the batch stands."""
         return self.model.render_text(agent=self.cell(index))
-
-
-def _figure_to_array(figure: Figure) -> np.ndarray:
-    """A matplotlib figure rasterised to RGB ``[height, width, 3]`` (uint8)."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-
-    canvas = FigureCanvasAgg(figure)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba(), dtype=np.uint8)[..., :3].copy()

@@ -22,12 +22,13 @@ from typing import Any, Literal
 
 from rlpipe import losses
 from rlpipe.collectors import CollectorOptions, make_collector
-from rlpipe.config import ActorCriticOptions, EnvDefaults, EnvOptions, make_envs
+from rlpipe.config import ActorCriticOptions, EnvDefaults, EnvOptions
 from rlpipe.estimators import NStepEstimator, gae, scale_rewards
 from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, fast_policy
 from rlpipe.optim import clip_grad_norm, make_optimizer
 from rlpipe.options import check_positive, check_range
+from rlpipe.run_envs import make_envs
 from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {

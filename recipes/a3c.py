@@ -46,9 +46,6 @@ from rlpipe.config import (
     EnvOptions,
     ScheduleOptions,
     action_repeat,
-    env_seed,
-    make_eval_env,
-    make_run_env,
     whole_batches,
 )
 from rlpipe.estimators import NStepEstimator, scale_rewards
@@ -57,6 +54,7 @@ from rlpipe.hogwild import WorkerCounts, train_hogwild
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
 from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
 from rlpipe.workers import supervise

@@ -42,11 +42,12 @@ from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
 from rlpipe.collectors import CollectorOptions, make_collector
-from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptions, make_envs
+from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptions
 from rlpipe.harness import cli, setup
 from rlpipe.models import is_discrete, make_q_network
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.run_envs import make_envs
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
 

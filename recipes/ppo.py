@@ -47,7 +47,6 @@ from rlpipe.config import (
     EnvOptions,
     IntrinsicOptions,
     ScheduleOptions,
-    make_envs,
 )
 from rlpipe.estimators import gae, scale_rewards
 from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
@@ -55,6 +54,7 @@ from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, fast_policy, make_critic, observation_size
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.run_envs import make_envs
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
 

@@ -26,12 +26,13 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from rlpipe import losses
-from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, episode_limit, make_envs
+from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions
 from rlpipe.estimators import MonteCarloEstimator
 from rlpipe.harness import cli, setup
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
 from rlpipe.options import check_positive, check_range
+from rlpipe.run_envs import episode_limit, make_envs
 from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {

@@ -35,12 +35,13 @@ from torch import nn
 from torchrl.modules import ValueOperator
 
 from rlpipe import losses
-from rlpipe.config import MazeOptions, make_run_env
+from rlpipe.config import MazeOptions
 from rlpipe.estimators import MonteCarloEstimator, td0
 from rlpipe.harness import cli, setup
 from rlpipe.models import observation_size
 from rlpipe.optim import set_lr
 from rlpipe.options import check_positive, check_range
+from rlpipe.run_envs import make_run_env
 from rlpipe.schedules import linear
 from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
 from rlpipe.trainer import Trainer

@@ -1,11 +1,11 @@
-"""The options every recipe shares, their checks, and the envs they describe.
+"""The options every recipe shares, their checks, the per-env defaults and goals.
 
 ``CommonOptions`` (budget, seed, device, logging, evaluation, checkpoints), ``EnvOptions`` (the
 env's backend, discrete force levels, action repeat), ``MazeOptions`` and
 ``TabularControlOptions`` for the tabular recipes, each with a ``check()`` that refuses a bad
-value before any work, naming the option; ``make_run_env`` (seeded by ``env_seed``'s one
-table), ``make_envs`` and ``make_eval_env`` turn options into TorchRL envs; ``env_spec`` is
-what a run writes to ``env.json``.
+value before any work, naming the option; ``ENV_DEFAULTS`` tables applied by
+``with_env_defaults``; ``GOALS``, the return each env's runs aim for. The envs the options
+describe are built by ``rlpipe.run_envs``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import torch
-from torchrl.envs import EnvBase
 
 import envs
 from envs.gl import RenderingUnavailable, require_backend
@@ -244,32 +243,6 @@ def action_repeat(cfg: EnvOptions) -> int:
     return 1 if cfg.action_repeat is None else cfg.action_repeat
 
 
-def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
-    """The ``envs.make_env`` options these recipe options ask for."""
-    if cfg.env == "maze":
-        return {"max_steps": MAZE_MAX_STEPS}
-    kwargs: dict[str, Any] = {} if cfg.backend is None else {"backend": cfg.backend}
-    if _family(cfg.env) == "cartpole":
-        levels = cfg.discrete_actions
-        if levels is None:
-            levels = 5 if "swingup" in cfg.env else 3
-        if levels:
-            kwargs["discrete_actions"] = levels
-        repeat = action_repeat(cfg)
-        if repeat != 1:
-            kwargs["action_repeat"] = repeat
-    return kwargs
-
-
-def episode_limit(cfg: CommonOptions) -> int:
-    """The most steps an episode lasts in a recipe: 1000 control steps on the cart-pole tasks
-    (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
-    if _family(cfg.env) == "cartpole":
-        repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
-        return envs.CONTROL_STEPS // repeat
-    return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
-
-
 def whole_batches(frames: int, batch: int) -> int:
     """``frames`` rounded up to whole batches (what a collector delivers)."""
     return -(-frames // batch) * batch
@@ -412,63 +385,3 @@ class TabularControlOptions(MazeOptions):
             check_range(name, getattr(self, name), low=0.0, high=1.0, low_open=True)
         for name in ("eps_start", "eps_end"):
             check_range(name, getattr(self, name), low=0.0, high=1.0)
-
-
-EnvRole = Literal["train", "eval", "worker"]
-
-
-def env_seed(cfg: CommonOptions, role: EnvRole, rank: int = 0, generation: int = 0) -> int:
-    """Every env's seed, from one table: ``train`` envs ``--seed``; ``eval`` envs ``--seed +
-    10**6``; ``worker`` ``rank``'s envs ``--seed + 1000 (rank + 1)``, plus ``1_000_003
-    generation`` for the ``generation``-th replacement of the workers, so that a replaced
-    worker does not replay the episodes its predecessor began with."""
-    if role == "train":
-        return int(cfg.seed)
-    if role == "eval":
-        return int(cfg.seed) + 10**6
-    if role == "worker":
-        return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
-    raise ValueError(f"role must be train, eval or worker, got {role!r}")
-
-
-def make_run_env(
-    cfg: CommonOptions,
-    role: EnvRole,
-    num_envs: int,
-    *,
-    rank: int = 0,
-    generation: int = 0,
-    max_steps: int | None = None,
-) -> EnvBase:
-    """``num_envs`` envs of the kind the options describe (``env_spec``), seeded for their
-    ``role`` (``env_seed``): the one factory of training, evaluation, worker and Ray envs.
-    ``max_steps`` replaces the maze's truncation."""
-    spec = env_spec(cfg)
-    if max_steps is not None:
-        spec["max_steps"] = max_steps
-    return envs.make_env(num_envs=num_envs, seed=env_seed(cfg, role, rank, generation), **spec)
-
-
-def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
-    """The training envs (``num_envs``) and the evaluation envs (one per ``--eval-episodes``)."""
-    return make_run_env(cfg, "train", num_envs), make_eval_env(cfg, cfg.eval_episodes)
-
-
-def env_spec(cfg: CommonOptions) -> dict[str, Any]:
-    """The evaluation env the options describe, as ``envs.make_env`` arguments less ``num_envs``
-    and ``seed``: ``{"env_id": ..., **options}``. Runs write it to ``env.json`` so that a run
-    directory can be replayed without the recipe (``rlpipe.runs.load_run``)."""
-    if isinstance(cfg, MazeOptions):
-        options: dict[str, Any] = {
-            "max_steps": MAZE_MAX_STEPS,
-            "slip": cfg.slip,
-            "start": cfg.start,
-        }
-    else:
-        options = env_kwargs(cfg) if isinstance(cfg, EnvOptions) else {}
-    return {"env_id": cfg.env, **options}
-
-
-def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
-    """``num_envs`` evaluation envs of the kind the options describe."""
-    return make_run_env(cfg, "eval", num_envs)

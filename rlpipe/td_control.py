@@ -13,10 +13,11 @@ from torchrl.envs import EnvBase
 from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
-from rlpipe.config import TabularControlOptions, make_eval_env, make_run_env
+from rlpipe.config import TabularControlOptions
 from rlpipe.harness import setup as setup_run
 from rlpipe.models import make_q_table
 from rlpipe.optim import set_lr
+from rlpipe.run_envs import make_eval_env, make_run_env
 from rlpipe.schedules import linear
 from rlpipe.tabular import TabularSolution, compare_q, pair_weights, q_table, value_iteration
 from rlpipe.trainer import Trainer

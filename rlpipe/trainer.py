@@ -34,17 +34,11 @@ from rlpipe.checkpoint import (
     set_rng_state,
 )
 from rlpipe.collectors import env_batches, finished_returns
-from rlpipe.config import (
-    GOALS,
-    CommonOptions,
-    env_spec,
-    episode_limit,
-    make_eval_env,
-    whole_batches,
-)
+from rlpipe.config import GOALS, CommonOptions, whole_batches
 from rlpipe.evaluation import EvalWorker, evaluate
 from rlpipe.logs import Run
 from rlpipe.options import OptionError, RunError
+from rlpipe.run_envs import env_spec, episode_limit, make_eval_env
 from rlpipe.workers import WorkerDied
 
 T = TypeVar("T")

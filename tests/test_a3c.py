@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlpipe import collectors, config, losses, workers
+from rlpipe import collectors, config, losses, run_envs, workers
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 from rlpipe.processes import alive, forkserver_pid, group_members, worker_pids
@@ -245,18 +245,18 @@ def test_lr_drop_at_is_its_own_option_not_the_benchmarks_goal(monkeypatch):
 def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
     cfg = a3c.Options(**TINY)
     seeds = {
-        config.env_seed(cfg, "worker", rank, generation)
+        run_envs.env_seed(cfg, "worker", rank, generation)
         for rank in range(4)
         for generation in range(3)
     }
     assert len(seeds) == 12
-    assert config.env_seed(cfg, "worker", 1) == cfg.seed + 2000, (
+    assert run_envs.env_seed(cfg, "worker", 1) == cfg.seed + 2000, (
         "the first workers' seeds are unchanged"
     )
-    assert config.env_seed(cfg, "eval") == cfg.seed + 10**6
-    assert config.env_seed(cfg, "train") == cfg.seed
+    assert run_envs.env_seed(cfg, "eval") == cfg.seed + 10**6
+    assert run_envs.env_seed(cfg, "train") == cfg.seed
     with pytest.raises(ValueError, match="role must be train, eval or worker, got 'learner'"):
-        config.env_seed(cfg, "learner")
+        run_envs.env_seed(cfg, "learner")
     replaced = a3c.make_worker_env(cfg, 0, 1).reset()["observation"]
     assert not torch.equal(replaced, a3c.make_worker_env(cfg, 0).reset()["observation"])
     first = [a3c.make_worker_env(cfg, rank).reset()["observation"] for rank in range(2)]

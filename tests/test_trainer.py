@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 import envs
-from rlpipe import checkpoint, config
+from rlpipe import checkpoint, config, run_envs
 from rlpipe import trainer as training
 from rlpipe.models import fast_policy, make_policy
 from rlpipe.options import OptionError
@@ -225,13 +225,13 @@ def _perturbed_run(directory, *, background):
         directory, config.EnvOptions, env="CartPole-v1", eval_episodes=3, final_eval_episodes=4
     )
     torch.manual_seed(0)
-    actor = make_policy(config.make_eval_env(cfg, 1), hidden=(8,))
+    actor = make_policy(run_envs.make_eval_env(cfg, 1), hidden=(8,))
     trainer = training.Trainer(
         "test",
         cfg,
         state={"model": actor},
         eval_policy=fast_policy(actor),
-        eval_env=config.make_eval_env(cfg, cfg.eval_episodes),
+        eval_env=run_envs.make_eval_env(cfg, cfg.eval_episodes),
         background_eval=background,
     )
     steps = torch.Generator().manual_seed(1)

@@ -35,9 +35,9 @@ from rlpipe.collectors.rollout import (
     local_collector,
     tensor_env,
 )
-from rlpipe.config import make_run_env
 from rlpipe.forkserver import worker_context
 from rlpipe.options import Checked, OptionError, check_range, flag, literal_values
+from rlpipe.run_envs import make_run_env
 from rlpipe.workers import Watchdog, WorkerDied
 
 __all__ = [
@@ -185,8 +185,10 @@ def _put_back(module: nn.Module, tensors: dict[str, torch.Tensor]) -> None:
     for name, tensor in tensors.items():
         owner, _, attribute = name.rpartition(".")
         submodule = module.get_submodule(owner)
-        slots = submodule._parameters if attribute in submodule._parameters else submodule._buffers
-        slots[attribute] = tensor
+        if isinstance(tensor, nn.Parameter):
+            submodule._parameters[attribute] = tensor
+        else:
+            submodule._buffers[attribute] = tensor
 
 
 @contextlib.contextmanager

@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING, Any
 
 from torchrl.collectors import BaseCollector, Collector
 
-from rlpipe.config import make_run_env
 from rlpipe.options import OptionError
+from rlpipe.run_envs import make_run_env
 
 if TYPE_CHECKING:
     from rlpipe.collectors import CollectorBackendOptions

@@ -1,0 +1,105 @@
+"""The envs a run builds from its options: ``make_run_env``, the one factory of training,
+evaluation, worker and Ray envs, seeded from one table (``env_seed``); ``env_spec``, the
+description a run writes to ``env.json`` so that ``rlpipe.runs.load_run`` can rebuild it."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from torchrl.envs import EnvBase
+
+import envs
+from rlpipe.config import (
+    MAZE_MAX_STEPS,
+    CommonOptions,
+    EnvOptions,
+    MazeOptions,
+    _family,
+    action_repeat,
+)
+
+
+def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
+    """The ``envs.make_env`` options these recipe options ask for."""
+    if cfg.env == "maze":
+        return {"max_steps": MAZE_MAX_STEPS}
+    kwargs: dict[str, Any] = {} if cfg.backend is None else {"backend": cfg.backend}
+    if _family(cfg.env) == "cartpole":
+        levels = cfg.discrete_actions
+        if levels is None:
+            levels = 5 if "swingup" in cfg.env else 3
+        if levels:
+            kwargs["discrete_actions"] = levels
+        repeat = action_repeat(cfg)
+        if repeat != 1:
+            kwargs["action_repeat"] = repeat
+    return kwargs
+
+
+def episode_limit(cfg: CommonOptions) -> int:
+    """The most steps an episode lasts in a recipe: 1000 control steps on the cart-pole tasks
+    (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
+    if _family(cfg.env) == "cartpole":
+        repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
+        return envs.CONTROL_STEPS // repeat
+    return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
+
+
+EnvRole = Literal["train", "eval", "worker"]
+
+
+def env_seed(cfg: CommonOptions, role: EnvRole, rank: int = 0, generation: int = 0) -> int:
+    """Every env's seed, from one table: ``train`` envs ``--seed``; ``eval`` envs ``--seed +
+    10**6``; ``worker`` ``rank``'s envs ``--seed + 1000 (rank + 1)``, plus ``1_000_003
+    generation`` for the ``generation``-th replacement of the workers, so that a replaced
+    worker does not replay the episodes its predecessor began with."""
+    if role == "train":
+        return int(cfg.seed)
+    if role == "eval":
+        return int(cfg.seed) + 10**6
+    if role == "worker":
+        return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
+    raise ValueError(f"role must be train, eval or worker, got {role!r}")
+
+
+def make_run_env(
+    cfg: CommonOptions,
+    role: EnvRole,
+    num_envs: int,
+    *,
+    rank: int = 0,
+    generation: int = 0,
+    max_steps: int | None = None,
+) -> EnvBase:
+    """``num_envs`` envs of the kind the options describe (``env_spec``), seeded for their
+    ``role`` (``env_seed``): the one factory of training, evaluation, worker and Ray envs.
+    ``max_steps`` replaces the maze's truncation."""
+    spec = env_spec(cfg)
+    if max_steps is not None:
+        spec["max_steps"] = max_steps
+    return envs.make_env(num_envs=num_envs, seed=env_seed(cfg, role, rank, generation), **spec)
+
+
+def make_envs(cfg: EnvOptions, num_envs: int) -> tuple[EnvBase, EnvBase]:
+    """The training envs (``num_envs``) and the evaluation envs (one per ``--eval-episodes``)."""
+    return make_run_env(cfg, "train", num_envs), make_eval_env(cfg, cfg.eval_episodes)
+
+
+def env_spec(cfg: CommonOptions) -> dict[str, Any]:
+    """The evaluation env the options describe, as ``envs.make_env`` arguments less ``num_envs``
+    and ``seed``: ``{"env_id": ..., **options}``. Runs write it to ``env.json`` so that a run
+    directory can be replayed without the recipe (``rlpipe.runs.load_run``)."""
+    if isinstance(cfg, MazeOptions):
+        options: dict[str, Any] = {
+            "max_steps": MAZE_MAX_STEPS,
+            "slip": cfg.slip,
+            "start": cfg.start,
+        }
+    else:
+        options = env_kwargs(cfg) if isinstance(cfg, EnvOptions) else {}
+    return {"env_id": cfg.env, **options}
+
+
+def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
+    """``num_envs`` evaluation envs of the kind the options describe."""
+    return make_run_env(cfg, "eval", num_envs)
