@@ -53,14 +53,14 @@ from rlpipe.harness import cli, setup
 from rlpipe.hogwild import WorkerCounts, train_hogwild
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
 from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
-from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.options import OptionError, check_positive
 from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
 from rlpipe.workers import supervise
 
 ENV_DEFAULTS: EnvDefaults = {
-    "*": {"total_frames": 400_000, "lr_schedule": "cooldown"},
+    "*": {"total_frames": 400_000, "lr_schedule": "cooldown", "lr_at_goal": 0.3},
     "cartpole": {"action_repeat": 2, "lr_drop_at": 950.0},
     "cartpole-swingup": {"lr_drop_at": 850.0},
     "cartpole-swingup_sparse": {"total_frames": 5_000_000, "action_repeat": 4, "lr_drop_at": 850.0},
@@ -89,12 +89,6 @@ class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticO
     values (logged returns are unscaled)."""
     lr: float = 1.5e-3
     """Learning rate of the shared optimizer."""
-    lr_at_goal: float = 0.3
-    """Once an evaluation has returned --lr-drop-at, the learning rate is this fraction of what
-    the schedule gives, in (0, 1] (1: no change): the policy keeps what it reached."""
-    lr_drop_at: float | None = None
-    """The evaluation return from which --lr-at-goal applies (default per env, below; on an
-    env without one, never)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99, the paper's), or adam."""
     init: Literal["default", "orthogonal"] = "orthogonal"
@@ -130,7 +124,6 @@ class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticO
                 f"--weight-sync push applies to --mode collector on the process backend, got "
                 f"--mode {self.mode} --collector-backend {self.collector_backend}"
             )
-        check_range("lr_at_goal", self.lr_at_goal, low=0.0, high=1.0, low_open=True)
         if self.max_restarts < 0:
             raise OptionError(f"--max-restarts must be >= 0, got {self.max_restarts}")
         check_positive(self, "workers", "envs_per_worker", "t_max")

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rlpipe.options import OptionError
+from rlpipe.options import NonFiniteError, OptionError
 
 
 def seed_everything(seed: int) -> None:
@@ -71,11 +71,17 @@ def fsync_directory(directory: Path) -> None:
 
 
 def load_checkpoint(
-    path: Path, *, recipe: str, shapes: dict[str, Any], env: str = ""
+    path: Path,
+    *,
+    recipe: str,
+    shapes: dict[str, Any],
+    env: str = "",
+    tags: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``;
-    ``env`` describes the env these options make (``env_description``), for the error when
-    the checkpoint's networks were made for another."""
+    """Load a checkpoint written by ``recipe`` with these ``tags`` (a recipe's mode, say) for
+    networks of these parameter ``shapes``; ``env`` describes the env these options make
+    (``env_description``), for the error when the checkpoint's networks were made for
+    another."""
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except Exception:
@@ -95,7 +101,25 @@ def load_checkpoint(
             f"these options make {env or 'other networks'} (a different --env, "
             "--discrete-actions or --hidden)"
         )
+    for key, value in (tags or {}).items():
+        saved = payload.get("tags", {}).get(key)
+        if saved != value:
+            raise OptionError(f"--resume {path}: written with {key} {saved!r}, not {value!r}")
     return payload
+
+
+def check_finite(state: dict[str, Any], frames: int) -> None:
+    """Raise ``NonFiniteError`` if a parameter or buffer of a module in ``state`` holds a NaN
+    or an infinity (at ``frames``): such a state is not worth a checkpoint."""
+    for name, obj in state.items():
+        if not isinstance(obj, torch.nn.Module):
+            continue
+        for key, tensor in obj.state_dict().items():
+            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                raise NonFiniteError(
+                    f"parameter {name}.{key} is not finite at frame {frames}; the last "
+                    "checkpoint, written before it, is kept (a lower --lr may help)"
+                )
 
 
 def _env_of_run(run_dir: Path) -> str:

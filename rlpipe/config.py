@@ -283,9 +283,23 @@ class ScheduleOptions(Checked):
     lr_cooldown: float = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
+    lr_drop_at: float | None = None
+    """The evaluation return from which --lr-at-goal applies (default: the recipe's, per env,
+    below; none: never)."""
+    lr_at_goal: float | None = None
+    """Once an evaluation has returned --lr-drop-at, the learning rate is this fraction of what
+    the schedule gives, in (0, 1], so the policy keeps what it reached (default: the recipe's,
+    below; none: 1)."""
 
     def check(self) -> None:
         check_range("lr_cooldown", self.lr_cooldown, low=0.0, high=1.0, low_open=True)
+        if self.lr_at_goal is not None:
+            check_range("lr_at_goal", self.lr_at_goal, low=0.0, high=1.0, low_open=True)
+        if self.lr_drop_at is not None and self.lr_at_goal in (None, 1.0):
+            raise OptionError(
+                f"--lr-drop-at {self.lr_drop_at} changes nothing with --lr-at-goal "
+                f"{self.lr_at_goal}: give --lr-at-goal below 1"
+            )
         super().check()
 
 

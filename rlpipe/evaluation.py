@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import multiprocessing.connection
 from collections.abc import Callable
+from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -84,10 +85,12 @@ def _evaluations(
 
 class EvalWorker:
     """Evaluations in a process of their own (a ``PolicyWorker``), on a copy of ``policy`` and
-    envs of their own (``make_env()``): ``submit(frames)`` hands it the policy's current
-    weights, and ``results()`` gives the ``(frames, mean, std)`` of the evaluations that have
-    finished since. One runs at a time: ``submit`` waits for the one before (``pending``). The
-    process runs at a lower priority (``EVAL_NICENESS``) and ends with the learner."""
+    envs of their own (``make_env()``): ``submit(frames, payload)`` hands it the policy's
+    current weights, and ``results()`` gives the ``(frames, mean, std, payload)`` of the
+    evaluations that have finished since (``payload``: what the caller kept with it, the state
+    to save if it is the best). One runs at a time: ``submit`` waits for the one before
+    (``pending``). The process runs at a lower priority (``EVAL_NICENESS``) and ends with the
+    learner."""
 
     def __init__(
         self,
@@ -108,21 +111,22 @@ class EvalWorker:
         )
         self.process = self.worker.process
         self.pending: int | None = None
-        self._done: list[tuple[int, float, float]] = []
+        self._payload: Any = None
+        self._done: list[tuple[int, float, float, Any]] = []
 
-    def submit(self, frames: int) -> None:
+    def submit(self, frames: int, payload: Any = None) -> None:
         if self.pending is not None:
             self._take()
         self.worker.push()
         self.worker.conn.send(frames)
-        self.pending = frames
+        self.pending, self._payload = frames, payload
 
     def _take(self) -> None:
-        _, result = self.worker.receive()
-        self._done.append(result)
-        self.pending = None
+        _, (frames, mean, std) = self.worker.receive()
+        self._done.append((frames, mean, std, self._payload))
+        self.pending, self._payload = None, None
 
-    def results(self, *, wait: bool = False) -> list[tuple[int, float, float]]:
+    def results(self, *, wait: bool = False) -> list[tuple[int, float, float, Any]]:
         """The evaluations finished since the last call; ``wait``: the pending one too."""
         if self.pending is not None and (wait or self.worker.conn.poll()):
             self._take()

@@ -112,3 +112,16 @@ def torchrl_logger(kind: str, run_dir: Path) -> Logger | None:
     if kind == "mlflow":
         return MLFlowLogger(exp_name=name, tracking_uri=(run_dir / "mlruns").resolve().as_uri())
     raise ValueError(f"logger must be csv, tensorboard, wandb or mlflow, got {kind!r}")
+
+
+def finite_or_none(value: float) -> float | None:
+    """``value``, or None (JSON's null) where it is NaN or infinite."""
+    return value if math.isfinite(value) else None
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The summary as indented ``key: value`` lines, floats to 4 significant digits."""
+    lines = [
+        f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}" for k, v in summary.items()
+    ]
+    return "summary:\n" + "\n".join(lines)

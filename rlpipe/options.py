@@ -30,6 +30,11 @@ class RunError(RuntimeError):
     """The run cannot go on (a worker died, say); the message says what happened."""
 
 
+class NonFiniteError(RunError):
+    """A loss or a parameter became NaN or infinite: the run stops, and the last checkpoint
+    written before it is kept."""
+
+
 def flag(name: str) -> str:
     """``step_reward`` -> ``--step-reward``, the spelling of the option on the command line."""
     return "--" + name.replace("_", "-")

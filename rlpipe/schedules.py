@@ -60,7 +60,7 @@ class LearningRate:
             schedule=getattr(cfg, "lr_schedule", None) or "constant",
             cooldown=getattr(cfg, "lr_cooldown", 0.25),
             drop_at=getattr(cfg, "lr_drop_at", None),
-            at_goal=getattr(cfg, "lr_at_goal", 1.0),
+            at_goal=getattr(cfg, "lr_at_goal", None) or 1.0,
         )
 
     def __call__(self, frames: int, best_return: float = -math.inf) -> float:

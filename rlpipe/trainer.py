@@ -24,8 +24,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
-import envs
 from rlpipe.checkpoint import (
+    check_finite,
     env_description,
     load_checkpoint,
     parameter_shapes,
@@ -36,17 +36,12 @@ from rlpipe.checkpoint import (
 from rlpipe.collectors import env_batches, finished_returns
 from rlpipe.config import GOALS, CommonOptions, whole_batches
 from rlpipe.evaluation import EvalWorker, evaluate
-from rlpipe.logs import Run
-from rlpipe.options import OptionError, RunError
+from rlpipe.logs import Run, finite_or_none, format_summary
+from rlpipe.options import NonFiniteError, RunError
 from rlpipe.run_envs import env_spec, episode_limit, make_eval_env
 from rlpipe.workers import WorkerDied
 
 T = TypeVar("T")
-
-
-class NonFiniteError(RunError):
-    """A loss or a parameter became NaN or infinite: the run stops, and the last checkpoint
-    written before it is kept."""
 
 
 class Stateful(Protocol):
@@ -56,21 +51,18 @@ class Stateful(Protocol):
 
 
 class Trainer:
-    """Everything around a recipe's training loop but the algorithm itself.
-
-    It restores ``--resume`` (every object in ``state``, the counters, the RNG), evaluates the
-    deterministic policy every ``--eval-every`` frames on its own envs and keeps the state of
-    the best evaluation in ``best.pt``, checkpoints every ``--checkpoint-every`` frames, logs,
-    drives the progress bar, turns Ctrl-C and SIGTERM into a clean stop (inside
-    ``with trainer:``; any other error leaves a checkpoint, ``summary.json`` with the error and
-    ``traceback.txt``, and comes out as a one-line ``RunError``),
-    and ``finish()`` writes the last checkpoint, evaluates the final policy on
-    ``--final-eval-episodes`` episodes and writes ``summary.json``. ``tags`` (say, the mode of
-    a recipe) are stored in the checkpoints, and a resumed run must have the same::
+    """Everything around a recipe's training loop but the algorithm itself: ``--resume``
+    (every object in ``state``, the counters, the RNG), an evaluation of the deterministic
+    policy every ``--eval-every`` frames (the best one's state in ``best.pt``), checkpoints,
+    logs and the progress bar, the collector's lifetime (``batches``), Ctrl-C and SIGTERM as a
+    clean stop and any other error as a checkpoint, ``summary.json`` with the error,
+    ``traceback.txt`` and a one-line ``RunError`` (inside ``with trainer:``), and ``finish()``:
+    the last checkpoint, the final evaluation and ``summary.json``. ``tags`` (a recipe's mode,
+    say) are stored in the checkpoints, and a resumed run must have the same::
 
         trainer = Trainer("ppo", cfg, state={"model": model, "optimizer": optimizer}, ...)
         with trainer:
-            for batch in trainer.timed(collector, "collect"):
+            for batch in trainer.batches(make_collector, frames_per_batch):
                 ...  # the algorithm
                 trainer.step(batch, {"loss/policy": ...}, updates=1)
         return trainer.finish()
@@ -110,14 +102,12 @@ class Trainer:
         wall = 0.0
         if cfg.resume is not None:
             payload = load_checkpoint(
-                cfg.resume, recipe=recipe, shapes=self.shapes, env=self.env_description
+                cfg.resume,
+                recipe=recipe,
+                shapes=self.shapes,
+                env=self.env_description,
+                tags=self.tags,
             )
-            for key, value in self.tags.items():
-                saved = payload.get("tags", {}).get(key)
-                if saved != value:
-                    raise OptionError(
-                        f"--resume {cfg.resume}: written with {key} {saved!r}, not {value!r}"
-                    )
             for name, obj in state.items():
                 obj.load_state_dict(payload["state"][name])
             self.frames, self.updates = payload["frames"], payload["updates"]
@@ -149,7 +139,6 @@ class Trainer:
             background_eval and eval_env is not None and extra_eval is None and every is None
         )
         self._evaluator: EvalWorker | None = None
-        self._snapshots: dict[int, dict[str, Any]] = {}
         self.collector: Any = None
 
     def record_restart(self, died: str, max_restarts: int) -> int:
@@ -221,16 +210,7 @@ class Trainer:
             with contextlib.suppress(NonFiniteError):
                 self.save()
         (self.run.dir / "traceback.txt").write_text("".join(traceback.format_exception(error)))
-        self.run.finish(
-            {
-                "env": self.cfg.env,
-                "frames": self.frames,
-                "updates": self.updates,
-                "wall_time_s": self.run.elapsed(),
-                "best_eval_return": _finite(self.best_return),
-                "error": f"{type(error).__name__}: {error}",
-            }
-        )
+        self.run.finish(self._summary(error=f"{type(error).__name__}: {error}"))
 
     @contextmanager
     def time(self, name: str) -> Iterator[None]:
@@ -375,16 +355,15 @@ class Trainer:
                 max_steps=episode_limit(self.cfg),
                 threads=self.cfg.threads,
             )
-        self._snapshots[self.frames] = copy.deepcopy(self._payload())
-        self._evaluator.submit(self.frames)
+        self._evaluator.submit(self.frames, copy.deepcopy(self._payload()))
 
-    def _record(self, results: list[tuple[int, float, float]]) -> None:
+    def _record(self, results: list[tuple[int, float, float, Any]]) -> None:
         """Log the ``EvalWorker``'s finished evaluations, as ``evaluate`` logs its own; their
         wall time (and a goal's time) is when the result came back."""
-        for frames, mean, std in results:
+        for frames, mean, std, payload in results:
             self.eval = (mean, std)
             logged = {"eval/return_mean": mean, "eval/return_std": std}
-            self._evaluated(frames, logged, self._snapshots.pop(frames))
+            self._evaluated(frames, logged, payload)
 
     def _video_due(self) -> bool:
         """At the first evaluation at or after each multiple of ``--video-every``, and at the
@@ -396,17 +375,11 @@ class Trainer:
     def record_video(self) -> Path:
         """One episode of the deterministic policy, rendered to ``videos/eval-<frames>.gif``;
         its return is logged as ``eval/video_return``."""
-        from envs.render import frame
-        from rlpipe.play import PLAY_SEED_OFFSET, play_episode, real_time_fps, render_spec
-        from rlpipe.video import write_video
+        from rlpipe.video import record_episode
 
-        spec = env_spec(self.cfg)
-        env = envs.make_env(num_envs=1, seed=self.cfg.seed + PLAY_SEED_OFFSET, **render_spec(spec))
+        path = self.run.dir / "videos" / f"eval-{self.frames}.gif"
         with self.time("video"):
-            total, _, frames = play_episode(env, self.eval_policy, lambda: frame(env))
-            path = self.run.dir / "videos" / f"eval-{self.frames}.gif"
-            write_video(frames, path, fps=real_time_fps(spec))
-        env.close()
+            total = record_episode(self.cfg, self.eval_policy, path)
         self._video_frames = self.frames
         self.run.log(self.frames, {"eval/video_return": total})
         return path
@@ -418,7 +391,7 @@ class Trainer:
         intact, warns once and the run goes on."""
         path = self.run.checkpoint_path if path is None else path
         if payload is None:
-            self._check_parameters()
+            check_finite(self.state, self.frames)
             payload = self._payload()
         else:
             payload = {
@@ -455,18 +428,6 @@ class Trainer:
             "rng": rng_state(),
         }
 
-    def _check_parameters(self) -> None:
-        """Raise ``NonFiniteError`` if any module's parameter holds a NaN or an infinity."""
-        for name, obj in self.state.items():
-            if not isinstance(obj, torch.nn.Module):
-                continue
-            for key, tensor in obj.state_dict().items():
-                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
-                    raise NonFiniteError(
-                        f"parameter {name}.{key} is not finite at frame {self.frames}; the last "
-                        "checkpoint, written before it, is kept (a lower --lr may help)"
-                    )
-
     def finish(self, **extra: Any) -> dict[str, Any]:
         """Checkpoint, evaluate the final policy on ``--final-eval-episodes`` episodes unless
         the run was stopped, write and print the summary; return it."""
@@ -476,18 +437,26 @@ class Trainer:
             if self.eval_env is not None and self.eval_env.batch_size.numel() < episodes:
                 self.eval_env = make_eval_env(self.cfg, episodes)
             self.final_eval = self.evaluate(episodes)
+        summary = self.run.finish(self._summary(**extra))
+        print(format_summary(summary))
+        return summary
+
+    def _summary(self, **extra: Any) -> dict[str, Any]:
+        """What ``summary.json`` holds: the counts, evaluations, goal and timers, ``extra``."""
         wall = self.run.elapsed()
-        summary = {
+        return {
             "env": self.cfg.env,
             "frames": self.frames,
             "updates": self.updates,
             "wall_time_s": wall,
             "fps": self.frames / max(wall, 1e-9),
-            "eval_return_mean": _finite(self.eval[0]),
-            "eval_return_std": _finite(self.eval[1]),
-            "final_eval_return": _finite(self.final_eval[0] if self.final_eval else math.nan),
+            "eval_return_mean": finite_or_none(self.eval[0]),
+            "eval_return_std": finite_or_none(self.eval[1]),
+            "final_eval_return": finite_or_none(
+                self.final_eval[0] if self.final_eval else math.nan
+            ),
             "final_eval_episodes": self.cfg.final_eval_episodes if self.final_eval else None,
-            "best_eval_return": _finite(self.best_return),
+            "best_eval_return": finite_or_none(self.best_return),
             "best_eval_frames": self.best_frames if self.best_frames >= 0 else None,
             "goal": self.goal,
             "time_to_goal_s": self.time_to_goal,
@@ -496,24 +465,8 @@ class Trainer:
             **{f"time_{k}_s": v for k, v in self.timers.items()},
             **extra,
         }
-        summary = self.run.finish(summary)
-        print(format_summary(summary))
-        return summary
-
-
-def _finite(value: float) -> float | None:
-    """``value``, or None (JSON's null) where it is NaN or infinite."""
-    return value if math.isfinite(value) else None
 
 
 def raise_interrupt(signum: int, frame: object) -> None:
     """A signal handler that turns SIGTERM into the KeyboardInterrupt Ctrl-C raises."""
     raise KeyboardInterrupt
-
-
-def format_summary(summary: dict[str, Any]) -> str:
-    """The summary as indented ``key: value`` lines, floats to 4 significant digits."""
-    lines = [
-        f"  {k}: {v:.4g}" if isinstance(v, float) else f"  {k}: {v}" for k, v in summary.items()
-    ]
-    return "summary:\n" + "\n".join(lines)

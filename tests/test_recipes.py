@@ -157,6 +157,34 @@ def test_checkpoints_of_another_recipe_or_shape_are_refused(tmp_path):
         recipe.main(wider)
 
 
+def test_bad_log_dir_and_resume_paths_are_one_line_naming_what_is_wrong(tmp_path):
+    """--log-dir naming a file, --resume of a run directory without a checkpoint or of nothing,
+    and --resume of another env's run: each an OptionError that says what to do; a run
+    directory is as good as its checkpoint file."""
+    recipe, cfg = tiny_options("a2c", tmp_path, env="CartPole-v1")
+    recipe.main(cfg)
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    empty = tmp_path / "empty-run"
+    empty.mkdir()
+    for overrides, message in [
+        ({"log_dir": a_file}, r"--log-dir '.*a-file' is a file; name a directory"),
+        ({"resume": empty}, r"--resume '.*empty-run': the run directory holds no checkpoint.pt"),
+        ({"resume": tmp_path / "nothing"}, r"--resume '.*nothing': no such file or run direc"),
+        (
+            {"resume": cfg.log_dir, "env": "cartpole-balance"},
+            r"made for CartPole-v1 \(observation 4, 2 actions\), these options make "
+            r"cartpole-balance \(observation 5, 3 actions\)",
+        ),
+    ]:
+        _, bad = tiny_options("a2c", tmp_path, **{"env": "CartPole-v1", **overrides})
+        with pytest.raises(OptionError, match=message):
+            recipe.main(bad)
+    _, more = tiny_options("a2c", tmp_path, env="CartPole-v1", total_frames=512, resume=cfg.log_dir)
+    more.log_dir = None
+    assert recipe.main(more)["frames"] == 512
+
+
 def test_dqn_prioritized_memmap_run_keeps_transitions_small(tmp_path):
     recipe, cfg = tiny_options(
         "dqn",
