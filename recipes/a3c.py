@@ -193,6 +193,28 @@ def hogwild_worker(
         counts.add(rank, batch, seconds=(collected - tick, time.perf_counter() - collected))
 
 
+def train_workers(
+    cfg: Options, model: ActorCritic, shared_state: SharedOptimizerState, trainer: Trainer
+) -> dict[str, float]:
+    """``--mode hogwild``: ``--workers`` processes of ``hogwild_worker`` on the shared model,
+    replaced when they die (``rlpipe.hogwild``); the seconds they spent collecting and
+    updating."""
+    counts = WorkerCounts.create(cfg.workers, trainer.frames)
+    lr = LearningRate.of(cfg)
+    train_hogwild(
+        trainer,
+        hogwild_worker,
+        (cfg, model, shared_state, counts),
+        counts,
+        workers=cfg.workers,
+        max_restarts=cfg.max_restarts,
+        seed=functools.partial(env_seed, cfg, "worker"),
+        version=model.version,
+        metrics=lambda: {"train/lr": lr(counts.frames(), trainer.best_return)},
+    )
+    return counts.times()
+
+
 def train_collector(
     cfg: Options, model: ActorCritic, optimizer: torch.optim.Optimizer, trainer: Trainer
 ) -> None:
@@ -258,22 +280,11 @@ def main(cfg: Options) -> dict[str, Any]:
         tags={"mode": cfg.mode},
         counters={"worker_restarts": 0},
     )
-    counts = WorkerCounts.create(cfg.workers, trainer.frames)
+    times: dict[str, float] = {}
     if trainer.remaining:
         with trainer:
             if isinstance(optimizer, SharedOptimizerState):
-                lr = LearningRate.of(cfg)
-                train_hogwild(
-                    trainer,
-                    hogwild_worker,
-                    (cfg, model, optimizer, counts),
-                    counts,
-                    workers=cfg.workers,
-                    max_restarts=cfg.max_restarts,
-                    seed=functools.partial(env_seed, cfg, "worker"),
-                    version=model.version,
-                    metrics=lambda: {"train/lr": lr(counts.frames(), trainer.best_return)},
-                )
+                times = train_workers(cfg, model, optimizer, trainer)
             else:
                 train_collector(cfg, model, optimizer, trainer)
     return trainer.finish(
@@ -282,7 +293,7 @@ def main(cfg: Options) -> dict[str, Any]:
         workers=cfg.workers,
         action_repeat=action_repeat(cfg),
         worker_restarts=int(trainer.counters["worker_restarts"]),
-        **(counts.times() if cfg.mode == "hogwild" else {}),
+        **times,
     )
 
 
