@@ -708,7 +708,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
     parser.add_argument("--runs-dir", type=Path, default=None, help="keep the run directories here")
     args = parser.parse_args(argv)
-    args.kills = args.kills or DEFAULT_KILLS.get(args.fault, 0)
+    if args.kills is None:
+        args.kills = DEFAULT_KILLS.get(args.fault, 0)
     if args.fault == "forkserver" and args.kills != 2:
         parser.error(f"--fault forkserver kills twice, got --kills {args.kills}")
     for name in ("runs",) + (("kills",) if args.fault in DEFAULT_KILLS else ()):

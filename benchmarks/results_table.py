@@ -21,6 +21,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 README = ROOT / "README.md"
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._runs import parser as make_parser  # noqa: E402
 from benchmarks.seeds import CRITERIA  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
@@ -91,13 +92,15 @@ def with_table(readme: str, block: str) -> str:
     return f"{head}{START}\n{block}{END}{tail}"
 
 
-def main(argv: list[str]) -> int:
-    if argv not in ([], ["--check"]):
-        print(__doc__, file=sys.stderr)
-        return 2
+def main(argv: list[str] | None = None) -> int:
+    parser = make_parser("results_table", __doc__)
+    parser.add_argument(
+        "--check", action="store_true", help="exit 1 if README.md's block is not the table"
+    )
+    args = parser.parse_args(argv)
     readme = README.read_text()
     updated = with_table(readme, table())
-    if argv == ["--check"]:
+    if args.check:
         if updated != readme:
             print("README.md's results block is not the table: run benchmarks/results_table.py")
             return 1
@@ -107,4 +110,4 @@ def main(argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+    sys.exit(main())

@@ -35,11 +35,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 import envs
 from envs.maze import MazeEnv
 from envs.render import HEIGHT, WIDTH, base_env, check_size, frame
+from rlpipe.run_envs import PLAY_SEED_OFFSET
 from rlpipe.runs import CHECKPOINTS, LoadedRun, load_run
 from rlpipe.video import check_video_path, write_video
-
-PLAY_SEED_OFFSET = 2 * 10**6
-"""Play envs are seeded at the run's seed plus this, apart from its training and eval envs."""
 
 
 def real_time_fps(spec: dict[str, Any]) -> float:

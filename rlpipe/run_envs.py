@@ -45,21 +45,28 @@ def episode_limit(cfg: CommonOptions) -> int:
     return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
 
 
-EnvRole = Literal["train", "eval", "worker"]
+EnvRole = Literal["train", "eval", "worker", "play"]
+
+PLAY_SEED_OFFSET = 2 * 10**6
+"""A played or recorded episode's env (``rlpipe.play``, ``--video-every``) is seeded
+``--seed + PLAY_SEED_OFFSET``, apart from every env of training and evaluation."""
 
 
 def env_seed(cfg: CommonOptions, role: EnvRole, rank: int = 0, generation: int = 0) -> int:
     """Every env's seed, from one table: ``train`` envs ``--seed``; ``eval`` envs ``--seed +
-    10**6``; ``worker`` ``rank``'s envs ``--seed + 1000 (rank + 1)``, plus ``1_000_003
-    generation`` for the ``generation``-th replacement of the workers, so that a replaced
-    worker does not replay the episodes its predecessor began with."""
+    10**6``; ``play`` envs ``--seed + PLAY_SEED_OFFSET``; ``worker`` ``rank``'s envs ``--seed +
+    1000 (rank + 1)``, plus ``1_000_003 generation`` for the ``generation``-th replacement of
+    the workers, so that a replaced worker does not replay the episodes its predecessor began
+    with."""
     if role == "train":
         return int(cfg.seed)
     if role == "eval":
         return int(cfg.seed) + 10**6
+    if role == "play":
+        return int(cfg.seed) + PLAY_SEED_OFFSET
     if role == "worker":
         return int(cfg.seed) + 1000 * (rank + 1) + 1_000_003 * generation
-    raise ValueError(f"role must be train, eval or worker, got {role!r}")
+    raise ValueError(f"role must be train, eval, play or worker, got {role!r}")
 
 
 def make_run_env(

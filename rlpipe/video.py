@@ -85,15 +85,15 @@ def write_video(frames: Sequence[np.ndarray], path: Path, *, fps: float) -> tupl
 
 
 def record_episode(cfg: CommonOptions, policy: TensorDictModuleBase, path: Path) -> float:
-    """One episode of ``policy`` on the env ``cfg`` describes, seeded apart from training and
-    evaluation (``rlpipe.play``), rendered to ``path`` in real time; its return."""
+    """One episode of ``policy`` on the env ``cfg`` describes, seeded for play (``env_seed``),
+    rendered to ``path`` in real time; its return."""
     import envs
     from envs.render import frame
-    from rlpipe.play import PLAY_SEED_OFFSET, play_episode, real_time_fps, render_spec
-    from rlpipe.run_envs import env_spec
+    from rlpipe.play import play_episode, real_time_fps, render_spec
+    from rlpipe.run_envs import env_seed, env_spec
 
     spec = env_spec(cfg)
-    env = envs.make_env(num_envs=1, seed=cfg.seed + PLAY_SEED_OFFSET, **render_spec(spec))
+    env = envs.make_env(num_envs=1, seed=env_seed(cfg, "play"), **render_spec(spec))
     try:
         total, _, frames = play_episode(env, policy, lambda: frame(env))
         write_video(frames, path, fps=real_time_fps(spec))

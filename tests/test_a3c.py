@@ -255,7 +255,7 @@ def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
     )
     assert run_envs.env_seed(cfg, "eval") == cfg.seed + 10**6
     assert run_envs.env_seed(cfg, "train") == cfg.seed
-    with pytest.raises(ValueError, match="role must be train, eval or worker, got 'learner'"):
+    with pytest.raises(ValueError, match="role must be train, eval, play or worker, got 'learner'"):
         run_envs.env_seed(cfg, "learner")
     replaced = a3c.make_worker_env(cfg, 0, 1).reset()["observation"]
     assert not torch.equal(replaced, a3c.make_worker_env(cfg, 0).reset()["observation"])

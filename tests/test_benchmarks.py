@@ -95,6 +95,7 @@ BENCHMARKS = [
     "distributed",
     "faults",
     "gym_learner",
+    "results_table",
     "seeds",
     "throughput",
     "update",
@@ -165,7 +166,7 @@ def test_fault_benchmark_follows_the_metrics_file_the_runs_write(tmp_path, monke
     ("argv", "message"),
     [
         (["--runs", "0"], "--runs must be >= 1, got 0"),
-        (["--min-kills", "0"], "--min-kills must be >= 1, got 0"),
+        (["--kills", "0"], "--kills must be >= 1, got 0"),
         (["--kill-every", "0"], "--kill-every must be > 0, got 0.0"),
     ],
 )
