@@ -70,16 +70,8 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._runs import machine, runs_folder, split_recipe_options, with_code  # noqa: E402
 from benchmarks._runs import parser as make_parser  # noqa: E402
+from rlpipe import processes  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
-from rlpipe.processes import (  # noqa: E402
-    alive,
-    child_pids,
-    forkserver_pid,
-    group_members,
-    kill_group,
-    start_group,
-    worker_pids,
-)
 from rlpipe.trainer import raise_interrupt  # noqa: E402
 
 GOAL = GOALS["cartpole-balance"]
@@ -149,7 +141,7 @@ def exit_status(process: subprocess.Popen[Any]) -> int | str:
     """``process``'s exit status, once its group is SIGKILLed if it is still running."""
     code = process.poll()
     if code is None:
-        kill_group(process.pid)
+        processes.kill_group(process.pid)
         process.wait()
         return "none (killed by the benchmark)"
     return code
@@ -169,12 +161,12 @@ def a3c_options(mode: str, seed: int, run_dir: Path, extra: list[str], *more: st
 
 def descendants(pid: int) -> list[int]:
     """Every live process below ``pid``: its children, theirs, and so on."""
-    found, queue = [], child_pids(pid)
+    found, queue = [], processes.child_pids(pid)
     while queue:
         child = queue.pop()
-        if alive(child):
+        if processes.alive(child):
             found.append(child)
-        queue.extend(child_pids(child))
+        queue.extend(processes.child_pids(child))
     return found
 
 
@@ -207,7 +199,7 @@ class Killer:
         if self.next_at is None:
             self.next_at = self._wait(now)
         if self.fault == "forkserver" and count == 1:
-            server = forkserver_pid(learner)
+            server = processes.forkserver_pid(learner)
             if server is None or server in self.done_pids:
                 return None
             if self.new_server is None or self.new_server[0] != server:
@@ -217,11 +209,11 @@ class Killer:
             return None
         self.next_at = self._wait(now)
         if self.fault == "forkserver":
-            candidates = [pid for pid in [forkserver_pid(learner)] if pid is not None]
+            candidates = [pid for pid in [processes.forkserver_pid(learner)] if pid is not None]
         elif self.fault == "random":
             candidates = descendants(learner)
         else:
-            candidates = worker_pids(learner)
+            candidates = processes.worker_pids(learner)
         return self.rng.choice(candidates) if candidates else None
 
 
@@ -236,7 +228,7 @@ def fault_run(
     options = a3c_options(mode, seed, run_dir, extra, "--max-restarts", "1000")
     command = [sys.executable, A3C, *options]
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
-    process = start_group(command, stdout=log, stderr=log, env=with_code(os.environ))
+    process = processes.start_group(command, stdout=log, stderr=log, env=with_code(os.environ))
     start = time.monotonic()
     tail = MetricsTail(run_dir / "metrics.csv")
     kills: list[dict[str, Any]] = []
@@ -275,12 +267,14 @@ def fault_run(
         log.close()
     deadline = time.monotonic() + 5.0
     while True:
-        left = sorted({*group_members(process.pid), *(pid for pid in seen if alive(pid))})
+        left = sorted(
+            {*processes.group_members(process.pid), *(pid for pid in seen if processes.alive(pid))}
+        )
         if not left or time.monotonic() > deadline:
             break
         time.sleep(0.1)
     left_commands = [command_line(pid) for pid in left]
-    kill_group(process.pid)
+    processes.kill_group(process.pid)
     frames, best = tail.update()
     config = run_dir / "config.json"
     total = json.loads(config.read_text())["total_frames"] if config.is_file() else math.inf
@@ -348,7 +342,7 @@ def exception_run(
     options = a3c_options(mode, seed, run_dir, extra, "--checkpoint-every", "200000")
     failures: list[str] = []
     with open(run_dir.with_suffix(".log"), "w") as log:
-        first = start_group(
+        first = processes.start_group(
             [sys.executable, "-c", INJECT, A3C, str(at), *options],
             stdout=log,
             stderr=subprocess.PIPE,
@@ -362,7 +356,7 @@ def exception_run(
             failures.append(f"still running after {limits.timeout:.0f} s")
         finally:
             code = exit_status(first)
-            kill_group(first.pid)
+            processes.kill_group(first.pid)
     lines = [line for line in stderr.splitlines() if line.strip()]
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
@@ -409,7 +403,9 @@ def census(pgid: int, since: float, pids: set[int]) -> dict[str, int]:
     counts = {}
     for at in CENSUS_AT_S:
         time.sleep(max(0.0, since + at - time.monotonic()))
-        counts[f"{at:g}"] = len({*group_members(pgid), *(pid for pid in pids if alive(pid))})
+        counts[f"{at:g}"] = len(
+            {*processes.group_members(pgid), *(pid for pid in pids if processes.alive(pid))}
+        )
     return counts
 
 
@@ -423,7 +419,7 @@ def learner_fault_run(
     failures: list[str] = []
     tail = MetricsTail(run_dir / "metrics.csv")
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
-    first = start_group(
+    first = processes.start_group(
         [sys.executable, A3C, *options], stdout=log, stderr=log, env=with_code(os.environ)
     )
     start = time.monotonic()
@@ -433,7 +429,7 @@ def learner_fault_run(
         kill_at: float | None = None
         seen: set[int] = set()
         while first.poll() is None and time.monotonic() - start < timeout:
-            seen.update(worker_pids(first.pid))
+            seen.update(processes.worker_pids(first.pid))
             if kill_at is None and (run_dir / "checkpoint.pt").is_file():
                 kill_at = time.monotonic() + rng.uniform(0.0, kill_every)
             if kill_at is not None and time.monotonic() >= kill_at:
@@ -445,7 +441,7 @@ def learner_fault_run(
             time.sleep(0.1)
     finally:
         exit_status(first)
-        kill_group(first.pid)
+        processes.kill_group(first.pid)
         log.close()
     if killed_at_frames is None:
         failures.append("the learner was not killed (no checkpoint, or it ended first)")
@@ -490,7 +486,7 @@ def _resume_to_goal(
     tail.update()
     tail.best, tail.frames = -math.inf, 0
     with open(run_dir.with_suffix(".resumed.log"), "w") as log:
-        process = start_group(
+        process = processes.start_group(
             [sys.executable, script, *options, "--resume", str(resume or checkpoint)],
             stdout=log,
             stderr=log,
@@ -513,7 +509,7 @@ def _resume_to_goal(
                 time.sleep(0.1)
         finally:
             code = exit_status(process)
-            kill_group(process.pid)
+            processes.kill_group(process.pid)
     frames, best = tail.update()
     if first_frames is None or first_frames < checkpoint_frames or frames <= checkpoint_frames:
         failures.append(
