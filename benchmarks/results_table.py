@@ -63,7 +63,7 @@ def row(result: dict[str, Any], page: str) -> str:
         if "note" in result:
             time += " (see its note)"
     cells = [recipe, result["env"], reached, held, time, final, goal, f"[seeds]({page})"]
-    return "| " + " | ".join(cells) + " |"
+    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
 
 
 def table(results: Path = RESULTS) -> str:
