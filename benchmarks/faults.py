@@ -255,11 +255,14 @@ def fault_run(
                 break
             victim = None if sigint_at else killer.victim(now, process.pid, frames, len(kills))
             if victim is not None:
-                what = command_line(victim)
+                what, role = command_line(victim), role_of(victim, process.pid)
                 os.kill(victim, signal.SIGKILL)
                 killer.done_pids.add(victim)
                 kills.append(
-                    {"at_s": round(now - start, 2), "pid": victim, "frames": frames, "what": what}
+                    {
+                        **{"at_s": round(now - start, 2), "pid": victim, "frames": frames},
+                        **{"what": what, "role": role},
+                    }
                 )
             time.sleep(0.05)
     finally:
@@ -622,7 +625,7 @@ def markdown(result: dict[str, Any]) -> str:
     ]
     for r in result["records"]:
         best = "-" if r["best_eval_return"] is None else f"{r['best_eval_return']:.1f}"
-        killed = ", ".join(_role(kill.get("what", "")) for kill in r["kill_log"])
+        killed = ", ".join(_role(kill) for kill in r["kill_log"])
         lines.append(
             f"| {r['mode']} | {r['seed']} | {r['kills']} | {killed} | {r['worker_restarts']} | "
             f"{r['frames']:,} | {best} | {r['time_to_goal_s']} | {r['stop_s']} | "
@@ -631,16 +634,25 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _role(command: str) -> str:
-    """What a killed process was, from its command line."""
-    for needle, role in (
-        ("forkserver", "forkserver"),
-        ("resource_tracker", "resource tracker"),
-        ("spawn_main", "worker"),
-    ):
-        if needle in command:
-            return role
-    return "worker" if command else "?"
+def role_of(pid: int, learner: int) -> str:
+    """What process ``pid`` of the run of ``learner`` is: the forkserver, a worker (its
+    children, which carry its command line, or a spawned one), the resource tracker, or other."""
+    if pid == processes.forkserver_pid(learner):
+        return "forkserver"
+    if pid in processes.worker_pids(learner):
+        return "worker"
+    return "resource tracker" if "resource_tracker" in command_line(pid) else "other"
+
+
+def _role(kill: dict[str, Any]) -> str:
+    """A kill's victim as recorded (runs before roles were recorded: a guess from the command
+    line, where the forkserver and the workers it forked look alike)."""
+    if "role" in kill:
+        return str(kill["role"])
+    command = kill.get("what", "")
+    if "resource_tracker" in command:
+        return "resource tracker"
+    return "forkserver or its worker" if "forkserver" in command else "worker"
 
 
 def exception_markdown(result: dict[str, Any]) -> str:
