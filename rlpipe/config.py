@@ -150,7 +150,7 @@ def with_env_defaults(cfg: C, defaults: EnvDefaults) -> C:
                     f"per-env default for {name!r}: {type(cfg).__name__} has no option "
                     f"{name!r} whose default is None"
                 )
-    family = _family(cfg.env)
+    family = env_family(cfg.env)
     merged = {**defaults.get("*", {}), **defaults.get(family, {}), **defaults.get(cfg.env, {})}
     unset = {name: value for name, value in merged.items() if getattr(cfg, name) is None}
     return dataclasses.replace(cfg, **unset) if unset else cfg
@@ -197,7 +197,7 @@ class EnvOptions(CommonOptions):
 
     def check(self) -> None:
         super().check()
-        family = _family(self.env)
+        family = env_family(self.env)
         if self.backend is not None:
             accepted = _BACKENDS.get(family)
             if accepted is None:
@@ -233,7 +233,7 @@ class EnvOptions(CommonOptions):
 _BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
 
 
-def _family(env_id: str) -> str:
+def env_family(env_id: str) -> str:
     return "cartpole" if env_id.startswith("cartpole-") else env_id
 
 

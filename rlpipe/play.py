@@ -23,7 +23,7 @@ import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -35,9 +35,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 import envs
 from envs.maze import MazeEnv
 from envs.render import HEIGHT, WIDTH, base_env, check_size, frame
-from rlpipe.run_envs import PLAY_SEED_OFFSET
+from rlpipe.run_envs import PLAY_SEED_OFFSET, env_seed, env_spec
 from rlpipe.runs import CHECKPOINTS, LoadedRun, load_run
 from rlpipe.video import check_video_path, write_video
+
+if TYPE_CHECKING:
+    from rlpipe.config import CommonOptions
 
 
 def real_time_fps(spec: dict[str, Any]) -> float:
@@ -105,6 +108,19 @@ def _frame(env: EnvBase, tables: Any, height: int, width: int) -> np.ndarray:
             agent=inner.cell(0), values=values, policy=actions, height=height, width=width
         )
     return frame(env, 0, height=height, width=width)
+
+
+def record_episode(cfg: CommonOptions, policy: TensorDictModuleBase, path: Path) -> float:
+    """One episode of ``policy`` on the env ``cfg`` describes, seeded for play (``env_seed``),
+    rendered to ``path`` in real time; its return."""
+    spec = env_spec(cfg)
+    env = envs.make_env(num_envs=1, seed=env_seed(cfg, "play"), **render_spec(spec))
+    try:
+        total, _, frames = play_episode(env, policy, lambda: frame(env))
+        write_video(frames, path, fps=real_time_fps(spec))
+    finally:
+        env.close()
+    return total
 
 
 def play(

@@ -14,8 +14,8 @@ from rlpipe.config import (
     CommonOptions,
     EnvOptions,
     MazeOptions,
-    _family,
     action_repeat,
+    env_family,
 )
 
 
@@ -24,7 +24,7 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
     if cfg.env == "maze":
         return {"max_steps": MAZE_MAX_STEPS}
     kwargs: dict[str, Any] = {} if cfg.backend is None else {"backend": cfg.backend}
-    if _family(cfg.env) == "cartpole":
+    if env_family(cfg.env) == "cartpole":
         levels = cfg.discrete_actions
         if levels is None:
             levels = 5 if "swingup" in cfg.env else 3
@@ -39,7 +39,7 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
 def episode_limit(cfg: CommonOptions) -> int:
     """The most steps an episode lasts in a recipe: 1000 control steps on the cart-pole tasks
     (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
-    if _family(cfg.env) == "cartpole":
+    if env_family(cfg.env) == "cartpole":
         repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
         return envs.CONTROL_STEPS // repeat
     return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS

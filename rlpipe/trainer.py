@@ -375,7 +375,7 @@ class Trainer:
     def record_video(self) -> Path:
         """One episode of the deterministic policy, rendered to ``videos/eval-<frames>.gif``;
         its return is logged as ``eval/video_return``."""
-        from rlpipe.video import record_episode
+        from rlpipe.play import record_episode
 
         path = self.run.dir / "videos" / f"eval-{self.frames}.gif"
         with self.time("video"):

@@ -7,14 +7,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from tensordict.nn import TensorDictModuleBase
-
-    from rlpipe.config import CommonOptions
 
 FORMATS = (".gif", ".mp4", ".png")
 STRIP_FRAMES = 5
@@ -82,21 +76,3 @@ def write_video(frames: Sequence[np.ndarray], path: Path, *, fps: float) -> tupl
         ) from None
     imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
     return len(frames), fps
-
-
-def record_episode(cfg: CommonOptions, policy: TensorDictModuleBase, path: Path) -> float:
-    """One episode of ``policy`` on the env ``cfg`` describes, seeded for play (``env_seed``),
-    rendered to ``path`` in real time; its return."""
-    import envs
-    from envs.render import frame
-    from rlpipe.play import play_episode, real_time_fps, render_spec
-    from rlpipe.run_envs import env_seed, env_spec
-
-    spec = env_spec(cfg)
-    env = envs.make_env(num_envs=1, seed=env_seed(cfg, "play"), **render_spec(spec))
-    try:
-        total, _, frames = play_episode(env, policy, lambda: frame(env))
-        write_video(frames, path, fps=real_time_fps(spec))
-    finally:
-        env.close()
-    return total
