@@ -91,6 +91,8 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("dqn", {"tau": 0.0}, r"--tau must be in \(0, 1\], got 0.0"),
         ("dqn", {"lr_schedule": "cosine"}, "--lr-schedule must be one of constant, linear"),
         ("dqn", {"lr_cooldown": 1.5}, r"--lr-cooldown must be in \(0, 1\], got 1.5"),
+        ("dqn", {"lr_at_goal": 0.0}, r"--lr-at-goal must be in \(0, 1\], got 0.0"),
+        ("ppo", {"lr_drop_at": 400.0}, r"--lr-drop-at 400.0 changes nothing with --lr-at-goal"),
         ("q_learning", {"eps_end": 2.0}, r"--eps-end must be in \[0, 1\], got 2.0"),
         ("td_evaluation", {"mc_power": 0.3}, r"--mc-power must be in \(0.5, 1\], got 0.3"),
         ("td_evaluation", {"max_steps": 0}, r"--max-steps must be an int >= 1, got 0"),
