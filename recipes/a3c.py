@@ -31,9 +31,8 @@ if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     start_worker_server()
 
 import functools
-import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import torch
@@ -57,7 +56,7 @@ from rlpipe.options import OptionError, check_positive
 from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
-from rlpipe.workers import supervise
+from rlpipe.workers import WorkerOptions, supervise
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 400_000, "lr_schedule": "cooldown", "lr_at_goal": 0.3},
@@ -71,14 +70,14 @@ docs/experiments.md (A3C)."""
 
 
 @dataclass
-class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticOptions):
+class Options(
+    ScheduleOptions, EnvOptions, CollectorBackendOptions, WorkerOptions, ActorCriticOptions
+):
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
     mode: Literal["collector", "hogwild"] = "hogwild"
     """hogwild: the paper's workers, each stepping the shared optimizer on the shared weights;
     collector: collector workers send batches to one learner (GA3C-like, see above)."""
-    workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
-    """Worker processes (default: one per CPU core, at least 2)."""
     envs_per_worker: int = 16
     """Environments each worker steps as one batch (an update sees envs_per_worker * t_max
     frames)."""
@@ -96,13 +95,6 @@ class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticO
     zero biases; default: PyTorch's."""
     entropy_coef: float = 0.01
     """Weight of the entropy bonus."""
-    max_restarts: int = 3
-    """How many times dead workers are replaced (from the current weights) before the run
-    stops with an error; logged as train/worker_restarts."""
-    weight_sync: Literal["shared", "push"] = "shared"
-    """Collector mode on processes: shared: workers act with the learner's parameters in
-    shared memory; push: also send the weights after every update and wait for each worker's
-    acknowledgement. Ray actors get the weights before each batch either way."""
 
     def check(self) -> None:
         if self.device.split(":")[0] == "cuda":
@@ -116,17 +108,7 @@ class Options(ScheduleOptions, EnvOptions, CollectorBackendOptions, ActorCriticO
                 "--collector-backend ray applies to --mode collector, got --mode hogwild (the "
                 "default; add --mode collector): hogwild workers share memory with the learner"
             )
-        if self.weight_sync == "push" and (self.mode, self.collector_backend) != (
-            "collector",
-            "process",
-        ):
-            raise OptionError(
-                f"--weight-sync push applies to --mode collector on the process backend, got "
-                f"--mode {self.mode} --collector-backend {self.collector_backend}"
-            )
-        if self.max_restarts < 0:
-            raise OptionError(f"--max-restarts must be >= 0, got {self.max_restarts}")
-        check_positive(self, "workers", "envs_per_worker", "t_max")
+        check_positive(self, "envs_per_worker", "t_max")
 
 
 def make_worker_env(cfg: Options, rank: int, generation: int = 0) -> Any:
@@ -243,15 +225,11 @@ def train_collector(
                 set_lr(optimizer, lr(trainer.frames, trainer.best_return))
                 optimizer.step()
                 model.version.fill_(trainer.updates + 1)
-                if cfg.weight_sync == "push":
-                    collector.update_policy_weights_()
             metrics = None
             if trainer.log_due:
-                staleness = trainer.updates - batch["policy_version"].double()
                 metrics = {
                     **losses.metrics(out),
-                    "train/staleness": staleness.mean().item(),
-                    "train/batch_policy_version": batch["policy_version"].double().mean().item(),
+                    **VersionedPolicy.staleness(batch, trainer.updates),
                     "train/grad_norm": float(grad_norm),
                     "train/lr": optimizer.param_groups[0]["lr"],
                 }

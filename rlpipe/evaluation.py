@@ -136,6 +136,12 @@ class EvalWorker:
     def close(self, timeout: float = 10.0) -> None:
         self.worker.close(timeout)
 
+    def __enter__(self) -> EvalWorker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 def _device_of(module: TensorDictModuleBase) -> torch.device:
     """Where ``module``'s parameters are (the CPU for a module without any)."""

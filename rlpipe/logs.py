@@ -19,14 +19,46 @@ import json
 import math
 import sys
 import time
+from collections import defaultdict
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from torchrl.record.loggers import Logger, MLFlowLogger, TensorboardLogger, WandbLogger
 from tqdm import tqdm
 
 from rlpipe.config import CommonOptions
+
+T = TypeVar("T")
+
+
+class Timers(defaultdict[str, float]):
+    """Wall seconds spent in each named part of a loop (logged as ``time/<name>_s``)."""
+
+    def __init__(self) -> None:
+        super().__init__(float)
+
+    @contextmanager
+    def time(self, name: str) -> Iterator[None]:
+        """Add the block's wall time to ``name``."""
+        tick = time.perf_counter()
+        try:
+            yield
+        finally:
+            self[name] += time.perf_counter() - tick
+
+    def timed(self, items: Iterable[T], name: str) -> Iterator[T]:
+        """``items``, with the time spent producing each one added to ``name``."""
+        iterator = iter(items)
+        while True:
+            with self.time(name):
+                try:
+                    item = next(iterator)
+                except StopIteration:
+                    return
+            yield item
 
 
 class Run:

@@ -337,3 +337,13 @@ class VersionedPolicy(TensorDictModuleBase):
         self.act(tensordict)
         tensordict.set("policy_version", version)
         return tensordict
+
+    @staticmethod
+    def staleness(batch: TensorDictBase, updates: int) -> dict[str, float]:
+        """How many updates behind ``updates`` the weights that acted in ``batch`` were, on
+        average (``train/staleness``), and their mean version."""
+        version = batch["policy_version"].double()
+        return {
+            "train/staleness": updates - version.mean().item(),
+            "train/batch_policy_version": version.mean().item(),
+        }

@@ -10,14 +10,11 @@ import json
 import math
 import signal
 import sys
-import time
 import traceback
-from collections import defaultdict
-from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol
 
 import torch
 from tensordict import TensorDictBase
@@ -36,12 +33,10 @@ from rlpipe.checkpoint import (
 from rlpipe.collectors import env_batches, finished_returns
 from rlpipe.config import GOALS, CommonOptions, whole_batches
 from rlpipe.evaluation import EvalWorker, evaluate
-from rlpipe.logs import Run, finite_or_none, format_summary
+from rlpipe.logs import Run, Timers, finite_or_none, format_summary
 from rlpipe.options import NonFiniteError, RunError
 from rlpipe.run_envs import env_spec, episode_limit, make_eval_env
 from rlpipe.workers import WorkerDied
-
-T = TypeVar("T")
 
 
 class Stateful(Protocol):
@@ -126,13 +121,16 @@ class Trainer:
         self.eval_frames = -1
         self._warned_save = False
         self.last_return = math.nan
-        self.timers: dict[str, float] = defaultdict(float)
+        self.timers = Timers()
+        self.time, self.timed = self.timers.time, self.timers.timed
+        """``with trainer.time("update"):`` and ``for x in trainer.timed(xs, "wait"):`` add
+        their wall time to ``time/<name>_s``."""
         self.interrupted = False
-        self._next_eval = (self.frames // cfg.eval_every + 1) * cfg.eval_every
+        self._next_eval = next_multiple(self.frames, cfg.eval_every)
         self._next_log = 0
-        self._next_checkpoint = (self.frames // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self._next_checkpoint = next_multiple(self.frames, cfg.checkpoint_every)
         every = cfg.video_every
-        self._next_video = 0 if every is None else (self.frames // every + 1) * every
+        self._next_video = 0 if every is None else next_multiple(self.frames, every)
         self._video_frames = -1
         self._previous_sigterm: Any = None
         self.background_eval = (
@@ -163,10 +161,6 @@ class Trainer:
         """Whether the next ``step`` logs its metrics (so a recipe can skip computing them)."""
         return self.frames >= self._next_log
 
-    @property
-    def best_path(self) -> Path:
-        return self.run.dir / "best.pt"
-
     def __enter__(self) -> Trainer:
         self._previous_sigterm = signal.signal(signal.SIGTERM, raise_interrupt)
         return self
@@ -179,19 +173,15 @@ class Trainer:
     ) -> bool:
         signal.signal(signal.SIGTERM, self._previous_sigterm)
         self._shutdown_collector()
-        if self._evaluator is not None:
-            try:
-                if kind is None:
-                    self._record(self._evaluator.results(wait=True))
-                elif issubclass(kind, KeyboardInterrupt):
-                    # A stop signal sent to the whole process group may have ended it too.
-                    with contextlib.suppress(WorkerDied):
-                        self._record(self._evaluator.results(wait=True))
-            finally:
-                self._evaluator.close()
-                self._evaluator = None
-        if kind is not None and issubclass(kind, KeyboardInterrupt):
-            self.interrupted = True
+        self.interrupted = kind is not None and issubclass(kind, KeyboardInterrupt)
+        evaluator, self._evaluator = self._evaluator, None
+        if evaluator is not None:
+            # A stop signal sent to the whole process group may have ended it too.
+            ended = (WorkerDied,) if self.interrupted else ()
+            with evaluator, contextlib.suppress(*ended):
+                if kind is None or self.interrupted:
+                    self._record(evaluator.results(wait=True))
+        if self.interrupted:
             return True
         if not isinstance(error, Exception):
             return False
@@ -211,15 +201,6 @@ class Trainer:
                 self.save()
         (self.run.dir / "traceback.txt").write_text("".join(traceback.format_exception(error)))
         self.run.finish(self._summary(error=f"{type(error).__name__}: {error}"))
-
-    @contextmanager
-    def time(self, name: str) -> Iterator[None]:
-        """Add the block's wall time to ``time/<name>_s``."""
-        tick = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.timers[name] += time.perf_counter() - tick
 
     def batches(
         self, make_collector: Callable[..., Any], frames_per_batch: int
@@ -243,17 +224,6 @@ class Trainer:
         collector, self.collector = self.collector, None
         if collector is not None:
             collector.shutdown()
-
-    def timed(self, items: Iterable[T], name: str) -> Iterator[T]:
-        """``items``, with the time spent producing each one added to ``time/<name>_s``."""
-        iterator = iter(items)
-        while True:
-            with self.time(name):
-                try:
-                    item = next(iterator)
-                except StopIteration:
-                    return
-            yield item
 
     def step(
         self,
@@ -286,7 +256,7 @@ class Trainer:
                     "before it, is kept (a lower --lr may help)"
                 )
         if metrics is not None and self.frames >= self._next_log:
-            self._next_log = (self.frames // self.cfg.log_every + 1) * self.cfg.log_every
+            self._next_log = next_multiple(self.frames, self.cfg.log_every)
             logged = {"train/episode_return": self.last_return, **metrics}
             logged.update({f"time/{k}_s": v for k, v in self.timers.items()})
             logged["time/fps"] = self.frames / max(self.run.elapsed(), 1e-9)
@@ -299,11 +269,10 @@ class Trainer:
                 self._submit()
             else:
                 self.evaluate()
-            self._next_eval = (self.frames // self.cfg.eval_every + 1) * self.cfg.eval_every
+            self._next_eval = next_multiple(self.frames, self.cfg.eval_every)
         if self.frames >= self._next_checkpoint:
             self.save()
-            step = self.cfg.checkpoint_every
-            self._next_checkpoint = (self.frames // step + 1) * step
+            self._next_checkpoint = next_multiple(self.frames, self.cfg.checkpoint_every)
 
     def evaluate(self, episodes: int | None = None) -> tuple[float, float]:
         """Mean and std of the deterministic policy's return over ``episodes`` (default
@@ -323,10 +292,8 @@ class Trainer:
             if self.extra_eval is not None:
                 logged.update({f"eval/{k}": v for k, v in self.extra_eval().items()})
         self._evaluated(self.frames, logged)
-        every = self.cfg.video_every
-        if every is not None and self._video_due():
+        if self._video_due():
             self.record_video()
-            self._next_video = (self.frames // every + 1) * every
         return self.eval
 
     def _evaluated(
@@ -343,7 +310,7 @@ class Trainer:
         self.run.log(frames, {**logged, "time/wall_s": wall})
         if self.eval[0] > self.best_return:
             self.best_return, self.best_frames = self.eval[0], frames
-            self.save(self.best_path, payload)
+            self.save(self.run.dir / "best.pt", payload)
 
     def _submit(self) -> None:
         """Start an evaluation of the current policy in the ``EvalWorker`` (started at the
@@ -368,7 +335,7 @@ class Trainer:
     def _video_due(self) -> bool:
         """At the first evaluation at or after each multiple of ``--video-every``, and at the
         final one, once per frame count."""
-        if self._video_frames == self.frames:
+        if self.cfg.video_every is None or self._video_frames == self.frames:
             return False
         return self.frames >= self._next_video or self.remaining == 0
 
@@ -381,6 +348,8 @@ class Trainer:
         with self.time("video"):
             total = record_episode(self.cfg, self.eval_policy, path)
         self._video_frames = self.frames
+        if self.cfg.video_every is not None:
+            self._next_video = next_multiple(self.frames, self.cfg.video_every)
         self.run.log(self.frames, {"eval/video_return": total})
         return path
 
@@ -465,6 +434,11 @@ class Trainer:
             **{f"time_{k}_s": v for k, v in self.timers.items()},
             **extra,
         }
+
+
+def next_multiple(frames: int, every: int) -> int:
+    """The first multiple of ``every`` after ``frames``."""
+    return (frames // every + 1) * every
 
 
 def raise_interrupt(signum: int, frame: object) -> None:

@@ -37,11 +37,9 @@ TINY = tiny_settings("a3c", total_frames=1024, eval_every=512)
 TINY_LR = a3c.Options.__dataclass_fields__["lr"].default
 
 
-@pytest.mark.parametrize(
-    ("mode", "weight_sync"), [("collector", "shared"), ("collector", "push"), ("hogwild", "shared")]
-)
-def test_both_modes_train_and_summarise(mode, weight_sync, tmp_path):
-    cfg = a3c.Options(mode=mode, weight_sync=weight_sync, log_dir=tmp_path, **TINY)
+@pytest.mark.parametrize("mode", ["collector", "hogwild"])
+def test_both_modes_train_and_summarise(mode, tmp_path):
+    cfg = a3c.Options(mode=mode, log_dir=tmp_path, **TINY)
     summary = a3c.main(cfg)
     assert summary["frames"] >= 1024 and summary["updates"] > 0
     assert set(summary) >= SUMMARY_KEYS
@@ -88,7 +86,7 @@ def test_collector_workers_receive_new_weights(tmp_path):
 @pytest.mark.parametrize("push", [True, False], ids=["pushed", "shared-memory"])
 def test_new_weights_reach_the_workers_sampler(push):
     """The learner's in-place change reaches the worker with or without update_policy_weights_()
-    (TorchRL's SharedMemWeightSyncScheme shares CPU parameters; --weight-sync shared relies on it).
+    (TorchRL's SharedMemWeightSyncScheme shares CPU parameters; collector mode relies on it).
     """
     import functools
 
@@ -290,11 +288,6 @@ def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
         ({"eps": 0.0}, r"--eps must be in \(0, inf\)"),
         ({"entropy_coef": -0.1}, r"--entropy-coef must be in \[0, inf\)"),
         ({"mode": "sync"}, r"--mode must be one of collector, hogwild, got 'sync'"),
-        (
-            {"mode": "hogwild", "weight_sync": "push"},
-            r"--weight-sync push applies to --mode collector on the process backend, got --mode "
-            r"hogwild --collector-backend process",
-        ),
     ],
 )
 def test_bad_options_are_named(options, message):

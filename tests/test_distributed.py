@@ -63,11 +63,6 @@ RAY = {"collector_backend": "ray"}
             r"--collector-backend ray applies to --mode collector, got --mode hogwild \(the "
             r"default; add --mode collector\)",
         ),
-        (
-            "a3c",
-            {**RAY, "mode": "collector", "weight_sync": "push"},
-            "--weight-sync push applies to --mode collector on the process backend",
-        ),
         ("ppo", {**RAY, "device": "cuda"}, "--device cuda with --collector-backend ray"),
         (
             "ppo",
