@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from rlpipe import losses
 from rlpipe.collectors import CollectorOptions, make_collector
@@ -27,7 +27,7 @@ from rlpipe.estimators import NStepEstimator, gae, scale_rewards
 from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, fast_policy
 from rlpipe.optim import clip_grad_norm, make_optimizer
-from rlpipe.options import check_positive, check_range
+from rlpipe.options import UNIT, check_positive
 from rlpipe.run_envs import make_envs
 from rlpipe.trainer import Trainer
 
@@ -53,7 +53,7 @@ class Options(EnvOptions, CollectorOptions, ActorCriticOptions):
     """Steps per env per update: the n of the n-step targets."""
     targets: Literal["nstep", "gae"] = "nstep"
     """nstep: A3C's n-step returns; gae: generalised advantage estimation (--lmbda)."""
-    lmbda: float = 0.95
+    lmbda: Annotated[float, UNIT] = 0.95
     """GAE's lambda in [0, 1] (--targets gae only)."""
     lr: float = 2e-3
     """Learning rate."""
@@ -73,7 +73,6 @@ class Options(EnvOptions, CollectorOptions, ActorCriticOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "t_max")
-        check_range("lmbda", self.lmbda, low=0.0, high=1.0)
 
 
 def main(cfg: Options) -> dict[str, Any]:

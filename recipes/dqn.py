@@ -27,7 +27,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -46,7 +46,7 @@ from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptio
 from rlpipe.harness import cli, setup
 from rlpipe.models import is_discrete, make_q_network
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
-from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.options import FRACTION, POSITIVE, UNIT, OptionError, check_positive
 from rlpipe.run_envs import make_envs
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
@@ -86,9 +86,9 @@ class Options(ScheduleOptions, EnvOptions, CollectorOptions, LearnerOptions):
     buffer larger than RAM lives on disk."""
     prioritized: bool = False
     """Proportional prioritized replay (Schaul et al. 2016) with importance weights."""
-    priority_alpha: float = 0.6
+    priority_alpha: Annotated[float, UNIT] = 0.6
     """How strongly priorities skew sampling (0: uniform)."""
-    priority_beta: float = 0.4
+    priority_beta: Annotated[float, UNIT] = 0.4
     """Importance-weight exponent (1: full correction)."""
     learning_starts: int = 1_000
     """Frames collected before the first gradient step."""
@@ -96,7 +96,7 @@ class Options(ScheduleOptions, EnvOptions, CollectorOptions, LearnerOptions):
     """Adam's learning rate."""
     target_period: int = 128
     """Copy the online network into the target every this many updates."""
-    tau: float | None = None
+    tau: Annotated[float | None, FRACTION] = None
     """Instead of periodic copies, move the target by this fraction every update (Polyak)."""
     double: bool = False
     """Double DQN targets."""
@@ -104,13 +104,13 @@ class Options(ScheduleOptions, EnvOptions, CollectorOptions, LearnerOptions):
     """Dueling network: Q = V + A - mean(A)."""
     loss: Literal["huber", "mse"] = "huber"
     """TD loss: huber (smooth L1, DQN's) or mse."""
-    eps_start: float = 1.0
+    eps_start: Annotated[float, UNIT] = 1.0
     """Initial exploration rate."""
-    eps_end: float = 0.04
+    eps_end: Annotated[float, UNIT] = 0.04
     """Final exploration rate."""
     eps_frames: int = 8_000
     """Frames over which epsilon decays linearly."""
-    max_grad_norm: float = 10.0
+    max_grad_norm: Annotated[float, POSITIVE] = 10.0
     """Clip each gradient step to this global norm."""
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layer sizes of the Q-network."""
@@ -137,11 +137,6 @@ class Options(ScheduleOptions, EnvOptions, CollectorOptions, LearnerOptions):
             raise OptionError(
                 f"--batch-size {self.batch_size} cannot exceed --buffer-size {self.buffer_size}"
             )
-        check_range("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
-        for name in ("eps_start", "eps_end", "priority_alpha", "priority_beta"):
-            check_range(name, getattr(self, name), low=0.0, high=1.0)
-        if self.tau is not None:
-            check_range("tau", self.tau, low=0.0, high=1.0, low_open=True)
 
 
 def make_buffer(cfg: Options, run_dir: Path) -> TensorDictReplayBuffer:

@@ -34,7 +34,7 @@ if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import torch
 from torchrl.envs import EnvBase
@@ -53,7 +53,7 @@ from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
 from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, fast_policy, make_critic, observation_size
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
-from rlpipe.options import OptionError, check_positive, check_range
+from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, OptionError, Range, check_positive
 from rlpipe.run_envs import make_envs
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
@@ -106,15 +106,15 @@ class Options(
     """Passes over each batch."""
     minibatch_size: int = 256
     """Frames per gradient step; must divide the batch."""
-    lmbda: float = 0.95
+    lmbda: Annotated[float, UNIT] = 0.95
     """GAE's lambda in [0, 1]."""
     lr: float = 1e-3
     """Adam's learning rate."""
-    epsilon: float = 0.2
+    epsilon: Annotated[float, Range(0.0, 1.0, low_open=True, high_open=True)] = 0.2
     """Clip range of the probability ratio (--variant clip), in (0, 1)."""
-    beta: float = 1.0
+    beta: Annotated[float, NON_NEGATIVE] = 1.0
     """Initial KL penalty weight (--variant kl)."""
-    target_kl: float = 0.01
+    target_kl: Annotated[float, POSITIVE] = 0.01
     """KL the penalty's weight is adapted towards (--variant kl)."""
     normalize_advantage: bool = True
     """Standardise the advantages of each batch (mean 0, std 1)."""
@@ -134,10 +134,6 @@ class Options(
                 f"--minibatch-size {self.minibatch_size} must divide the batch of --num-envs * "
                 f"--steps-per-env = {batch} frames"
             )
-        check_range("lmbda", self.lmbda, low=0.0, high=1.0)
-        check_range("epsilon", self.epsilon, low=0.0, high=1.0, low_open=True, high_open=True)
-        check_range("target_kl", self.target_kl, low=0.0, low_open=True)
-        check_range("beta", self.beta, low=0.0)
 
 
 PROXIMAL = "proximal_log_prob"

@@ -19,7 +19,7 @@ rollouts rather than a fixed-size collector, whose batches cut episodes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -31,7 +31,7 @@ from rlpipe.estimators import MonteCarloEstimator
 from rlpipe.harness import cli, setup
 from rlpipe.models import fast_policy, make_critic, make_policy
 from rlpipe.optim import make_optimizer
-from rlpipe.options import check_positive, check_range
+from rlpipe.options import NON_NEGATIVE, check_positive
 from rlpipe.run_envs import episode_limit, make_envs
 from rlpipe.trainer import Trainer
 
@@ -55,7 +55,7 @@ class Options(EnvOptions, LearnerOptions):
     """What is subtracted from the return-to-go: nothing, its batch mean, or a learned V(s)."""
     lr: float = 1e-3
     """Adam's learning rate."""
-    value_coef: float = 0.5
+    value_coef: Annotated[float, NON_NEGATIVE] = 0.5
     """Weight of the critic's squared error (--baseline critic)."""
     normalize_advantage: bool = True
     """Divide each batch's advantages by their standard deviation (a step size, not a
@@ -64,7 +64,6 @@ class Options(EnvOptions, LearnerOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs")
-        check_range("value_coef", self.value_coef, low=0.0)
 
 
 def first_episodes(rollout: TensorDictBase) -> torch.Tensor:

@@ -27,7 +27,7 @@ methods' max |V - V^pi| against frames and episodes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import torch
 from tensordict.nn import TensorDictModule
@@ -40,13 +40,18 @@ from rlpipe.estimators import MonteCarloEstimator, td0
 from rlpipe.harness import cli, setup
 from rlpipe.models import observation_size
 from rlpipe.optim import set_lr
-from rlpipe.options import check_positive, check_range
+from rlpipe.options import FRACTION, UNIT, Range, check_positive
 from rlpipe.run_envs import make_run_env
 from rlpipe.schedules import linear
 from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
 from rlpipe.trainer import Trainer
 
 RECIPE = "td_evaluation"
+
+
+STEP_POWER = Range(0.5, 1.0, low_open=True)
+"""(0.5, 1]: the exponents of N(s)^-power that make the step sizes sum to infinity and their squares
+not (Robbins-Monro)."""
 
 
 @dataclass
@@ -60,29 +65,24 @@ class Options(MazeOptions):
     policy: Literal["random", "epsilon-optimal"] = "epsilon-optimal"
     """The policy evaluated: epsilon-greedy on Q* (--epsilon), or uniform random (its returns
     vary far more: both methods need several times the frames)."""
-    epsilon: float = 0.2
+    epsilon: Annotated[float, UNIT] = 0.2
     """Exploration of --policy epsilon-optimal, in [0, 1]."""
     max_steps: int = 1000
     """Truncate episodes after this many steps."""
     alpha_schedule: Literal["visits", "linear"] = "visits"
     """visits: a visit's step is N(s)^-power; linear: from --alpha to --alpha-end."""
-    mc_power: float = 1.0
+    mc_power: Annotated[float, STEP_POWER] = 1.0
     """Monte Carlo's step decay exponent in (0.5, 1] (1: the sample average)."""
-    td_power: float = 0.85
+    td_power: Annotated[float, STEP_POWER] = 0.85
     """TD(0)'s step decay exponent in (0.5, 1]."""
-    alpha: float = 0.2
+    alpha: Annotated[float, FRACTION] = 0.2
     """Initial step size in (0, 1] (--alpha-schedule linear)."""
-    alpha_end: float = 0.005
+    alpha_end: Annotated[float, FRACTION] = 0.005
     """Step size at the end of the run, in (0, 1] (--alpha-schedule linear)."""
 
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "max_steps")
-        for name in ("mc_power", "td_power"):
-            check_range(name, getattr(self, name), low=0.5, high=1.0, low_open=True)
-        check_range("epsilon", self.epsilon, low=0.0, high=1.0)
-        for name in ("alpha", "alpha_end"):
-            check_range(name, getattr(self, name), low=0.0, high=1.0, low_open=True)
 
 
 class TablePolicy(nn.Module):

@@ -18,33 +18,33 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from envs.maze import ACTIONS, ARROWS, MazeModel
 from rlpipe.harness import cli
-from rlpipe.options import OptionError, check_range
+from rlpipe.options import POSITIVE, UNIT, Checked, OptionError, Range
 from rlpipe.tabular import bellman_optimality_residual, policy_iteration, value_iteration
 from rlpipe.video import write_video
 
 
 @dataclass
-class Options:
+class Options(Checked):
     layout: Path | None = None
     """Layout file, rows top first: '#' wall, '.' free, 'S' start, 'G' goal, 'P' pit.
     Default: the chapter's 3x4 maze."""
-    gamma: float = 0.9
+    gamma: Annotated[float, UNIT] = 0.9
     """Discount factor in [0, 1]."""
-    slip: float = 0.0
+    slip: Annotated[float, UNIT] = 0.0
     """Probability of moving to one of the two perpendicular cells instead, in [0, 1]."""
-    step_reward: float = -1.0
+    step_reward: Annotated[float, Range()] = -1.0
     """Reward of every action in a non-terminal cell."""
-    goal_reward: float = 10.0
+    goal_reward: Annotated[float, Range()] = 10.0
     """Reward of exiting a goal cell."""
-    pit_reward: float = -10.0
+    pit_reward: Annotated[float, Range()] = -10.0
     """Reward of exiting a pit cell."""
     method: Literal["value-iteration", "policy-iteration"] = "value-iteration"
     """Which exact solver to run (both give V*)."""
-    tol: float = 1e-12
+    tol: Annotated[float, POSITIVE] = 1e-12
     """Value iteration stops when no value changes by more than this (> 0)."""
     json: bool = False
     """Print {"V", "Q", "policy"} as JSON instead of text grids."""
@@ -57,11 +57,7 @@ class Options:
 
 def main(cfg: Options) -> dict[str, Any]:
     """Solve the maze; return V and Q as grids (rows top first, None for walls) and the policy."""
-    check_range("gamma", cfg.gamma, low=0.0, high=1.0)
-    check_range("slip", cfg.slip, low=0.0, high=1.0)
-    check_range("tol", cfg.tol, low=0.0, low_open=True)
-    for name in ("step_reward", "goal_reward", "pit_reward"):
-        check_range(name, getattr(cfg, name))
+    cfg.check()
     if cfg.path_gif is not None and cfg.path_gif.suffix.lower() != ".gif":
         raise OptionError(f"--path-gif must end in .gif, got {str(cfg.path_gif)!r}")
     if cfg.layout is not None and not cfg.layout.is_file():

@@ -14,13 +14,21 @@ import dataclasses
 import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
 import torch
 
 import envs
 from envs.gl import RenderingUnavailable, require_backend
-from rlpipe.options import Checked, OptionError, check_positive, check_range
+from rlpipe.options import (
+    FRACTION,
+    NON_NEGATIVE,
+    POSITIVE,
+    UNIT,
+    Checked,
+    OptionError,
+    check_positive,
+)
 
 C = TypeVar("C", bound="CommonOptions")
 
@@ -252,21 +260,17 @@ def whole_batches(frames: int, batch: int) -> int:
 class LearnerOptions(Checked):
     """The options of every recipe that trains a network: discount, learning rate, layers."""
 
-    gamma: float = 0.99
+    gamma: Annotated[float, UNIT] = 0.99
     """Discount factor in [0, 1]."""
-    lr: float = 1e-3
+    lr: Annotated[float, POSITIVE] = 1e-3
     """Learning rate."""
-    eps: float | None = None
+    eps: Annotated[float | None, POSITIVE] = None
     """The optimizer's epsilon, added to the root mean square it divides by (default: 1e-5 for
     rmsprop, as in A3C; 1e-8, torch's, for adam)."""
     hidden: tuple[int, ...] = (64, 64)
     """Hidden layer sizes of the networks."""
 
     def check(self) -> None:
-        check_range("gamma", self.gamma, low=0.0, high=1.0)
-        check_range("lr", self.lr, low=0.0, low_open=True)
-        if self.eps is not None:
-            check_range("eps", self.eps, low=0.0, low_open=True)
         if not self.hidden or min(self.hidden) < 1:
             raise OptionError(f"--hidden must be positive layer sizes, got {self.hidden}")
         super().check()
@@ -280,21 +284,18 @@ class ScheduleOptions(Checked):
     """constant; linear: to 0 over the run (Mnih et al. 2016); cooldown: constant, then linearly
     to 0 over the last --lr-cooldown of the run, so the final policy keeps what it reached
     (default: the recipe's, per env, below)."""
-    lr_cooldown: float = 0.25
+    lr_cooldown: Annotated[float, FRACTION] = 0.25
     """With --lr-schedule cooldown: the fraction of the run, at its end, over which the learning
     rate decays to 0, in (0, 1]."""
     lr_drop_at: float | None = None
     """The evaluation return from which --lr-at-goal applies (default: the recipe's, per env,
     below; none: never)."""
-    lr_at_goal: float | None = None
+    lr_at_goal: Annotated[float | None, FRACTION] = None
     """Once an evaluation has returned --lr-drop-at, the learning rate is this fraction of what
     the schedule gives, in (0, 1], so the policy keeps what it reached (default: the recipe's,
     below; none: 1)."""
 
     def check(self) -> None:
-        check_range("lr_cooldown", self.lr_cooldown, low=0.0, high=1.0, low_open=True)
-        if self.lr_at_goal is not None:
-            check_range("lr_at_goal", self.lr_at_goal, low=0.0, high=1.0, low_open=True)
         if self.lr_drop_at is not None and self.lr_at_goal in (None, 1.0):
             raise OptionError(
                 f"--lr-drop-at {self.lr_drop_at} changes nothing with --lr-at-goal "
@@ -310,31 +311,25 @@ class IntrinsicOptions(Checked):
     intrinsic: Literal["none", "rnd"] = "none"
     """none, or rnd: random network distillation's novelty bonus (Burda et al. 2018), with its
     own critic and non-episodic returns, and the predictor's regression in the loss."""
-    intrinsic_coef: float = 0.5
+    intrinsic_coef: Annotated[float, NON_NEGATIVE] = 0.5
     """Weight of the intrinsic advantage next to the extrinsic one (the paper's 1 to 2)."""
-    intrinsic_gamma: float = 0.99
+    intrinsic_gamma: Annotated[float, UNIT] = 0.99
     """Discount of the intrinsic returns."""
-    rnd_coef: float = 1.0
+    rnd_coef: Annotated[float, NON_NEGATIVE] = 1.0
     """Weight of the predictor's regression in the loss."""
-
-    def check(self) -> None:
-        check_range("intrinsic_coef", self.intrinsic_coef, low=0.0)
-        check_range("intrinsic_gamma", self.intrinsic_gamma, low=0.0, high=1.0)
-        check_range("rnd_coef", self.rnd_coef, low=0.0)
-        super().check()
 
 
 @dataclass
 class ActorCriticOptions(LearnerOptions):
     """An actor and a critic trained on one loss: the weights of its terms, gradient clipping."""
 
-    value_coef: float = 0.5
+    value_coef: Annotated[float, NON_NEGATIVE] = 0.5
     """Weight of the critic's squared error."""
-    entropy_coef: float = 0.0
+    entropy_coef: Annotated[float, NON_NEGATIVE] = 0.0
     """Weight of the entropy bonus."""
-    max_grad_norm: float = 0.5
+    max_grad_norm: Annotated[float, POSITIVE] = 0.5
     """Clip each update's gradient to this global norm."""
-    reward_scale: float = 1.0
+    reward_scale: Annotated[float, POSITIVE] = 1.0
     """Multiply rewards by this before forming returns and advantages, so the critic fits
     smaller values; logged returns are unscaled."""
     init: Literal["default", "orthogonal"] = "default"
@@ -342,24 +337,17 @@ class ActorCriticOptions(LearnerOptions):
     sqrt(2), the policy's last layer 0.01 so it starts near uniform, the critic's 1; zero
     biases)."""
 
-    def check(self) -> None:
-        check_range("max_grad_norm", self.max_grad_norm, low=0.0, low_open=True)
-        check_range("reward_scale", self.reward_scale, low=0.0, low_open=True)
-        for name in ("value_coef", "entropy_coef"):
-            check_range(name, getattr(self, name), low=0.0)
-        super().check()
-
 
 @dataclass
 class MazeOptions(CommonOptions):
     env: str = "maze"
     """Environment id: only maze (tabular methods need a finite state space)."""
-    slip: float = 0.0
+    slip: Annotated[float, UNIT] = 0.0
     """Probability of slipping to a perpendicular cell, in [0, 1]."""
     start: Literal["nonterminal", "uniform", "layout"] = "nonterminal"
     """Where episodes start: nonterminal (any non-terminal cell, so every cell gets visited),
     uniform (any cell) or layout (the S cells)."""
-    gamma: float = 0.9
+    gamma: Annotated[float, UNIT] = 0.9
     """Discount factor in [0, 1] (the exact solution uses the same)."""
 
     def check(self) -> None:
@@ -369,8 +357,6 @@ class MazeOptions(CommonOptions):
                 f"--env {self.env}: a tabular method needs the maze's finite state space; use "
                 "--env maze"
             )
-        for name in ("slip", "gamma"):
-            check_range(name, getattr(self, name), low=0.0, high=1.0)
 
 
 @dataclass
@@ -381,13 +367,13 @@ class TabularControlOptions(MazeOptions):
     """Evaluate the greedy policy (and compare Q with Q*) every this many frames."""
     num_envs: int = 16
     """Mazes stepped together."""
-    alpha: float = 0.5
+    alpha: Annotated[float, FRACTION] = 0.5
     """Initial step size in (0, 1]."""
-    alpha_end: float = 0.05
+    alpha_end: Annotated[float, FRACTION] = 0.05
     """Step size at the end of the run (linear decay), in (0, 1]."""
-    eps_start: float = 0.5
+    eps_start: Annotated[float, UNIT] = 0.5
     """Initial exploration rate."""
-    eps_end: float = 0.1
+    eps_end: Annotated[float, UNIT] = 0.1
     """Final exploration rate."""
     eps_frames: int = 100_000
     """Frames over which epsilon decays linearly."""
@@ -395,7 +381,3 @@ class TabularControlOptions(MazeOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "eps_frames")
-        for name in ("alpha", "alpha_end"):
-            check_range(name, getattr(self, name), low=0.0, high=1.0, low_open=True)
-        for name in ("eps_start", "eps_end"):
-            check_range(name, getattr(self, name), low=0.0, high=1.0)

@@ -40,6 +40,39 @@ def flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The interval (closed unless ``*_open``) an option's value must lie in, declared with its
+    field and checked by ``Checked.check``: ``gamma: Annotated[float, UNIT] = 0.99``. An
+    optional option's None is accepted."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def check(self, name: str, value: Any) -> None:
+        ok = isinstance(value, int | float) and not math.isnan(value)
+        if ok and self.low is not None:
+            ok = value > self.low if self.low_open else value >= self.low
+        if ok and self.high is not None:
+            ok = value < self.high if self.high_open else value <= self.high
+        if not ok:
+            left = "-inf" if self.low is None else f"{self.low:g}"
+            right = "inf" if self.high is None else f"{self.high:g}"
+            interval = f"{'(' if self.low_open or self.low is None else '['}{left}, {right}"
+            interval += ")" if self.high_open or self.high is None else "]"
+            raise OptionError(f"{flag(name)} must be in {interval}, got {value!r}")
+
+
+UNIT = Range(0.0, 1.0)
+"""[0, 1]: a discount, a probability."""
+FRACTION = Range(0.0, 1.0, low_open=True)
+"""(0, 1]: a step size, a share of the run."""
+POSITIVE = Range(0.0, low_open=True)
+NON_NEGATIVE = Range(0.0)
+
+
 def check_range(
     name: str,
     value: float,
@@ -50,17 +83,7 @@ def check_range(
     high_open: bool = False,
 ) -> None:
     """Fail unless ``value`` lies in the interval (closed unless ``*_open``) from low to high."""
-    ok = isinstance(value, int | float) and not math.isnan(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value < high if high_open else value <= high
-    if not ok:
-        left = "-inf" if low is None else f"{low:g}"
-        right = "inf" if high is None else f"{high:g}"
-        interval = f"{'(' if low_open or low is None else '['}{left}, {right}"
-        interval += ")" if high_open or high is None else "]"
-        raise OptionError(f"{flag(name)} must be in {interval}, got {value!r}")
+    Range(low, high, low_open, high_open).check(name, value)
 
 
 def check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> None:
@@ -86,10 +109,15 @@ def check_literals(cfg: Any, names: tuple[str, ...]) -> None:
 class Checked:
     """A dataclass of options that validates itself: ``check()`` refuses a bad value before any
     work, naming the option. Every option annotated with a ``Literal`` is checked against its
-    values (tyro enforces them only on the command line); each options class adds its own
+    values (tyro enforces them only on the command line), and every option annotated
+    ``Annotated[..., Range(...)]`` against its interval; each options class adds its other
     checks in a ``check`` that calls ``super().check()``."""
 
     def check(self) -> None:
+        for name, bounds in _ranges(type(self)).items():
+            if getattr(self, name) is not None:
+                for bound in bounds:
+                    bound.check(name, getattr(self, name))
         hints = typing.get_type_hints(type(self))
         literal = tuple(
             field.name
@@ -97,6 +125,19 @@ class Checked:
             if literal_values(hints[field.name]) is not None
         )
         check_literals(self, literal)
+
+
+def _ranges(options: type) -> dict[str, set[Range]]:
+    """Each field's ``Range``s, from its annotation in every class that declares it (a recipe
+    that redeclares a field to change its default keeps the interval of the class it came
+    from)."""
+    ranges: dict[str, set[Range]] = {}
+    for klass in options.__mro__:
+        if dataclasses.is_dataclass(klass):
+            for name, hint in typing.get_type_hints(klass, include_extras=True).items():
+                found = {m for m in getattr(hint, "__metadata__", ()) if isinstance(m, Range)}
+                ranges.setdefault(name, set()).update(found)
+    return ranges
 
 
 def literal_values(hint: Any) -> tuple[Any, ...] | None:

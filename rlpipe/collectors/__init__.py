@@ -14,7 +14,7 @@ import os
 import typing
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -36,7 +36,7 @@ from rlpipe.collectors.rollout import (
     tensor_env,
 )
 from rlpipe.forkserver import worker_context
-from rlpipe.options import Checked, OptionError, check_range, flag, literal_values
+from rlpipe.options import POSITIVE, Checked, OptionError, flag, literal_values
 from rlpipe.run_envs import make_run_env
 from rlpipe.workers import Watchdog, WorkerDied
 
@@ -63,7 +63,7 @@ class CollectorBackendOptions(Checked):
     backend), on a local Ray instance or the cluster at --ray-address."""
     ray_address: str | None = None
     """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
-    ray_cpus_per_worker: float = 1.0
+    ray_cpus_per_worker: Annotated[float, POSITIVE] = 1.0
     """CPUs Ray reserves for each collector actor."""
 
     def check(self) -> None:
@@ -106,7 +106,6 @@ def check_backend(cfg: CollectorBackendOptions) -> None:
     workers = getattr(cfg, "ray_workers", 1)
     if workers < 1:
         raise OptionError(f"--ray-workers must be >= 1, got {workers}")
-    check_range("ray_cpus_per_worker", cfg.ray_cpus_per_worker, low=0.0, low_open=True)
     if cfg.collector_backend != "ray":
         for name, default in _RAY_DEFAULTS.items():
             value = getattr(cfg, name, default)
