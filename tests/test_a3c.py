@@ -398,7 +398,8 @@ def _trains_after_restart(process, tmp_path, restarts, timeout=120.0):
 def test_the_forkserver_killed_and_killed_again_while_restarting_is_survived(mode, tmp_path):
     """The forkserver's death, and a new one's while the learner starts workers from it, are
     worker deaths: the workers are replaced from another forkserver and the run goes on. A
-    worker is killed too, since hogwild's workers outlive their forkserver."""
+    worker is killed too, since hogwild's workers outlive their forkserver. SIGTERM then stops
+    the run as Ctrl-C does: a checkpoint, the summary, no process left."""
     process = _start(tmp_path, "--mode", mode, "--max-restarts", "8")
     first, workers = forkserver_pid(process.pid), worker_pids(process.pid)
     assert first is not None and len(workers) == 2
@@ -415,7 +416,7 @@ def test_the_forkserver_killed_and_killed_again_while_restarting_is_survived(mod
     else:
         raise AssertionError("no new forkserver was started")
     restarts = _trains_after_restart(process, tmp_path, restarts=2)
-    _, summary = _stop_and_check(process, signal.SIGINT, tmp_path)
+    _, summary = _stop_and_check(process, signal.SIGTERM, tmp_path)
     assert summary["worker_restarts"] >= restarts >= 2
 
 
@@ -456,11 +457,6 @@ def test_a_worker_that_dies_while_starting_is_replaced(tmp_path, monkeypatch):
     monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
     with pytest.raises(RuntimeError, match="failed to initialize"):
         a3c.main(dataclasses.replace(cfg, log_dir=tmp_path / "other"))
-
-
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_sigterm_checkpoints_summarises_and_leaves_no_worker(mode, tmp_path):
-    _stop_and_check(_start(tmp_path, "--mode", mode), signal.SIGTERM, tmp_path)
 
 
 @pytest.mark.parametrize("logger", ["tensorboard", "wandb", "mlflow"])

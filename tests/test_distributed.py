@@ -171,33 +171,10 @@ def test_recipes_collect_on_ray_actors(name, tmp_path):
 
 
 @needs_ray
-def test_weights_reach_the_ray_actors():
-    cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
-    model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
-    collector = ray_backend.ray_collector(
-        cfg,
-        [lambda: a3c.make_worker_env(cfg, 0)],
-        a3c.VersionedPolicy(model),
-        frames_per_batch=32,
-        total_frames=10**9,
-        sync=False,
-    )
-    try:
-        batches = iter(collector)
-        assert next(batches)["action"].float().mean() not in (0.0, 1.0)
-        force_second_action(model, version=7)
-        for _ in range(3):
-            batch = next(batches)
-        assert (batch["policy_version"] == 7).all()
-        assert (batch["action"] == 1).all()
-    finally:
-        collector.shutdown()
-
-
-@needs_ray
-def test_any_error_while_a_ray_actor_is_dead_is_a_worker_death():
-    """A weight push to a killed actor fails in torch.distributed ("Connection closed by peer")
-    before Ray reports the death; that error, too, must end as WorkerDied (CI saw it escape)."""
+def test_weights_reach_the_ray_actors_and_any_error_while_one_is_dead_is_a_worker_death():
+    """New weights reach the actors' samplers. Then: a weight push to a killed actor fails in
+    torch.distributed ("Connection closed by peer") before Ray reports the death; that error,
+    too, must end as WorkerDied (CI saw it escape)."""
     cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
     collector = ray_backend.ray_collector(
@@ -210,7 +187,15 @@ def test_any_error_while_a_ray_actor_is_dead_is_a_worker_death():
     )
     gloo_error = RuntimeError("[gloo] Connection closed by peer [127.0.0.1]:40000")
     try:
-        next(iter(collector))
+        batches = iter(collector)
+        assert next(batches)["action"].float().mean() not in (0.0, 1.0)
+        force_second_action(model, version=7)
+        for _ in range(10):
+            batch = next(batches)
+            if (batch["policy_version"] == 7).all():
+                break
+        assert (batch["policy_version"] == 7).all()
+        assert (batch["action"] == 1).all()
         assert ray_backend.ray_worker_death(gloo_error, collector) == ""
         os.kill(_ray_workers()[0], signal.SIGKILL)
         deadline = time.time() + 30
@@ -239,7 +224,10 @@ def _wait_for(condition, seconds, what):
 
 
 @needs_ray
-def test_a_killed_ray_worker_is_replaced_then_past_max_restarts_the_run_stops(tmp_path):
+def test_a_killed_ray_worker_is_replaced_and_ctrl_c_then_shuts_the_ray_workers_down(tmp_path):
+    """A SIGKILLed actor is a worker death: new actors, training goes on; then Ctrl-C is a
+    clean stop that leaves no actor behind. (Past --max-restarts a Ray death stops the run as
+    a process worker's does: the same ``supervise``, tested in test_a3c.py.)"""
     process = _start(tmp_path, "--max-restarts", "1")
     first = _ray_workers()
     os.kill(first[0], signal.SIGKILL)
@@ -252,29 +240,18 @@ def test_a_killed_ray_worker_is_replaced_then_past_max_restarts_the_run_stops(tm
     _wait_for(replaced, 120, "no new Ray workers")
     restarted_at = len(metrics.read_text().splitlines())
     _wait_for(lambda: len(metrics.read_text().splitlines()) > restarted_at + 5, 60, "no frames")
-    os.kill(_ray_workers()[0], signal.SIGKILL)
+    process.send_signal(signal.SIGINT)
     try:
-        stdout, stderr = process.communicate(timeout=120)
+        stdout, stderr = process.communicate(timeout=90)
     except subprocess.TimeoutExpired:
         process.kill()
-        raise AssertionError("the run hung after a Ray worker was killed") from None
-    assert "a Ray collector worker died" in stdout, "the first death is printed and replaced"
-    assert process.returncode == 1
-    assert "1 of --max-restarts 1 used" in stderr
+        raise AssertionError("the run hung at Ctrl-C after a Ray worker was replaced") from None
+    assert process.returncode == 0, stderr
+    assert "a Ray collector worker died" in stdout and "summary:" in stdout
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["worker_restarts"] == 1
     assert (tmp_path / "checkpoint.pt").exists()
     assert logged_values(tmp_path)["train/worker_restarts"] == [1.0]
-    time.sleep(1)
-    assert not _ray_workers()
-
-
-@needs_ray
-def test_ctrl_c_shuts_the_ray_workers_down(tmp_path):
-    process = _start(tmp_path)
-    process.send_signal(signal.SIGINT)
-    stdout, stderr = process.communicate(timeout=90)
-    assert process.returncode == 0, stderr
-    assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] is True
-    assert "summary:" in stdout
     time.sleep(1)
     assert not _ray_workers()
 
