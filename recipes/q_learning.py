@@ -18,6 +18,7 @@ the greedy policy is optimal.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,7 +26,7 @@ from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
 
 from rlpipe import losses
-from rlpipe.config import TabularControlOptions, whole_batches
+from rlpipe.config import TabularControlOptions
 from rlpipe.harness import cli
 from rlpipe.td_control import tabular_control, tabular_update
 
@@ -42,22 +43,20 @@ def main(cfg: Options) -> dict[str, Any]:
     setup = tabular_control(cfg, RECIPE)
     trainer, exploration = setup.trainer, setup.exploration
     loss = losses.q_learning(setup.qnet, gamma=cfg.gamma)
-    if trainer.remaining:
-        collector = Collector(
-            setup.env,
-            TensorDictSequential(setup.qnet, exploration),
-            frames_per_batch=cfg.num_envs,
-            total_frames=whole_batches(trainer.remaining, cfg.num_envs),
-            auto_register_policy_transforms=False,
-        )
-        with trainer:
-            for batch in trainer.timed(collector, "collect"):
-                with trainer.time("update"):
-                    stats = tabular_update(
-                        cfg, batch.reshape(-1), loss, setup.optimizer, exploration, trainer.frames
-                    )
-                trainer.step(batch, stats, updates=1)
-        collector.shutdown()
+    collector = functools.partial(
+        Collector,
+        setup.env,
+        TensorDictSequential(setup.qnet, exploration),
+        frames_per_batch=cfg.num_envs,
+        auto_register_policy_transforms=False,
+    )
+    with trainer:
+        for batch in trainer.batches(collector, cfg.num_envs):
+            with trainer.time("update"):
+                stats = tabular_update(
+                    cfg, batch.reshape(-1), loss, setup.optimizer, exploration, trainer.frames
+                )
+            trainer.step(batch, stats, updates=1)
     return setup.finish()
 
 
