@@ -73,19 +73,6 @@ POSITIVE = Range(0.0, low_open=True)
 NON_NEGATIVE = Range(0.0)
 
 
-def check_range(
-    name: str,
-    value: float,
-    *,
-    low: float | None = None,
-    high: float | None = None,
-    low_open: bool = False,
-    high_open: bool = False,
-) -> None:
-    """Fail unless ``value`` lies in the interval (closed unless ``*_open``) from low to high."""
-    Range(low, high, low_open, high_open).check(name, value)
-
-
 def check_choice(name: str, value: Any, choices: tuple[Any, ...]) -> None:
     """Fail unless ``value`` is one of ``choices``."""
     if value not in choices:

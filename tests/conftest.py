@@ -95,6 +95,16 @@ def force_second_action(model: Any, *, version: int) -> None:
         model.version.fill_(version)
 
 
+def next_batch_of_version(batches: Any, version: int, tries: int = 10) -> Any:
+    """The first of the next ``tries`` batches that was collected with weights of ``version``
+    throughout (a worker may deliver a batch collected before the change first)."""
+    for _ in range(tries):
+        batch = next(batches)
+        if (batch["policy_version"] == version).all():
+            return batch
+    raise AssertionError(f"none of {tries} batches came from policy version {version}")
+
+
 LONGEST_FIRST = ("test_notebooks.py", "test_distributed.py", "test_a3c.py")
 """Files whose tests take the longest, run first: ``-n 2 --dist loadfile`` (pyproject's addopts)
 hands files out in collection order, so the two workers then finish together."""

@@ -24,6 +24,7 @@ from tests.conftest import (
     load_recipe,
     logged,
     logged_values,
+    next_batch_of_version,
     start_a3c,
     tiny_settings,
 )
@@ -107,11 +108,7 @@ def test_new_weights_reach_the_workers_sampler(push):
         force_second_action(model, version=7)
         if push:
             collector.update_policy_weights_()
-        for _ in range(10):
-            batch = next(batches)
-            if (batch["policy_version"] == 7).all():
-                break
-        assert (batch["policy_version"] == 7).all()
+        batch = next_batch_of_version(batches, 7)
         assert (batch["action"] == 1).all()
     finally:
         collector.shutdown()

@@ -19,6 +19,7 @@ from tests.conftest import (
     force_second_action,
     load_recipe,
     logged_values,
+    next_batch_of_version,
     start_a3c,
     tiny_options,
 )
@@ -190,11 +191,7 @@ def test_weights_reach_the_ray_actors_and_any_error_while_one_is_dead_is_a_worke
         batches = iter(collector)
         assert next(batches)["action"].float().mean() not in (0.0, 1.0)
         force_second_action(model, version=7)
-        for _ in range(10):
-            batch = next(batches)
-            if (batch["policy_version"] == 7).all():
-                break
-        assert (batch["policy_version"] == 7).all()
+        batch = next_batch_of_version(batches, 7)
         assert (batch["action"] == 1).all()
         assert ray_backend.ray_worker_death(gloo_error, collector) == ""
         os.kill(_ray_workers()[0], signal.SIGKILL)
