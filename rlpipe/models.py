@@ -342,8 +342,5 @@ class VersionedPolicy(TensorDictModuleBase):
     def staleness(batch: TensorDictBase, updates: int) -> dict[str, float]:
         """How many updates behind ``updates`` the weights that acted in ``batch`` were, on
         average (``train/staleness``), and their mean version."""
-        version = batch["policy_version"].double()
-        return {
-            "train/staleness": updates - version.mean().item(),
-            "train/batch_policy_version": version.mean().item(),
-        }
+        version = batch["policy_version"].double().mean().item()
+        return {"train/staleness": updates - version, "train/batch_policy_version": version}

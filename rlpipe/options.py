@@ -102,9 +102,10 @@ class Checked:
 
     def check(self) -> None:
         for name, bounds in _ranges(type(self)).items():
-            if getattr(self, name) is not None:
+            value = getattr(self, name)
+            if value is not None:
                 for bound in bounds:
-                    bound.check(name, getattr(self, name))
+                    bound.check(name, value)
         hints = typing.get_type_hints(type(self))
         literal = tuple(
             field.name
