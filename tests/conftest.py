@@ -106,8 +106,10 @@ def next_batch_of_version(batches: Any, version: int, tries: int = 10) -> Any:
 
 
 LONGEST_FIRST = ("test_notebooks.py", "test_distributed.py", "test_a3c.py")
-"""Files whose tests take the longest, run first: ``-n 2 --dist loadfile`` (pyproject's addopts)
-hands files out in collection order, so the two workers then finish together."""
+"""Files whose tests take the longest, run first: ``-n 2 --dist loadgroup`` (pyproject's addopts)
+hands out test_distributed.py's tests as one group first (they count the machine's Ray actors,
+so they run one at a time), then every other test one by one in collection order, so the two
+workers finish together."""
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

@@ -319,20 +319,6 @@ def _start(tmp_path, *args):
     return start_a3c(tmp_path, *args, workers=worker_pids)
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_killed_worker_is_reported_and_does_not_hang(mode, tmp_path):
-    process = _start(tmp_path, "--mode", mode, "--max-restarts", "0")
-    os.kill(worker_pids(process.pid)[0], signal.SIGKILL)
-    try:
-        _, stderr = process.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        raise AssertionError("the run hung after a worker was killed") from None
-    assert process.returncode != 0
-    assert "died" in stderr and "worker" in stderr
-    assert (tmp_path / "checkpoint.pt").exists()
-
-
 def _stop_and_check(process, stop, tmp_path):
     """Send ``stop``; the run must checkpoint, write an interrupted summary and leave no
     process of its own, not even for a moment after its exit: workers, forkserver and resource
@@ -352,8 +338,11 @@ def _stop_and_check(process, stop, tmp_path):
 
 
 @pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_path):
-    process = _start(tmp_path, "--mode", mode, "--max-restarts", "2")
+def test_a_killed_worker_is_replaced_and_one_past_max_restarts_ends_the_run(mode, tmp_path):
+    """A SIGKILLed worker is replaced and training goes on; the next death, past
+    ``--max-restarts 1``, ends the run with the reason, a checkpoint and no process left (the
+    forkserver test below stops a run that has restarted with SIGTERM, as Ctrl-C would)."""
+    process = _start(tmp_path, "--mode", mode, "--max-restarts", "1")
     os.kill(worker_pids(process.pid)[0], signal.SIGKILL)
     deadline = time.time() + 90
     restarted_at = None
@@ -368,10 +357,19 @@ def test_a_killed_worker_is_replaced_and_ctrl_c_then_stops_cleanly(mode, tmp_pat
     assert max(f for f, _, _ in read_metrics(tmp_path)["time/fps"]) > restarted_at, (
         "no training after"
     )
-    assert len(worker_pids(process.pid)) == 2
-    stdout, summary = _stop_and_check(process, signal.SIGINT, tmp_path)
-    assert summary["worker_restarts"] == 1
-    assert "died (exit code -9)" in stdout
+    workers = worker_pids(process.pid)
+    assert len(workers) == 2
+    os.kill(workers[0], signal.SIGKILL)
+    try:
+        stdout, stderr = process.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise AssertionError("the run hung after a worker died past --max-restarts") from None
+    assert process.returncode != 0
+    assert "died (exit code -9)" in stdout  # the first death, replaced
+    assert "died" in stderr and "worker" in stderr  # the second, the run's end
+    assert (tmp_path / "checkpoint.pt").exists()
+    assert not group_members(process.pid), "processes of the run outlived it"
 
 
 def _trains_after_restart(process, tmp_path, restarts, timeout=120.0):

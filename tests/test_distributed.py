@@ -1,5 +1,6 @@
-"""--collector-backend ray: TorchRL's Ray collectors on a local Ray instance (2 CPUs) started by
-the run, weights reaching the actors, the missing-extra message, a killed actor, Ctrl-C."""
+"""--collector-backend ray: TorchRL's Ray collectors on a local Ray instance (one the tests share,
+or one a run starts and stops), weights reaching the actors, the missing-extra message, a
+killed actor, Ctrl-C, a two-node cluster."""
 
 import functools
 import json
@@ -35,6 +36,22 @@ ppo = load_recipe("ppo")
 a2c = load_recipe("a2c")
 
 needs_ray = pytest.mark.skipif(not ray_backend.have_ray(), reason='pip install -e ".[distributed]"')
+pytestmark = pytest.mark.xdist_group("ray")
+"""One pytest worker runs these tests one at a time: each counts the machine's Ray actors."""
+
+
+@pytest.fixture(scope="class")
+def local_ray():
+    """One local Ray instance for the tests that collect in this process: TorchRL's Ray
+    collector joins an instance that is up (and leaves it up), so each test pays for its actors,
+    not for a Ray start. The runs these tests start as processes start and stop their own."""
+    import ray
+
+    ray.init(**ray_backend.ray_init_config(a3c.Options()))
+    try:
+        yield
+    finally:
+        ray.shutdown()
 
 
 def _ray_workers():
@@ -128,31 +145,6 @@ def test_missing_ray_names_the_extra(monkeypatch, tmp_path):
     assert not (tmp_path / "metrics.csv").exists()
 
 
-@needs_ray
-def test_a3c_collector_mode_on_ray(tmp_path):
-    _, cfg = tiny_options(
-        "a3c",
-        tmp_path,
-        env="CartPole-v1",
-        mode="collector",
-        collector_backend="ray",
-        total_frames=4096,
-        eval_every=2048,
-        log_dir=tmp_path,
-    )
-    summary = a3c.main(cfg)
-    assert summary["frames"] >= 4096 and summary["updates"] >= 100
-    assert json.loads((tmp_path / "summary.json").read_text()) == summary
-    versions = logged_values(tmp_path)["train/batch_policy_version"]
-    assert versions[-1] >= 50 > versions[0]  # the actors act with weights pushed after updates
-    # a batch is as stale as the updates made from the other worker's batches while it was
-    # collected: 1 when the two alternate, unbounded when the machine starves one actor (7 was
-    # seen in CI), so the median is checked; without the weight pushes it would grow to ~100
-    staleness = logged_values(tmp_path)["train/staleness"]
-    assert statistics.median(staleness) <= 2
-    assert not _ray_workers()
-
-
 RAY_RUNS = {
     "ppo": {"total_frames": 512, "eval_every": 256, "steps_per_env": 32, "minibatch_size": 64},
     "dqn": {"total_frames": 400, "eval_every": 200, "learning_starts": 100, "batch_size": 16},
@@ -160,50 +152,75 @@ RAY_RUNS = {
 
 
 @needs_ray
-@pytest.mark.parametrize("name", sorted(RAY_RUNS))
-def test_recipes_collect_on_ray_actors(name, tmp_path):
-    recipe, cfg = tiny_options(name, tmp_path, **ON_RAY, **RAY_RUNS[name])
-    summary = recipe.main(cfg)
-    assert summary["frames"] == cfg.total_frames and summary["updates"] > 0
-    if name == "ppo":  # the two actors' envs together make each batch
-        batches, minibatches = 512 // (4 * 32), 4 * 32 // 64
-        assert summary["updates"] == batches * cfg.epochs * minibatches
-    assert not _ray_workers()
+@pytest.mark.usefixtures("local_ray")
+class TestInOneRayInstance:
+    def test_a3c_collector_mode_on_ray(self, tmp_path):
+        _, cfg = tiny_options(
+            "a3c",
+            tmp_path,
+            env="CartPole-v1",
+            mode="collector",
+            collector_backend="ray",
+            total_frames=4096,
+            eval_every=2048,
+            log_dir=tmp_path,
+        )
+        summary = a3c.main(cfg)
+        assert summary["frames"] >= 4096 and summary["updates"] >= 100
+        assert json.loads((tmp_path / "summary.json").read_text()) == summary
+        versions = logged_values(tmp_path)["train/batch_policy_version"]
+        assert versions[-1] >= 50 > versions[0]  # the actors act with weights pushed after updates
+        # a batch is as stale as the updates made from the other worker's batches while it was
+        # collected: 1 when the two alternate, unbounded when the machine starves one actor (7 was
+        # seen in CI), so the median is checked; without the weight pushes it would grow to ~100
+        staleness = logged_values(tmp_path)["train/staleness"]
+        assert statistics.median(staleness) <= 2
+        assert not _ray_workers()
 
+    @pytest.mark.parametrize("name", sorted(RAY_RUNS))
+    def test_recipes_collect_on_ray_actors(self, name, tmp_path):
+        recipe, cfg = tiny_options(name, tmp_path, **ON_RAY, **RAY_RUNS[name])
+        summary = recipe.main(cfg)
+        assert summary["frames"] == cfg.total_frames and summary["updates"] > 0
+        if name == "ppo":  # the two actors' envs together make each batch
+            batches, minibatches = 512 // (4 * 32), 4 * 32 // 64
+            assert summary["updates"] == batches * cfg.epochs * minibatches
+        assert not _ray_workers()
 
-@needs_ray
-def test_weights_reach_the_ray_actors_and_any_error_while_one_is_dead_is_a_worker_death():
-    """New weights reach the actors' samplers. Then: a weight push to a killed actor fails in
-    torch.distributed ("Connection closed by peer") before Ray reports the death; that error,
-    too, must end as WorkerDied (CI saw it escape)."""
-    cfg = a3c.Options(env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,))
-    model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
-    collector = ray_backend.ray_collector(
-        cfg,
-        [functools.partial(a3c.make_worker_env, cfg, rank) for rank in range(2)],
-        a3c.VersionedPolicy(model),
-        frames_per_batch=32,
-        total_frames=10**9,
-        sync=False,
-    )
-    gloo_error = RuntimeError("[gloo] Connection closed by peer [127.0.0.1]:40000")
-    try:
-        batches = iter(collector)
-        assert next(batches)["action"].float().mean() not in (0.0, 1.0)
-        force_second_action(model, version=7)
-        batch = next_batch_of_version(batches, 7)
-        assert (batch["action"] == 1).all()
-        assert ray_backend.ray_worker_death(gloo_error, collector) == ""
-        os.kill(_ray_workers()[0], signal.SIGKILL)
-        deadline = time.time() + 30
-        died = ""
-        while not died and time.time() < deadline:
-            time.sleep(0.2)
-            died = ray_backend.ray_worker_death(gloo_error, collector)
-        assert died.startswith("a Ray collector worker died (actor ")
-        assert died.endswith("Connection closed by peer [127.0.0.1]:40000")
-    finally:
-        collector.shutdown()
+    def test_weights_reach_the_ray_actors_and_any_error_while_one_is_dead_is_a_worker_death(self):
+        """New weights reach the actors' samplers. Then: a weight push to a killed actor fails in
+        torch.distributed ("Connection closed by peer") before Ray reports the death; that error,
+        too, must end as WorkerDied (CI saw it escape)."""
+        cfg = a3c.Options(
+            env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,)
+        )
+        model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
+        collector = ray_backend.ray_collector(
+            cfg,
+            [functools.partial(a3c.make_worker_env, cfg, rank) for rank in range(2)],
+            a3c.VersionedPolicy(model),
+            frames_per_batch=32,
+            total_frames=10**9,
+            sync=False,
+        )
+        gloo_error = RuntimeError("[gloo] Connection closed by peer [127.0.0.1]:40000")
+        try:
+            batches = iter(collector)
+            assert next(batches)["action"].float().mean() not in (0.0, 1.0)
+            force_second_action(model, version=7)
+            batch = next_batch_of_version(batches, 7)
+            assert (batch["action"] == 1).all()
+            assert ray_backend.ray_worker_death(gloo_error, collector) == ""
+            os.kill(_ray_workers()[0], signal.SIGKILL)
+            deadline = time.time() + 30
+            died = ""
+            while not died and time.time() < deadline:
+                time.sleep(0.2)
+                died = ray_backend.ray_worker_death(gloo_error, collector)
+            assert died.startswith("a Ray collector worker died (actor ")
+            assert died.endswith("Connection closed by peer [127.0.0.1]:40000")
+        finally:
+            collector.shutdown()
 
 
 def _start(tmp_path, *extra):
