@@ -1,10 +1,11 @@
 """A3C wall time, throughput and memory on this machine.
 
-Runs ``recipes/a3c.py`` with its defaults (cartpole-balance) for each mode and worker count, as a
-subprocess, sampling the resident (RSS) and proportional (PSS) memory of the main process and of
-each worker every 0.5 s; then the synchronous ``recipes/a2c.py`` (one process) on the same budget,
-evaluation period and action repeat. Prints a table and writes ``results/a3c.md`` and
-``results/a3c.json``.
+Runs ``recipes/a3c.py`` (mode hogwild) and ``recipes/ga3c.py`` (mode collector: A3C's update on
+one learner fed by collector workers) with their defaults (cartpole-balance) for each worker
+count, as a subprocess, sampling the resident (RSS) and proportional (PSS) memory of the main
+process and of each worker every 0.5 s; then the synchronous ``recipes/a2c.py`` (one process) on
+the same budget, evaluation period and action repeat. Prints a table and writes
+``results/a3c.md`` and ``results/a3c.json``.
 
     python benchmarks/a3c.py
     python benchmarks/a3c.py --workers 2 --modes hogwild --no-a2c --keep  # other rows kept
@@ -37,7 +38,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 @dataclass
 class Options:
     modes: list[str] = field(default_factory=lambda: ["collector", "hogwild"])
-    """A3C modes to run."""
+    """hogwild (recipes/a3c.py), collector (recipes/ga3c.py)."""
     workers: list[int] = field(default_factory=lambda: [1, 2])
     """Worker counts to run."""
     total_frames: int | None = None
@@ -107,7 +108,8 @@ def run_one(
         command += ["--eval-every", str(load_a3c_default("eval_every"))]
         command += ["--action-repeat", str(load_a3c_default("action_repeat"))]
     else:
-        command = [sys.executable, str(ROOT / "recipes" / "a3c.py"), "--mode", mode]
+        script = {"collector": "ga3c.py", "hogwild": "a3c.py"}[mode]
+        command = [sys.executable, str(ROOT / "recipes" / script)]
         command += ["--workers", str(workers)]
         if total_frames is not None:
             command += ["--total-frames", str(total_frames)]

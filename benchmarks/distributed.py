@@ -1,9 +1,10 @@
-"""A3C collector mode on this machine's processes and on a local Ray instance.
+"""GA3C (A3C's update on one learner fed by collector workers) on this machine's processes and on
+a local Ray instance.
 
 Two measurements, each printed as a table and written to ``results/distributed.md`` and
 ``results/distributed.json``:
 
-1. Training: ``recipes/a3c.py`` with its defaults (cartpole-balance, 2 workers, collector mode)
+1. Training: ``recipes/ga3c.py`` with its defaults (cartpole-balance, 2 workers)
    with ``--collector-backend process`` and ``ray``, one fresh process per run and seed: frames
    per second and wall time to eval >= 950 (Ray's start-up included in the wall time).
 2. Transport: the per-batch cost of getting a worker's batch (16 cart-poles x 8 steps, the
@@ -58,13 +59,14 @@ def transport(backend: str, batches: int) -> dict[str, float]:
     """Seconds per batch seen by a consumer that does nothing else, and per weight push."""
     from torchrl.collectors import Collector, MultiAsyncCollector
 
-    from recipes import a3c
+    from recipes import a3c, ga3c
     from rlpipe.collectors.ray import ray_collector
+    from rlpipe.models import VersionedPolicy
 
     torch.set_num_threads(1)
-    cfg = a3c.Options(collector_backend=backend, workers=1)
+    cfg = ga3c.Options(collector_backend=backend, workers=1)
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), cfg.hidden)
-    policy = a3c.VersionedPolicy(model)
+    policy = VersionedPolicy(model)
     frames = cfg.envs_per_worker * cfg.t_max
     env_fns = [functools.partial(a3c.make_worker_env, cfg, 0)]
     collector: Any
@@ -143,7 +145,7 @@ def main(cfg: Options) -> dict[str, Any]:
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     (cfg.out_dir / "distributed.json").write_text(json.dumps(results, indent=2))
     (cfg.out_dir / "distributed.md").write_text(
-        "# A3C collector mode: process vs Ray backend, this 2-core machine\n\n"
+        "# GA3C: process vs Ray backend, this 2-core machine\n\n"
         "`python benchmarks/distributed.py`: a local Ray instance (2 CPUs) started by each run; "
         "wall time counts from the recipe's start (Ray's and the workers' start-up included). "
         "Peak memory of Ray runs is the driver's only (Ray's actors are not its children).\n\n"

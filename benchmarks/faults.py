@@ -1,18 +1,19 @@
 """Fault benchmark: the default A3C run while processes of it are killed, then stopped by
 SIGINT; or its loop raising an unexpected error, or its learner SIGKILLed, then resumed.
 
-    python benchmarks/faults.py                       # 10 runs of each mode, workers killed
+    python benchmarks/faults.py                       # 10 runs of each recipe, workers killed
     python benchmarks/faults.py --fault forkserver    # the forkserver, then its replacement
     python benchmarks/faults.py --fault random        # any process below the learner, 5 times
     python benchmarks/faults.py --fault exception     # an error raised in the loop, then resume
     python benchmarks/faults.py --fault learner       # the learner SIGKILLed, then resume
     python benchmarks/faults.py --mode hogwild --runs 3 -- --workers 4
 
-Each run starts ``python recipes/a3c.py --mode M --seed S --max-restarts 1000 --total-frames
-2000000`` (plus the options after ``--``) in a process group of its own, with SIGINT at its
-default. ``--max-restarts`` is raised from its default so that the kills do not end the run, and
-the budget so that the run lasts until the SIGINT (it only moves the learning-rate cooldown of
-the last 25% later).
+Each run starts ``python recipes/a3c.py --seed S --max-restarts 1000 --total-frames 2000000``
+(``--mode hogwild``; ``--mode collector`` runs ``recipes/ga3c.py``, A3C's update on one learner
+fed by collector workers) plus the options after ``--``, in a process group of its own, with
+SIGINT at its default. ``--max-restarts`` is raised from its default so that the kills do not
+end the run, and the budget so that the run lasts until the SIGINT (it only moves the
+learning-rate cooldown of the last 25% later).
 
 Kill faults (``workers``, ``random``, ``forkserver``; see ``Killer`` for which process dies
 when; each kill's moment, frame count and victim go into the JSON): once an evaluation has
@@ -147,14 +148,18 @@ def exit_status(process: subprocess.Popen[Any]) -> int | str:
     return code
 
 
-A3C = str(ROOT / "recipes" / "a3c.py")
+SCRIPTS = {
+    "collector": str(ROOT / "recipes" / "ga3c.py"),
+    "hogwild": str(ROOT / "recipes" / "a3c.py"),
+}
+"""The recipe each ``--mode`` runs: A3C's workers collect for one learner, or each updates."""
 
 
-def a3c_options(mode: str, seed: int, run_dir: Path, extra: list[str], *more: str) -> list[str]:
-    """The ``recipes/a3c.py`` options of a run: ``mode``, ``seed``, the fault budget, ``more``,
-    logging to ``run_dir``, then the user's ``extra`` options."""
+def a3c_options(seed: int, run_dir: Path, extra: list[str], *more: str) -> list[str]:
+    """The recipe's options of a run: ``seed``, the fault budget, ``more``, logging to
+    ``run_dir``, then the user's ``extra`` options."""
     return [
-        *("--mode", mode, "--seed", str(seed), "--total-frames", str(FAULT_BUDGET), *more),
+        *("--seed", str(seed), "--total-frames", str(FAULT_BUDGET), *more),
         *("--log-dir", str(run_dir), "--no-progress", *extra),
     ]
 
@@ -225,8 +230,8 @@ def fault_run(
     ``--stop-within``, ``--timeout``."""
     stop_within, timeout = limits.stop_within, limits.timeout
     killer = Killer(limits.fault, limits.kills, limits.kill_every, rng)
-    options = a3c_options(mode, seed, run_dir, extra, "--max-restarts", "1000")
-    command = [sys.executable, A3C, *options]
+    options = a3c_options(seed, run_dir, extra, "--max-restarts", "1000")
+    command = [sys.executable, SCRIPTS[mode], *options]
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
     process = processes.start_group(command, stdout=log, stderr=log, env=with_code(os.environ))
     start = time.monotonic()
@@ -342,11 +347,11 @@ def exception_run(
     """One run of ``recipes/a3c.py`` whose loop raises an unexpected ``RuntimeError`` at a random
     frame count, then ``--resume``d to the goal (``limits`` as ``fault_run``'s)."""
     at = rng.randrange(20_000, 120_000)
-    options = a3c_options(mode, seed, run_dir, extra, "--checkpoint-every", "200000")
+    options = a3c_options(seed, run_dir, extra, "--checkpoint-every", "200000")
     failures: list[str] = []
     with open(run_dir.with_suffix(".log"), "w") as log:
         first = processes.start_group(
-            [sys.executable, "-c", INJECT, A3C, str(at), *options],
+            [sys.executable, "-c", INJECT, SCRIPTS[mode], str(at), *options],
             stdout=log,
             stderr=subprocess.PIPE,
             env=with_code(os.environ),
@@ -375,7 +380,7 @@ def exception_run(
     if checkpoint_error:
         failures.append(f"checkpoint: {checkpoint_error}")
     resumed = _resume_to_goal(
-        A3C,
+        SCRIPTS[mode],
         options,
         run_dir,
         failures,
@@ -418,12 +423,12 @@ def learner_fault_run(
     """One run of ``recipes/a3c.py`` whose learner is SIGKILLed, then resumed to 950
     (``limits`` as ``fault_run``'s)."""
     kill_every, stop_within, timeout = limits.kill_every, limits.stop_within, limits.timeout
-    options = a3c_options(mode, seed, run_dir, extra, "--checkpoint-every", "25000")
+    options = a3c_options(seed, run_dir, extra, "--checkpoint-every", "25000")
     failures: list[str] = []
     tail = MetricsTail(run_dir / "metrics.csv")
     log = open(run_dir.with_suffix(".log"), "w")  # noqa: SIM115 - closed in the finally below
     first = processes.start_group(
-        [sys.executable, A3C, *options], stdout=log, stderr=log, env=with_code(os.environ)
+        [sys.executable, SCRIPTS[mode], *options], stdout=log, stderr=log, env=with_code(os.environ)
     )
     start = time.monotonic()
     killed_at_frames: int | None = None
@@ -451,7 +456,7 @@ def learner_fault_run(
     elif after_kill.get("5", 1):
         failures.append(f"processes left after the learner's SIGKILL: {after_kill}")
     resumed = _resume_to_goal(
-        A3C, options, run_dir, failures, stop_within=stop_within, timeout=timeout
+        SCRIPTS[mode], options, run_dir, failures, stop_within=stop_within, timeout=timeout
     )
     return {
         "fault": "learner",
@@ -700,7 +705,12 @@ def main(argv: list[str] | None = None) -> int:
         "then SIGINT; exception: raise an error in the loop, then resume; learner: SIGKILL the "
         "learner, then resume",
     )
-    parser.add_argument("--mode", choices=(*MODES, "both"), default="both", help="A3C's mode")
+    parser.add_argument(
+        "--mode",
+        choices=(*MODES, "both"),
+        default="both",
+        help="hogwild: recipes/a3c.py; collector: recipes/ga3c.py",
+    )
     parser.add_argument("--runs", type=int, default=10, help="runs per mode (default 10)")
     parser.add_argument("--first-seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--kill-every", type=float, default=5.0, help="seconds between kills")

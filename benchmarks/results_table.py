@@ -25,7 +25,7 @@ from benchmarks._runs import parser as make_parser  # noqa: E402
 from benchmarks.seeds import CRITERIA  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
-RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn", "q_learning", "sarsa", "td_evaluation")
+RECIPES = ("a3c", "ga3c", "a2c", "ppo", "reinforce", "dqn", "q_learning", "sarsa", "td_evaluation")
 ENVS = (
     "cartpole-balance",
     "cartpole-balance_sparse",

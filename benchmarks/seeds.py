@@ -69,7 +69,7 @@ from rlpipe.plot import read_metrics  # noqa: E402
 from rlpipe.trainer import raise_interrupt  # noqa: E402
 
 BOOTSTRAP_REPS = 10_000
-RECIPES = ("a3c", "a2c", "ppo", "reinforce", "dqn", "q_learning", "sarsa", "td_evaluation")
+RECIPES = ("a3c", "ga3c", "a2c", "ppo", "reinforce", "dqn", "q_learning", "sarsa", "td_evaluation")
 
 CRITERIA: dict[str, tuple[str, Callable[[dict[str, Any]], bool]]] = {
     "q_learning": (

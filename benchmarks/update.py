@@ -276,7 +276,9 @@ def a3c_case(cfg: Options, baseline: Baseline | None) -> dict[str, Any]:
 
         return step
 
-    loss = a3c.make_loss(model, opts)
+    loss = losses.a2c(
+        model.actor, model.critic, value_coef=opts.value_coef, entropy_coef=opts.entropy_coef
+    )
     steps = {"rlpipe": step_with(lambda b: a3c.gradients(params, b, estimator, loss, opts))}
     if baseline is not None:
         old_loss = baseline.losses.a2c(

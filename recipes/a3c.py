@@ -9,15 +9,10 @@ and the gradient of ``PolicyGradient + value_coef * ValueLoss - entropy_coef * E
 A_t = R_t - V(s_t), which it applies to the global network through an optimizer whose
 statistics are shared too, without a lock. Rewards are scaled by ``--reward-scale`` before
 R_t is formed; on the cart-pole tasks each action holds for ``--action-repeat`` control steps.
-
-``--mode collector`` is not the paper's algorithm but its batched cousin (GA3C-like): TorchRL
-collector workers (processes, or Ray actors with ``--collector-backend ray``) act with the
-learner's latest weights and one learner updates on each batch as it arrives, without
-correcting for how stale it is (``train/staleness`` logs it).
+A worker that dies is replaced, up to ``--max-restarts`` times. recipes/ga3c.py makes the same
+update on one learner, fed by workers that only collect.
 
     python recipes/a3c.py
-    python recipes/a3c.py --mode collector --workers 2
-    python recipes/a3c.py --mode collector --collector-backend ray --ray-address auto --workers 8
     python recipes/a3c.py --env CartPole-v1 --total-frames 300000
 """
 
@@ -38,25 +33,24 @@ from typing import Any, Literal
 import torch
 
 from rlpipe import losses
-from rlpipe.collectors import CollectorBackendOptions, async_workers, local_collector
+from rlpipe.collectors import local_collector
 from rlpipe.config import (
     ActorCriticOptions,
     EnvDefaults,
     EnvOptions,
     ScheduleOptions,
     action_repeat,
-    whole_batches,
 )
 from rlpipe.estimators import NStepEstimator, scale_rewards
 from rlpipe.harness import cli, setup
 from rlpipe.hogwild import WorkerCounts, train_hogwild
-from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
+from rlpipe.models import ActorCritic, fast_policy
 from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
 from rlpipe.options import OptionError, check_positive
 from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
-from rlpipe.workers import WorkerOptions, supervise
+from rlpipe.workers import WorkerOptions
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 400_000, "lr_schedule": "cooldown", "lr_at_goal": 0.3},
@@ -70,17 +64,11 @@ docs/experiments.md (A3C)."""
 
 
 @dataclass
-class Options(
-    ScheduleOptions, EnvOptions, CollectorBackendOptions, WorkerOptions, ActorCriticOptions
-):
+class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
     eval_every: int = 25_000
     """Evaluate the global network's deterministic policy every this many frames."""
-    mode: Literal["collector", "hogwild"] = "hogwild"
-    """hogwild: the paper's workers, each stepping the shared optimizer on the shared weights;
-    collector: collector workers send batches to one learner (GA3C-like, see above)."""
     envs_per_worker: int = 16
-    """Environments each worker steps as one batch (an update sees envs_per_worker * t_max
-    frames)."""
+    """Environments a worker steps together; an update sees envs_per_worker * t_max frames."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
     reward_scale: float = 0.1
@@ -103,23 +91,12 @@ class Options(
                 "the weights in CPU memory; ppo.py and a2c.py train on a GPU"
             )
         super().check()
-        if self.collector_backend == "ray" and self.mode == "hogwild":
-            raise OptionError(
-                "--collector-backend ray applies to --mode collector, got --mode hogwild (the "
-                "default; add --mode collector): hogwild workers share memory with the learner"
-            )
         check_positive(self, "envs_per_worker", "t_max")
 
 
 def make_worker_env(cfg: Options, rank: int, generation: int = 0) -> Any:
     """Worker ``rank``'s batch of envs; ``generation`` counts the workers replaced before it."""
     return make_run_env(cfg, "worker", cfg.envs_per_worker, rank=rank, generation=generation)
-
-
-def make_loss(model: ActorCritic, cfg: Options) -> losses.LossSum:
-    return losses.a2c(
-        model.actor, model.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
-    )
 
 
 def gradients(
@@ -153,14 +130,14 @@ def hogwild_worker(
     env = make_worker_env(cfg, rank, generation)
     local = ActorCritic(env, cfg.hidden)
     estimator = NStepEstimator(gamma=cfg.gamma, critic=local.critic)
-    loss = make_loss(local, cfg)
+    loss = losses.a2c(
+        local.actor, local.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
+    )
     theta, theta_local = list(global_model.parameters()), list(local.parameters())
     optimizer = make_optimizer(theta, cfg.optimizer, lr=cfg.lr, eps=cfg.eps, shared=shared_state)
     lr = LearningRate.of(cfg)
-    frames_per_batch = cfg.envs_per_worker * cfg.t_max
-    batches = iter(
-        local_collector(env, fast_policy(local.actor), frames_per_batch=frames_per_batch)
-    )
+    batch_frames = cfg.envs_per_worker * cfg.t_max
+    batches = iter(local_collector(env, fast_policy(local.actor), frames_per_batch=batch_frames))
     while not stop.is_set():
         with torch.no_grad():
             torch._foreach_copy_(theta_local, theta)  # theta' <- theta
@@ -175,104 +152,47 @@ def hogwild_worker(
         counts.add(rank, batch, seconds=(collected - tick, time.perf_counter() - collected))
 
 
-def train_workers(
-    cfg: Options, model: ActorCritic, shared_state: SharedOptimizerState, trainer: Trainer
-) -> dict[str, float]:
-    """``--mode hogwild``: ``--workers`` processes of ``hogwild_worker`` on the shared model,
-    replaced when they die (``rlpipe.hogwild``); the seconds they spent collecting and
-    updating."""
-    counts = WorkerCounts.create(cfg.workers, trainer.frames)
-    lr = LearningRate.of(cfg)
-    train_hogwild(
-        trainer,
-        hogwild_worker,
-        (cfg, model, shared_state, counts),
-        counts,
-        workers=cfg.workers,
-        max_restarts=cfg.max_restarts,
-        seed=functools.partial(env_seed, cfg, "worker"),
-        version=model.version,
-        metrics=lambda: {"train/lr": lr(counts.frames(), trainer.best_return)},
-    )
-    return counts.times()
-
-
-def train_collector(
-    cfg: Options, model: ActorCritic, optimizer: torch.optim.Optimizer, trainer: Trainer
-) -> None:
-    """``--mode collector``: one learner's n-step actor-critic update on each batch as the
-    workers deliver it."""
-    estimator = NStepEstimator(gamma=cfg.gamma, critic=model.critic)
-    loss = make_loss(model, cfg)
-    params = list(model.parameters())
-    lr = LearningRate.of(cfg)
-    frames_per_batch = cfg.envs_per_worker * cfg.t_max
-
-    def start(generation: int) -> Any:
-        env_fns = [
-            functools.partial(make_worker_env, cfg, r, generation) for r in range(cfg.workers)
-        ]
-        total = whole_batches(trainer.remaining, frames_per_batch)
-        policy = VersionedPolicy(model)
-        return async_workers(
-            cfg, env_fns, policy, frames_per_batch=frames_per_batch, total_frames=total
-        )
-
-    def learn(collector: Any) -> None:
-        for batch in trainer.timed(collector, "wait"):
-            with trainer.time("update"):
-                out, grad_norm = gradients(params, batch, estimator, loss, cfg)
-                set_lr(optimizer, lr(trainer.frames, trainer.best_return))
-                optimizer.step()
-                model.version.fill_(trainer.updates + 1)
-            metrics = None
-            if trainer.log_due:
-                metrics = {
-                    **losses.metrics(out),
-                    **VersionedPolicy.staleness(batch, trainer.updates),
-                    "train/grad_norm": float(grad_norm),
-                    "train/lr": optimizer.param_groups[0]["lr"],
-                }
-            trainer.step(batch, metrics, updates=1)
-
-    supervise(trainer, cfg.max_restarts, start, learn)
-
-
-def main(cfg: Options) -> dict[str, Any]:
-    """Train A3C; return the summary (also written to summary.json in the run directory)."""
-    cfg = setup(cfg, ENV_DEFAULTS)
-    eval_env = make_eval_env(cfg, cfg.eval_episodes)
-    model = ActorCritic(eval_env, cfg.hidden, cfg.init)
-    optimizer: torch.optim.Optimizer | SharedOptimizerState
-    if cfg.mode == "hogwild":
-        model.share_memory()
-        optimizer = SharedOptimizerState(model.parameters(), cfg.optimizer)
-    else:
-        optimizer = make_optimizer(model.parameters(), cfg.optimizer, lr=cfg.lr, eps=cfg.eps)
-    trainer = Trainer(
-        "a3c",
-        cfg,
-        state={"model": model, "optimizer": optimizer},
-        eval_policy=fast_policy(model.actor),
-        eval_env=eval_env,
-        tags={"mode": cfg.mode},
-        counters={"worker_restarts": 0},
-    )
-    times: dict[str, float] = {}
-    if trainer.remaining:
-        with trainer:
-            if isinstance(optimizer, SharedOptimizerState):
-                times = train_workers(cfg, model, optimizer, trainer)
-            else:
-                train_collector(cfg, model, optimizer, trainer)
+def finish(trainer: Trainer, cfg: Options, **times: float) -> dict[str, Any]:
+    """The run's summary, with A3C's settings and the workers replaced (a3c.py's and ga3c.py's)."""
     return trainer.finish(
-        mode=cfg.mode,
         lr_schedule=cfg.lr_schedule,
         workers=cfg.workers,
         action_repeat=action_repeat(cfg),
         worker_restarts=int(trainer.counters["worker_restarts"]),
         **times,
     )
+
+
+def main(cfg: Options) -> dict[str, Any]:
+    """Train A3C; return the summary (also written to summary.json in the run directory)."""
+    cfg = setup(cfg, ENV_DEFAULTS)
+    eval_env = make_eval_env(cfg, cfg.eval_episodes)
+    model = ActorCritic(eval_env, cfg.hidden, cfg.init).share_memory()
+    shared_state = SharedOptimizerState(model.parameters(), cfg.optimizer)
+    trainer = Trainer(
+        "a3c",
+        cfg,
+        state={"model": model, "optimizer": shared_state},
+        eval_policy=fast_policy(model.actor),
+        eval_env=eval_env,
+        counters={"worker_restarts": 0},
+    )
+    counts = WorkerCounts.create(cfg.workers, trainer.frames)
+    lr = LearningRate.of(cfg)
+    if trainer.remaining:
+        with trainer:  # --workers hogwild_workers, each replaced when it dies
+            train_hogwild(
+                trainer,
+                hogwild_worker,
+                (cfg, model, shared_state, counts),
+                counts,
+                workers=cfg.workers,
+                max_restarts=cfg.max_restarts,
+                seed=functools.partial(env_seed, cfg, "worker"),
+                version=model.version,
+                metrics=lambda: {"train/lr": lr(counts.frames(), trainer.best_return)},
+            )
+    return finish(trainer, cfg, **counts.times())  # a worker's seconds collecting, updating
 
 
 if __name__ == "__main__":

@@ -76,12 +76,10 @@ def load_checkpoint(
     recipe: str,
     shapes: dict[str, Any],
     env: str = "",
-    tags: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """Load a checkpoint written by ``recipe`` with these ``tags`` (a recipe's mode, say) for
-    networks of these parameter ``shapes``; ``env`` describes the env these options make
-    (``env_description``), for the error when the checkpoint's networks were made for
-    another."""
+    """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``;
+    ``env`` describes the env these options make (``env_description``), for the error when the
+    checkpoint's networks were made for another."""
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except Exception:
@@ -101,10 +99,6 @@ def load_checkpoint(
             f"these options make {env or 'other networks'} (a different --env, "
             "--discrete-actions or --hidden)"
         )
-    for key, value in (tags or {}).items():
-        saved = payload.get("tags", {}).get(key)
-        if saved != value:
-            raise OptionError(f"--resume {path}: written with {key} {saved!r}, not {value!r}")
     return payload
 
 

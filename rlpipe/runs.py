@@ -28,7 +28,7 @@ import envs
 from rlpipe.models import make_critic, make_policy, make_q_network, make_q_table
 
 CHECKPOINTS = {"last": "checkpoint.pt", "best": "best.pt"}
-ACTOR_CRITIC_RECIPES = ("a2c", "a3c", "ppo", "reinforce")
+ACTOR_CRITIC_RECIPES = ("a2c", "a3c", "ga3c", "ppo", "reinforce")
 Q_RECIPES = ("dqn", "q_learning", "sarsa")
 RECIPES = ACTOR_CRITIC_RECIPES + Q_RECIPES
 

@@ -52,8 +52,7 @@ class Trainer:
     logs and the progress bar, the collector's lifetime (``batches``), Ctrl-C and SIGTERM as a
     clean stop and any other error as a checkpoint, ``summary.json`` with the error,
     ``traceback.txt`` and a one-line ``RunError`` (inside ``with trainer:``), and ``finish()``:
-    the last checkpoint, the final evaluation and ``summary.json``. ``tags`` (a recipe's mode,
-    say) are stored in the checkpoints, and a resumed run must have the same::
+    the last checkpoint, the final evaluation and ``summary.json``::
 
         trainer = Trainer("ppo", cfg, state={"model": model, "optimizer": optimizer}, ...)
         with trainer:
@@ -73,7 +72,6 @@ class Trainer:
         eval_env: EnvBase | None,
         counters: dict[str, float] | None = None,
         extra_eval: Callable[[], dict[str, float]] | None = None,
-        tags: dict[str, str] | None = None,
         background_eval: bool = False,
     ) -> None:
         if cfg.total_frames is None:
@@ -86,7 +84,6 @@ class Trainer:
         self.eval_policy, self.eval_env = eval_policy, eval_env
         self.frames, self.updates = 0, 0
         self.counters: dict[str, float] = dict(counters or {})
-        self.tags = dict(tags or {})
         modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
         self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
         self.env_description = "" if eval_env is None else env_description(cfg.env, eval_env)
@@ -101,7 +98,6 @@ class Trainer:
                 recipe=recipe,
                 shapes=self.shapes,
                 env=self.env_description,
-                tags=self.tags,
             )
             for name, obj in state.items():
                 obj.load_state_dict(payload["state"][name])
@@ -383,7 +379,6 @@ class Trainer:
         """What a checkpoint holds: the state's objects, the counters, the RNG."""
         return {
             "recipe": self.recipe,
-            "tags": self.tags,
             "shapes": self.shapes,
             "env": self.env_description,
             "state": {name: obj.state_dict() for name, obj in self.state.items()},

@@ -45,6 +45,7 @@ def load_recipe(name: str) -> ModuleType:
 TINY: dict[str, dict[str, Any]] = {
     "a2c": {"num_envs": 4, "t_max": 8},
     "a3c": {"workers": 2, "envs_per_worker": 4, "t_max": 8},
+    "ga3c": {"workers": 2, "envs_per_worker": 4, "t_max": 8},
     "ppo": {"num_envs": 4, "steps_per_env": 16, "minibatch_size": 32, "epochs": 2},
     "reinforce": {"num_envs": 2},
     "dqn": {"num_envs": 4, "learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
@@ -152,12 +153,15 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
-def start_a3c(tmp_path: Path, *args: str, workers: Callable[[int], list[int]]) -> subprocess.Popen:
-    """``recipes/a3c.py`` on a long budget in a subprocess (2 workers of 4 envs, tiny network,
-    logging to ``tmp_path``), returned once it has logged and ``workers(pid)`` lists 2 workers."""
+def start_a3c(
+    tmp_path: Path, *args: str, recipe: str = "a3c", workers: Callable[[int], list[int]]
+) -> subprocess.Popen:
+    """``recipes/a3c.py`` (or ``recipe``, ga3c) on a long budget in a subprocess (2 workers of 4
+    envs, tiny network, logging to ``tmp_path``), returned once it has logged and
+    ``workers(pid)`` lists 2 workers."""
     command = [
         sys.executable,
-        str(ROOT / "recipes" / "a3c.py"),
+        str(ROOT / "recipes" / f"{recipe}.py"),
         "--total-frames",
         "100000000",
         "--workers",

@@ -1,4 +1,5 @@
-"""recipes/a3c.py: both modes on a tiny budget, shared optimizer, versions, faults and resume."""
+"""recipes/a3c.py (hogwild workers) and recipes/ga3c.py (collector workers, one learner): a
+tiny budget, the shared optimizer, weight versions, faults, resume."""
 
 import contextlib
 import dataclasses
@@ -15,6 +16,7 @@ import pytest
 import torch
 
 from rlpipe import collectors, config, losses, run_envs, workers
+from rlpipe.models import VersionedPolicy
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
 from rlpipe.processes import alive, forkserver_pid, group_members, worker_pids
@@ -31,6 +33,10 @@ from tests.conftest import (
 from tests.test_recipes import SUMMARY_KEYS
 
 a3c = load_recipe("a3c")
+ga3c = load_recipe("ga3c")
+RECIPES = {"a3c": a3c, "ga3c": ga3c}
+"""A3C's two ways to run workers: each steps the shared weights (a3c), or each only collects
+for one learner (ga3c)."""
 
 TINY = tiny_settings("a3c", total_frames=1024, eval_every=512)
 
@@ -38,10 +44,10 @@ TINY = tiny_settings("a3c", total_frames=1024, eval_every=512)
 TINY_LR = a3c.Options.__dataclass_fields__["lr"].default
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_both_modes_train_and_summarise(mode, tmp_path):
-    cfg = a3c.Options(mode=mode, log_dir=tmp_path, **TINY)
-    summary = a3c.main(cfg)
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_both_recipes_train_and_summarise(name, tmp_path):
+    recipe = RECIPES[name]
+    summary = recipe.main(recipe.Options(log_dir=tmp_path, **TINY))
     assert summary["frames"] >= 1024 and summary["updates"] > 0
     assert set(summary) >= SUMMARY_KEYS
     assert summary["final_eval_episodes"] == 4 and summary["goal"] == 950
@@ -54,13 +60,13 @@ def test_both_modes_train_and_summarise(mode, tmp_path):
     assert checkpoint["frames"] == summary["frames"]
     metrics = logged_values(tmp_path)
     assert "eval/return_mean" in metrics and "time/fps" in metrics
-    timed = ("time_collect_s", "time_update_s") if mode == "hogwild" else ("time_update_s",)
+    timed = ("time_collect_s", "time_update_s") if name == "a3c" else ("time_update_s",)
     for key in timed:
         assert 0.0 < summary[key] < summary["wall_time_s"], key
 
 
 def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
-    summary = a3c.main(a3c.Options(mode="hogwild", log_dir=tmp_path, **TINY))
+    summary = a3c.main(a3c.Options(log_dir=tmp_path, **TINY))
     checkpoint = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     steps = [float(state["step"]) for state in checkpoint["state"]["optimizer"]]
     updates = summary["updates"]
@@ -79,7 +85,7 @@ def test_hogwild_shares_one_optimizer_and_changes_global_weights(tmp_path):
 
 
 def test_collector_workers_receive_new_weights(tmp_path):
-    a3c.main(a3c.Options(mode="collector", log_dir=tmp_path, **{**TINY, "total_frames": 4096}))
+    ga3c.main(ga3c.Options(log_dir=tmp_path, **{**TINY, "total_frames": 4096}))
     versions = logged_values(tmp_path)["train/batch_policy_version"]
     assert versions[-1] > versions[0] >= 0 and versions[-1] >= 5
 
@@ -87,7 +93,7 @@ def test_collector_workers_receive_new_weights(tmp_path):
 @pytest.mark.parametrize("push", [True, False], ids=["pushed", "shared-memory"])
 def test_new_weights_reach_the_workers_sampler(push):
     """The learner's in-place change reaches the worker with or without update_policy_weights_()
-    (TorchRL's SharedMemWeightSyncScheme shares CPU parameters; collector mode relies on it).
+    (TorchRL's SharedMemWeightSyncScheme shares CPU parameters; ga3c.py relies on it).
     """
     import functools
 
@@ -97,7 +103,7 @@ def test_new_weights_reach_the_workers_sampler(push):
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
     collector = MultiAsyncCollector(
         [functools.partial(a3c.make_worker_env, cfg, 0)],
-        a3c.VersionedPolicy(model),
+        VersionedPolicy(model),
         frames_per_batch=32,
         total_frames=-1,
         auto_register_policy_transforms=False,
@@ -152,7 +158,9 @@ def test_the_update_is_the_a2c_loss_written_out_and_does_not_accumulate():
     assert batch["next", "terminated"].any(), "the batch holds a termination"
     estimator = a3c.NStepEstimator(gamma=cfg.gamma, critic=model.critic)
     params = list(model.parameters())
-    loss = a3c.make_loss(model, cfg)
+    loss = losses.a2c(
+        model.actor, model.critic, value_coef=cfg.value_coef, entropy_coef=cfg.entropy_coef
+    )
     out, _ = a3c.gradients(params, batch.clone(), estimator, loss, cfg)
     ours = [p.grad.clone() for p in model.parameters()]
     reference = _a2c_loss_by_hand(model, batch, cfg)
@@ -190,8 +198,8 @@ def test_cooldown_holds_the_learning_rate_then_decays_it_over_the_last_part():
         assert LearningRate.of(cfg)(frames) == pytest.approx(expected)
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(mode, tmp_path):
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(name, tmp_path):
     changes = {"lr": 1.0, "total_frames": 100, "lr_cooldown": 0.4, "lr_at_goal": 0.3}
     cfg = a3c.Options(**{**TINY, **changes})
     cfg = config.with_env_defaults(cfg, a3c.ENV_DEFAULTS)
@@ -201,14 +209,14 @@ def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(mode, tmp_pa
     # evaluation, so that some are logged after it however fast the workers are; any
     # evaluation returns more than -1e9
     changes = {
-        "mode": mode,
         "lr_schedule": "constant",
         "log_dir": tmp_path,
         "total_frames": 16384,
         "eval_every": 4096,
         "lr_drop_at": -1e9,
     }
-    summary = a3c.main(a3c.Options(**{**TINY, **changes}))
+    recipe = RECIPES[name]
+    summary = recipe.main(recipe.Options(**{**TINY, **changes}))
     rows = logged(tmp_path)
     first_eval = rows["eval/return_mean"][0][0]
     lrs = rows["train/lr"]
@@ -284,7 +292,6 @@ def test_workers_get_distinct_seeds_and_replaced_workers_new_ones():
         ({"lr_at_goal": 1.5}, r"--lr-at-goal must be in \(0, 1\], got 1.5"),
         ({"eps": 0.0}, r"--eps must be in \(0, inf\)"),
         ({"entropy_coef": -0.1}, r"--entropy-coef must be in \[0, inf\)"),
-        ({"mode": "sync"}, r"--mode must be one of collector, hogwild, got 'sync'"),
     ],
 )
 def test_bad_options_are_named(options, message):
@@ -315,8 +322,8 @@ def test_resume_continues_frames_and_log(tmp_path):
     assert len((tmp_path / "metrics.csv").read_text().splitlines()) > rows_before
 
 
-def _start(tmp_path, *args):
-    return start_a3c(tmp_path, *args, workers=worker_pids)
+def _start(tmp_path, name, *args):
+    return start_a3c(tmp_path, *args, recipe=name, workers=worker_pids)
 
 
 def _stop_and_check(process, stop, tmp_path):
@@ -337,12 +344,12 @@ def _stop_and_check(process, stop, tmp_path):
     return stdout, summary
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_a_killed_worker_is_replaced_and_one_past_max_restarts_ends_the_run(mode, tmp_path):
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_a_killed_worker_is_replaced_and_one_past_max_restarts_ends_the_run(name, tmp_path):
     """A SIGKILLed worker is replaced and training goes on; the next death, past
     ``--max-restarts 1``, ends the run with the reason, a checkpoint and no process left (the
     forkserver test below stops a run that has restarted with SIGTERM, as Ctrl-C would)."""
-    process = _start(tmp_path, "--mode", mode, "--max-restarts", "1")
+    process = _start(tmp_path, name, "--max-restarts", "1")
     os.kill(worker_pids(process.pid)[0], signal.SIGKILL)
     deadline = time.time() + 90
     restarted_at = None
@@ -389,13 +396,13 @@ def _trains_after_restart(process, tmp_path, restarts, timeout=120.0):
     raise AssertionError("the run did not train again after its workers were replaced")
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_the_forkserver_killed_and_killed_again_while_restarting_is_survived(mode, tmp_path):
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_the_forkserver_killed_and_killed_again_while_restarting_is_survived(name, tmp_path):
     """The forkserver's death, and a new one's while the learner starts workers from it, are
     worker deaths: the workers are replaced from another forkserver and the run goes on. A
     worker is killed too, since hogwild's workers outlive their forkserver. SIGTERM then stops
     the run as Ctrl-C does: a checkpoint, the summary, no process left."""
-    process = _start(tmp_path, "--mode", mode, "--max-restarts", "8")
+    process = _start(tmp_path, name, "--max-restarts", "8")
     first, workers = forkserver_pid(process.pid), worker_pids(process.pid)
     assert first is not None and len(workers) == 2
     os.kill(first, signal.SIGKILL)
@@ -415,12 +422,12 @@ def test_the_forkserver_killed_and_killed_again_while_restarting_is_survived(mod
     assert summary["worker_restarts"] >= restarts >= 2
 
 
-@pytest.mark.parametrize("mode", ["collector", "hogwild"])
-def test_nothing_outlives_a_learner_killed_with_sigkill(mode, tmp_path):
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_nothing_outlives_a_learner_killed_with_sigkill(name, tmp_path):
     """A SIGKILLed learner runs no cleanup: its workers must notice on their own (hogwild: a
     pidfd of the learner; TorchRL's workers: their pipe), and the forkserver and resource
     tracker then end with their last worker."""
-    process = _start(tmp_path, "--mode", mode)
+    process = _start(tmp_path, name)
     assert len(group_members(process.pid)) >= 4  # learner, 2 workers, forkserver
     process.kill()
     process.wait(timeout=10)
@@ -446,12 +453,12 @@ def _failing_start(cause):
 
 def test_a_worker_that_dies_while_starting_is_replaced(tmp_path, monkeypatch):
     monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(EOFError()))
-    cfg = a3c.Options(**{**TINY, "mode": "collector", "max_restarts": 1, "log_dir": tmp_path})
-    summary = a3c.main(cfg)
+    cfg = ga3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path})
+    summary = ga3c.main(cfg)
     assert summary["worker_restarts"] == 1 and summary["frames"] >= TINY["total_frames"]
     monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
     with pytest.raises(RuntimeError, match="failed to initialize"):
-        a3c.main(dataclasses.replace(cfg, log_dir=tmp_path / "other"))
+        ga3c.main(dataclasses.replace(cfg, log_dir=tmp_path / "other"))
 
 
 @pytest.mark.parametrize("logger", ["tensorboard", "wandb", "mlflow"])

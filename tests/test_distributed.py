@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from rlpipe.collectors import ray as ray_backend
+from rlpipe.models import VersionedPolicy
 from rlpipe.options import OptionError
 from tests.conftest import (
     force_second_action,
@@ -29,7 +30,7 @@ from tests.conftest import (
 # start, which inherit the environment) talks to the machine's network address.
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 
-a3c = load_recipe("a3c")
+ga3c = load_recipe("ga3c")
 ON_RAY = {"env": "CartPole-v1", "collector_backend": "ray", "ray_workers": 2}
 """tiny_options' overrides of a run on two Ray actors."""
 ppo = load_recipe("ppo")
@@ -47,7 +48,7 @@ def local_ray():
     not for a Ray start. The runs these tests start as processes start and stop their own."""
     import ray
 
-    ray.init(**ray_backend.ray_init_config(a3c.Options()))
+    ray.init(**ray_backend.ray_init_config(ga3c.Options()))
     try:
         yield
     finally:
@@ -75,12 +76,6 @@ RAY = {"collector_backend": "ray"}
 @pytest.mark.parametrize(
     ("recipe", "options", "message"),
     [
-        (
-            "a3c",
-            RAY,
-            r"--collector-backend ray applies to --mode collector, got --mode hogwild \(the "
-            r"default; add --mode collector\)",
-        ),
         ("ppo", {**RAY, "device": "cuda"}, "--device cuda with --collector-backend ray"),
         (
             "ppo",
@@ -94,14 +89,14 @@ RAY = {"collector_backend": "ray"}
         ),
         ("ppo", {**RAY, "ray_workers": 0}, "--ray-workers must be >= 1, got 0"),
         (
-            "a3c",
+            "ga3c",
             {**RAY, "workers": 64},
             "64 Ray workers x --ray-cpus-per-worker 1 need more than the local",
         ),
         ("ppo", {"ray_address": "auto"}, "--ray-address auto applies to --collector-backend ray"),
         ("ppo", {"ray_workers": 4}, "--ray-workers 4 applies to --collector-backend ray only"),
         (
-            "a3c",
+            "ga3c",
             {"ray_cpus_per_worker": 0.5},
             "--ray-cpus-per-worker 0.5 applies to --collector-backend ray only",
         ),
@@ -121,14 +116,14 @@ RAY = {"collector_backend": "ray"}
             "--collector-backend must be process or ray, got 'pipelined'",
         ),
         (
-            "a3c",
+            "ga3c",
             {"collector_backend": "pipelined"},
             "--collector-backend must be process or ray, got 'pipelined'",
         ),
     ],
 )
 def test_bad_backend_options_are_named(recipe, options, message, tmp_path):
-    module = {"a3c": a3c, "a2c": a2c, "ppo": ppo}[recipe]
+    module = {"ga3c": ga3c, "a2c": a2c, "ppo": ppo}[recipe]
     cfg = module.Options(
         log_dir=tmp_path, total_frames=256, no_progress=True, **{"env": "CartPole-v1", **options}
     )
@@ -154,18 +149,17 @@ RAY_RUNS = {
 @needs_ray
 @pytest.mark.usefixtures("local_ray")
 class TestInOneRayInstance:
-    def test_a3c_collector_mode_on_ray(self, tmp_path):
+    def test_ga3c_on_ray(self, tmp_path):
         _, cfg = tiny_options(
-            "a3c",
+            "ga3c",
             tmp_path,
             env="CartPole-v1",
-            mode="collector",
             collector_backend="ray",
             total_frames=4096,
             eval_every=2048,
             log_dir=tmp_path,
         )
-        summary = a3c.main(cfg)
+        summary = ga3c.main(cfg)
         assert summary["frames"] >= 4096 and summary["updates"] >= 100
         assert json.loads((tmp_path / "summary.json").read_text()) == summary
         versions = logged_values(tmp_path)["train/batch_policy_version"]
@@ -191,14 +185,14 @@ class TestInOneRayInstance:
         """New weights reach the actors' samplers. Then: a weight push to a killed actor fails in
         torch.distributed ("Connection closed by peer") before Ray reports the death; that error,
         too, must end as WorkerDied (CI saw it escape)."""
-        cfg = a3c.Options(
+        cfg = ga3c.Options(
             env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,)
         )
-        model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
+        model = ga3c.ActorCritic(ga3c.a3c.make_worker_env(cfg, 0), (16,))
         collector = ray_backend.ray_collector(
             cfg,
-            [functools.partial(a3c.make_worker_env, cfg, rank) for rank in range(2)],
-            a3c.VersionedPolicy(model),
+            [functools.partial(ga3c.a3c.make_worker_env, cfg, rank) for rank in range(2)],
+            VersionedPolicy(model),
             frames_per_batch=32,
             total_frames=10**9,
             sync=False,
@@ -224,8 +218,8 @@ class TestInOneRayInstance:
 
 
 def _start(tmp_path, *extra):
-    args = ("--env", "CartPole-v1", "--mode", "collector", "--collector-backend", "ray", *extra)
-    return start_a3c(tmp_path, *args, workers=lambda _pid: _ray_workers())
+    args = ("--env", "CartPole-v1", "--collector-backend", "ray", *extra)
+    return start_a3c(tmp_path, *args, recipe="ga3c", workers=lambda _pid: _ray_workers())
 
 
 def _wait_for(condition, seconds, what):
@@ -271,7 +265,7 @@ def test_a_killed_ray_worker_is_replaced_and_ctrl_c_then_shuts_the_ray_workers_d
 
 
 @needs_ray
-def test_a3c_joins_a_two_node_cluster_by_its_address_and_uses_both_nodes(tmp_path):
+def test_ga3c_joins_a_two_node_cluster_by_its_address_and_uses_both_nodes(tmp_path):
     """A Ray cluster of two nodes on this machine (one CPU each, on 127.0.0.1): the run joins
     it by ``--ray-address`` and its two actors, one CPU each, fill both nodes."""
     import ray

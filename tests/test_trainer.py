@@ -50,7 +50,7 @@ def scripted(monkeypatch):
     return install
 
 
-def make_trainer(cfg, model=None, tags=None):
+def make_trainer(cfg, model=None):
     model = model if model is not None else nn.Linear(2, 2)
     return training.Trainer(
         "test",
@@ -58,7 +58,6 @@ def make_trainer(cfg, model=None, tags=None):
         state={"model": model},
         eval_policy=None,
         eval_env=envs.make_env("maze", num_envs=cfg.eval_episodes, seed=1),
-        tags=tags,
     )
 
 
@@ -148,23 +147,19 @@ def test_a_checkpoint_reaches_the_disk_before_its_rename_and_the_rename_after(
     assert torch.load(tmp_path / "checkpoint.pt")["weights"].sum() == 1000
 
 
-def test_resume_restores_counters_best_and_goal_and_refuses_other_tags(
-    tmp_path, scripted, monkeypatch
-):
+def test_resume_restores_counters_best_and_goal(tmp_path, scripted, monkeypatch):
     monkeypatch.setitem(config.GOALS, "maze", 7.0)
     scripted([5.0, 8.0, 8.0])
-    first = make_trainer(options(tmp_path, total_frames=20), tags={"mode": "hogwild"})
+    first = make_trainer(options(tmp_path, total_frames=20))
     first.step(None, frames=12)
     assert first.goal_frames is None
     first.step(None, frames=12)
     assert first.goal_frames == 24 and first.time_to_goal is not None
     first.save()
     path = tmp_path / "checkpoint.pt"
-    resumed = make_trainer(options(tmp_path, resume=path), tags={"mode": "hogwild"})
+    resumed = make_trainer(options(tmp_path, resume=path))
     assert (resumed.frames, resumed.best_return, resumed.best_frames) == (24, 8.0, 24)
     assert (resumed.goal_frames, resumed.time_to_goal) == (24, first.time_to_goal)
-    with pytest.raises(OptionError, match="written with mode 'hogwild', not 'collector'"):
-        make_trainer(options(tmp_path, resume=path), tags={"mode": "collector"})
 
 
 def test_evaluate_repeats_rollouts_until_it_has_the_episodes():

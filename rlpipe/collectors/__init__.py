@@ -80,7 +80,7 @@ class RayWorkersOption:
 @dataclass
 class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
     """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
-    dqn); a3c's workers have batches of their own."""
+    dqn); ga3c's workers have batches of their own."""
 
 
 _RAY_DEFAULTS = {
@@ -95,7 +95,7 @@ _RAY_DEFAULTS = {
 def check_backend(cfg: CollectorBackendOptions) -> None:
     """Fail on a bad backend option, or on ``ray`` without Ray installed. The backends a recipe
     accepts are its ``--collector-backend``'s ``Literal``; its Ray actors are ``--ray-workers``,
-    or ``--workers`` where it has no such option (a3c.py)."""
+    or ``--workers`` where it has no such option (ga3c.py)."""
     backends = literal_values(typing.get_type_hints(type(cfg))["collector_backend"]) or ()
     actors = getattr(cfg, "ray_workers", None) or getattr(cfg, "workers", 1)
     if cfg.collector_backend not in backends:
