@@ -12,11 +12,15 @@ def _notebooks(root):
     return sorted((root / "notebooks").glob("*.ipynb"))
 
 
-def _execute(path):
+def _execute(path, tmp_path):
+    """Run the notebook in a fresh kernel whose temporary files (the learning notebook's run
+    directories) go under ``tmp_path``."""
     nb = nbformat.read(path, as_version=4)
     env_backend = os.environ.pop("MPLBACKEND", None)  # let the kernel use its inline backend
     gl_backend = os.environ.get("MUJOCO_GL")
     os.environ["MUJOCO_GL"] = "egl"  # the learning notebook draws the cart-pole off-screen
+    tmpdir = os.environ.get("TMPDIR")
+    os.environ["TMPDIR"] = str(tmp_path)
     try:
         NotebookClient(
             nb,
@@ -31,6 +35,10 @@ def _execute(path):
             os.environ.pop("MUJOCO_GL")
         else:
             os.environ["MUJOCO_GL"] = gl_backend
+        if tmpdir is None:
+            os.environ.pop("TMPDIR")
+        else:
+            os.environ["TMPDIR"] = tmpdir
     return nb
 
 
@@ -49,8 +57,8 @@ def test_there_are_notebooks(root):
 
 
 @pytest.mark.parametrize("name", ["value_functions.ipynb"])
-def test_notebook_runs_and_checks_the_chapter_numbers(root, name):
-    nb = _execute(root / "notebooks" / name)
+def test_notebook_runs_and_checks_the_chapter_numbers(root, name, tmp_path):
+    nb = _execute(root / "notebooks" / name, tmp_path)
     images = sum(
         "image/png" in o.get("data", {})
         for c in nb.cells
@@ -66,8 +74,8 @@ def test_notebook_runs_and_checks_the_chapter_numbers(root, name):
     assert float(checked.group(2)) == pytest.approx(0.629, abs=1e-3)
 
 
-def test_learning_notebook_runs_and_checks_its_estimates(root):
-    nb = _execute(root / "notebooks" / "learning_value_functions.ipynb")
+def test_learning_notebook_runs_and_checks_its_estimates(root, tmp_path):
+    nb = _execute(root / "notebooks" / "learning_value_functions.ipynb", tmp_path)
     out = _stdout(nb)
     errors = re.search(r"max \|V - V\^pi\|: MC ([\d.]+), TD\(0\) ([\d.]+)", out)
     assert errors is not None
