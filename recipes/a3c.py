@@ -75,7 +75,7 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
     """Rewards are multiplied by this before the returns are formed, so the critic fits small
     values (logged returns are unscaled)."""
     lr: float = 1.5e-3
-    """Learning rate of the shared optimizer."""
+    """Learning rate (of the optimizer the workers share, in a3c.py)."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99, the paper's), or adam."""
     init: Literal["default", "orthogonal"] = "orthogonal"
