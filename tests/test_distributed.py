@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from rlpipe.collectors import ray as ray_backend
-from rlpipe.models import VersionedPolicy
+from rlpipe.models import ActorCritic, VersionedPolicy
 from rlpipe.options import OptionError
 from tests.conftest import (
     force_second_action,
@@ -30,6 +30,7 @@ from tests.conftest import (
 # start, which inherit the environment) talks to the machine's network address.
 os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
 
+a3c = load_recipe("a3c")
 ga3c = load_recipe("ga3c")
 ON_RAY = {"env": "CartPole-v1", "collector_backend": "ray", "ray_workers": 2}
 """tiny_options' overrides of a run on two Ray actors."""
@@ -188,10 +189,10 @@ class TestInOneRayInstance:
         cfg = ga3c.Options(
             env="CartPole-v1", collector_backend="ray", envs_per_worker=4, hidden=(16,)
         )
-        model = ga3c.ActorCritic(ga3c.a3c.make_worker_env(cfg, 0), (16,))
+        model = ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
         collector = ray_backend.ray_collector(
             cfg,
-            [functools.partial(ga3c.a3c.make_worker_env, cfg, rank) for rank in range(2)],
+            [functools.partial(a3c.make_worker_env, cfg, rank) for rank in range(2)],
             VersionedPolicy(model),
             frames_per_batch=32,
             total_frames=10**9,
