@@ -154,11 +154,15 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
 
 
 def start_a3c(
-    tmp_path: Path, *args: str, recipe: str = "a3c", workers: Callable[[int], list[int]]
+    tmp_path: Path,
+    *args: str,
+    recipe: str = "a3c",
+    workers: Callable[[int], list[int]],
+    within: float = 90.0,
 ) -> subprocess.Popen:
     """``recipes/a3c.py`` (or ``recipe``, ga3c) on a long budget in a subprocess (2 workers of 4
     envs, tiny network, logging to ``tmp_path``), returned once it has logged and
-    ``workers(pid)`` lists 2 workers."""
+    ``workers(pid)`` lists 2 workers; failed, with what the run printed, after ``within`` s."""
     command = [
         sys.executable,
         str(ROOT / "recipes" / f"{recipe}.py"),
@@ -176,12 +180,17 @@ def start_a3c(
         *args,
     ]
     process = spawn(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 90
-    while time.time() < deadline:
+    deadline = time.time() + within
+    while time.time() < deadline and process.poll() is None:
         metrics = tmp_path / "metrics.csv"
         started = metrics.exists() and len(metrics.read_text().splitlines()) > 2
         if started and len(workers(process.pid)) >= 2:
             return process
         time.sleep(0.2)
-    process.kill()
-    raise AssertionError("the run did not start training within 90 s")
+    ended = process.poll()
+    kill_group(process.pid)
+    stdout, stderr = process.communicate(timeout=30)
+    why = (
+        f"ended (exit {ended})" if ended is not None else f"was still starting after {within:.0f} s"
+    )
+    raise AssertionError(f"the run {why}\nstdout: {stdout[-2000:]}\nstderr: {stderr[-4000:]}")

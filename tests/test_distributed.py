@@ -218,9 +218,17 @@ class TestInOneRayInstance:
             collector.shutdown()
 
 
+RAY_START_S = 300.0
+"""How long a run on Ray may take to train: its actors are Ray worker processes, each importing
+torch and TorchRL, which on a loaded 2-core machine (the rest of the suite beside it) took
+over 90 s."""
+
+
 def _start(tmp_path, *extra):
     args = ("--env", "CartPole-v1", "--collector-backend", "ray", *extra)
-    return start_a3c(tmp_path, *args, recipe="ga3c", workers=lambda _pid: _ray_workers())
+    return start_a3c(
+        tmp_path, *args, recipe="ga3c", workers=lambda _pid: _ray_workers(), within=RAY_START_S
+    )
 
 
 def _wait_for(condition, seconds, what):
@@ -229,7 +237,7 @@ def _wait_for(condition, seconds, what):
         if condition():
             return
         time.sleep(0.2)
-    raise AssertionError(f"{what} within {seconds} s")
+    raise AssertionError(f"{what} within {seconds:.0f} s")
 
 
 @needs_ray
@@ -246,7 +254,7 @@ def test_a_killed_ray_worker_is_replaced_and_ctrl_c_then_shuts_the_ray_workers_d
         text = metrics.read_text()
         return "train/worker_restarts" in text and len(set(_ray_workers()) - set(first)) >= 2
 
-    _wait_for(replaced, 120, "no new Ray workers")
+    _wait_for(replaced, RAY_START_S, "no new Ray workers")
     restarted_at = len(metrics.read_text().splitlines())
     _wait_for(lambda: len(metrics.read_text().splitlines()) > restarted_at + 5, 60, "no frames")
     process.send_signal(signal.SIGINT)
