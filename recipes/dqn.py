@@ -43,6 +43,7 @@ from torchrl.modules import EGreedyModule
 from rlpipe import losses
 from rlpipe.collectors import CollectorOptions, make_collector
 from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptions
+from rlpipe.exploration import anneal
 from rlpipe.harness import cli, setup
 from rlpipe.models import is_discrete, make_q_network
 from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
@@ -193,7 +194,7 @@ def main(cfg: Options) -> dict[str, Any]:
         for batch in trainer.batches(collector, cfg.num_envs):
             with trainer.time("buffer"):
                 buffer.extend(transitions(batch))
-            exploration.step(batch.numel())
+            anneal(exploration, batch.numel())
             updates = 0
             set_lr(optimizer, lr(trainer.frames))
             if trainer.frames + batch.numel() >= learning_starts:

@@ -1,5 +1,5 @@
-"""Exploration bonuses: random network distillation (Burda et al. 2018, "Exploration by Random
-Network Distillation").
+"""Exploration: epsilon-greedy's annealing (``anneal``), and a bonus, random network
+distillation (Burda et al. 2018, "Exploration by Random Network Distillation").
 
 A fixed, randomly initialised *target* network maps an observation to a feature vector; a
 *predictor* network is trained to output the same vector (``rlpipe.losses.Distillation``, a
@@ -19,15 +19,34 @@ the intrinsic value estimate in the recipes, ignore episode ends.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
+from torchrl.modules import EGreedyModule
 
 from rlpipe.estimators import check_gamma
 from rlpipe.models import Hidden, mlp
 
 INTRINSIC_REWARD = ("next", "intrinsic_reward")
+
+
+def anneal(exploration: EGreedyModule, frames: int) -> None:
+    """``exploration.step(frames)`` to the bit: epsilon moves down by ``(eps_init - eps_end) /
+    annealing_num_steps`` per frame, rounded to float32 at each frame, and stops at
+    ``eps_end``. TorchRL's ``step`` runs four tensor operations per frame (4 ms for the 64
+    frames of a tabular batch, more than the maze's step); this runs the same float32
+    arithmetic on NumPy scalars."""
+    decrement = (exploration.eps_init - exploration.eps_end) / exploration.annealing_num_steps
+    eps, end, down = (
+        np.float32(value.item()) for value in (exploration.eps, exploration.eps_end, decrement)
+    )
+    for _ in range(frames):
+        eps = max(end, eps - down)
+    exploration.eps.fill_(float(eps))
+
+
 """Where ``RND.intrinsic_reward`` writes the bonus of each step, ``[N, T, 1]``."""
 
 

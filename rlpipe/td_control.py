@@ -14,6 +14,7 @@ from torchrl.modules import EGreedyModule
 
 from rlpipe import losses
 from rlpipe.config import TabularControlOptions
+from rlpipe.exploration import anneal
 from rlpipe.harness import setup as setup_run
 from rlpipe.models import make_q_table
 from rlpipe.optim import set_lr
@@ -92,5 +93,5 @@ def tabular_update(
         optimizer.zero_grad(set_to_none=True)
         losses.total(out).backward()
     optimizer.step()
-    exploration.step(batch.numel())
+    anneal(exploration, batch.numel())
     return {**losses.metrics(out), "train/alpha": alpha, "train/epsilon": exploration.eps.item()}

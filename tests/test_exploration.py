@@ -1,5 +1,5 @@
-"""Random network distillation: running statistics, the novelty bonus and its loss term, with
-numbers that can be checked by hand."""
+"""Epsilon-greedy annealing against TorchRL's, and random network distillation: running
+statistics, the novelty bonus and its loss term, with numbers that can be checked by hand."""
 
 import numpy as np
 import pytest
@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from rlpipe import losses
-from rlpipe.exploration import INTRINSIC_REWARD, RND, RunningMeanStd
+from rlpipe.exploration import INTRINSIC_REWARD, RND, RunningMeanStd, anneal
 from rlpipe.models import make_critic
 
 
@@ -106,3 +106,24 @@ def test_distillation_composes_with_the_other_terms_and_trains_only_the_predicto
     assert all(p.grad is None for p in rnd.target.parameters())
     with pytest.raises(ValueError, match="envs, time"):
         rnd.intrinsic_reward(batch.reshape(-1))
+
+
+@pytest.mark.parametrize(("start", "end", "steps"), [(1.0, 0.05, 20_000), (0.5, 0.1, 333)])
+def test_anneal_is_torchrls_epsilon_step_to_the_bit_and_runs_past_the_end(start, end, steps):
+    """``anneal`` replaces ``EGreedyModule.step`` (four tensor operations per frame): batches of
+    1, 7 and 64 frames through the whole decay and past it give epsilons equal to the bit."""
+    from torchrl.data import OneHot
+    from torchrl.modules import EGreedyModule
+
+    theirs, ours = (
+        EGreedyModule(OneHot(4), eps_init=start, eps_end=end, annealing_num_steps=steps)
+        for _ in range(2)
+    )
+    frames = 0
+    while frames < steps + 200:
+        for batch in (1, 7, 64):
+            theirs.step(batch)
+            anneal(ours, batch)
+            frames += batch
+            assert ours.eps.item() == theirs.eps.item(), f"after {frames} frames"
+    assert ours.eps.item() == np.float32(end)
