@@ -133,6 +133,23 @@ def test_bad_backend_options_are_named(recipe, options, message, tmp_path):
     assert not (tmp_path / "metrics.csv").exists()
 
 
+def test_the_learner_waits_longer_than_torchrls_60_s_for_its_actors_weight_sync(monkeypatch):
+    """TorchRL's Ray weight sync waits ``_DIST_TIMEOUT`` for the actors to join its process
+    group; ``ray_collector`` raises it to ``WEIGHT_SYNC_TIMEOUT`` (a loaded machine took more
+    than 60 s). The constant is where the learner's side reads it: a TorchRL that renames it
+    fails here, not in a run."""
+    import inspect
+    from datetime import timedelta
+
+    from torchrl.weight_update import _ray
+
+    monkeypatch.setattr(_ray, "_DIST_TIMEOUT", timedelta(seconds=60))
+    ray_backend.patient_weight_sync()
+    assert _ray._DIST_TIMEOUT == ray_backend.WEIGHT_SYNC_TIMEOUT > timedelta(seconds=60)
+    sender = inspect.getsource(_ray.RayWeightSyncScheme._setup_distributed_connection_sender)
+    assert sender.count("_DIST_TIMEOUT") == 2, "the store's and the process group's timeouts"
+
+
 def test_missing_ray_names_the_extra(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)
     cfg = ppo.Options(env="CartPole-v1", collector_backend="ray", log_dir=tmp_path)

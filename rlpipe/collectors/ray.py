@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Callable, Sequence
+from datetime import timedelta
 from typing import TYPE_CHECKING, Any
 
 from torchrl.collectors import BaseCollector, Collector
@@ -47,6 +48,21 @@ def ray_init_config(cfg: CollectorBackendOptions) -> dict[str, Any]:
     return config
 
 
+WEIGHT_SYNC_TIMEOUT = timedelta(seconds=300)
+"""How long the learner waits for its Ray actors to join the weight sync's process group."""
+
+
+def patient_weight_sync() -> None:
+    """Give TorchRL's Ray weight sync ``WEIGHT_SYNC_TIMEOUT`` to form its process group.
+    TorchRL 0.14.1 allows 60 s (``torchrl.weight_update._ray._DIST_TIMEOUT``, no option), and
+    they include starting a Ray worker process for the actor that hands the actors the
+    learner's address: on a loaded 2-core machine (the test suite beside it) that took longer
+    and the run ended with a ``DistStoreError``. The learner's side is the one that waits."""
+    from torchrl.weight_update import _ray
+
+    _ray._DIST_TIMEOUT = max(_ray._DIST_TIMEOUT, WEIGHT_SYNC_TIMEOUT)
+
+
 def ray_collector(
     cfg: CollectorBackendOptions,
     env_fns: Sequence[Callable[[], Any]],
@@ -67,6 +83,7 @@ def ray_collector(
     """
     if not have_ray():
         raise OptionError(RAY_MISSING)
+    patient_weight_sync()
     collector = Collector(
         list(env_fns),
         policy,
