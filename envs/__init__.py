@@ -12,10 +12,10 @@ choose_backend()  # before anything imports dm-control, which reads MUJOCO_GL on
 import torch
 from torchrl.envs import TransformedEnv
 
+from envs._batched import TensorStepTransformedEnv
 from envs.cartpole import (
     DMC_TASKS,
     DiscreteActions,
-    add_episode_counters,
     cartpole_observations,
     make_dmc_cartpole,
     make_gym_cartpole,
@@ -37,8 +37,8 @@ Builder = Callable[..., TransformedEnv]
 def _maze(
     num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
 ) -> TransformedEnv:
-    env = TransformedEnv(MazeEnv(num_envs=num_envs, device=device, **options))
-    return add_episode_counters(env, max_steps)
+    maze = MazeEnv(num_envs=num_envs, device=device, max_steps=max_steps, **options)
+    return TensorStepTransformedEnv(maze)
 
 
 def _dmc(task: str) -> Builder:

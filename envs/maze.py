@@ -18,12 +18,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
-from tensordict import TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite
-from torchrl.envs import EnvBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from envs import maze_drawing
-from envs._batched import done_spec, reward_spec, transition
+from envs._batched import TensorStepEnv, done_spec, reward_spec, step_flags
 from envs.maze_drawing import ARROWS as ARROWS
 
 if TYPE_CHECKING:
@@ -306,13 +304,16 @@ class MazeDynamics:
         return torch.where(exits, cell, moved), self.reward[cell, action], exits
 
 
-class MazeEnv(EnvBase):
+class MazeEnv(TensorStepEnv):
     """The grid maze as a batched TorchRL environment (batch size ``[num_envs]``).
 
     Keys: ``action`` (int64 in 0..3: up, down, left, right), ``cell`` (int64 cell index),
-    ``observation`` (float32 one-hot of ``cell``, ``[S]``), ``("next", "reward")`` (float32,
-    ``[1]``), ``done``/``terminated``/``truncated``. The episode terminates on the exit action of
-    a goal or pit cell; it is never truncated here (``envs.make_env`` adds ``max_steps``).
+    ``observation`` (float32 one-hot of ``cell``, ``[S]``), ``step_count`` (int64, ``[1]``),
+    ``episode_reward`` (float32, ``[1]``), ``("next", "reward")`` (float32, ``[1]``),
+    ``done``/``terminated``/``truncated``. The episode terminates on the exit action of a goal
+    or pit cell and is truncated after ``max_steps`` steps (None: never). The counters are
+    those TorchRL's ``StepCounter`` and ``RewardSum`` write, to the bit (``tests/test_maze.py``),
+    kept here so that the maze steps on arrays (``TensorStepEnv``) with no transform.
 
     Args:
         layout: layout text, a path to a layout file, or None for the chapter's 3x4 maze.
@@ -323,7 +324,8 @@ class MazeEnv(EnvBase):
         goal_reward: reward of the exit action in a goal cell.
         pit_reward: reward of the exit action in a pit cell.
         start: where episodes start; see ``MazeModel.start_cells``.
-        device: where tensors live.
+        max_steps: steps after which an episode is truncated (None: never).
+        device: where the env's tensors are put (it steps on the CPU).
     """
 
     def __init__(
@@ -336,9 +338,12 @@ class MazeEnv(EnvBase):
         goal_reward: float = 10.0,
         pit_reward: float = -10.0,
         start: str | tuple[int, int] | None = None,
+        max_steps: int | None = None,
         device: torch.device | str = "cpu",
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
         self.model = MazeModel.from_layout(
             layout,
             slip=slip,
@@ -346,18 +351,24 @@ class MazeEnv(EnvBase):
             goal_reward=goal_reward,
             pit_reward=pit_reward,
         )
+        self.max_steps = max_steps
         n_states = self.model.num_states
-        dev = self.device
-        self._start_cells = torch.tensor(self.model.start_cells(start), device=dev)
-        self._dynamics = MazeDynamics(self.model, dev)
-        self._cell = torch.zeros(num_envs, dtype=torch.int64, device=dev)
-        self._rng = torch.Generator(device=dev)
+        self._start_cells = torch.tensor(self.model.start_cells(start))
+        self._dynamics = MazeDynamics(self.model)
+        self._cell = np.zeros(num_envs, dtype=np.int64)
+        self._steps = np.zeros((num_envs, 1), dtype=np.int64)
+        self._returns = np.zeros((num_envs, 1), dtype=np.float32)
+        self._rng = torch.Generator()
         self._rng.manual_seed(int(torch.randint(0, 2**62, ()).item()))
 
         shape = (num_envs,)
+        dev = self.device
+        steps_bound = torch.iinfo(torch.int64).max if max_steps is None else max_steps
         self.full_observation_spec = Composite(
             observation=Bounded(0.0, 1.0, shape=(*shape, n_states), dtype=torch.float32),
             cell=Categorical(n_states, shape=shape, dtype=torch.int64),
+            step_count=Bounded(0, steps_bound, shape=(*shape, 1), dtype=torch.int64),
+            episode_reward=Unbounded(shape=(*shape, 1), dtype=torch.float32),
             shape=shape,
             device=dev,
         )
@@ -369,39 +380,41 @@ class MazeEnv(EnvBase):
         self.full_reward_spec = reward_spec(num_envs, dev)
         self.full_done_spec = done_spec(num_envs, dev)
 
-    def _observation(self, cell: torch.Tensor) -> dict[str, torch.Tensor]:
-        one_hot = torch.nn.functional.one_hot(cell, self.model.num_states).to(torch.float32)
-        return {"cell": cell.clone(), "observation": one_hot}
+    def _entries(self) -> dict[str, np.ndarray]:
+        one_hot = np.zeros((len(self._cell), self.model.num_states), dtype=np.float32)
+        one_hot[np.arange(len(self._cell)), self._cell] = 1.0
+        return {
+            "cell": self._cell.copy(),
+            "observation": one_hot,
+            "step_count": self._steps.copy(),
+            "episode_reward": self._returns.copy(),
+        }
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        n = self.batch_size[0]
-        pick = torch.randint(len(self._start_cells), (n,), generator=self._rng, device=self.device)
-        starts = self._start_cells[pick]
-        reset = None if tensordict is None else tensordict.get("_reset", None)
-        if reset is None:
-            self._cell = starts
+    def reset_numpy(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        # A start drawn for every env, whichever are reset: as the maze always has drawn them.
+        pick = torch.randint(len(self._start_cells), self.batch_size, generator=self._rng)
+        self._cell[ids] = self._start_cells[pick].numpy()[ids]
+        self._steps[ids] = 0
+        self._returns[ids] = 0.0
+        return self._entries()
+
+    def step_numpy(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        u = torch.rand(self.batch_size, generator=self._rng)
+        actions = torch.from_numpy(np.asarray(action, dtype=np.int64).reshape(-1))
+        cell, reward, exits = self._dynamics.step(torch.from_numpy(self._cell), actions, u)
+        self._cell = cell.numpy()
+        self._steps += 1
+        self._returns += reward.numpy()[:, None]
+        terminated = exits.numpy()
+        if self.max_steps is None:
+            truncated = np.zeros_like(terminated)
         else:
-            self._cell = torch.where(reset.reshape(n), starts, self._cell)
-        not_done = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        return transition(
-            self._observation(self._cell),
-            terminated=not_done,
-            truncated=not_done.clone(),
-            device=self.device,
-        )
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        n = self.batch_size[0]
-        action = tensordict.get("action").reshape(n).long()
-        u = torch.rand(n, generator=self._rng, device=self.device)
-        self._cell, reward, exits = self._dynamics.step(self._cell, action, u)
-        terminated = exits.reshape(n, 1)
-        return transition(
-            {**self._observation(self._cell), "reward": reward.reshape(n, 1)},
-            terminated=terminated,
-            truncated=torch.zeros_like(terminated),
-            device=self.device,
-        )
+            truncated = self._steps[:, 0] >= self.max_steps
+        return {
+            **self._entries(),
+            "reward": reward.numpy()[:, None].copy(),
+            **step_flags(terminated, truncated),
+        }
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:

@@ -5,8 +5,9 @@ one SGD step of size alpha on the ``half_mse`` TD loss is the tabular update
 
     Q(s, a) += alpha * (r + gamma (1 - terminated) max_a' Q(s', a') - Q(s, a)).
 
-``--num-envs`` mazes each take one epsilon-greedy step per collection (TorchRL ``Collector``
-and ``EGreedyModule``); transitions of the same (s, a) in one batch are averaged
+``--num-envs`` mazes each take one epsilon-greedy step per collection (TorchRL's
+``EGreedyModule``; the collector is ``local_collector``'s, TorchRL ``Collector``'s batches on
+the maze's arrays); transitions of the same (s, a) in one batch are averaged
 (``rlpipe.tabular.pair_weights``), so every pair gets at most one update of size alpha per
 step. alpha decays linearly from ``--alpha`` to ``--alpha-end`` over the run. Q* comes from
 value iteration on the maze's exact model; the log and summary report max |Q - Q*| and whether
@@ -23,9 +24,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from tensordict.nn import TensorDictSequential
-from torchrl.collectors import Collector
 
 from rlpipe import losses
+from rlpipe.collectors import local_collector
 from rlpipe.config import TabularControlOptions
 from rlpipe.harness import cli
 from rlpipe.td_control import tabular_control, tabular_update
@@ -43,13 +44,8 @@ def main(cfg: Options) -> dict[str, Any]:
     setup = tabular_control(cfg, RECIPE)
     trainer, exploration = setup.trainer, setup.exploration
     loss = losses.q_learning(setup.qnet, gamma=cfg.gamma)
-    collector = functools.partial(
-        Collector,
-        setup.env,
-        TensorDictSequential(setup.qnet, exploration),
-        frames_per_batch=cfg.num_envs,
-        auto_register_policy_transforms=False,
-    )
+    policy = TensorDictSequential(setup.qnet, exploration)
+    collector = functools.partial(local_collector, setup.env, policy, frames_per_batch=cfg.num_envs)
     with trainer:
         for batch in trainer.batches(collector, cfg.num_envs):
             with trainer.time("update"):

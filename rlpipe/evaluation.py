@@ -32,11 +32,12 @@ def evaluate(
     Episodes still running after ``max_steps`` count with their return so far. Where the env
     steps on plain tensors the returns are a ``RolloutCollector``'s ``first_returns()`` (the
     same values as TorchRL's ``env.rollout``, several times faster, no step stored);
-    ``tensor_path=False`` takes TorchRL's rollout.
+    ``tensor_path=False``, or a policy that is a plain callable on TensorDicts, takes TorchRL's
+    rollout.
     """
     wanted = env.batch_size.numel() if episodes is None else episodes
     found: list[torch.Tensor] = []
-    fast = tensor_path and tensor_env(env) is not None
+    fast = tensor_path and tensor_env(env) is not None and isinstance(policy, TensorDictModuleBase)
     while sum(len(e) for e in found) < wanted:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             if fast:

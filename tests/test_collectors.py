@@ -23,7 +23,7 @@ from rlpipe.collectors import (
 )
 from rlpipe.evaluation import evaluate
 from rlpipe.hogwild import WorkerCounts
-from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy, make_policy
+from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy, make_policy, make_q_table
 from rlpipe.workers import WorkerDied
 
 CASES = {
@@ -74,21 +74,24 @@ def test_rollout_collector_writes_the_collectors_batches_to_the_bit(case):
 def test_make_collector_picks_the_tensor_path_only_for_tensor_step_envs():
     cart = envs.make_env("cartpole-balance", num_envs=2)
     maze = envs.make_env("maze", num_envs=2)
-    assert tensor_env(cart) is not None and tensor_env(maze) is None
+    gym = envs.make_env("CartPole-v1", num_envs=2, backend="gymnasium")
+    assert tensor_env(cart) is not None and tensor_env(maze) is not None
+    assert tensor_env(gym) is None
 
     class Options:
         collector_backend, device = "process", "cpu"
 
-    policy = make_policy(maze)
-    assert isinstance(
-        make_collector(Options(), cart, make_policy(cart), frames_per_batch=4, total_frames=8),
-        RolloutCollector,
-    )
-    other = make_collector(Options(), maze, policy, frames_per_batch=4, total_frames=8)
+    for env in (cart, maze):
+        collector = make_collector(
+            Options(), env, make_policy(env), frames_per_batch=4, total_frames=8
+        )
+        assert isinstance(collector, RolloutCollector)
+    policy = make_policy(gym)
+    other = make_collector(Options(), gym, policy, frames_per_batch=4, total_frames=8)
     assert isinstance(other, Collector)
     other.shutdown()
     with pytest.raises(ValueError, match="steps on plain tensors"):
-        RolloutCollector(maze, policy, frames_per_batch=4)
+        RolloutCollector(gym, policy, frames_per_batch=4)
     with pytest.raises(ValueError, match="frames_per_batch 5 must be a multiple"):
         RolloutCollector(cart, make_policy(cart), frames_per_batch=5)
 
@@ -99,6 +102,7 @@ def test_make_collector_picks_the_tensor_path_only_for_tensor_step_envs():
         ("CartPole-v1", "fast", {}),
         ("cartpole-balance", "actor", {}),
         ("cartpole-swingup", "fast", {"discrete_actions": 3, "action_repeat": 2, "max_steps": 50}),
+        ("maze", "q-table", {"slip": 0.2, "start": "uniform", "max_steps": 50}),
     ],
 )
 def test_evaluations_on_the_tensor_path_match_torchrls_rollout(env_id, kind, options):
@@ -107,8 +111,12 @@ def test_evaluations_on_the_tensor_path_match_torchrls_rollout(env_id, kind, opt
     cart-pole's episodes end (``max_steps``) inside the evaluations' 120 steps."""
     torch.manual_seed(0)
     env = envs.make_env(env_id, num_envs=6, seed=3, **options)
-    actor = make_policy(env, hidden=(8,))
-    policy = fast_policy(actor) if kind == "fast" else actor
+    if kind == "q-table":
+        policy = make_q_table(env)
+        torch.nn.init.normal_(policy.module[0].module.weight)
+    else:
+        actor = make_policy(env, hidden=(8,))
+        policy = fast_policy(actor) if kind == "fast" else actor
     fast = [evaluate(policy, env, max_steps=120) for _ in range(3)]
     env = envs.make_env(env_id, num_envs=6, seed=3, **options)
     slow = [evaluate(policy, env, max_steps=120, tensor_path=False) for _ in range(3)]

@@ -4,6 +4,9 @@ import gymnasium as gym
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env as gym_check_env
+from tensordict import TensorDict
+from torchrl.data import Composite
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import check_env_specs
 
 import envs
@@ -150,6 +153,83 @@ def test_max_steps_truncates_and_counts():
     assert rollout["next", "truncated"].squeeze(-1).sum(-1).tolist() == [1, 1, 1]
     assert rollout["next", "truncated"][:, -1].all() and rollout["next", "done"][:, -1].all()
     assert not rollout["next", "terminated"].any()
+
+
+class _TransformedMaze(EnvBase):
+    """The maze as it was built before it stepped on arrays: ``MazeDynamics`` on a TorchRL env
+    with no counters, drawing from its generator as ``MazeEnv`` does; ``envs.make_env`` then
+    added TorchRL's ``StepCounter`` and ``RewardSum``."""
+
+    def __init__(self, num_envs, seed, **options):
+        super().__init__(batch_size=torch.Size([num_envs]))
+        maze = MazeEnv(num_envs=num_envs, **options)
+        self.model, self._dynamics, self._starts = maze.model, maze._dynamics, maze._start_cells
+        spec = maze.full_observation_spec
+        self.full_observation_spec = Composite(
+            observation=spec["observation"], cell=spec["cell"], shape=self.batch_size
+        )
+        self.full_action_spec = maze.full_action_spec
+        self.full_reward_spec, self.full_done_spec = maze.full_reward_spec, maze.full_done_spec
+        self._rng = torch.Generator().manual_seed(seed)
+        self._cell = torch.zeros(num_envs, dtype=torch.int64)
+
+    def _entries(self, **flags):
+        one_hot = torch.nn.functional.one_hot(self._cell, self.model.num_states).float()
+        flags = {
+            "terminated": flags.get("terminated", torch.zeros(self.batch_size[0], 1, dtype=bool))
+        }
+        flags |= {"truncated": torch.zeros_like(flags["terminated"])}
+        flags |= {"done": flags["terminated"].clone()}
+        return TensorDict(
+            {"cell": self._cell.clone(), "observation": one_hot, **flags}, self.batch_size
+        )
+
+    def _reset(self, tensordict=None, **kwargs):
+        starts = self._starts[
+            torch.randint(len(self._starts), self.batch_size, generator=self._rng)
+        ]
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        self._cell = starts if reset is None else torch.where(reset.reshape(-1), starts, self._cell)
+        return self._entries()
+
+    def _step(self, tensordict):
+        u = torch.rand(self.batch_size, generator=self._rng)
+        self._cell, reward, exits = self._dynamics.step(self._cell, tensordict["action"], u)
+        return self._entries(terminated=exits[:, None]).set("reward", reward[:, None])
+
+    def _set_seed(self, seed):
+        pass
+
+
+@pytest.mark.parametrize(
+    ("slip", "max_steps", "start"), [(0.0, 100, None), (0.2, 7, "uniform"), (0.3, None, None)]
+)
+def test_the_maze_steps_on_arrays_as_torchrls_counters_on_the_maze_would(slip, max_steps, start):
+    """``MazeEnv`` counts steps and returns itself, so that it steps on arrays with no
+    transform: TorchRL's ``Collector`` gives the batches, to the bit, that it gives on the maze
+    with TorchRL's ``StepCounter`` and ``RewardSum`` (random actions from the same seed; the
+    episodes end by exits, truncation and both)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import RewardSum, StepCounter, TransformedEnv
+
+    options = {"slip": slip, "start": start}
+    reference = TransformedEnv(_TransformedMaze(16, 3, **options))
+    reference.append_transform(StepCounter(max_steps=max_steps))
+    reference.append_transform(RewardSum())
+    batches = {}
+    for name, env in (
+        ("counters", reference),
+        ("maze", envs.make_env("maze", num_envs=16, max_steps=max_steps, seed=3, **options)),
+    ):
+        torch.manual_seed(1)
+        collector = Collector(env, None, frames_per_batch=160, total_frames=800)
+        batches[name] = torch.cat(list(collector), 0).exclude("collector")
+        collector.shutdown()
+    ours, theirs = batches["maze"], batches["counters"]
+    assert set(ours.keys(True, True)) == set(theirs.keys(True, True))
+    assert ours["next", "done"].sum() > 16, "episodes ended"
+    for key in theirs.keys(True, True):
+        assert ours[key].dtype == theirs[key].dtype and torch.equal(ours[key], theirs[key]), key
 
 
 def test_same_seed_same_rollout():

@@ -1,6 +1,6 @@
 """``RolloutCollector``: TorchRL ``Collector``'s batches over an env that steps on plain tensors
-(``envs._batched.TensorStepEnv``: the MuJoCo cart-pole, the batched CartPole-v1), to the bit,
-without TorchRL's per-step layers (a TensorDict built, specs checked and keys moved by
+(``envs._batched.TensorStepEnv``: the maze, the MuJoCo cart-pole, the batched CartPole-v1), to
+the bit, without TorchRL's per-step layers (a TensorDict built, specs checked and keys moved by
 ``step_mdp`` every step), which on a worker's 16 cart-poles cost more than the physics."""
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ def finished_returns(batch: TensorDictBase) -> torch.Tensor:
 
 def tensor_env(env: EnvBase) -> TensorStepEnv | None:
     """The ``TensorStepEnv`` that ``env`` is, or wraps with no transform (as ``envs.make_env``
-    gives the MuJoCo cart-pole and CartPole-v1); None where a transform shapes its steps."""
+    gives the maze, the MuJoCo cart-pole and CartPole-v1); None where a transform shapes its
+    steps."""
     if isinstance(env, TransformedEnv):
         if len(env.transform) > 0:
             return None
@@ -79,8 +80,8 @@ class RolloutCollector:
         base = tensor_env(env)
         if base is None:
             raise ValueError(
-                f"RolloutCollector needs an env that steps on plain tensors (the MuJoCo "
-                f"cart-pole, CartPole-v1), got {type(env).__name__}; use TorchRL's Collector"
+                f"RolloutCollector needs an env that steps on plain tensors (the maze, the "
+                f"MuJoCo cart-pole, CartPole-v1), got {type(env).__name__}; use TorchRL's Collector"
             )
         num_envs = int(env.batch_size.numel())
         if len(env.batch_size) != 1 or frames_per_batch % num_envs:
