@@ -12,7 +12,7 @@ choose_backend()  # before anything imports dm-control, which reads MUJOCO_GL on
 import torch
 from torchrl.envs import TransformedEnv
 
-from envs._batched import TensorStepTransformedEnv
+from envs._batched import TensorStepTransformedEnv, check_max_steps
 from envs.cartpole import (
     DMC_TASKS,
     DiscreteActions,
@@ -110,8 +110,7 @@ def make_env(
         )
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-    if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
-        raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+    check_max_steps(max_steps)
     env = builder(num_envs, device, max_steps, **options)
     if seed is not None:
         env.set_seed(seed)

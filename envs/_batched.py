@@ -12,6 +12,12 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
 
 
+def check_max_steps(max_steps: int | None) -> None:
+    """Fail, naming the value, unless ``max_steps`` (an episode's step limit) is None or >= 1."""
+    if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
+        raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+
+
 def done_spec(num_envs: int, device: torch.device) -> Composite:
     """``done``, ``terminated`` and ``truncated`` flags, ``[num_envs, 1]`` bool each."""
     flag = Categorical(2, shape=(num_envs, 1), dtype=torch.bool)

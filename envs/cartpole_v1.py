@@ -19,7 +19,13 @@ import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs._batched import TensorStepEnv, done_spec, reward_spec, step_flags
+from envs._batched import (
+    TensorStepEnv,
+    check_max_steps,
+    done_spec,
+    reward_spec,
+    step_flags,
+)
 
 
 class BatchedCartPoleEnv(TensorStepEnv):
@@ -39,8 +45,7 @@ class BatchedCartPoleEnv(TensorStepEnv):
     ) -> None:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
-            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+        check_max_steps(max_steps)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         reference = CartPoleEnv()
         if reference.kinematics_integrator != "euler":

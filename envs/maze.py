@@ -21,7 +21,13 @@ import torch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from envs import maze_drawing
-from envs._batched import TensorStepEnv, done_spec, reward_spec, step_flags
+from envs._batched import (
+    TensorStepEnv,
+    check_max_steps,
+    done_spec,
+    reward_spec,
+    step_flags,
+)
 from envs.maze_drawing import ARROWS as ARROWS
 
 if TYPE_CHECKING:
@@ -342,8 +348,7 @@ class MazeEnv(TensorStepEnv):
         device: torch.device | str = "cpu",
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
-            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+        check_max_steps(max_steps)
         self.model = MazeModel.from_layout(
             layout,
             slip=slip,
@@ -402,9 +407,9 @@ class MazeEnv(TensorStepEnv):
         u = torch.rand(self.batch_size, generator=self._rng)
         actions = torch.from_numpy(np.asarray(action, dtype=np.int64).reshape(-1))
         cell, reward, exits = self._dynamics.step(torch.from_numpy(self._cell), actions, u)
-        self._cell = cell.numpy()
+        self._cell, rewards = cell.numpy(), reward.numpy()[:, None]
         self._steps += 1
-        self._returns += reward.numpy()[:, None]
+        self._returns += rewards
         terminated = exits.numpy()
         if self.max_steps is None:
             truncated = np.zeros_like(terminated)
@@ -412,7 +417,7 @@ class MazeEnv(TensorStepEnv):
             truncated = self._steps[:, 0] >= self.max_steps
         return {
             **self._entries(),
-            "reward": reward.numpy()[:, None].copy(),
+            "reward": rewards.copy(),
             **step_flags(terminated, truncated),
         }
 

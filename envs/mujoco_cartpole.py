@@ -42,7 +42,13 @@ from dm_control.utils import rewards
 from mujoco import batch as mujoco_batch
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
-from envs._batched import TensorStepEnv, done_spec, reward_spec, step_flags
+from envs._batched import (
+    TensorStepEnv,
+    check_max_steps,
+    done_spec,
+    reward_spec,
+    step_flags,
+)
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -137,8 +143,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         if not isinstance(threads, int) or threads < 0:
             raise ValueError(f"threads must be an int >= 0 (0: one per CPU), got {threads!r}")
-        if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
-            raise ValueError(f"max_steps must be None or an int >= 1, got {max_steps!r}")
+        check_max_steps(max_steps)
         if discrete_actions is not None and (
             not isinstance(discrete_actions, int) or discrete_actions < 2
         ):

@@ -30,6 +30,7 @@ from rlpipe.estimators import check_gamma
 from rlpipe.models import Hidden, mlp
 
 INTRINSIC_REWARD = ("next", "intrinsic_reward")
+"""Where ``RND.intrinsic_reward`` writes the bonus of each step, ``[N, T, 1]``."""
 
 
 def anneal(exploration: EGreedyModule, frames: int) -> None:
@@ -45,9 +46,6 @@ def anneal(exploration: EGreedyModule, frames: int) -> None:
     for _ in range(frames):
         eps = max(end, eps - down)
     exploration.eps.fill_(float(eps))
-
-
-"""Where ``RND.intrinsic_reward`` writes the bonus of each step, ``[N, T, 1]``."""
 
 
 class RunningMeanStd(nn.Module):

@@ -281,6 +281,14 @@ def test_bad_slip_is_named():
         MazeModel.from_layout(slip=1.5)
 
 
+@pytest.mark.parametrize("max_steps", [0, 2.5])
+def test_a_bad_step_limit_is_named(max_steps):
+    with pytest.raises(
+        ValueError, match=rf"max_steps must be None or an int >= 1, got {max_steps}"
+    ):
+        MazeEnv(max_steps=max_steps)
+
+
 def test_render_text_and_plot():
     model = MazeModel.from_layout()
     assert model.render_text(agent=model.index(1, 1)) == "...G\n.#.P\nA..."
