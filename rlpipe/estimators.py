@@ -78,7 +78,8 @@ class MonteCarloEstimator(TensorDictModuleBase):
         self.gamma = gamma
         self.baseline = baseline
         self.mask_key = mask_key
-        self.in_keys = [("next", "reward"), ("next", "done"), "observation"]
+        keys = [("next", "reward"), ("next", "done"), "observation"]
+        self.in_keys = keys  # type: ignore[assignment]  # tensordict 0.15: one-element tuples
         self.out_keys = ["value_target", "advantage"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -110,7 +111,8 @@ class NStepEstimator(TensorDictModuleBase):
         check_gamma(gamma)
         self.gamma = gamma
         self.critic = critic
-        self.in_keys = [("next", "reward"), ("next", "done"), ("next", "terminated")]
+        keys = [("next", "reward"), ("next", "done"), ("next", "terminated")]
+        self.in_keys = keys  # type: ignore[assignment]  # tensordict 0.15: one-element tuples
         self.out_keys = ["value_target", "advantage"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -188,7 +188,9 @@ def tensor_network(module: TensorDictModuleBase) -> tuple[Network, str] | None:
     if not isinstance(key, str):
         return None
     net = module.module
-    return (PlainMLP(net) if PlainMLP.applies(net) else net), key
+    if isinstance(net, nn.Sequential) and PlainMLP.applies(net):
+        return PlainMLP(net), key
+    return net, key
 
 
 def categorical_network(actor: TensorDictModuleBase) -> tuple[Network, str] | None:

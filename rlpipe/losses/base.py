@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 from collections.abc import Iterator
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -19,7 +20,7 @@ from rlpipe.models import categorical_network, tensor_network
 
 def total(out: TensorDictBase) -> torch.Tensor:
     """The sum of every ``loss_*`` entry of a loss output: what the optimizer minimises."""
-    losses = [value for key, value in out.items() if str(key).startswith("loss_")]
+    losses = [_tensor(key, value) for key, value in out.items() if str(key).startswith("loss_")]
     if not losses:
         raise ValueError(f"no loss_* entry in {list(out.keys())}")
     return torch.stack(losses).sum()
@@ -34,10 +35,17 @@ def metrics(out: TensorDictBase) -> dict[str, float]:
         if name.startswith("sample_"):
             continue
         if name.startswith("loss_"):
-            entries[f"loss/{name[5:]}"] = value.item()
+            entries[f"loss/{name[5:]}"] = _tensor(key, value).item()
         else:
-            entries[f"train/{name}"] = value.item()
+            entries[f"train/{name}"] = _tensor(key, value).item()
     return entries
+
+
+def _tensor(key: Any, value: Any) -> torch.Tensor:
+    """``value``, a loss output's entry ``key``, which must be a tensor (a term writes scalars)."""
+    if not isinstance(value, torch.Tensor):
+        raise TypeError(f"loss output entry {key!r} is a {type(value).__name__}, not a tensor")
+    return value
 
 
 def _regression(
