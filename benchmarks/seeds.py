@@ -20,6 +20,13 @@ exact solution rather than by a return (``CRITERIA``: Q-learning's max |Q - Q*| 
 optimality, SARSA's greedy optimality, TD evaluation's max |V - V^pi|), those errors, and the
 count of seeds that meet the criteria.
 
+What the user waits for is timed from the spawn of each run's process, the same way for any
+revision: start-up to the run's clock (its ``config.json`` is written as the clock starts),
+the first logged frame (the first ``metrics.csv`` row past frame 0), and the keypress to the
+first evaluation at the goal (start-up plus the run's time to the goal); beside them the run's
+own split (``summary.json``: imports, evaluations' share of the training wall time, a worker's
+seconds collecting and updating, where the recipe reports them).
+
 ``--load`` keeps one busy process spinning on one core for the whole benchmark: users' machines
 are not idle, and asynchronous runs change with the schedule.
 
@@ -94,10 +101,24 @@ REPORTED = {
 """Summary entries a seed's row shows where its recipe reports them, and their format."""
 
 
+WAITS = {
+    "startup_s": ("start-up s", ".1f"),
+    "first_frame_s": ("first logged frame s", ".1f"),
+    "keypress_to_goal_s": ("keypress to goal s", ".1f"),
+    "imports_s": ("imports s", ".1f"),
+    "eval_share": ("evaluations' share", ".0%"),
+    "collect_s": ("collect s", ".1f"),
+    "update_s": ("update s", ".1f"),
+}
+"""What the user waits for (``waits``), each seed's and its median over the seeds."""
+
+
 class Run(NamedTuple):
     returncode: int
     peak_rss_mb: float
     """The largest resident set of the run's process and the children it waited for."""
+    spawned: float
+    """When the run's process was spawned, in seconds since the epoch."""
 
 
 def seed_record(
@@ -108,13 +129,15 @@ def seed_record(
     *,
     recipe: str | None = None,
     peak_rss_mb: float | None = None,
+    spawned: float | None = None,
 ) -> dict[str, Any]:
     """What one seed's run directory says: time and frames to ``goal`` (None: no return goal),
     best and final eval, the summary's ``REPORTED`` entries and whether it meets the recipe's
-    ``CRITERIA``."""
+    ``CRITERIA``; with ``spawned`` (when its process started), the waits ``waits`` gives."""
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
-    evals = read_metrics(run_dir).get("eval/return_mean", []) if run_dir.is_dir() else []
+    metrics = read_metrics(run_dir) if run_dir.is_dir() else {}
+    evals = metrics.get("eval/return_mean", [])
     reached = None if goal is None else next(((f, w) for f, w, v in evals if v >= goal), None)
     criteria = CRITERIA.get(recipe or "")
     reported = {key: summary[key] for key in REPORTED if summary.get(key) is not None}
@@ -134,6 +157,43 @@ def seed_record(
         "peak_rss_mb": peak_rss_mb,
         "reported": reported,
         "meets_criteria": None if criteria is None or not summary else criteria[1](summary),
+        **waits(run_dir, summary, metrics, spawned, None if reached is None else reached[1]),
+    }
+
+
+def waits(
+    run_dir: Path,
+    summary: dict[str, Any],
+    metrics: dict[str, list[tuple[float, float, float]]],
+    spawned: float | None,
+    time_to_goal: float | None,
+) -> dict[str, float | None]:
+    """What the user waited for, from the spawn of the run's process: ``startup_s`` to the
+    run's clock (when its ``config.json`` was written), ``first_frame_s`` to the first logged
+    row past frame 0, ``keypress_to_goal_s`` to the first evaluation at the goal; and the run's
+    own split where its summary has it: ``imports_s`` (to the recipe's set-up), ``eval_share``
+    (evaluation seconds over the training wall time), ``collect_s`` and ``update_s``."""
+    config = run_dir / "config.json"
+    startup = None
+    if spawned is not None and config.is_file():
+        startup = config.stat().st_mtime - spawned
+    first = min(
+        (wall for rows in metrics.values() for frames, wall, _ in rows if frames > 0),
+        default=None,
+    )
+    wall, evaluating = summary.get("wall_time_s"), summary.get("time_eval_s")
+
+    def after_start(seconds: float | None) -> float | None:
+        return None if startup is None or seconds is None else startup + seconds
+
+    return {
+        "startup_s": startup,
+        "first_frame_s": after_start(first),
+        "keypress_to_goal_s": after_start(time_to_goal),
+        "imports_s": summary.get("startup_imports_s"),
+        "eval_share": evaluating / wall if wall and evaluating is not None else None,
+        "collect_s": summary.get("time_collect_s"),
+        "update_s": summary.get("time_update_s"),
     }
 
 
@@ -178,6 +238,7 @@ def summarize(
         "time_to_goal_q25_s": float(np.percentile(times, 25)) if times else None,
         "time_to_goal_q75_s": float(np.percentile(times, 75)) if times else None,
         "failed_runs": sum(1 for r in records if r["returncode"] != 0),
+        **{f"{key}_median": _median([r.get(key) for r in records]) for key in WAITS},
     }
     judged = [r["meets_criteria"] for r in records if "meets_criteria" in r]
     if any(value is not None for value in judged):
@@ -220,6 +281,7 @@ def run_seed(
         *extra,
     ]
     log = (run_dir.parent / f"{run_dir.name}.log").open("w")
+    spawned = time.time()
     process = subprocess.Popen(
         command,
         cwd=tree,
@@ -231,7 +293,7 @@ def run_seed(
     try:
         _, status, usage = os.wait4(process.pid, 0)
         process.returncode = os.waitstatus_to_exitcode(status)
-        return Run(process.returncode, usage.ru_maxrss / 1024)
+        return Run(process.returncode, usage.ru_maxrss / 1024, spawned)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
@@ -280,6 +342,7 @@ def markdown(result: dict[str, Any]) -> str:
     else:
         lines.append(_summary_row(s))
     lines.append("")
+    lines += _waits_table(result)
     if baseline is not None:
         lines += [_ratios(records, result["baseline_records"], baseline), ""]
     lines += _seed_table(records)
@@ -308,6 +371,31 @@ def _summary_row(s: dict[str, Any]) -> str:
     return row
 
 
+def _waits_table(result: dict[str, Any]) -> list[str]:
+    """The medians over the seeds of what the user waited for (``WAITS``) and of frames/s, a
+    row per code version; nothing where no run reported them."""
+    versions = [("this checkout", result["summary"], result["records"])]
+    if result.get("baseline") is not None:
+        versions.append(
+            (result["baseline"], result["baseline_summary"], result["baseline_records"])
+        )
+    if all(s.get("startup_s_median") is None for _, s, _ in versions):
+        return []
+    header = ["code", *(label for label, _ in WAITS.values()), "frames/s"]
+    lines = [
+        "What the user waits for, from the spawn of the run's process (medians over the seeds; "
+        "collect and update: one worker's seconds):",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + " --- |" * len(header),
+    ]
+    for name, summary, records in versions:
+        cells = [name, *(_fmt(summary.get(f"{k}_median"), spec) for k, (_, spec) in WAITS.items())]
+        cells.append(_fmt(_median([r["fps"] for r in records]), ",.0f"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def _median(values: list[float | None]) -> float | None:
     known = [v for v in values if v is not None]
     return float(np.median(known)) if known else None
@@ -330,7 +418,9 @@ def _ratios(records: list[dict[str, Any]], old: list[dict[str, Any]], baseline: 
         f"Per seed, {baseline}'s figure over this checkout's, medians over {len(pairs)} seeds "
         f"(above 1: this checkout is faster): frames/s (this checkout's over {baseline}'s) "
         f"{_fmt(ratio('fps', True), '.2f')}, wall time {_fmt(ratio('wall_time_s', False), '.2f')}, "
-        f"time to goal {_fmt(ratio('time_to_goal_s', False), '.2f')}; the same frames to the goal "
+        f"time to goal {_fmt(ratio('time_to_goal_s', False), '.2f')}, keypress to goal "
+        f"{_fmt(ratio('keypress_to_goal_s', False), '.2f')}, keypress to the first logged frame "
+        f"{_fmt(ratio('first_frame_s', False), '.2f')}; the same frames to the goal "
         f"on {same} / {len(pairs)} seeds."
     )
 
@@ -339,6 +429,7 @@ def _seed_table(records: list[dict[str, Any]]) -> list[str]:
     reported = [key for key in REPORTED if any(key in r.get("reported", {}) for r in records)]
     columns = ["seed", "exit", "frames", "wall s", "frames/s", "time to goal s", "frames to goal"]
     columns += ["best eval", "at frames", "final eval", "peak RSS MB"]
+    columns += ["start-up s", "keypress to goal s"]
     columns += [REPORTED[key][0] for key in reported]
     lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     for r in records:
@@ -354,6 +445,8 @@ def _seed_table(records: list[dict[str, Any]]) -> list[str]:
             _fmt(r["best_eval_frames"], ","),
             _fmt(r["final_eval_return"]),
             _fmt(r.get("peak_rss_mb"), ".0f"),
+            _fmt(r.get("startup_s")),
+            _fmt(r.get("keypress_to_goal_s")),
         ]
         cells += [_fmt(r.get("reported", {}).get(key), REPORTED[key][1]) for key in reported]
         lines.append("| " + " | ".join(cells) + " |")
@@ -466,6 +559,7 @@ def main(argv: list[str] | None = None) -> int:
                             run.returncode,
                             recipe=args.recipe,
                             peak_rss_mb=run.peak_rss_mb,
+                            spawned=run.spawned,
                         )
                     )
                 record = records[-1]

@@ -1,140 +1,89 @@
-"""rlpipe's environments, each chosen by an id string through one factory, ``make_env``."""
+"""rlpipe's environments, each chosen by an id string through one factory, ``make_env``.
+
+What is known of an env id before it is built (``ENV_IDS``, ``GOALS``, ``env_record``) comes
+from ``envs.registry`` and costs no import of torch; the env classes and ``make_env`` are
+imported on first use, so a recipe checks its options against the records first. Importing
+``envs`` registers the gymnasium ids (``gymnasium.make("rlpipe/cartpole-swingup-v0")``).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
+import importlib
+from typing import TYPE_CHECKING, Any
 
 from envs.gl import choose_backend
 
 choose_backend()  # before anything imports dm-control, which reads MUJOCO_GL once
 
-import torch
-from torchrl.envs import TransformedEnv
-
-from envs._batched import TensorStepTransformedEnv, check_max_steps
-from envs.cartpole import (
+from envs.registry import (
+    CONTROL_STEPS,
     DMC_TASKS,
-    DiscreteActions,
-    cartpole_observations,
-    make_dmc_cartpole,
-    make_gym_cartpole,
+    ENV_IDS,
+    ENVS,
+    GOALS,
+    GYM_ID,
+    GYM_IDS,
+    MAZE_MAX_STEPS,
+    EnvRecord,
+    env_record,
+    register_gymnasium,
 )
-from envs.cartpole_gym import GYM_IDS, CartpoleGymEnv, CartpoleVectorEnv
-from envs.cartpole_gym import register as register_cartpoles
-from envs.cartpole_v1 import BatchedCartPoleEnv
-from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
-from envs.maze_gym import GYM_ID, MazeGymEnv, register
-from envs.mujoco_cartpole import CONTROL_STEPS, MujocoCartpoleEnv
 
-_MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "start")
-_DMC_OPTIONS = ("backend", "threads", "discrete_actions", "action_repeat")
+if TYPE_CHECKING:
+    from envs._make import make_env
+    from envs.cartpole import DiscreteActions, cartpole_observations
+    from envs.cartpole_gym import CartpoleGymEnv, CartpoleVectorEnv
+    from envs.cartpole_v1 import BatchedCartPoleEnv
+    from envs.maze import DEFAULT_LAYOUT, MazeEnv, MazeModel
+    from envs.maze_gym import MazeGymEnv
+    from envs.mujoco_cartpole import MujocoCartpoleEnv
 
-
-Builder = Callable[..., TransformedEnv]
-
-
-def _maze(
-    num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
-) -> TransformedEnv:
-    maze = MazeEnv(num_envs=num_envs, device=device, max_steps=max_steps, **options)
-    return TensorStepTransformedEnv(maze)
-
-
-def _dmc(task: str) -> Builder:
-    def build(
-        num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
-    ) -> TransformedEnv:
-        return make_dmc_cartpole(
-            task, num_envs=num_envs, device=device, max_steps=max_steps, **options
-        )
-
-    return build
-
-
-def _gym(
-    num_envs: int, device: torch.device | str, max_steps: int | None, **options: Any
-) -> TransformedEnv:
-    return make_gym_cartpole(num_envs=num_envs, device=device, max_steps=max_steps, **options)
-
-
-_REGISTRY: dict[str, tuple[Builder, tuple[str, ...]]] = {
-    "maze": (_maze, _MAZE_OPTIONS),
-    **{f"cartpole-{task}": (_dmc(task), _DMC_OPTIONS) for task in DMC_TASKS},
-    "CartPole-v1": (_gym, ("backend",)),
+_LAZY = {
+    "make_env": "envs._make",
+    "DiscreteActions": "envs.cartpole",
+    "cartpole_observations": "envs.cartpole",
+    "CartpoleGymEnv": "envs.cartpole_gym",
+    "CartpoleVectorEnv": "envs.cartpole_gym",
+    "BatchedCartPoleEnv": "envs.cartpole_v1",
+    "DEFAULT_LAYOUT": "envs.maze",
+    "MazeEnv": "envs.maze",
+    "MazeModel": "envs.maze",
+    "MazeGymEnv": "envs.maze_gym",
+    "MujocoCartpoleEnv": "envs.mujoco_cartpole",
 }
-ENV_IDS: tuple[str, ...] = tuple(_REGISTRY)
+"""The names that need torch, TorchRL or MuJoCo, and the module each comes from."""
 
 
-def _check_id(env_id: str) -> None:
-    if env_id not in _REGISTRY:
-        raise ValueError(f"unknown env id {env_id!r}; known ids: {', '.join(ENV_IDS)}")
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'envs' has no attribute {name!r}")
 
 
-def make_env(
-    env_id: str,
-    *,
-    num_envs: int = 1,
-    seed: int | None = None,
-    device: torch.device | str = "cpu",
-    max_steps: int | None = None,
-    **options: Any,
-) -> TransformedEnv:
-    """Build environment ``env_id`` as a TorchRL env with batch size ``[num_envs]``.
-
-    The batch dimension is always there, ``[1]`` for one env, so code never branches on it.
-    Every env carries ``observation`` (float32), ``action``, ``("next", "reward")`` (float32,
-    ``[1]``), ``done``/``terminated``/``truncated``, ``step_count`` and ``episode_reward``.
-
-    Args:
-        env_id: one of ``ENV_IDS``: ``"maze"``, ``"cartpole-<task>"`` for the dm-control tasks
-            balance, balance_sparse, swingup, swingup_sparse, and ``"CartPole-v1"``.
-        num_envs: how many independent copies are stepped together.
-        seed: seeds the env (copy ``i`` of a batched dm-control or gym env gets ``seed + i``).
-        device: where the env's tensors live.
-        max_steps: truncate episodes after this many steps (None: the env's own limit, if any).
-        **options: per-env options. maze: layout, slip, step_reward, goal_reward, pit_reward,
-            start (see ``envs.maze.MazeEnv``); cart-pole tasks: backend ("mujoco", the default,
-            or "dm_control"), threads (mujoco backend), discrete_actions (K force levels evenly
-            spaced in [-1, 1]), action_repeat (K control steps per step, rewards summed);
-            CartPole-v1: backend ("numpy", the default: gymnasium's equations batched, or
-            "gymnasium": TorchRL's GymEnv, one gymnasium env per copy).
-    """
-    _check_id(env_id)
-    builder, accepted = _REGISTRY[env_id]
-    unknown = sorted(set(options) - set(accepted))
-    if unknown:
-        raise ValueError(
-            f"unknown option(s) {', '.join(map(repr, unknown))} for env {env_id!r}; "
-            f"accepted: {', '.join(accepted) or 'none besides num_envs, seed, device, max_steps'}"
-        )
-    if not isinstance(num_envs, int) or num_envs < 1:
-        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-    check_max_steps(max_steps)
-    env = builder(num_envs, device, max_steps, **options)
-    if seed is not None:
-        env.set_seed(seed)
-    return env
-
-
-register()
-register_cartpoles()
+register_gymnasium()
 
 __all__ = [
     "CONTROL_STEPS",
     "DEFAULT_LAYOUT",
     "DMC_TASKS",
+    "ENVS",
     "ENV_IDS",
+    "GOALS",
     "GYM_ID",
     "GYM_IDS",
+    "MAZE_MAX_STEPS",
     "BatchedCartPoleEnv",
     "CartpoleGymEnv",
     "CartpoleVectorEnv",
     "DiscreteActions",
+    "EnvRecord",
     "MazeEnv",
     "MazeGymEnv",
     "MazeModel",
     "MujocoCartpoleEnv",
     "cartpole_observations",
+    "env_record",
     "make_env",
 ]

@@ -28,8 +28,7 @@ from torchrl.envs import (
 from envs._batched import TensorStepTransformedEnv
 from envs.cartpole_v1 import BatchedCartPoleEnv
 from envs.mujoco_cartpole import MujocoCartpoleEnv, check_action_repeat
-
-DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
+from envs.registry import DMC_TASKS
 
 
 class DiscreteActions(Transform):

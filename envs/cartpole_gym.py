@@ -20,10 +20,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector.utils import batch_space
 
-from envs.cartpole import DMC_TASKS
 from envs.mujoco_cartpole import MujocoCartpoleEnv
 
-GYM_IDS: dict[str, str] = {task: f"rlpipe/cartpole-{task}-v0" for task in DMC_TASKS}
 """The gymnasium id of each cart-pole task."""
 
 _CONTROL_HZ = 100
@@ -174,15 +172,3 @@ class CartpoleVectorEnv(gym.vector.VectorEnv[np.ndarray, Any, Any]):
 
         return tuple(frame(self._env, i) for i in range(self.num_envs))
 
-
-def register() -> None:
-    """Register the four cart-pole ids with gymnasium (idempotent)."""
-    for task, env_id in GYM_IDS.items():
-        if env_id not in gym.registry:
-            gym.register(
-                id=env_id,
-                entry_point="envs.cartpole_gym:CartpoleGymEnv",
-                vector_entry_point="envs.cartpole_gym:CartpoleVectorEnv",
-                kwargs={"task": task},
-                disable_env_checker=False,
-            )

@@ -14,8 +14,6 @@ import torch
 
 from envs.maze import MazeDynamics, MazeModel
 
-GYM_ID = "rlpipe/Maze-v0"
-
 
 class MazeGymEnv(gym.Env[Any, Any]):
     """Observation: the cell index, ``Discrete(S)``; action: ``Discrete(4)``, up/down/left/right.
@@ -67,8 +65,3 @@ class MazeGymEnv(gym.Env[Any, Any]):
             return self.model.render_text(agent=self._cell)
         return None
 
-
-def register() -> None:
-    """Register ``rlpipe/Maze-v0`` with Gymnasium (idempotent)."""
-    if GYM_ID not in gym.registry:
-        gym.register(id=GYM_ID, entry_point="envs.maze_gym:MazeGymEnv")

@@ -49,6 +49,7 @@ from envs._batched import (
     reward_spec,
     step_flags,
 )
+from envs.registry import CONTROL_STEPS
 
 _TASKS: dict[str, tuple[bool, bool]] = {
     "balance": (False, False),
@@ -56,8 +57,6 @@ _TASKS: dict[str, tuple[bool, bool]] = {
     "swingup": (True, False),
     "swingup_sparse": (True, True),
 }
-CONTROL_STEPS = 1000
-"""Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
 
 
 def _suite_dir() -> Path:

@@ -18,39 +18,19 @@ update on one learner, fed by workers that only collect.
 
 from __future__ import annotations
 
-import sys
-
-from rlpipe.forkserver import start_worker_server
-
-if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
-    start_worker_server()
-
-import functools
-import time
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import torch
-
-from rlpipe import losses
-from rlpipe.collectors import local_collector
 from rlpipe.config import (
     ActorCriticOptions,
     EnvDefaults,
     EnvOptions,
     ScheduleOptions,
+    WorkerOptions,
     action_repeat,
 )
-from rlpipe.estimators import NStepEstimator, scale_rewards
-from rlpipe.harness import cli, setup
-from rlpipe.hogwild import WorkerCounts, train_hogwild
-from rlpipe.models import ActorCritic, fast_policy
-from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
+from rlpipe.harness import parse, run, setup
 from rlpipe.options import OptionError, check_positive
-from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
-from rlpipe.schedules import LearningRate
-from rlpipe.trainer import Trainer
-from rlpipe.workers import WorkerOptions
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 400_000, "lr_schedule": "cooldown", "lr_at_goal": 0.3},
@@ -92,6 +72,28 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
             )
         super().check()
         check_positive(self, "envs_per_worker", "t_max")
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
+    from rlpipe.forkserver import start_worker_server
+
+    start_worker_server()  # the workers' imports run on another core while the learner's do
+
+import functools
+import time
+
+import torch
+
+from rlpipe import losses
+from rlpipe.collectors import local_collector
+from rlpipe.estimators import NStepEstimator, scale_rewards
+from rlpipe.hogwild import WorkerCounts, train_hogwild
+from rlpipe.models import ActorCritic, fast_policy
+from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
+from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
+from rlpipe.schedules import LearningRate
+from rlpipe.trainer import Trainer
 
 
 def make_worker_env(cfg: Options, rank: int, generation: int = 0) -> Any:
@@ -196,4 +198,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, ENV_DEFAULTS, __doc__)
+    run(main, cfg)

@@ -12,14 +12,15 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
-from dataclasses import dataclass
+import os
+import re
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
-import torch
-
-import envs
 from envs.gl import RenderingUnavailable, require_backend
+from envs.registry import CONTROL_STEPS, ENV_IDS, GOALS, MAZE_MAX_STEPS, env_record
 from rlpipe.options import (
     FRACTION,
     NON_NEGATIVE,
@@ -28,21 +29,13 @@ from rlpipe.options import (
     Checked,
     OptionError,
     check_positive,
+    flag,
+    literal_values,
 )
 
 C = TypeVar("C", bound="CommonOptions")
 
-MAZE_MAX_STEPS = 100
-"""Recipes truncate maze episodes here: a poor policy could otherwise wander for ever."""
-
-GOALS: dict[str, float] = {
-    "cartpole-balance": 950.0,
-    "cartpole-balance_sparse": 950.0,
-    "cartpole-swingup": 850.0,
-    "cartpole-swingup_sparse": 850.0,
-    "CartPole-v1": 475.0,
-}
-"""Evaluation return a run counts as having reached its goal at (``time_to_goal_s``)."""
+__all__ = ["GOALS", "MAZE_MAX_STEPS"]
 
 
 @dataclass
@@ -89,8 +82,8 @@ class CommonOptions(Checked):
 
     def check(self) -> None:
         super().check()
-        if self.env not in envs.ENV_IDS:
-            raise OptionError(f"--env must be one of {', '.join(envs.ENV_IDS)}, got {self.env!r}")
+        if self.env not in ENV_IDS:
+            raise OptionError(f"--env must be one of {', '.join(ENV_IDS)}, got {self.env!r}")
         check_positive(
             self,
             "total_frames",
@@ -108,14 +101,8 @@ class CommonOptions(Checked):
                     require_backend()
             except RenderingUnavailable as error:
                 raise OptionError(f"--video-every: {error}") from None
-        try:
-            device = torch.device(self.device)
-        except RuntimeError:
-            raise OptionError(
-                f"--device must be cpu, cuda or cuda:N, got {self.device!r}"
-            ) from None
-        if device.type == "cuda" and not torch.cuda.is_available():
-            raise OptionError(f"--device {self.device}: CUDA is not available on this machine")
+        if not DEVICE.fullmatch(self.device):
+            raise OptionError(f"--device must be cpu, cuda or cuda:N, got {self.device!r}")
         if self.resume is not None and self.resume.is_dir():
             self.resume = self.resume / "checkpoint.pt"
             if not self.resume.is_file():
@@ -135,6 +122,10 @@ class CommonOptions(Checked):
                 f"--logger {self.logger} needs the {self.logger} package: pip install {self.logger}"
             )
 
+
+DEVICE = re.compile(r"cpu|cuda(:[0-9]+)?")
+"""The ``--device`` values a recipe accepts (whether CUDA is there is checked once torch is
+imported, ``rlpipe.harness.prepare``)."""
 
 EnvDefaults = dict[str, dict[str, Any]]
 """A recipe's per-env defaults: option values keyed by env id, by ``"cartpole"`` for every
@@ -207,8 +198,8 @@ class EnvOptions(CommonOptions):
         super().check()
         family = env_family(self.env)
         if self.backend is not None:
-            accepted = _BACKENDS.get(family)
-            if accepted is None:
+            accepted = env_record(self.env).backends
+            if not accepted:
                 raise OptionError(
                     f"--backend applies to the cartpole-* envs and CartPole-v1, not {self.env!r}"
                 )
@@ -231,18 +222,16 @@ class EnvOptions(CommonOptions):
                 raise OptionError(
                     f"--action-repeat applies to the cartpole-* envs only, not {self.env!r}"
                 )
-            if self.action_repeat < 1 or envs.CONTROL_STEPS % self.action_repeat:
+            if self.action_repeat < 1 or CONTROL_STEPS % self.action_repeat:
                 raise OptionError(
-                    f"--action-repeat must divide the cart-pole's {envs.CONTROL_STEPS}-step "
+                    f"--action-repeat must divide the cart-pole's {CONTROL_STEPS}-step "
                     f"episode (1, 2, 4, 5, 8, 10...), got {self.action_repeat}"
                 )
 
 
-_BACKENDS = {"cartpole": ("mujoco", "dm_control"), "CartPole-v1": ("numpy", "gymnasium")}
-
-
 def env_family(env_id: str) -> str:
-    return "cartpole" if env_id.startswith("cartpole-") else env_id
+    """``cartpole`` for the four dm-control tasks, else the id itself (``envs.registry``)."""
+    return env_record(env_id).family if env_id in ENV_IDS else env_id
 
 
 def action_repeat(cfg: EnvOptions) -> int:
@@ -381,3 +370,110 @@ class TabularControlOptions(MazeOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "eps_frames")
+
+
+@dataclass
+class WorkerOptions(Checked):
+    """A run whose workers are processes the learner starts, watches and replaces."""
+
+    workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
+    """Worker processes (default: one per CPU core, at least 2)."""
+    max_restarts: int = 3
+    """How many times dead workers are replaced (from the current weights) before the run
+    stops with an error; logged as train/worker_restarts."""
+
+    def check(self) -> None:
+        check_positive(self, "workers")
+        if self.max_restarts < 0:
+            raise OptionError(f"--max-restarts must be >= 0, got {self.max_restarts}")
+        super().check()
+
+
+RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
+
+
+def have_ray() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+@dataclass
+class CollectorBackendOptions(Checked):
+    collector_backend: Literal["process", "ray"] = "process"
+    """process: collect on this machine; ray: collector workers are Ray actors (TorchRL's Ray
+    backend), on a local Ray instance or the cluster at --ray-address."""
+    ray_address: str | None = None
+    """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
+    ray_cpus_per_worker: Annotated[float, POSITIVE] = 1.0
+    """CPUs Ray reserves for each collector actor."""
+
+    def check(self) -> None:
+        check_backend(self)
+        super().check()
+
+
+@dataclass
+class RayWorkersOption:
+    ray_workers: int = 2
+    """Ray collector actors with --collector-backend ray; --num-envs is split among them."""
+
+
+@dataclass
+class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
+    """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
+    dqn); ga3c's workers have batches of their own."""
+
+
+_RAY_DEFAULTS = {
+    field.name: field.default
+    for options in (CollectorBackendOptions, RayWorkersOption)
+    for field in dataclasses.fields(options)
+    if field.name.startswith("ray_")
+}
+"""The ``--ray-*`` options' defaults: any other value is refused with the process backend."""
+
+
+def check_backend(cfg: CollectorBackendOptions) -> None:
+    """Fail on a bad backend option, or on ``ray`` without Ray installed. The backends a recipe
+    accepts are its ``--collector-backend``'s ``Literal``; its Ray actors are ``--ray-workers``,
+    or ``--workers`` where it has no such option (ga3c.py)."""
+    backends = literal_values(typing.get_type_hints(type(cfg))["collector_backend"]) or ()
+    actors = getattr(cfg, "ray_workers", None) or getattr(cfg, "workers", 1)
+    if cfg.collector_backend not in backends:
+        raise OptionError(
+            f"--collector-backend must be {', '.join(backends[:-1])} or {backends[-1]}, "
+            f"got {cfg.collector_backend!r}"
+        )
+    workers = getattr(cfg, "ray_workers", 1)
+    if workers < 1:
+        raise OptionError(f"--ray-workers must be >= 1, got {workers}")
+    if cfg.collector_backend != "ray":
+        for name, default in _RAY_DEFAULTS.items():
+            value = getattr(cfg, name, default)
+            if value != default:
+                raise OptionError(f"{flag(name)} {value} applies to --collector-backend ray only")
+        return
+    device = getattr(cfg, "device", "cpu")
+    if device != "cpu":
+        raise OptionError(
+            f"--device {device} with --collector-backend ray: the Ray workers and "
+            "the weights they receive are on the CPU; run the learner with --device cpu"
+        )
+    num_envs = getattr(cfg, "num_envs", None)
+    if num_envs is not None and num_envs % workers:
+        raise OptionError(
+            f"--num-envs {num_envs} must be a multiple of --ray-workers {workers}: each Ray "
+            "worker steps the same number of envs"
+        )
+    cpus = os.cpu_count() or 1
+    if cfg.ray_address is None and actors * cfg.ray_cpus_per_worker > cpus:
+        raise OptionError(
+            f"{actors} Ray workers x --ray-cpus-per-worker {cfg.ray_cpus_per_worker:g} need more "
+            f"than the local instance's {cpus} CPUs, and would wait for them for ever; lower "
+            "--ray-cpus-per-worker or the number of workers"
+        )
+    if not have_ray():
+        raise OptionError(RAY_MISSING)

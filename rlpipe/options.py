@@ -138,14 +138,19 @@ def literal_values(hint: Any) -> tuple[Any, ...] | None:
     return None
 
 
-def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:
-    """Parse the command line into ``options``, run ``main`` and exit 2 on a bad option.
+def parse(options: type[T], description: str | None = None, args: list[str] | None = None) -> T:
+    """The ``options`` dataclass from the command line (``args``, default ``sys.argv``): tyro's
+    ``--help`` and its errors for an unknown flag or a value of the wrong type exit here.
 
     A process started in the background by a non-interactive shell inherits SIGINT ignored;
     Ctrl-C's KeyboardInterrupt (a clean stop with a checkpoint) is restored for it."""
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
-    cfg = tyro.cli(options, description=description)
+    return tyro.cli(options, description=description, args=args)
+
+
+def run(main: Callable[[T], Any], cfg: T) -> None:
+    """Run ``main(cfg)``; exit 2 on a bad option (one line naming it), 1 on a failed run."""
     status = 0
     try:
         main(cfg)
@@ -165,6 +170,11 @@ def cli(main: Callable[[T], Any], options: type[T], description: str | None = No
         # and at interpreter exit that waits for ever.
         gc.collect()
         sys.exit(status)
+
+
+def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:
+    """Parse the command line into ``options`` and run ``main`` on them (``parse``, ``run``)."""
+    run(main, parse(options, description))
 
 
 def check_positive(cfg: Any, *names: str) -> None:

@@ -30,7 +30,8 @@ from rlpipe.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from rlpipe.collectors import env_batches, finished_returns
+from rlpipe.clock import marks, since_start
+from rlpipe.collectors.rollout import finished_returns
 from rlpipe.config import GOALS, CommonOptions, whole_batches
 from rlpipe.evaluation import EvalWorker, evaluate
 from rlpipe.logs import Run, Timers, finite_or_none, format_summary
@@ -91,6 +92,12 @@ class Trainer:
         self.goal_frames: int | None = None
         """Frames at the first evaluation that reached the env's goal (None until one has)."""
         self.time_to_goal: float | None = None
+        self.startup_s = since_start()
+        """Seconds from the process's start to the run's clock (imports, envs, model)."""
+        self.first_frame_s: float | None = None
+        self.keypress_to_goal_s: float | None = None
+        """Seconds from the process's start to the first frames counted, and to the first
+        evaluation that reached the goal (None until then, or where a resumed run had)."""
         wall = 0.0
         if cfg.resume is not None:
             payload = load_checkpoint(
@@ -206,6 +213,8 @@ class Trainer:
         the budget is spent), their collection timed as ``time/collect_s``. The collector is
         ``self.collector`` meanwhile (for ``update_policy_weights_``), and is shut down however
         the loop ends (inside ``with trainer:``)."""
+        from rlpipe.collectors.factory import env_batches  # the multiprocess and Ray backends
+
         if not self.remaining:
             return
         self.collector = make_collector(
@@ -237,6 +246,8 @@ class Trainer:
             if batch is None:
                 raise ValueError("step() needs a batch or frames=")
             frames = batch.numel()
+        if self.first_frame_s is None and frames:
+            self.first_frame_s = since_start()
         self.frames += frames
         self.updates += updates
         if batch is not None and ("next", "episode_reward") in batch.keys(True):
@@ -303,6 +314,7 @@ class Trainer:
         goal_met = self.goal is not None and self.eval[0] >= self.goal
         if self.goal_frames is None and goal_met:
             self.goal_frames, self.time_to_goal = frames, wall
+            self.keypress_to_goal_s = since_start()
         self.run.log(frames, {**logged, "time/wall_s": wall})
         if self.eval[0] > self.best_return:
             self.best_return, self.best_frames = self.eval[0], frames
@@ -426,6 +438,10 @@ class Trainer:
             "time_to_goal_s": self.time_to_goal,
             "frames_to_goal": self.goal_frames,
             "interrupted": self.interrupted,
+            "startup_imports_s": marks().get("imports"),
+            "startup_s": self.startup_s,
+            "first_frame_s": self.first_frame_s,
+            "keypress_to_goal_s": self.keypress_to_goal_s,
             **{f"time_{k}_s": v for k, v in self.timers.items()},
             **extra,
         }

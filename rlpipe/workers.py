@@ -15,7 +15,6 @@ import signal
 import threading
 import traceback
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import torch
@@ -23,24 +22,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from rlpipe.checkpoint import seed_everything
 from rlpipe.forkserver import exit_with, worker_context
-from rlpipe.options import Checked, OptionError, RunError, check_positive
-
-
-@dataclass
-class WorkerOptions(Checked):
-    """A run whose workers are processes the learner starts, watches and replaces."""
-
-    workers: int = field(default_factory=lambda: max(2, os.cpu_count() or 2))
-    """Worker processes (default: one per CPU core, at least 2)."""
-    max_restarts: int = 3
-    """How many times dead workers are replaced (from the current weights) before the run
-    stops with an error; logged as train/worker_restarts."""
-
-    def check(self) -> None:
-        check_positive(self, "workers")
-        if self.max_restarts < 0:
-            raise OptionError(f"--max-restarts must be >= 0, got {self.max_restarts}")
-        super().check()
+from rlpipe.options import RunError
 
 
 class WorkerDied(RunError):

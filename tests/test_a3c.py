@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from rlpipe import collectors, config, losses, run_envs, workers
+from rlpipe.collectors import factory as _factory  # noqa: F401  (collectors.factory below)
 from rlpipe.models import VersionedPolicy
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
@@ -440,7 +441,7 @@ def test_nothing_outlives_a_learner_killed_with_sigkill(name, tmp_path):
 def _failing_start(cause):
     """A MultiAsyncCollector that fails to start once, as TorchRL does when a worker dies
     before it reports ready (RuntimeError from the pipe's EOFError), or with another cause."""
-    real, calls = collectors.MultiAsyncCollector, []
+    real, calls = collectors.factory.MultiAsyncCollector, []
 
     def start(*args, **kwargs):
         calls.append(1)
@@ -452,11 +453,12 @@ def _failing_start(cause):
 
 
 def test_a_worker_that_dies_while_starting_is_replaced(tmp_path, monkeypatch):
-    monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(EOFError()))
+    monkeypatch.setattr(collectors.factory, "MultiAsyncCollector", _failing_start(EOFError()))
     cfg = ga3c.Options(**{**TINY, "max_restarts": 1, "log_dir": tmp_path})
     summary = ga3c.main(cfg)
     assert summary["worker_restarts"] == 1 and summary["frames"] >= TINY["total_frames"]
-    monkeypatch.setattr(collectors, "MultiAsyncCollector", _failing_start(ValueError("bad env")))
+    failing = _failing_start(ValueError("bad env"))
+    monkeypatch.setattr(collectors.factory, "MultiAsyncCollector", failing)
     with pytest.raises(RuntimeError, match="failed to initialize"):
         ga3c.main(dataclasses.replace(cfg, log_dir=tmp_path / "other"))
 

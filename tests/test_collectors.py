@@ -21,6 +21,7 @@ from rlpipe.collectors import (
     make_collector,
     tensor_env,
 )
+from rlpipe.collectors import factory as _factory  # noqa: F401  (collectors.factory below)
 from rlpipe.evaluation import evaluate
 from rlpipe.hogwild import WorkerCounts
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy, make_policy, make_q_table
@@ -251,7 +252,7 @@ def test_a_failed_torchrl_start_gives_the_policy_back_the_tensors_its_optimizer_
         _make_meta_policy(policy).__enter__()
         raise RuntimeError("worker 0 failed to initialize") from EOFError("unexpected EOF")
 
-    monkeypatch.setattr(collectors, "MultiAsyncCollector", failing_start)
+    monkeypatch.setattr(collectors.factory, "MultiAsyncCollector", failing_start)
     with pytest.raises(WorkerDied):
         collectors.async_collector([], policy, frames_per_batch=8, total_frames=8)
     held = optimizer.param_groups[0]["params"]

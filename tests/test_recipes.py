@@ -45,6 +45,10 @@ SUMMARY_KEYS = {
     "goal",
     "time_to_goal_s",
     "frames_to_goal",
+    "startup_imports_s",
+    "startup_s",
+    "first_frame_s",
+    "keypress_to_goal_s",
     "interrupted",
 }
 """What every learning recipe's summary holds, A3C's included (tests/test_a3c.py)."""
@@ -61,6 +65,8 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
     assert json.loads((cfg.log_dir / "summary.json").read_text()) == summary
     assert json.loads((cfg.log_dir / "config.json").read_text())["recipe"] == name
     assert (cfg.log_dir / "checkpoint.pt").is_file()
+    # Seconds from this (pytest's) process's start: each step of the start-up after the last.
+    assert 0 < summary["startup_imports_s"] <= summary["startup_s"] <= summary["first_frame_s"]
     keys = logged(cfg.log_dir)
     assert any(key.startswith("loss/") for key in keys)
     assert any(key.startswith("time/") for key in keys)

@@ -8,13 +8,9 @@ first-served (``async_workers``: TorchRL's ``MultiAsyncCollector``), or in Ray a
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import functools
-import os
-import typing
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -22,118 +18,12 @@ from torch import nn
 from torchrl.collectors import BaseCollector, MultiAsyncCollector
 
 from rlpipe.collectors.pipelined import PipelinedCollector
-from rlpipe.collectors.ray import (
-    RAY_MISSING,
-    have_ray,
-    ray_collector,
-    ray_worker_death,
-    ray_worker_envs,
-)
-from rlpipe.collectors.rollout import (
-    RolloutCollector,
-    finished_returns,
-    local_collector,
-    tensor_env,
-)
+from rlpipe.collectors.ray import ray_collector, ray_worker_death, ray_worker_envs
+from rlpipe.collectors.rollout import RolloutCollector, local_collector
+from rlpipe.config import CollectorBackendOptions
 from rlpipe.forkserver import worker_context
-from rlpipe.options import POSITIVE, Checked, OptionError, flag, literal_values
 from rlpipe.run_envs import make_run_env
 from rlpipe.workers import Watchdog, WorkerDied
-
-__all__ = [
-    "CollectorBackendOptions",
-    "CollectorOptions",
-    "PipelinedCollector",
-    "RayWorkersOption",
-    "RolloutCollector",
-    "async_workers",
-    "check_backend",
-    "env_batches",
-    "finished_returns",
-    "local_collector",
-    "make_collector",
-    "tensor_env",
-]
-
-
-@dataclass
-class CollectorBackendOptions(Checked):
-    collector_backend: Literal["process", "ray"] = "process"
-    """process: collect on this machine; ray: collector workers are Ray actors (TorchRL's Ray
-    backend), on a local Ray instance or the cluster at --ray-address."""
-    ray_address: str | None = None
-    """Ray cluster to join: auto, or the head's host:port (default: start a local instance)."""
-    ray_cpus_per_worker: Annotated[float, POSITIVE] = 1.0
-    """CPUs Ray reserves for each collector actor."""
-
-    def check(self) -> None:
-        check_backend(self)
-        super().check()
-
-
-@dataclass
-class RayWorkersOption:
-    ray_workers: int = 2
-    """Ray collector actors with --collector-backend ray; --num-envs is split among them."""
-
-
-@dataclass
-class CollectorOptions(CollectorBackendOptions, RayWorkersOption):
-    """The backend options of a recipe whose one batch of envs the Ray actors split (a2c, ppo,
-    dqn); ga3c's workers have batches of their own."""
-
-
-_RAY_DEFAULTS = {
-    field.name: field.default
-    for options in (CollectorBackendOptions, RayWorkersOption)
-    for field in dataclasses.fields(options)
-    if field.name.startswith("ray_")
-}
-"""The ``--ray-*`` options' defaults: any other value is refused with the process backend."""
-
-
-def check_backend(cfg: CollectorBackendOptions) -> None:
-    """Fail on a bad backend option, or on ``ray`` without Ray installed. The backends a recipe
-    accepts are its ``--collector-backend``'s ``Literal``; its Ray actors are ``--ray-workers``,
-    or ``--workers`` where it has no such option (ga3c.py)."""
-    backends = literal_values(typing.get_type_hints(type(cfg))["collector_backend"]) or ()
-    actors = getattr(cfg, "ray_workers", None) or getattr(cfg, "workers", 1)
-    if cfg.collector_backend not in backends:
-        raise OptionError(
-            f"--collector-backend must be {', '.join(backends[:-1])} or {backends[-1]}, "
-            f"got {cfg.collector_backend!r}"
-        )
-    workers = getattr(cfg, "ray_workers", 1)
-    if workers < 1:
-        raise OptionError(f"--ray-workers must be >= 1, got {workers}")
-    if cfg.collector_backend != "ray":
-        for name, default in _RAY_DEFAULTS.items():
-            value = getattr(cfg, name, default)
-            if value != default:
-                raise OptionError(f"{flag(name)} {value} applies to --collector-backend ray only")
-        return
-    device = getattr(cfg, "device", "cpu")
-    if device != "cpu":
-        raise OptionError(
-            f"--device {device} with --collector-backend ray: the Ray workers and "
-            "the weights they receive are on the CPU; run the learner with --device cpu"
-        )
-    num_envs = getattr(cfg, "num_envs", None)
-    if num_envs is not None and num_envs % workers:
-        raise OptionError(
-            f"--num-envs {num_envs} must be a multiple of --ray-workers {workers}: each Ray "
-            "worker steps the same number of envs"
-        )
-    cpus = os.cpu_count() or 1
-    if cfg.ray_address is None and actors * cfg.ray_cpus_per_worker > cpus:
-        raise OptionError(
-            f"{actors} Ray workers x --ray-cpus-per-worker {cfg.ray_cpus_per_worker:g} need more "
-            f"than the local instance's {cpus} CPUs, and would wait for them for ever; lower "
-            "--ray-cpus-per-worker or the number of workers"
-        )
-    if not have_ray():
-        raise OptionError(RAY_MISSING)
-
 
 ON_CPU: dict[str, str] = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
 """A TorchRL collector's devices, all named: left unnamed, the collector casts each step's

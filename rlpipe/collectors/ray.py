@@ -17,22 +17,12 @@ from typing import TYPE_CHECKING, Any
 
 from torchrl.collectors import BaseCollector, Collector
 
+from rlpipe.config import RAY_MISSING, have_ray
 from rlpipe.options import OptionError
 from rlpipe.run_envs import make_run_env
 
 if TYPE_CHECKING:
     from rlpipe.collectors import CollectorBackendOptions
-
-RAY_MISSING = '--collector-backend ray needs Ray: pip install -e ".[distributed]"'
-
-
-def have_ray() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
 
 def ray_init_config(cfg: CollectorBackendOptions) -> dict[str, Any]:
     """``ray.init`` arguments: join ``--ray-address``, or start a local instance on every CPU."""

@@ -6,18 +6,20 @@ the bit, without TorchRL's per-step layers (a TensorDict built, specs checked an
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.collectors import BaseCollector, Collector
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from envs._batched import TensorStepEnv
 from rlpipe.models import CategoricalSampler
+
+if TYPE_CHECKING:
+    from torchrl.collectors import BaseCollector
 
 
 def finished_returns(batch: TensorDictBase) -> torch.Tensor:
@@ -240,6 +242,8 @@ def local_collector(
             total_frames=total_frames,
             device=device,
         )
+    from torchrl.collectors import Collector
+
     return Collector(
         env,
         policy,

@@ -1,0 +1,122 @@
+"""What runs before a recipe's first frame: options answered before torch is imported, the
+clock the start-up is timed by, and a forkserver that has loaded the learner's script."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+import envs
+from tests.conftest import ROOT
+
+NO_TORCH = 'raise ImportError("torch was imported")\n'
+
+
+def _without_torch(tmp_path, *args):
+    """Run ``args`` with a ``torch`` that fails to import first on the path."""
+    (tmp_path / "torch").mkdir()
+    (tmp_path / "torch" / "__init__.py").write_text(NO_TORCH)
+    environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
+    return subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, cwd=ROOT, env=environment,
+        timeout=60,
+    )
+
+
+def test_the_fake_torch_fails_an_import_of_torch(tmp_path):
+    result = _without_torch(tmp_path, "-c", "import torch")
+    assert result.returncode == 1 and "torch was imported" in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--lr", "-1"], "error: --lr must be in (0, inf), got -1.0"),
+        (["--env", "nope"], "error: --env must be one of maze, cartpole-balance"),
+        (["--device", "gpu"], "error: --device must be cpu, cuda or cuda:N, got 'gpu'"),
+        (["--action-repeat", "3"], "error: --action-repeat must divide the cart-pole's 1000"),
+        (["--backend", "numpy"], "error: --backend for cartpole-balance must be one of mujoco"),
+    ],
+)
+def test_a3c_refuses_a_bad_option_before_torch_is_imported(tmp_path, options, message):
+    result = _without_torch(tmp_path, "recipes/a3c.py", *options)
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.startswith(message) and "torch was imported" not in result.stderr
+
+
+def test_a3c_help_answers_before_torch_is_imported(tmp_path):
+    result = _without_torch(tmp_path, "recipes/a3c.py", "--help")
+    assert result.returncode == 0, result.stderr
+    assert "--envs-per-worker" in result.stdout and "Defaults per env" in result.stdout
+
+
+def test_importing_envs_imports_no_torch_and_registers_the_gymnasium_ids(tmp_path):
+    check = "import envs, gymnasium; print(envs.GYM_ID in gymnasium.registry, envs.ENV_IDS)"
+    result = _without_torch(tmp_path, "-c", check)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("True ('maze', 'cartpole-balance'")
+
+
+def test_every_env_record_has_a_builder_and_make_env_follows_the_records():
+    from envs import _make
+
+    assert tuple(_make._BUILDERS) == envs.ENV_IDS
+    with pytest.raises(ValueError, match="unknown env id 'nope'; known ids: maze, cartpole"):
+        envs.make_env("nope")
+    with pytest.raises(ValueError, match="accepted: backend, threads, discrete_actions"):
+        envs.make_env("cartpole-balance", slip=0.1)
+    assert envs.env_record("cartpole-swingup").discrete_actions == 5
+    assert {k: r.goal for k, r in envs.ENVS.items() if r.goal is not None} == envs.GOALS
+
+
+def test_the_clock_counts_from_the_process_start_not_from_its_import():
+    code = "import time\ntime.sleep(0.5)\nfrom rlpipe.clock import since_start\n"
+    code += "print(since_start())"
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    assert 0.5 <= float(result.stdout) < 30
+
+
+SCRIPT = """
+import os, sys
+sys.path.insert(0, {data!r})
+import loaded_once  # records the pid of each process that imports it
+
+def report(path):
+    with open(path, "a") as out:
+        out.write(f"worker {{os.getpid()}}\\n")
+
+if __name__ == "__main__":
+    from rlpipe.forkserver import start_worker_server, worker_context
+
+    start_worker_server()
+    worker = worker_context().Process(target=report, args=({log!r},))
+    worker.start()
+    worker.join()
+    print(worker.exitcode, os.getpid())
+"""
+
+
+def test_the_forkserver_has_imported_the_script_it_was_started_from(tmp_path):
+    log = tmp_path / "imports.log"
+    data = tmp_path / "data"
+    data.mkdir()
+    opened = f"import os\nwith open({str(log)!r}, 'a') as out:\n"
+    (data / "loaded_once.py").write_text(opened + "    out.write(f'import {os.getpid()}\\n')\n")
+    script = tmp_path / "script.py"
+    script.write_text(textwrap.dedent(SCRIPT.format(data=str(data), log=str(log))))
+    result = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, cwd=ROOT, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    exit_code, learner = result.stdout.split()
+    rows = [line.split() for line in log.read_text().splitlines()]
+    importers = [int(pid) for kind, pid in rows if kind == "import"]
+    workers = [int(pid) for kind, pid in rows if kind == "worker"]
+    assert exit_code == "0" and len(workers) == 1
+    # Once in the learner, once in the forkserver; the worker forked from it had it loaded.
+    assert len(importers) == 2 and int(learner) in importers and workers[0] not in importers
