@@ -29,6 +29,7 @@ from rlpipe.config import (
     WorkerOptions,
     action_repeat,
 )
+from rlpipe.forkserver import start_worker_server
 from rlpipe.harness import parse, run, setup
 from rlpipe.options import OptionError, check_positive
 
@@ -76,8 +77,6 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
 
 if __name__ == "__main__":
     cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
-    from rlpipe.forkserver import start_worker_server
-
     start_worker_server()  # the workers' imports run on another core while the learner's do
 
 import functools

@@ -27,12 +27,16 @@ def process_start() -> float:
         return _IMPORTED
 
 
-_START = process_start()
+_START: dict[int, float] = {}
 
 
 def since_start() -> float:
-    """Seconds since this process started (``process_start``)."""
-    return time.time() - _START
+    """Seconds since this process started (``process_start``; a forked child counts from its
+    own start, not from its parent's)."""
+    pid = os.getpid()
+    if pid not in _START:
+        _START[pid] = process_start()
+    return time.time() - _START[pid]
 
 
 _MARKS: dict[str, float] = {}

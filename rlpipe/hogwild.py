@@ -81,6 +81,11 @@ class WorkerCounts:
         return {"time_collect_s": collect, "time_update_s": update}
 
 
+POLL_S = 0.05
+"""How often the learner counts what the workers report (its progress bar, logs, evaluations
+and checkpoints follow the counts): often enough that the first frames show at once."""
+
+
 def train_hogwild(
     trainer: Trainer,
     worker: Callable[..., None],
@@ -94,7 +99,7 @@ def train_hogwild(
     metrics: Callable[[], dict[str, float]] | None = None,
 ) -> None:
     """Run ``workers`` processes of ``worker(*args, rank=, generation=, stop=)`` (``WorkerPool``)
-    until the trainer's budget is spent, every 0.2 s stepping the trainer by what they report
+    until the trainer's budget is spent, every ``POLL_S`` stepping the trainer by what they report
     to ``counts`` (and logging ``metrics()`` when due); ``version`` (the shared model's) is the
     update count its weights come from. A worker that dies, or a pool that
     cannot start one (its forkserver killed, say), is replaced, counted against
@@ -121,7 +126,7 @@ def train_hogwild(
                 if generation is not None:
                     pool.start_all(generation)
                     generation = None
-                for rank, exit_code in pool.ended(timeout=0.2):
+                for rank, exit_code in pool.ended(timeout=POLL_S):
                     died = f"hogwild worker {rank} died (exit code {exit_code})"
                     pool.start(rank, trainer.record_restart(died, max_restarts))
             except START_FAILURES as error:

@@ -4,6 +4,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from rlpipe.processes import alive, child_pids
 from tests.conftest import spawn
 
@@ -16,6 +18,8 @@ time.sleep(600)
 """
 
 
+# The second test checks what the first left: both run in one pytest worker, in this order.
+@pytest.mark.xdist_group("leftover")
 def test_a_test_that_leaves_a_process_and_its_child_running():
     process = spawn([sys.executable, "-c", PARENT_AND_CHILD])
     deadline = time.time() + 30
@@ -27,6 +31,7 @@ def test_a_test_that_leaves_a_process_and_its_child_running():
     STARTED.extend([process.pid, children[0]])
 
 
+@pytest.mark.xdist_group("leftover")
 def test_the_previous_tests_processes_were_ended_by_its_teardown():
     assert len(STARTED) == 2
     deadline = time.time() + 5
