@@ -62,7 +62,9 @@ def row(result: dict[str, Any], page: str) -> str:
         goal = f"{s['goal']:g}"
         if "note" in result:
             time += " (see its note)"
-    cells = [recipe, result["env"], reached, held, time, final, goal, f"[seeds]({page})"]
+    keypress = s.get("keypress_to_goal_s_median")
+    waited = "-" if keypress is None else f"{keypress:.1f}"
+    cells = [recipe, result["env"], reached, held, time, waited, final, goal, f"[seeds]({page})"]
     return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
 
 
@@ -76,8 +78,8 @@ def table(results: Path = RESULTS) -> str:
     counts.sort(key=lambda count: _order(count[0]))
     lines = [
         "| recipe | env | reached / run | final policy holds it | time to goal, median [IQR] s "
-        "| final return IQM [95% CI] | goal | per seed |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| keypress to goal, median s | final return IQM [95% CI] | goal | per seed |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         *(row(result, page) for result, page in counts),
     ]
     return "\n".join(lines) + "\n"

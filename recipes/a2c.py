@@ -20,16 +20,9 @@ import functools
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from rlpipe import losses
-from rlpipe.collectors import CollectorOptions, make_collector
-from rlpipe.config import ActorCriticOptions, EnvDefaults, EnvOptions
-from rlpipe.estimators import NStepEstimator, gae, scale_rewards
-from rlpipe.harness import cli, setup
-from rlpipe.models import ActorCritic, fast_policy
-from rlpipe.optim import clip_grad_norm, make_optimizer
+from rlpipe.config import ActorCriticOptions, CollectorOptions, EnvDefaults, EnvOptions
+from rlpipe.harness import parse, run, setup
 from rlpipe.options import UNIT, check_positive
-from rlpipe.run_envs import make_envs
-from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 1_000_000, "action_repeat": 2},
@@ -75,6 +68,18 @@ class Options(EnvOptions, CollectorOptions, ActorCriticOptions):
         check_positive(self, "num_envs", "t_max")
 
 
+if __name__ == "__main__":
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
+
+from rlpipe import losses
+from rlpipe.collectors import make_collector
+from rlpipe.estimators import NStepEstimator, gae, scale_rewards
+from rlpipe.models import ActorCritic, fast_policy
+from rlpipe.optim import clip_grad_norm, make_optimizer
+from rlpipe.run_envs import make_envs
+from rlpipe.trainer import Trainer
+
+
 def main(cfg: Options) -> dict[str, Any]:
     """Train A2C; return the summary (also written to summary.json in the run directory)."""
     cfg = setup(cfg, ENV_DEFAULTS)
@@ -110,4 +115,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, ENV_DEFAULTS, __doc__)
+    run(main, cfg)

@@ -18,6 +18,7 @@ update on one learner, fed by workers that only collect.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -76,8 +77,10 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
 
 
 if __name__ == "__main__":
-    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
-    start_worker_server()  # the workers' imports run on another core while the learner's do
+    # The workers' forkserver first: its imports, on the other core, are what the first worker
+    # waits for. This process answers --help and a bad option before it imports torch.
+    start_worker_server(sys.argv[1:])
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)
 
 import functools
 import time

@@ -29,28 +29,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
-from torchrl.data import (
-    LazyMemmapStorage,
-    LazyTensorStorage,
-    PrioritizedSampler,
-    TensorDictReplayBuffer,
-)
-from torchrl.modules import EGreedyModule
-
-from rlpipe import losses
-from rlpipe.collectors import CollectorOptions, make_collector
-from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptions
-from rlpipe.exploration import anneal
-from rlpipe.harness import cli, setup
-from rlpipe.models import is_discrete, make_q_network
-from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
+from rlpipe.config import CollectorOptions, EnvDefaults, EnvOptions, LearnerOptions, ScheduleOptions
+from rlpipe.harness import parse, run, setup
 from rlpipe.options import FRACTION, POSITIVE, UNIT, OptionError, check_positive
-from rlpipe.run_envs import make_envs
-from rlpipe.schedules import LearningRate
-from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"lr_schedule": "cooldown"},
@@ -138,6 +119,30 @@ class Options(ScheduleOptions, EnvOptions, CollectorOptions, LearnerOptions):
             raise OptionError(
                 f"--batch-size {self.batch_size} cannot exceed --buffer-size {self.buffer_size}"
             )
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    PrioritizedSampler,
+    TensorDictReplayBuffer,
+)
+from torchrl.modules import EGreedyModule
+
+from rlpipe import losses
+from rlpipe.collectors import make_collector
+from rlpipe.exploration import anneal
+from rlpipe.models import is_discrete, make_q_network
+from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
+from rlpipe.run_envs import make_envs
+from rlpipe.schedules import LearningRate
+from rlpipe.trainer import Trainer
 
 
 def make_buffer(cfg: Options, run_dir: Path) -> TensorDictReplayBuffer:
@@ -245,4 +250,4 @@ def bytes_per_transition(buffer: TensorDictReplayBuffer) -> float | None:
 
 
 if __name__ == "__main__":
-    cli(main, Options, ENV_DEFAULTS, __doc__)
+    run(main, cfg)

@@ -19,44 +19,22 @@ stored, so the batch is never re-evaluated under the old weights.
 
 from __future__ import annotations
 
-import sys
-
-from rlpipe.forkserver import option_value, start_worker_server
-
-if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
-    # The worker server's imports overlap this process's own where the run will use it: on the
-    # pipelined backend, the default on the envs that ENV_DEFAULTS names.
-    backend = option_value(sys.argv[1:], "--collector-backend")
-    env = option_value(sys.argv[1:], "--env") or "cartpole-balance"
-    if backend == "pipelined" or (backend is None and env in ("cartpole-balance", "CartPole-v1")):
-        start_worker_server()
-
 import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-import torch
-from torchrl.envs import EnvBase
-
-from rlpipe import losses
-from rlpipe.collectors import CollectorOptions, make_collector
 from rlpipe.config import (
     ActorCriticOptions,
+    CollectorOptions,
     EnvDefaults,
     EnvOptions,
     IntrinsicOptions,
     ScheduleOptions,
 )
-from rlpipe.estimators import gae, scale_rewards
-from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
-from rlpipe.harness import cli, setup
-from rlpipe.models import ActorCritic, fast_policy, make_critic, observation_size
-from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
+from rlpipe.forkserver import start_worker_server
+from rlpipe.harness import parse, run, setup
 from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, OptionError, Range, check_positive
-from rlpipe.run_envs import make_envs
-from rlpipe.schedules import LearningRate
-from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 50_000, "lr_schedule": "constant", "collector_backend": "process"},
@@ -135,6 +113,24 @@ class Options(
                 f"--steps-per-env = {batch} frames"
             )
 
+
+if __name__ == "__main__":
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
+    if cfg.collector_backend == "pipelined":
+        start_worker_server()  # the worker's imports run on another core while the learner's do
+
+import torch
+from torchrl.envs import EnvBase
+
+from rlpipe import losses
+from rlpipe.collectors import make_collector
+from rlpipe.estimators import gae, scale_rewards
+from rlpipe.exploration import INTRINSIC_REWARD, RND, add_intrinsic_advantage
+from rlpipe.models import ActorCritic, fast_policy, make_critic, observation_size
+from rlpipe.optim import clip_grad_norm, make_optimizer, set_lr
+from rlpipe.run_envs import make_envs
+from rlpipe.schedules import LearningRate
+from rlpipe.trainer import Trainer
 
 PROXIMAL = "proximal_log_prob"
 """The batch entry of the policy's log-probabilities at the start of an update, which the
@@ -253,7 +249,7 @@ def update(
         if halfway is not None and epoch == cfg.epochs // 2:
             halfway()
         # One gather of the batch per epoch; each minibatch is then a slice of it (the same
-        # rows as indexing the batch per minibatch, at a third of the cost).
+        # rows as indexing the batch per minibatch, at less cost).
         shuffled = flat[torch.randperm(flat.numel(), device=flat.device)]
         for start in range(0, flat.numel(), cfg.minibatch_size):
             out = loss(shuffled[start : start + cfg.minibatch_size])
@@ -266,4 +262,4 @@ def update(
 
 
 if __name__ == "__main__":
-    cli(main, Options, ENV_DEFAULTS, __doc__)
+    run(main, cfg)

@@ -23,13 +23,8 @@ import functools
 from dataclasses import dataclass
 from typing import Any
 
-from tensordict.nn import TensorDictSequential
-
-from rlpipe import losses
-from rlpipe.collectors import local_collector
 from rlpipe.config import TabularControlOptions
-from rlpipe.harness import cli
-from rlpipe.td_control import tabular_control, tabular_update
+from rlpipe.harness import parse, run
 
 RECIPE = "q_learning"
 
@@ -37,6 +32,16 @@ RECIPE = "q_learning"
 @dataclass
 class Options(TabularControlOptions):
     """Q-learning's options: the maze, step sizes and exploration (see --help)."""
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, doc=__doc__)  # --help and a bad option answer before torch
+
+from tensordict.nn import TensorDictSequential
+
+from rlpipe import losses
+from rlpipe.collectors import local_collector
+from rlpipe.td_control import tabular_control, tabular_update
 
 
 def main(cfg: Options) -> dict[str, Any]:
@@ -57,4 +62,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, doc=__doc__)
+    run(main, cfg)

@@ -21,19 +21,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-import torch
-from tensordict import TensorDictBase
-from torch import nn
-
-from rlpipe import losses
 from rlpipe.config import EnvDefaults, EnvOptions, LearnerOptions
-from rlpipe.estimators import MonteCarloEstimator
-from rlpipe.harness import cli, setup
-from rlpipe.models import fast_policy, make_critic, make_policy
-from rlpipe.optim import make_optimizer
+from rlpipe.harness import parse, run, setup
 from rlpipe.options import NON_NEGATIVE, check_positive
-from rlpipe.run_envs import episode_limit, make_envs
-from rlpipe.trainer import Trainer
 
 ENV_DEFAULTS: EnvDefaults = {
     "CartPole-v1": {"total_frames": 500_000},
@@ -64,6 +54,21 @@ class Options(EnvOptions, LearnerOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs")
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from rlpipe import losses
+from rlpipe.estimators import MonteCarloEstimator
+from rlpipe.models import fast_policy, make_critic, make_policy
+from rlpipe.optim import make_optimizer
+from rlpipe.run_envs import episode_limit, make_envs
+from rlpipe.trainer import Trainer
 
 
 def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
@@ -118,4 +123,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, ENV_DEFAULTS, __doc__)
+    run(main, cfg)

@@ -21,13 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-import torch
-from tensordict.nn import TensorDictSequential
-
-from rlpipe import losses
 from rlpipe.config import TabularControlOptions
-from rlpipe.harness import cli
-from rlpipe.td_control import tabular_control, tabular_update
+from rlpipe.harness import parse, run
 
 RECIPE = "sarsa"
 
@@ -38,6 +33,16 @@ class Options(TabularControlOptions):
     """Final exploration rate (SARSA's Q tends to Q* as epsilon goes to 0)."""
     eps_frames: int = 150_000
     """Frames over which epsilon decays linearly."""
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, doc=__doc__)  # --help and a bad option answer before torch
+
+import torch
+from tensordict.nn import TensorDictSequential
+
+from rlpipe import losses
+from rlpipe.td_control import tabular_control, tabular_update
 
 
 def main(cfg: Options) -> dict[str, Any]:
@@ -66,4 +71,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, doc=__doc__)
+    run(main, cfg)

@@ -29,22 +29,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-import torch
-from tensordict.nn import TensorDictModule
-from torch import nn
-from torchrl.modules import ValueOperator
-
-from rlpipe import losses
 from rlpipe.config import MazeOptions
-from rlpipe.estimators import MonteCarloEstimator, td0
-from rlpipe.harness import cli, setup
-from rlpipe.models import observation_size
-from rlpipe.optim import set_lr
+from rlpipe.harness import parse, run, setup
 from rlpipe.options import FRACTION, UNIT, Range, check_positive
-from rlpipe.run_envs import make_run_env
-from rlpipe.schedules import linear
-from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
-from rlpipe.trainer import Trainer
 
 RECIPE = "td_evaluation"
 
@@ -83,6 +70,24 @@ class Options(MazeOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "max_steps")
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, doc=__doc__)  # --help and a bad option answer before torch
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.modules import ValueOperator
+
+from rlpipe import losses
+from rlpipe.estimators import MonteCarloEstimator, td0
+from rlpipe.models import observation_size
+from rlpipe.optim import set_lr
+from rlpipe.run_envs import make_run_env
+from rlpipe.schedules import linear
+from rlpipe.tabular import pair_weights, policy_evaluation, value_iteration
+from rlpipe.trainer import Trainer
 
 
 class TablePolicy(nn.Module):
@@ -220,4 +225,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, doc=__doc__)
+    run(main, cfg)

@@ -20,11 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from envs.maze import ACTIONS, ARROWS, MazeModel
-from rlpipe.harness import cli
+from rlpipe.harness import parse, run
 from rlpipe.options import POSITIVE, UNIT, Checked, OptionError, Range
-from rlpipe.tabular import bellman_optimality_residual, policy_iteration, value_iteration
-from rlpipe.video import write_video
 
 
 @dataclass
@@ -53,6 +50,14 @@ class Options(Checked):
     --path-start over V* and the greedy arrows."""
     path_start: tuple[int, int] = (1, 1)
     """The (x, y) cell the --path-gif agent starts from (bottom-left is (1, 1))."""
+
+
+if __name__ == "__main__":
+    cfg = parse(Options, doc=__doc__)  # --help and a bad option answer before torch
+
+from envs.maze import ACTIONS, ARROWS, MazeModel
+from rlpipe.tabular import bellman_optimality_residual, policy_iteration, value_iteration
+from rlpipe.video import write_video
 
 
 def main(cfg: Options) -> dict[str, Any]:
@@ -118,4 +123,4 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, doc=__doc__)
+    run(main, cfg)

@@ -76,10 +76,13 @@ def load_checkpoint(
     recipe: str,
     shapes: dict[str, Any],
     env: str = "",
+    env_spec: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Load a checkpoint written by ``recipe`` for networks of these parameter ``shapes``;
     ``env`` describes the env these options make (``env_description``), for the error when the
-    checkpoint's networks were made for another."""
+    checkpoint's networks were made for another. ``env_spec`` (``rlpipe.run_envs.env_spec``):
+    the env these options make, refused unless it is the one the run was trained on (its
+    ``env_spec`` entry, or its run directory's ``env.json``), whatever backend steps it."""
     try:
         payload = torch.load(path, weights_only=True, map_location="cpu")
     except Exception:
@@ -99,7 +102,40 @@ def load_checkpoint(
             f"these options make {env or 'other networks'} (a different --env, "
             "--discrete-actions or --hidden)"
         )
+    if env_spec is not None:
+        check_same_env(path, payload.get("env_spec") or _spec_of_run(path.parent), env_spec)
     return payload
+
+
+def check_same_env(path: Path, saved: dict[str, Any] | None, spec: dict[str, Any]) -> None:
+    """Refuse to resume ``path`` on ``spec`` where its run was trained on the env ``saved``
+    (None: the run does not say), naming what differs. The backend may differ: it steps the
+    same env."""
+    if saved is None:
+        return
+    saved, spec = _comparable(saved), _comparable(spec)
+    differ = sorted(key for key in {*saved, *spec} if saved.get(key) != spec.get(key))
+    if differ:
+        shown = ", ".join(f"{k} {saved.get(k)!r} there, {spec.get(k)!r} here" for k in differ)
+        raise OptionError(
+            f"--resume {path}: the run was trained on another env ({shown}); resume it with "
+            "the options it was started with (its config.json), or start a new run"
+        )
+
+
+def _comparable(spec: dict[str, Any]) -> dict[str, Any]:
+    """``spec`` as JSON gives it back (tuples as lists), less its backend."""
+    return {k: v for k, v in json.loads(json.dumps(spec)).items() if k != "backend"}
+
+
+def _spec_of_run(run_dir: Path) -> dict[str, Any] | None:
+    """The env spec that ``run_dir``'s ``env.json`` holds (checkpoints before ``env_spec``
+    was stored), or None."""
+    try:
+        spec = json.loads((run_dir / "env.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return spec if isinstance(spec, dict) else None
 
 
 def check_finite(state: dict[str, Any], frames: int) -> None:

@@ -36,9 +36,9 @@ INTRINSIC_REWARD = ("next", "intrinsic_reward")
 def anneal(exploration: EGreedyModule, frames: int) -> None:
     """``exploration.step(frames)`` to the bit: epsilon moves down by ``(eps_init - eps_end) /
     annealing_num_steps`` per frame, rounded to float32 at each frame, and stops at
-    ``eps_end``. TorchRL's ``step`` runs four tensor operations per frame (4 ms for the 64
-    frames of a tabular batch, more than the maze's step); this runs the same float32
-    arithmetic on NumPy scalars."""
+    ``eps_end``. TorchRL's ``step`` runs four tensor operations per frame, which over a
+    tabular batch cost more than the maze's step; this runs the same float32 arithmetic on
+    NumPy scalars."""
     decrement = (exploration.eps_init - exploration.eps_end) / exploration.annealing_num_steps
     eps, end, down = (
         np.float32(value.item()) for value in (exploration.eps, exploration.eps_end, decrement)

@@ -79,11 +79,14 @@ def worker_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context(chosen)
 
 
-def start_worker_server() -> None:
+def start_worker_server(argv: list[str] | None = None) -> None:
     """Start ``worker_context``'s forkserver now rather than at the first worker, preloading
     the script it is called from (``rlpipe.worker_main``). Called before a recipe imports
     torch, the server's imports (seconds of CPU) overlap the recipe's, instead of delaying its
-    first worker after the run's clock has started."""
+    first worker after the run's clock has started. Not started where the command line
+    ``argv`` asks for ``--help``: nothing will run."""
+    if argv is not None and {"-h", "--help"} & set(argv):
+        return
     if worker_context().get_start_method() != "forkserver":
         return
     # A worker looks its function up in the learner's main script, which it imports as
@@ -97,19 +100,6 @@ def start_worker_server() -> None:
         multiprocessing.forkserver.ensure_running()
     finally:
         os.environ.pop(MAIN_SCRIPT_VARIABLE, None)
-
-
-def option_value(argv: list[str], flag: str) -> str | None:
-    """The value of ``flag`` (``--flag value`` or ``--flag=value``) on a command line, the last
-    one given, or None: what a recipe reads of its options before it imports torch, to decide
-    whether to start the worker server then."""
-    value = None
-    for i, word in enumerate(argv):
-        if word.startswith(f"{flag}="):
-            value = word.split("=", 1)[1]
-        elif word == flag and i + 1 < len(argv):
-            value = argv[i + 1]
-    return value
 
 
 def _reap(pid: int, timeout: float) -> bool:

@@ -227,7 +227,7 @@ class CategoricalSampler(TensorDictModuleBase):
     def act(self, observation: torch.Tensor) -> dict[str, torch.Tensor]:
         """The out_keys' values for an ``observation`` tensor, on plain tensors. A sample is the
         inverse of the distribution's CDF at one uniform draw per row: the same distribution
-        as ``torch.multinomial``'s, in half its time on a small batch."""
+        as ``torch.multinomial``'s, in less time on a small batch."""
         logits = self.net(observation)
         log_probs = F.log_softmax(logits, -1)
         if exploration_type() == ExplorationType.DETERMINISTIC:

@@ -9,6 +9,7 @@ from typing import Any, Literal
 from torchrl.envs import EnvBase
 
 import envs
+from envs.registry import env_record
 from rlpipe.config import (
     MAZE_MAX_STEPS,
     CommonOptions,
@@ -27,7 +28,7 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
     if env_family(cfg.env) == "cartpole":
         levels = cfg.discrete_actions
         if levels is None:
-            levels = 5 if "swingup" in cfg.env else 3
+            levels = env_record(cfg.env).discrete_actions
         if levels:
             kwargs["discrete_actions"] = levels
         repeat = action_repeat(cfg)
@@ -37,12 +38,12 @@ def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:
 
 
 def episode_limit(cfg: CommonOptions) -> int:
-    """The most steps an episode lasts in a recipe: 1000 control steps on the cart-pole tasks
-    (divided by the action repeat), 500 on CartPole-v1, or the maze's limit."""
-    if env_family(cfg.env) == "cartpole":
-        repeat = action_repeat(cfg) if isinstance(cfg, EnvOptions) else 1
-        return envs.CONTROL_STEPS // repeat
-    return 500 if cfg.env == "CartPole-v1" else MAZE_MAX_STEPS
+    """The most steps an episode lasts in a recipe: the env record's limit (on the cart-pole
+    tasks its control steps, divided by the action repeat)."""
+    steps = env_record(cfg.env).episode_steps
+    if env_family(cfg.env) == "cartpole" and isinstance(cfg, EnvOptions):
+        return steps // action_repeat(cfg)
+    return steps
 
 
 EnvRole = Literal["train", "eval", "worker", "play"]

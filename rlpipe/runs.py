@@ -62,7 +62,7 @@ def _read_json(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise ValueError(
             f"{path.parent}: no {path.name} (a run directory holds config.json, env.json and "
-            "checkpoint.pt; env.json is written by runs of rlpipe 0.1 from December 2026 on)"
+            "checkpoint.pt; runs of rlpipe older than env.json have none)"
         )
     data: dict[str, Any] = json.loads(path.read_text())
     return data

@@ -88,6 +88,9 @@ class Trainer:
         modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
         self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
         self.env_description = "" if eval_env is None else env_description(cfg.env, eval_env)
+        self.env_spec = env_spec(cfg)
+        """The env the options make (``env.json``); a resumed run must have been trained on
+        it."""
         self.best_return, self.best_frames = -math.inf, -1
         self.goal_frames: int | None = None
         """Frames at the first evaluation that reached the env's goal (None until one has)."""
@@ -105,6 +108,7 @@ class Trainer:
                 recipe=recipe,
                 shapes=self.shapes,
                 env=self.env_description,
+                env_spec=self.env_spec,
             )
             for name, obj in state.items():
                 obj.load_state_dict(payload["state"][name])
@@ -117,7 +121,7 @@ class Trainer:
         self.run = Run(
             recipe, cfg, total=self.total_frames, start_frames=self.frames, start_wall_s=wall
         )
-        (self.run.dir / "env.json").write_text(json.dumps(env_spec(cfg), indent=2))
+        (self.run.dir / "env.json").write_text(json.dumps(self.env_spec, indent=2))
         self.goal = GOALS.get(cfg.env)
         self.eval: tuple[float, float] = (math.nan, math.nan)
         self.final_eval: tuple[float, float] | None = None
@@ -393,6 +397,7 @@ class Trainer:
             "recipe": self.recipe,
             "shapes": self.shapes,
             "env": self.env_description,
+            "env_spec": self.env_spec,
             "state": {name: obj.state_dict() for name, obj in self.state.items()},
             "frames": self.frames,
             "updates": self.updates,

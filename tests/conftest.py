@@ -113,11 +113,40 @@ so they run one at a time), then every other test one by one in collection order
 workers finish together."""
 
 
+SLOW_FILES = ("test_distributed.py", "test_notebooks.py", "test_learning.py", "test_benchmarks.py")
+"""Whole files of the ``slow`` tier: Ray, the notebooks, the learning tier, the benchmarks."""
+
+SLOW_TESTS = (
+    "test_a_killed_worker_is_replaced_and_one_past_max_restarts_ends_the_run",
+    "test_the_forkserver_killed_and_killed_again_while_restarting_is_survived",
+    "test_nothing_outlives_a_learner_killed_with_sigkill",
+    "test_a_worker_that_dies_while_starting_is_replaced",
+    "test_resume_continues_frames_and_log",
+    "test_ctrl_c_checkpoints_summarises_and_exits_cleanly",
+    "test_a_tiny_benchmark_writes_its_table_and_json",
+    "test_a_tiny_maze_benchmark_reports_the_criteria",
+    "test_a_baseline_runs_each_seed_with_the_old_code_and_removes_its_tree",
+    "test_command_line_json_and_error",
+    "test_video_every_records_the_evaluations_and_the_final_policy",
+    "test_play_records_a_tiny_ppo_run_on_the_cart_pole",
+    "test_both_recipes_train_and_summarise",
+    "test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal",
+    "test_collector_workers_receive_new_weights",
+    "test_a_resume_on_another_env_of_the_same_shapes_is_refused_and_the_run_left_as_it_was",
+)
+"""Tests of the ``slow`` tier elsewhere: fault runs, Ctrl-C, whole benchmarks and recipes run
+as commands. ``python -m pytest -m "not slow"`` leaves them out (a contributor's loop); the
+README's command runs them all."""
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     def rank(item: pytest.Item) -> int:
         name = item.path.name
         return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
 
+    for item in items:
+        if item.path.name in SLOW_FILES or getattr(item, "originalname", "") in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
     items.sort(key=rank)
 
 

@@ -35,13 +35,3 @@ def test_the_forkserver_starts_before_torch_is_imported_and_forks_a_worker():
     assert result.returncode == 0, result.stderr
     servers, ran, exit_code = result.stdout.split("\n")[:3]
     assert servers == "1" and ran == "worker ran" and exit_code == "0", result.stdout
-
-
-def test_option_value_reads_a_flag_before_the_command_line_is_parsed():
-    from rlpipe.forkserver import option_value
-
-    argv = ["--env", "CartPole-v1", "--seed=3", "--env=maze", "--no-progress"]
-    assert option_value(argv, "--env") == "maze", "the last one given counts"
-    assert option_value(argv, "--seed") == "3"
-    assert option_value(argv, "--collector-backend") is None
-    assert option_value(["--env"], "--env") is None

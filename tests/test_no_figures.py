@@ -6,7 +6,10 @@ docs/experiments.md. This scans every docstring and comment of ``rlpipe/``, ``en
 - a ratio (``1.5x``, ``20-30x``) or a percentage;
 - a time in microseconds;
 - a count of runs or seeds (``9 of 10``, ``10 / 10``, ``3 seeds``, ``seed 4``);
-- a year, outside a citation (``Mnih et al. 2016`` is one);
+- a year, outside a citation (``Mnih et al. 2016`` is one), or a month and a year;
+- a cost in milliseconds (``4 ms for the batch``) or in a fraction of another
+  (``half its time``, ``a third of the cost``);
+- a machine's size (``a 2-core machine``);
 - a machine's letter or an ordinal of the work (``machine C``, ``round 3``, ``stop 40``).
 
 A default's value, a physical constant (dm-control's 10 ms control step) or a parameter
@@ -29,6 +32,7 @@ from tests.conftest import load_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 
+MONTHS = "January|February|March|April|May|June|July|August|September|October|November|December"
 MEASUREMENT = re.compile(
     "|".join(
         [
@@ -39,11 +43,14 @@ MEASUREMENT = re.compile(
             r"\b\d+ (?:of|/) \d+\b",
             r"\b\d+ seeds\b|\bseeds? \d",
             r"\b(?:19|20)\d\d\b",
+            rf"\b(?:{MONTHS}) (?:19|20)\d\d\b",
+            r"\d ?ms for\b",
+            r"\b(?:half|a third|a quarter|twice) (?:its|the|of the) (?:time|cost)\b",
+            r"\b\d+-(?:core|CPU)\b",
             r"\bmachine [A-Z]\b|\bround \d|\bstop \d",
         ]
     )
 )
-MONTHS = "January|February|March|April|May|June|July|August|September|October|November|December"
 CITATION = re.compile(
     rf"(?!(?:{MONTHS})\b)[A-Z][\w-]+(?:\s+et al\.|\s+&\s+[A-Z][\w-]+)?,?\s+(?:19|20)\d\d"
 )
@@ -83,6 +90,11 @@ def test_the_rule_catches_measurements_and_spares_constants_and_citations():
         "seed 4 stalled",
         "in December 2026",
         "on machine C",
+        "runs from December 2026 on",
+        "(4 ms for the 64 frames of a batch)",
+        "in half its time on a small batch",
+        "at a third of the cost",
+        "on a loaded 2-core machine",
     ):
         assert measurements(text), text
     for text in (
@@ -92,6 +104,9 @@ def test_the_rule_catches_measurements_and_spares_constants_and_citations():
         "Rummery & Niranjan 1994",
         "default 400,000 frames",
         "gain 0.01",
+        "each of dm-control's 10 ms control steps",
+        "10 ms a control step",
+        "every core of the machine",
     ):
         assert not measurements(text), text
 

@@ -165,6 +165,37 @@ def test_checkpoints_of_another_recipe_or_shape_are_refused(tmp_path):
         recipe.main(wider)
 
 
+def test_a_resume_on_another_env_of_the_same_shapes_is_refused_and_the_run_left_as_it_was(
+    tmp_path,
+):
+    """Swing-up with 3 force levels makes the balance run's networks, the maze with a slip
+    its own: each refused, naming what differs, before env.json is rewritten; another backend
+    steps the same env and resumes."""
+    recipe, cfg = tiny_options("a2c", tmp_path, env="cartpole-balance")
+    recipe.main(cfg)
+    env_json = (cfg.log_dir / "env.json").read_text()
+    _, swingup = tiny_options(
+        "a2c", tmp_path, env="cartpole-swingup", discrete_actions=3, resume=cfg.log_dir
+    )
+    with pytest.raises(
+        OptionError,
+        match=r"trained on another env \(env_id 'cartpole-balance' there, 'cartpole-swingup' "
+        r"here\); resume it with the options it was started with",
+    ):
+        recipe.main(swingup)
+    assert (cfg.log_dir / "env.json").read_text() == env_json
+    _, other_backend = tiny_options(
+        "a2c", tmp_path, env="cartpole-balance", backend="dm_control", total_frames=512,
+        resume=cfg.log_dir,
+    )
+    assert recipe.main(other_backend)["frames"] == 512
+    tabular, maze = tiny_options("q_learning", tmp_path)
+    tabular.main(maze)
+    _, slippery = tiny_options("q_learning", tmp_path, slip=0.3, resume=maze.log_dir)
+    with pytest.raises(OptionError, match=r"\(slip 0.0 there, 0.3 here\)"):
+        tabular.main(slippery)
+
+
 def test_bad_log_dir_and_resume_paths_are_one_line_naming_what_is_wrong(tmp_path):
     """--log-dir naming a file, --resume of a run directory without a checkpoint or of nothing,
     and --resume of another env's run: each an OptionError that says what to do; a run

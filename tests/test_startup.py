@@ -16,7 +16,7 @@ NO_TORCH = 'raise ImportError("torch was imported")\n'
 
 def _without_torch(tmp_path, *args):
     """Run ``args`` with a ``torch`` that fails to import first on the path."""
-    (tmp_path / "torch").mkdir()
+    (tmp_path / "torch").mkdir(exist_ok=True)
     (tmp_path / "torch" / "__init__.py").write_text(NO_TORCH)
     environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
     return subprocess.run(
@@ -50,6 +50,26 @@ def test_a3c_help_answers_before_torch_is_imported(tmp_path):
     result = _without_torch(tmp_path, "recipes/a3c.py", "--help")
     assert result.returncode == 0, result.stderr
     assert "--envs-per-worker" in result.stdout and "Defaults per env" in result.stdout
+
+
+BAD_OPTION = {
+    **{
+        name: (["--total-frames", "0"], "error: --total-frames must be an int >= 1, got 0")
+        for name in ("a2c", "ppo", "dqn", "reinforce", "q_learning", "sarsa", "td_evaluation")
+    },
+    "value_iteration": (["--slip", "2"], "error: --slip must be in [0, 1], got 2.0"),
+}
+"""Every recipe but a3c.py (above) and ga3c.py (whose options are A3C's, imported with its
+module): an option that its check refuses."""
+
+
+@pytest.mark.parametrize("recipe", sorted(BAD_OPTION))
+def test_every_recipe_answers_help_and_a_bad_option_before_torch_is_imported(tmp_path, recipe):
+    shown = _without_torch(tmp_path, f"recipes/{recipe}.py", "--help")
+    assert shown.returncode == 0 and "--" in shown.stdout, shown.stderr
+    options, message = BAD_OPTION[recipe]
+    refused = _without_torch(tmp_path, f"recipes/{recipe}.py", *options)
+    assert refused.returncode == 2 and refused.stderr.startswith(message), refused.stderr
 
 
 def test_importing_envs_imports_no_torch_and_registers_the_gymnasium_ids(tmp_path):
@@ -120,3 +140,4 @@ def test_the_forkserver_has_imported_the_script_it_was_started_from(tmp_path):
     assert exit_code == "0" and len(workers) == 1
     # Once in the learner, once in the forkserver; the worker forked from it had it loaded.
     assert len(importers) == 2 and int(learner) in importers and workers[0] not in importers
+

@@ -46,8 +46,8 @@ def patient_weight_sync() -> None:
     """Give TorchRL's Ray weight sync ``WEIGHT_SYNC_TIMEOUT`` to form its process group.
     TorchRL 0.14.1 allows 60 s (``torchrl.weight_update._ray._DIST_TIMEOUT``, no option), and
     they include starting a Ray worker process for the actor that hands the actors the
-    learner's address: on a loaded 2-core machine (the test suite beside it) that took longer
-    and the run ended with a ``DistStoreError``. The learner's side is the one that waits."""
+    learner's address: on a loaded machine (the test suite beside it) that can take longer,
+    and the run then ended with a ``DistStoreError``. The learner's side is the one that waits."""
     from torchrl.weight_update import _ray
 
     _ray._DIST_TIMEOUT = max(_ray._DIST_TIMEOUT, WEIGHT_SYNC_TIMEOUT)
