@@ -84,6 +84,11 @@ class CommonOptions(Checked):
         super().check()
         if self.env not in ENV_IDS:
             raise OptionError(f"--env must be one of {', '.join(ENV_IDS)}, got {self.env!r}")
+        if self.total_frames is None:
+            raise OptionError(
+                f"--total-frames: the recipe's ENV_DEFAULTS give no budget for --env "
+                f"{self.env}; give --total-frames N (or add one there)"
+            )
         check_positive(
             self,
             "total_frames",

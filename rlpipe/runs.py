@@ -10,7 +10,8 @@ A run directory holds ``config.json`` (the recipe and its options), ``env.json``
 ``envs.make_env`` arguments of its evaluation env), ``checkpoint.pt`` (the last state) and
 ``best.pt`` (the state of its best evaluation). The networks are rebuilt from ``config.json``
 with the builders the recipes use (``rlpipe.models``) and filled from the checkpoint, so nothing
-here imports a recipe.
+here imports a recipe, and a recipe written outside the repository loads the same way: what
+is rebuilt follows the checkpoint's state (``POLICY_STATES``), not the recipe's name.
 """
 
 from __future__ import annotations
@@ -28,9 +29,12 @@ import envs
 from rlpipe.models import make_critic, make_policy, make_q_network, make_q_table
 
 CHECKPOINTS = {"last": "checkpoint.pt", "best": "best.pt"}
-ACTOR_CRITIC_RECIPES = ("a2c", "a3c", "ga3c", "ppo", "reinforce")
-Q_RECIPES = ("dqn", "q_learning", "sarsa")
-RECIPES = ACTOR_CRITIC_RECIPES + Q_RECIPES
+POLICY_STATES = (
+    "a 'model' with an actor (actor.*, and a critic.* where there is one: make_policy, "
+    "make_critic)",
+    "a 'qnet' (make_q_network, or make_q_table on the maze)",
+)
+"""What a checkpoint's state must hold for ``load_run`` to rebuild its policy."""
 
 
 @dataclass
@@ -72,6 +76,23 @@ def _prefixed(state: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Te
     return {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
 
 
+def _q_policy(
+    env: EnvBase, state: dict[str, torch.Tensor], hidden: tuple[int, ...], dueling: bool
+) -> TensorDictModuleBase:
+    """The Q-table or the Q-network whose state ``state`` is, filled from it."""
+    table = make_q_table(env)
+    if _same_shapes(table.state_dict(), state):
+        table.load_state_dict(state)
+        return table
+    qnet = make_q_network(env, hidden=hidden, dueling=dueling)
+    qnet.load_state_dict(state)
+    return qnet
+
+
+def _same_shapes(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a)
+
+
 def load_run(run_dir: str | Path, *, checkpoint: str = "last") -> LoadedRun:
     """Rebuild the policy of the run in ``run_dir`` from its ``checkpoint``: ``last``
     (``checkpoint.pt``) or ``best`` (``best.pt``, the best periodic evaluation's)."""
@@ -82,11 +103,6 @@ def load_run(run_dir: str | Path, *, checkpoint: str = "last") -> LoadedRun:
         raise ValueError(f"run directory {str(run_dir)!r} does not exist")
     config = _read_json(run_dir / "config.json")
     recipe = config.get("recipe")
-    if recipe not in RECIPES:
-        raise ValueError(
-            f"{run_dir}: recipe {recipe!r} leaves no policy to load; runs of "
-            f"{', '.join(RECIPES)} do"
-        )
     spec = _read_json(run_dir / "env.json")
     path = run_dir / CHECKPOINTS[checkpoint]
     if not path.is_file():
@@ -95,12 +111,20 @@ def load_run(run_dir: str | Path, *, checkpoint: str = "last") -> LoadedRun:
             "evaluation, checkpoint.pt at --checkpoint-every and at the end of the run)"
         )
     payload = torch.load(path, weights_only=True, map_location="cpu")
+    state = payload["state"]
+    model = state.get("model")
+    has_actor = isinstance(model, dict) and any(key.startswith("actor.") for key in model)
+    if not has_actor and "qnet" not in state:
+        raise ValueError(
+            f"{run_dir}: recipe {recipe!r} leaves no policy to load: its checkpoint holds "
+            f"{', '.join(sorted(state))}, where a policy is {' or '.join(POLICY_STATES)}"
+        )
     env = envs.make_env(num_envs=1, **spec)
     hidden = tuple(config.get("hidden", (64, 64)))
     critic: TensorDictModuleBase | None = None
     policy: TensorDictModuleBase
-    if recipe in ACTOR_CRITIC_RECIPES:
-        model = payload["state"]["model"]
+    if has_actor:
+        assert isinstance(model, dict)
         actor = make_policy(env, hidden=hidden)
         actor.load_state_dict(_prefixed(model, "actor."))
         policy = actor
@@ -108,12 +132,8 @@ def load_run(run_dir: str | Path, *, checkpoint: str = "last") -> LoadedRun:
         if critic_state:
             critic = make_critic(env, hidden=hidden)
             critic.load_state_dict(critic_state)
-    elif recipe == "dqn":
-        policy = make_q_network(env, hidden=hidden, dueling=bool(config.get("dueling", False)))
-        policy.load_state_dict(payload["state"]["qnet"])
     else:
-        policy = make_q_table(env)
-        policy.load_state_dict(payload["state"]["qnet"])
+        policy = _q_policy(env, state["qnet"], hidden, bool(config.get("dueling", False)))
     env.close()
     return LoadedRun(
         dir=run_dir,

@@ -95,11 +95,20 @@ BENCHMARKS = [
     "distributed",
     "faults",
     "gym_learner",
+    "reimplemented",
     "results_table",
     "seeds",
     "throughput",
     "update",
 ]
+
+
+def test_the_reimplemented_benchmark_times_each_piece_against_upstream(tmp_path, monkeypatch):
+    module = load_benchmark("reimplemented", monkeypatch)
+    assert module.main(["--repeats", "1", "--min-time", "0.01", "--out-dir", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "reimplemented.json").read_text())["rows"]
+    assert len(rows) == 6 and all(r["rlpipe_us"] > 0 and r["upstream_us"] > 0 for r in rows)
+    assert "| A3C worker batch (128 frames) |" in (tmp_path / "reimplemented.md").read_text()
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)

@@ -294,6 +294,9 @@ def test_composition_weights_and_signs():
     assert out["loss_value"].item() == 0.0
     assert losses.total(out).item() == pytest.approx(out["loss_policy"].item() - 0.01 * entropy)
     assert losses.total((2.0 * loss)(td)).item() == pytest.approx(2 * losses.total(out).item())
+    assert losses.total((loss / 4)(td)).item() == pytest.approx(losses.total(out).item() / 4)
+    halved = losses.Entropy(actor) / 2
+    assert halved(td)["loss_entropy"].item() == pytest.approx(entropy / 2)
     with pytest.raises(ValueError, match=r"terms named \['entropy'\] appear twice"):
         losses.Entropy(actor) + losses.Entropy(actor)
     renamed = losses.Entropy(actor) + losses.Entropy(actor, name="entropy_2")
@@ -378,7 +381,7 @@ def test_terms_share_a_pass_only_when_given_it_and_a_term_without_passes_still_c
         name = "mean_action"
 
         def forward(self, batch):
-            return self._out(batch["action"].float().mean())
+            return self.output(batch["action"].float().mean())
 
     out = (losses.Entropy(actor) + 2.0 * MeanAction())(td)
     assert out["loss_mean_action"].item() == pytest.approx(2 * td["action"].float().mean().item())

@@ -158,8 +158,26 @@ def test_load_run_refuses_what_it_cannot_load(tmp_path):
     with pytest.raises(ValueError, match=r"no config\.json"):
         load_run(tmp_path)
     (tmp_path / "config.json").write_text(json.dumps({"recipe": "td_evaluation"}))
-    with pytest.raises(ValueError, match="'td_evaluation' leaves no policy to load"):
+    (tmp_path / "env.json").write_text(json.dumps({"env_id": "maze"}))
+    values = {"state": {"values": {"weight": torch.zeros(3)}}, "frames": 0}
+    torch.save(values, tmp_path / "checkpoint.pt")
+    with pytest.raises(
+        ValueError, match="'td_evaluation' leaves no policy to load: its checkpoint holds values"
+    ):
         load_run(tmp_path)
+
+
+def test_load_run_rebuilds_the_policy_of_a_recipe_it_was_not_told_about(tmp_path):
+    """What is rebuilt follows the checkpoint: a recipe written outside the repository that
+    saves its Q-table as ``qnet`` plays back like q_learning.py's."""
+    recipe, cfg = tiny_options("q_learning", tmp_path)
+    recipe.main(cfg)
+    config = json.loads((cfg.log_dir / "config.json").read_text())
+    (cfg.log_dir / "config.json").write_text(json.dumps({**config, "recipe": "expected_sarsa"}))
+    run = load_run(cfg.log_dir)
+    saved = torch.load(cfg.log_dir / "checkpoint.pt", weights_only=True)["state"]["qnet"]
+    assert run.recipe == "expected_sarsa" and saved.keys() == run.policy.state_dict().keys()
+    assert all(torch.equal(run.policy.state_dict()[key], saved[key]) for key in saved)
 
 
 def test_play_help_and_bad_options(capsys, monkeypatch, tmp_path):

@@ -141,3 +141,12 @@ def test_the_forkserver_has_imported_the_script_it_was_started_from(tmp_path):
     # Once in the learner, once in the forkserver; the worker forked from it had it loaded.
     assert len(importers) == 2 and int(learner) in importers and workers[0] not in importers
 
+
+
+def test_an_env_without_a_default_budget_is_named_not_reported_as_a_bad_value():
+    from recipes import a2c
+    from rlpipe.harness import resolve
+    from rlpipe.options import OptionError
+
+    with pytest.raises(OptionError, match="ENV_DEFAULTS give no budget for --env CartPole-v1"):
+        resolve(a2c.Options(env="CartPole-v1"), {})

@@ -132,17 +132,20 @@ def _advantage(batch: TensorDictBase, like: torch.Tensor) -> torch.Tensor:
 
 
 class LossTerm(nn.Module):
-    """One term of a loss. Subclasses set ``name`` and implement ``forward(batch)``; a term
-    that reads an actor's distribution takes ``forward(batch, passes=None)`` and asks
-    ``passes.distribution(actor)`` (``Passes``), so that inside a ``LossSum`` it shares the
-    pass with the other terms."""
+    """One term of a loss. Subclasses set ``name`` and implement ``forward(batch)``, which
+    returns ``self.output(loss, **diagnostics)``; a term that reads an actor's distribution
+    takes ``forward(batch, passes=None)`` and asks ``passes.distribution(actor)``
+    (``Passes``), so that inside a ``LossSum`` it shares the pass with the other terms. Terms
+    combine with ``+``, ``-``, and ``*`` or ``/`` by a number."""
 
     name: str = "term"
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         raise NotImplementedError
 
-    def _out(self, loss: torch.Tensor, **diagnostics: torch.Tensor) -> TensorDict:
+    def output(self, loss: torch.Tensor, **diagnostics: torch.Tensor) -> TensorDict:
+        """What ``forward`` returns: ``loss_<name>`` (the scalar the optimizer minimises) and
+        each diagnostic, detached, under its own key (logged as ``train/<key>``)."""
         entries = {f"loss_{self.name}": loss}
         entries.update({key: value.detach() for key, value in diagnostics.items()})
         return TensorDict(entries, batch_size=[])
@@ -157,6 +160,9 @@ class LossTerm(nn.Module):
         return LossSum([(float(weight), self)])
 
     __rmul__ = __mul__
+
+    def __truediv__(self, weight: float) -> LossSum:
+        return self * (1.0 / float(weight))
 
     def __neg__(self) -> LossSum:
         return LossSum([(-1.0, self)])
@@ -211,6 +217,9 @@ class LossSum(nn.Module):
         return LossSum([(float(weight) * w, term) for w, term in self])
 
     __rmul__ = __mul__
+
+    def __truediv__(self, weight: float) -> LossSum:
+        return self * (1.0 / float(weight))
 
     def __neg__(self) -> LossSum:
         return (-1.0) * self

@@ -22,7 +22,7 @@ class PolicyGradient(LossTerm):
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
         dist = _passes(batch, passes).distribution(self.actor)
         log_prob = dist.log_prob(batch.get("action").detach())
-        return self._out(-(log_prob * _advantage(batch, log_prob)).mean())
+        return self.output(-(log_prob * _advantage(batch, log_prob)).mean())
 
 
 def _log_prob(
@@ -68,7 +68,7 @@ class Surrogate(LossTerm):
 
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
         ratio = _ratio(self.actor, batch, passes)
-        return self._out(-(ratio * _advantage(batch, ratio)).mean(), ratio=ratio.mean())
+        return self.output(-(ratio * _advantage(batch, ratio)).mean(), ratio=ratio.mean())
 
 
 class ClippedSurrogate(LossTerm):
@@ -120,8 +120,8 @@ class ClippedSurrogate(LossTerm):
         objective = torch.minimum(ratio * advantage, clipped * advantage)
         clip_fraction = ((ratio - 1.0).abs() > self.epsilon).float().mean()
         if weight is None:
-            return self._out(-objective.mean(), clip_fraction=clip_fraction)
-        return self._out(
+            return self.output(-objective.mean(), clip_fraction=clip_fraction)
+        return self.output(
             -(weight * objective).mean(), clip_fraction=clip_fraction, proximal_weight=weight.mean()
         )
 
@@ -169,7 +169,7 @@ class KLPenalty(LossTerm):
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
         kl = self._kl(batch, passes)
         beta = self.beta.clone()
-        return self._out(beta * kl, kl=kl, beta=beta)
+        return self.output(beta * kl, kl=kl, beta=beta)
 
     def adapt(self, batch: TensorDictBase) -> float:
         """Adapt ``beta`` to the mean KL of ``batch`` under the current policy; return it."""
@@ -208,4 +208,4 @@ class Entropy(LossTerm):
 
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
         entropy = _entropy(_passes(batch, passes).distribution(self.actor)).mean()
-        return self._out(entropy, entropy=entropy)
+        return self.output(entropy, entropy=entropy)

@@ -40,7 +40,7 @@ class ValueLoss(LossTerm):
     def forward(self, batch: TensorDictBase) -> TensorDict:
         value = state_values(self.critic, batch)
         target = batch.get(self.target_key).detach().reshape(value.shape)
-        return self._out(_regression(value, target, self.loss, batch), value=value.mean())
+        return self.output(_regression(value, target, self.loss, batch), value=value.mean())
 
 
 class Distillation(LossTerm):
@@ -56,7 +56,7 @@ class Distillation(LossTerm):
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         error = self.rnd.error(batch.get(("next", self.rnd.key)))
-        return self._out(error.mean())
+        return self.output(error.mean())
 
 
 class TargetNetwork(nn.Module):
@@ -166,7 +166,7 @@ class TDLoss(LossTerm):
             y = reward + self.gamma * not_terminated * bootstrap
         value = _regression(q_sa, y, self.loss, batch)
         td_error = (y - q_sa).abs().detach()
-        return self._out(
+        return self.output(
             value, td_error=td_error.mean(), q_value=q_sa.mean(), sample_td_error=td_error
         )
 
