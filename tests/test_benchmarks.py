@@ -109,6 +109,9 @@ def test_the_reimplemented_benchmark_times_each_piece_against_upstream(tmp_path,
     rows = json.loads((tmp_path / "reimplemented.json").read_text())["rows"]
     assert len(rows) == 6 and all(r["rlpipe_us"] > 0 and r["upstream_us"] > 0 for r in rows)
     assert "| A3C worker batch (128 frames) |" in (tmp_path / "reimplemented.md").read_text()
+    with pytest.raises(SystemExit):
+        module.main(["--repeats", "0", "--out-dir", str(tmp_path / "none")])
+    assert not (tmp_path / "none").exists()
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
