@@ -1,11 +1,14 @@
-"""The options every recipe shares, their checks, the per-env defaults and goals.
+"""The options every recipe shares, their checks and the per-env defaults.
 
 ``CommonOptions`` (budget, seed, device, logging, evaluation, checkpoints), ``EnvOptions`` (the
 env's backend, discrete force levels, action repeat), ``MazeOptions`` and
-``TabularControlOptions`` for the tabular recipes, each with a ``check()`` that refuses a bad
-value before any work, naming the option; ``ENV_DEFAULTS`` tables applied by
-``with_env_defaults``; ``GOALS``, the return each env's runs aim for. The envs the options
-describe are built by ``rlpipe.run_envs``.
+``TabularControlOptions`` for the tabular recipes, ``WorkerOptions`` (worker processes and
+their restarts) and the collector backends' (``CollectorOptions``), each with a ``check()``
+that refuses a bad value before any work, naming the option; ``ENV_DEFAULTS`` tables applied
+by ``with_env_defaults``. What they check an env id against is its record in
+``envs.registry`` (``GOALS`` comes from there too): this module imports no torch, so a recipe
+checks its options before its heavy imports. The envs the options describe are built by
+``rlpipe.run_envs``.
 """
 
 from __future__ import annotations
