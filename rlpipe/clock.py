@@ -8,12 +8,17 @@ import os
 import time
 
 _IMPORTED = time.time()
+_IMPORTED_BY = os.getpid()
+
+EXEC_SLACK_S = 5.0
+"""A process whose kernel start lies more than this before this module's import was a shell
+that ran other commands before it became Python (``bash -c "pip install ... && python
+recipes/a3c.py"``): its clock starts at the import instead."""
 
 
-def process_start() -> float:
-    """When this process started, in seconds since the epoch: from ``/proc`` (the kernel's
-    record of the process's creation, so the interpreter's own start-up counts), else the
-    moment this module was imported."""
+def _kernel_start() -> float | None:
+    """When the kernel created this process (its fork), in seconds since the epoch; None
+    without ``/proc``."""
     try:
         with open("/proc/self/stat", "rb") as stat:
             # Field 22 (starttime, clock ticks after boot) follows the command name, which is
@@ -22,9 +27,22 @@ def process_start() -> float:
         started_after_boot = int(after_name[19]) / os.sysconf("SC_CLK_TCK")
         with open("/proc/uptime", "rb") as uptime:
             now_after_boot = float(uptime.read().split()[0])
-        return time.time() - (now_after_boot - started_after_boot)
     except (OSError, IndexError, ValueError):
+        return None
+    return time.time() - (now_after_boot - started_after_boot)
+
+
+def process_start() -> float:
+    """When this process started, in seconds since the epoch: the kernel's record of its
+    creation (so the interpreter's own start-up counts, and a worker forked from a server
+    counts from its fork), else the moment this module was imported (no ``/proc``, or a shell
+    that worked for a while before it ran Python, ``EXEC_SLACK_S``)."""
+    started = _kernel_start()
+    if started is None:
         return _IMPORTED
+    if os.getpid() == _IMPORTED_BY and _IMPORTED - started > EXEC_SLACK_S:
+        return _IMPORTED
+    return started
 
 
 _START: dict[int, float] = {}

@@ -2,6 +2,7 @@
 clock the start-up is timed by, and a forkserver that has loaded the learner's script."""
 
 import os
+import shlex
 import subprocess
 import sys
 import textwrap
@@ -89,6 +90,18 @@ def test_every_env_record_has_a_builder_and_make_env_follows_the_records():
         envs.make_env("cartpole-balance", slip=0.1)
     assert envs.env_record("cartpole-swingup").discrete_actions == 5
     assert {k: r.goal for k, r in envs.ENVS.items() if r.goal is not None} == envs.GOALS
+
+
+def test_a_shell_that_worked_before_it_became_python_is_not_counted():
+    """``bash -c "a && python ..."`` runs Python in the shell's own process: the kernel's start
+    is the shell's, so the clock starts at its import there."""
+    code = "from rlpipe.clock import since_start; print(since_start())"
+    command = f"sleep 6 && exec {shlex.quote(sys.executable)} -c {shlex.quote(code)}"
+    result = subprocess.run(
+        ["bash", "-c", command], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert result.returncode == 0, result.stderr
+    assert float(result.stdout) < 5
 
 
 def test_the_clock_counts_from_the_process_start_not_from_its_import():
