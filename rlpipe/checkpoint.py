@@ -155,10 +155,8 @@ def check_finite(state: dict[str, Any], frames: int) -> None:
 def _env_of_run(run_dir: Path) -> str:
     """The env id that ``run_dir``'s ``env.json`` names (checkpoints before ``env`` was
     stored), or "another env"."""
-    try:
-        return str(json.loads((run_dir / "env.json").read_text())["env_id"])
-    except (OSError, ValueError, KeyError):
-        return "another env"
+    spec = _spec_of_run(run_dir)
+    return str(spec["env_id"]) if spec is not None and "env_id" in spec else "another env"
 
 
 def env_description(env_id: str, env: Any) -> str:

@@ -20,12 +20,12 @@ from typing import Any, TypeVar
 
 from rlpipe.clock import mark
 from rlpipe.config import CommonOptions, EnvDefaults, env_defaults_help, with_env_defaults
-from rlpipe.options import OptionError
+from rlpipe.options import OptionError, run
 from rlpipe.options import parse as parse_options
-from rlpipe.options import run as run_main
 
 C = TypeVar("C", bound=CommonOptions)
-T = TypeVar("T")
+
+__all__ = ["cli", "help_text", "parse", "prepare", "resolve", "run", "setup"]
 
 
 def prepare(cfg: CommonOptions) -> None:
@@ -74,11 +74,6 @@ def parse(
     except OptionError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
-
-
-def run(main: Callable[[T], Any], cfg: T) -> None:
-    """``main(cfg)``: exit 2 on a bad option, 1 with one line on a failed run."""
-    run_main(main, cfg)
 
 
 def cli(
