@@ -205,7 +205,7 @@ def main(cfg: Options) -> dict[str, Any]:
                 stats = {}
                 for name, update in updates.items():
                     batch.set("value_target", targets[name])
-                    batch.set("_weight", weights[name])
+                    batch.set(losses.SAMPLE_WEIGHT, weights[name])
                     out = update(batch)
                     out["loss_value"].backward()
                     stats[f"loss/{name}"] = out["loss_value"].item()

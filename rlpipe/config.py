@@ -141,6 +141,11 @@ cart-pole task, or by ``"*"`` for every env (``{"*": {"total_frames": 400_000},
 "cartpole-swingup_sparse": {...}}``)."""
 
 
+class EnvDefaultsError(ValueError):
+    """A recipe's ``ENV_DEFAULTS`` names what it may not: an error of the recipe, not of the
+    command line."""
+
+
 def with_env_defaults(cfg: C, defaults: EnvDefaults) -> C:
     """``cfg`` with every option left at None that ``defaults`` names for ``--env`` set: the
     env id's entry, then its family's (``"cartpole"``), then every env's (``"*"``), the most
@@ -150,12 +155,13 @@ def with_env_defaults(cfg: C, defaults: EnvDefaults) -> C:
     default is None (one given on the command line, or any other, would be overridden or
     ignored without a word)."""
     fields = {f.name: f for f in dataclasses.fields(cfg)}
-    for entry in defaults.values():
+    for key, entry in defaults.items():
         for name in entry:
             if name not in fields or fields[name].default is not None:
-                raise ValueError(
-                    f"per-env default for {name!r}: {type(cfg).__name__} has no option "
-                    f"{name!r} whose default is None"
+                open_ = ", ".join(n for n, f in fields.items() if f.default is None)
+                raise EnvDefaultsError(
+                    f"ENV_DEFAULTS[{key!r}] names {name!r}, which is not an option of "
+                    f"{type(cfg).__name__} whose default is None; it may name: {open_}"
                 )
     family = env_family(cfg.env)
     merged = {**defaults.get("*", {}), **defaults.get(family, {}), **defaults.get(cfg.env, {})}

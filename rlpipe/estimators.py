@@ -111,7 +111,9 @@ class NStepEstimator(TensorDictModuleBase):
         check_gamma(gamma)
         self.gamma = gamma
         self.critic = critic
-        keys = [("next", "reward"), ("next", "done"), ("next", "terminated")]
+        inputs = [key for key in critic.in_keys if isinstance(key, str)]
+        keys: list[str | tuple[str, str]] = [("next", "reward"), ("next", "done")]
+        keys += [("next", "terminated"), *inputs, *(("next", key) for key in inputs)]
         self.in_keys = keys  # type: ignore[assignment]  # tensordict 0.15: one-element tuples
         self.out_keys = ["value_target", "advantage"]
 

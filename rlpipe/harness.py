@@ -19,7 +19,13 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 from rlpipe.clock import mark
-from rlpipe.config import CommonOptions, EnvDefaults, env_defaults_help, with_env_defaults
+from rlpipe.config import (
+    CommonOptions,
+    EnvDefaults,
+    EnvDefaultsError,
+    env_defaults_help,
+    with_env_defaults,
+)
 from rlpipe.options import OptionError, run
 from rlpipe.options import parse as parse_options
 
@@ -74,6 +80,9 @@ def parse(
     except OptionError as error:
         print(f"error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
+    except EnvDefaultsError as error:
+        print(f"error in the recipe: {error}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 def cli(

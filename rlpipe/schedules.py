@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 
 def linear(start: float, end: float, fraction: float) -> float:
@@ -68,3 +69,47 @@ class LearningRate:
         if self.drop_at is not None and best_return >= self.drop_at:
             return lr * self.at_goal
         return lr
+
+
+UNITS = ("frames", "updates")
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A value over a run, for a loss term's weight: ``start`` moved linearly to ``end`` over
+    the first ``length`` frames (``unit="updates"``: updates), then ``end``; times ``scale``
+    (which ``*`` by a number and ``-`` change, so ``-0.5 * schedule`` is a schedule). Called
+    with the frames and updates so far."""
+
+    start: float
+    end: float
+    length: int
+    unit: Literal["frames", "updates"] = "frames"
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.unit not in UNITS:
+            raise ValueError(f"unit must be one of {', '.join(UNITS)}, got {self.unit!r}")
+        if not isinstance(self.length, int) or self.length < 1:
+            raise ValueError(f"length must be an int >= 1 ({self.unit}), got {self.length!r}")
+
+    def __call__(self, frames: int = 0, updates: int = 0) -> float:
+        done = frames if self.unit == "frames" else updates
+        return self.scale * linear(self.start, self.end, done / self.length)
+
+    def __mul__(self, factor: Any) -> Schedule:
+        if isinstance(factor, bool) or not isinstance(factor, int | float):
+            return NotImplemented
+        return dataclasses.replace(self, scale=self.scale * factor)
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, factor: float) -> Schedule:
+        return self * (1.0 / float(factor))
+
+    def __neg__(self) -> Schedule:
+        return self * -1.0
+
+    def __str__(self) -> str:
+        scale = "" if self.scale == 1.0 else f"{self.scale:g} * "
+        return f"{scale}{self.start:g}->{self.end:g} over {self.length} {self.unit}"

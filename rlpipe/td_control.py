@@ -85,7 +85,7 @@ def tabular_update(
     """One tabular TD step on a flat batch of transitions: repeated (cell, action) pairs
     averaged, alpha decayed linearly by ``frames``, then epsilon annealed; the step's metrics."""
     cells = batch.get("observation").argmax(-1)
-    batch.set("_weight", pair_weights(torch.stack([cells, batch.get("action")], -1)))
+    batch.set(losses.SAMPLE_WEIGHT, pair_weights(torch.stack([cells, batch.get("action")], -1)))
     alpha = linear(cfg.alpha, cfg.alpha_end, frames / cfg.total_frames)
     set_lr(optimizer, alpha)
     with torch.enable_grad():

@@ -118,6 +118,8 @@ class Trainer:
             self.goal_frames, self.time_to_goal = payload.get("goal_reached", (None, None))
             wall = payload["wall_time_s"]
             set_rng_state(payload["rng"])
+        self.start_frames = self.frames
+        """Frames at the start of this process's run (a resumed run's, else 0)."""
         self.run = Run(
             recipe, cfg, total=self.total_frames, start_frames=self.frames, start_wall_s=wall
         )
@@ -195,6 +197,10 @@ class Trainer:
         self._fail(error)
         if isinstance(error, RunError):
             return False
+        if self.frames == self.start_frames:
+            # Nothing trained yet: most likely an error of the recipe's own code, which its
+            # traceback shows, and which a --resume would only repeat.
+            return False
         raise RunError(
             f"{type(error).__name__}: {error} (checkpoint, summary.json and traceback.txt in "
             f"{self.run.dir}; --resume {self.run.dir} continues the run)"
@@ -203,7 +209,7 @@ class Trainer:
     def _fail(self, error: Exception) -> None:
         """After an error out of the loop: the checkpoint (unless the state is not finite),
         the traceback in ``traceback.txt`` and ``summary.json`` with the error."""
-        if not isinstance(error, NonFiniteError):
+        if not isinstance(error, NonFiniteError) and self.frames > self.start_frames:
             with contextlib.suppress(NonFiniteError):
                 self.save()
         (self.run.dir / "traceback.txt").write_text("".join(traceback.format_exception(error)))

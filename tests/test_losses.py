@@ -501,7 +501,7 @@ def test_bad_term_options():
     actor = fixed_actor()
     with pytest.raises(ValueError, match="epsilon must be in"):
         losses.ClippedSurrogate(actor, epsilon=1.5)
-    with pytest.raises(ValueError, match="loss must be 'mse', 'huber' or 'half_mse', got 'l3'"):
+    with pytest.raises(ValueError, match="loss must be one of huber, mse, half_mse, got 'l3'"):
         losses.ValueLoss(value_of_first_feature(), loss="l3")
     with pytest.raises(ValueError, match="target must be one of"):
         losses.TDLoss(make_q_table(envs.make_env("maze")), gamma=0.5, target="expected")
@@ -573,3 +573,142 @@ def test_a_term_of_weight_zero_is_logged_and_adds_nothing_to_the_gradients():
         assert torch.equal(a, b)
     weighted, _ = gradients(surrogate - 0.01 * losses.Entropy(actor))
     assert weighted["loss_entropy"].requires_grad
+
+
+def test_a_scheduled_weight_follows_the_run_and_is_logged():
+    from rlpipe.schedules import Schedule
+
+    actor = fixed_actor()
+    td = _policy_batch(value_target=torch.zeros(3, 1))
+    entropy = -(0.25 * LN_P[0] + 0.75 * LN_P[1])
+    coef = Schedule(0.02, 0.0, length=1000)
+    loss = losses.PolicyGradient(actor) - coef * losses.Entropy(actor)
+    for frames, weight in [(0, 0.02), (500, 0.01), (1000, 0.0), (5000, 0.0)]:
+        out = loss.progress(frames=frames)(td)
+        assert out["loss_entropy"].item() == pytest.approx(-weight * entropy)
+        assert out["weight_entropy"].item() == pytest.approx(-weight)
+        assert losses.metrics(out)["train/weight_entropy"] == pytest.approx(-weight)
+    by_updates = losses.Entropy(actor) * Schedule(1.0, 3.0, length=10, unit="updates") / 2
+    out = by_updates.progress(frames=10**6, updates=5)(td)
+    assert out["loss_entropy"].item() == pytest.approx(1.0 * entropy)
+    assert "Schedule" not in repr(loss) and "0.02->0 over 1000 frames" in repr(loss)
+    with pytest.raises(ValueError, match="unit must be one of frames, updates, got 'steps'"):
+        Schedule(1.0, 0.0, length=10, unit="steps")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"length must be an int >= 1 \(frames\), got 0"):
+        Schedule(1.0, 0.0, length=0)
+
+
+def test_a_missing_key_names_the_key_and_what_writes_it():
+    actor, critic, td = _actor_critic_batch()
+    td["action_log_prob"] = td["action_log_prob"].detach()
+    q_table = make_q_table(envs.make_env("maze"))
+    tabular = _transition(0, 1, 1.0, 1, 0)
+    cases = [
+        (losses.PolicyGradient(actor), td),
+        (
+            losses.ClippedSurrogate(actor, proximal_key="proximal"),
+            td.set("proximal", td["action_log_prob"]),
+        ),
+        (losses.KLPenalty(actor), td),
+        (losses.Entropy(actor), td),
+        (losses.ValueLoss(critic), td),
+        (losses.TDLoss(q_table, gamma=0.5, target="sarsa", loss="half_mse"), tabular),
+    ]
+    for term, complete in cases:
+        term(complete)
+        assert term.reads
+        for key in term.reads:
+            name = key if isinstance(key, str) else "/".join(key)
+            with pytest.raises(losses.MissingKeyError) as caught:
+                term(complete.exclude(key))
+            message = str(caught.value)
+            assert f"{type(term).__name__}(name={term.name!r}) reads {name!r}" in message
+            assert losses.WRITERS.get(key, "the recipe must set it") in message
+            assert key in losses.WRITERS or key == "proximal", key
+    summed = losses.a2c(actor, critic)
+    with pytest.raises(losses.MissingKeyError, match=r"reads 'advantage'.*a value estimator"):
+        summed(td.exclude("advantage"))
+
+
+def _markdown_table(text: str, heading: str) -> list[list[str]]:
+    section = text.split(f"## {heading}\n", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ")]
+    return [[cell.strip() for cell in row.strip("|").split("|")] for row in rows[2:]]
+
+
+def _keys_of(cell: str) -> set[str]:
+    import re
+
+    return set(re.findall(r"`([a-z_/]+)`", cell))
+
+
+def _written(before, after) -> set[str]:
+    def names(td):
+        return {k if isinstance(k, str) else "/".join(k) for k in td.keys(True, True)}
+
+    return names(after) - names(before)
+
+
+def test_the_key_table_is_what_the_estimators_and_collectors_write(root):
+    from torchrl.collectors import Collector
+
+    rows = {
+        row[0]: row
+        for row in _markdown_table((root / "docs/losses.md").read_text(), "The key table")
+    }
+    env = envs.make_env("CartPole-v1", num_envs=2, seed=0)
+    actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
+    collector = Collector(env, actor, frames_per_batch=16, total_frames=16)
+    collected = next(iter(collector))
+    collector.shutdown()
+    collector_row = next(row for name, row in rows.items() if name.startswith("a collector"))
+    stored = {"action_log_prob", "logits", "loc", "scale"}
+    table = _keys_of(collector_row[2]) - {"make_policy"}
+    written = _written(TensorDict({}, []), collected)
+    assert table - {"loc", "scale"} <= written
+    assert {
+        k
+        for k in written
+        if not k.startswith(
+            (
+                "collector/",
+                "step_count",
+                "next/step_count",
+                "episode_reward",
+                "next/episode_reward",
+                "done",
+                "terminated",
+                "truncated",
+            )
+        )
+    } <= table | stored
+    estimators = {
+        "`MonteCarloEstimator`": MonteCarloEstimator(gamma=0.9),
+        "`NStepEstimator` (A2C, A3C)": NStepEstimator(gamma=0.9, critic=critic),
+        "`td0` (TorchRL's)": td0(gamma=0.9, critic=critic),
+        "`gae` (TorchRL's)": gae(gamma=0.9, lmbda=0.9, critic=critic),
+    }
+    for name, estimator in estimators.items():
+        _, reads, writes = rows[name]
+        out = collected.clone()
+        with torch.no_grad():
+            estimator(out)
+        assert _written(collected, out) == _keys_of(writes), name
+        declared = {k if isinstance(k, str) else "/".join(k) for k in estimator.in_keys}
+        if name != "`MonteCarloEstimator`":
+            assert declared == _keys_of(reads), name
+
+
+def test_the_writing_a_term_example_runs(root, capsys):
+    from tests.test_readme import _python_block
+
+    code = _python_block((root / "docs/losses.md").read_text(), "Writing a term")
+    namespace: dict = {}
+    exec(compile(code, "docs/losses.md", "exec"), namespace)
+    logged = losses.metrics(namespace["out"])
+    assert {"loss/policy", "loss/imitation", "loss/return", "loss/entropy"} <= set(logged)
+    assert logged["train/weight_entropy"] == pytest.approx(-0.005)
+    assert namespace["actor"].module[0].module[0].weight.grad is not None
+    printed = capsys.readouterr().out
+    assert "ValueLoss(name='value') reads 'value_target'" in printed
+    assert "a value estimator" in printed

@@ -185,7 +185,11 @@ def test_a_resume_on_another_env_of_the_same_shapes_is_refused_and_the_run_left_
         recipe.main(swingup)
     assert (cfg.log_dir / "env.json").read_text() == env_json
     _, other_backend = tiny_options(
-        "a2c", tmp_path, env="cartpole-balance", backend="dm_control", total_frames=512,
+        "a2c",
+        tmp_path,
+        env="cartpole-balance",
+        backend="dm_control",
+        total_frames=512,
         resume=cfg.log_dir,
     )
     assert recipe.main(other_backend)["frames"] == 512
@@ -399,10 +403,46 @@ def test_env_defaults_take_the_id_over_the_family_and_never_override_an_option_g
         "  cartpole-*: --total-frames 7, --action-repeat 2",
         "  cartpole-swingup: --action-repeat 4",
     ]
-    with pytest.raises(ValueError, match="per-env default for 'lr': Options has no option 'lr'"):
+    named = (
+        r"ENV_DEFAULTS\['cartpole'\] names 'lr', which is not an option of Options whose default"
+    )
+    with pytest.raises(
+        config.EnvDefaultsError, match=named + r" is None; it may name: .*total_frames"
+    ):
         config.with_env_defaults(ppo.Options(), {"cartpole": {"lr": 0.1}})
-    with pytest.raises(ValueError, match="no option 'learning_rate'"):
+    with pytest.raises(config.EnvDefaultsError, match="names 'learning_rate', which is not"):
         config.with_env_defaults(ppo.Options(), {"maze": {"learning_rate": 0.1}})
+
+
+def test_a_recipe_whose_env_defaults_name_a_set_option_fails_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    recipe = tmp_path / "bad_defaults.py"
+    recipe.write_text(
+        "from dataclasses import dataclass\n"
+        "from rlpipe.config import ActorCriticOptions, EnvOptions\n"
+        "from rlpipe.harness import parse\n"
+        "ENV_DEFAULTS = {'*': {'total_frames': 100, 'gamma': 0.9}}\n"
+        "@dataclass\n"
+        "class Options(EnvOptions, ActorCriticOptions):\n"
+        "    pass\n"
+        "cfg = parse(Options, ENV_DEFAULTS, 'A recipe.')\n"
+    )
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    done = subprocess.run(
+        [sys.executable, str(recipe)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env={**os.environ, "PYTHONPATH": root},
+    )
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [
+        "error in the recipe: ENV_DEFAULTS['*'] names 'gamma', which is not an option of Options "
+        "whose default is None; it may name: " + done.stderr.split("it may name: ")[1].strip()
+    ]
+    assert "total_frames" in done.stderr and "Traceback" not in done.stderr
 
 
 def test_ppo_collects_pipelined_by_default_where_that_was_counted():

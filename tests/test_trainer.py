@@ -261,6 +261,43 @@ def test_background_evaluations_log_what_evaluations_in_this_process_log(tmp_pat
     assert process.exitcode is not None
 
 
+def test_an_error_before_the_first_frame_shows_its_traceback_and_no_resume_advice(
+    tmp_path, monkeypatch, capsys
+):
+    """An error of the recipe's own code before anything was trained: its traceback, a
+    summary.json with the error, no checkpoint and no advice to --resume."""
+    from rlpipe import harness
+    from tests.conftest import load_recipe
+
+    a2c = load_recipe("a2c")
+
+    def broken(out):
+        raise AttributeError("'Options' object has no attribute 'collector_backend'")
+
+    monkeypatch.setattr(a2c.losses, "metrics", broken)
+    monkeypatch.setattr(
+        "sys.argv",
+        [
+            "a2c.py",
+            "--env",
+            "CartPole-v1",
+            "--log-dir",
+            str(tmp_path),
+            "--total-frames",
+            "2048",
+            "--no-progress",
+        ],
+    )
+    with pytest.raises(SystemExit) as stopped:
+        harness.cli(a2c.main, a2c.Options, a2c.ENV_DEFAULTS, a2c.__doc__)
+    assert stopped.value.code == 1
+    err = capsys.readouterr().err
+    assert "Traceback (most recent call last)" in err and "def broken" not in err
+    assert "in broken" in err and "--resume" not in err
+    assert "collector_backend" in json.loads((tmp_path / "summary.json").read_text())["error"]
+    assert not (tmp_path / "checkpoint.pt").exists()
+
+
 def test_an_unexpected_error_leaves_a_checkpoint_a_summary_and_one_line(
     tmp_path, monkeypatch, capsys
 ):

@@ -4,7 +4,8 @@ A term reads a batch TensorDict and returns a TensorDict with one ``loss_<name>`
 where useful, detached diagnostics (``entropy``, ``kl``, ``clip_fraction``, ``td_error``...):
 scalars, except per-sample diagnostics named ``sample_*`` (``TDLoss``'s ``sample_td_error``,
 which prioritized replay reads), which ``metrics`` leaves out of the log.
-Terms combine with ``+``, ``-`` and scalar ``*`` into a ``LossSum``, whose output holds every
+Terms combine with ``+``, ``-``, and ``*`` or ``/`` by a number or a ``Schedule`` into a
+``LossSum``, whose output holds every
 weighted ``loss_*`` entry and every diagnostic; ``total(out)``, the sum of the ``loss_*``
 entries, is what the optimizer minimises:
 
@@ -23,7 +24,20 @@ from __future__ import annotations
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBase
 from torchrl.modules import QValueActor
 
-from .base import LossSum, LossTerm, Passes, metrics, state_values, total
+from .base import (
+    REGRESSIONS,
+    SAMPLE_WEIGHT,
+    WRITERS,
+    LossSum,
+    LossTerm,
+    MissingKeyError,
+    Passes,
+    Weight,
+    metrics,
+    regression,
+    state_values,
+    total,
+)
 from .policy import (
     ClippedSurrogate,
     Entropy,
@@ -37,18 +51,23 @@ from .policy import (
 from .value import Distillation, TargetNetwork, TDLoss, ValueLoss
 
 __all__ = [
+    "REGRESSIONS",
+    "SAMPLE_WEIGHT",
+    "WRITERS",
     "ClippedSurrogate",
     "Distillation",
     "Entropy",
     "KLPenalty",
     "LossSum",
     "LossTerm",
+    "MissingKeyError",
     "Passes",
     "PolicyGradient",
     "Surrogate",
     "TDLoss",
     "TargetNetwork",
     "ValueLoss",
+    "Weight",
     "a2c",
     "action_log_prob",
     "adapt_penalties",
@@ -57,6 +76,7 @@ __all__ = [
     "ppo_clip",
     "ppo_kl",
     "q_learning",
+    "regression",
     "reinforce",
     "reinforce_with_critic",
     "sarsa",

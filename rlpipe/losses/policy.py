@@ -6,7 +6,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential
 
-from .base import LossSum, LossTerm, Passes, _advantage, _entropy, _passes
+from .base import LossSum, LossTerm, NestedKey, Passes, _advantage, _entropy
+
+
+def _actor_reads(
+    actor: ProbabilisticTensorDictSequential, *keys: NestedKey
+) -> tuple[NestedKey, ...]:
+    return (*actor.in_keys, "action", *keys)
 
 
 class PolicyGradient(LossTerm):
@@ -19,8 +25,12 @@ class PolicyGradient(LossTerm):
         super().__init__()
         self.actor, self.name = actor, name
 
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        return _actor_reads(self.actor, "advantage")
+
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
-        dist = _passes(batch, passes).distribution(self.actor)
+        dist = Passes.of(batch, passes).distribution(self.actor)
         log_prob = dist.log_prob(batch.get("action").detach())
         return self.output(-(log_prob * _advantage(batch, log_prob)).mean())
 
@@ -29,7 +39,7 @@ def _log_prob(
     actor: ProbabilisticTensorDictSequential, batch: TensorDictBase, passes: Passes | None
 ) -> torch.Tensor:
     """``log pi(a|s)`` of the batch's actions under the actor's current parameters, ``[B]``."""
-    return _passes(batch, passes).distribution(actor).log_prob(batch.get("action").detach())
+    return Passes.of(batch, passes).distribution(actor).log_prob(batch.get("action").detach())
 
 
 def action_log_prob(
@@ -65,6 +75,10 @@ class Surrogate(LossTerm):
     def __init__(self, actor: ProbabilisticTensorDictSequential, *, name: str = "policy") -> None:
         super().__init__()
         self.actor, self.name = actor, name
+
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        return _actor_reads(self.actor, "action_log_prob", "advantage")
 
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
         ratio = _ratio(self.actor, batch, passes)
@@ -105,6 +119,11 @@ class ClippedSurrogate(LossTerm):
             raise ValueError(f"epsilon must be in (0, 1), got {epsilon}")
         self.actor, self.epsilon, self.name = actor, epsilon, name
         self.proximal_key = proximal_key
+
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        proximal = () if self.proximal_key is None else (self.proximal_key,)
+        return _actor_reads(self.actor, "action_log_prob", "advantage", *proximal)
 
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
         if self.proximal_key is None:
@@ -161,9 +180,13 @@ class KLPenalty(LossTerm):
         self.increase, self.decrease = increase, decrease
         self.register_buffer("beta", torch.tensor(float(beta)))
 
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        return tuple(self.actor.module[-1].in_keys)  # type: ignore[arg-type]
+
     def _kl(self, batch: TensorDictBase, passes: Passes | None = None) -> torch.Tensor:
         old = self.actor.build_dist_from_params(batch.detach())
-        new = _passes(batch, passes).distribution(self.actor)
+        new = Passes.of(batch, passes).distribution(self.actor)
         return torch.distributions.kl_divergence(old, new).mean()
 
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
@@ -206,6 +229,10 @@ class Entropy(LossTerm):
         super().__init__()
         self.actor, self.name = actor, name
 
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        return tuple(self.actor.in_keys)
+
     def forward(self, batch: TensorDictBase, passes: Passes | None = None) -> TensorDict:
-        entropy = _entropy(_passes(batch, passes).distribution(self.actor)).mean()
+        entropy = _entropy(Passes.of(batch, passes).distribution(self.actor)).mean()
         return self.output(entropy, entropy=entropy)

@@ -13,7 +13,7 @@ from torchrl.modules import QValueActor
 
 from rlpipe.exploration import RND
 
-from .base import LossTerm, _regression, state_values
+from .base import REGRESSIONS, LossTerm, NestedKey, regression, state_values
 
 
 class ValueLoss(LossTerm):
@@ -33,14 +33,18 @@ class ValueLoss(LossTerm):
         target_key: str = "value_target",
     ) -> None:
         super().__init__()
-        if loss not in ("mse", "huber", "half_mse"):
-            raise ValueError(f"loss must be 'mse', 'huber' or 'half_mse', got {loss!r}")
+        if loss not in REGRESSIONS:
+            raise ValueError(f"loss must be one of {', '.join(REGRESSIONS)}, got {loss!r}")
         self.critic, self.loss, self.name, self.target_key = critic, loss, name, target_key
+
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        return (*self.critic.in_keys, self.target_key)
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         value = state_values(self.critic, batch)
         target = batch.get(self.target_key).detach().reshape(value.shape)
-        return self.output(_regression(value, target, self.loss, batch), value=value.mean())
+        return self.output(regression(value, target, self.loss, batch), value=value.mean())
 
 
 class Distillation(LossTerm):
@@ -53,6 +57,10 @@ class Distillation(LossTerm):
     def __init__(self, rnd: RND, *, name: str = "rnd") -> None:
         super().__init__()
         self.rnd, self.name = rnd, name
+
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        return (("next", self.rnd.key),)
 
     def forward(self, batch: TensorDictBase) -> TensorDict:
         error = self.rnd.error(batch.get(("next", self.rnd.key)))
@@ -135,10 +143,18 @@ class TDLoss(LossTerm):
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         if target not in _TD_TARGETS:
             raise ValueError(f"target must be one of {_TD_TARGETS}, got {target!r}")
-        if loss not in ("huber", "mse", "half_mse"):
-            raise ValueError(f"loss must be 'huber', 'mse' or 'half_mse', got {loss!r}")
+        if loss not in REGRESSIONS:
+            raise ValueError(f"loss must be one of {', '.join(REGRESSIONS)}, got {loss!r}")
         self.qnet, self.gamma, self.target, self.loss, self.name = qnet, gamma, target, loss, name
         self.target_network = target_network
+
+    @property
+    def reads(self) -> tuple[NestedKey, ...]:
+        inputs = tuple(self.qnet.in_keys)
+        nxt = tuple(("next", key) for key in inputs if isinstance(key, str))
+        sarsa = (("next", "action"),) if self.target == "sarsa" else ()
+        rewards = (("next", "reward"), ("next", "terminated"))
+        return (*inputs, "action", *nxt, *rewards, *sarsa)
 
     def _action_values(self, network: nn.Module, batch: TensorDictBase) -> torch.Tensor:
         """``network``'s ``action_value`` on a copy of ``batch``'s Q-network inputs."""
@@ -164,7 +180,7 @@ class TDLoss(LossTerm):
             reward = nxt.get("reward").reshape(q_sa.shape)
             not_terminated = 1.0 - nxt.get("terminated").reshape(q_sa.shape).to(q_sa.dtype)
             y = reward + self.gamma * not_terminated * bootstrap
-        value = _regression(q_sa, y, self.loss, batch)
+        value = regression(q_sa, y, self.loss, batch)
         td_error = (y - q_sa).abs().detach()
         return self.output(
             value, td_error=td_error.mean(), q_value=q_sa.mean(), sample_td_error=td_error
