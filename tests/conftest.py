@@ -42,23 +42,32 @@ def load_recipe(name: str) -> ModuleType:
     return importlib.import_module(f"recipes.{name}")
 
 
-TINY: dict[str, dict[str, Any]] = {
-    "a2c": {"num_envs": 4, "t_max": 8},
-    "a3c": {"workers": 2, "envs_per_worker": 4, "t_max": 8},
-    "ga3c": {"workers": 2, "envs_per_worker": 4, "t_max": 8},
-    "ppo": {"num_envs": 4, "steps_per_env": 16, "minibatch_size": 32, "epochs": 2},
-    "reinforce": {"num_envs": 2},
-    "dqn": {"num_envs": 4, "learning_starts": 64, "batch_size": 32, "buffer_size": 1000},
-    "q_learning": {"num_envs": 4},
-    "sarsa": {"num_envs": 4},
-    "td_evaluation": {"num_envs": 4},
+RECIPES = sorted(p.stem for p in (ROOT / "recipes").glob("*.py") if p.stem != "__init__")
+"""Every recipe file in recipes/: a new one is picked up by the tests without a list to edit."""
+
+TINY_OPTIONS: dict[str, Any] = {
+    "num_envs": 4,
+    "t_max": 8,
+    "steps_per_env": 16,
+    "workers": 2,
+    "envs_per_worker": 4,
+    "minibatch_size": 32,
+    "epochs": 2,
+    "learning_starts": 64,
+    "batch_size": 32,
+    "buffer_size": 1000,
 }
-"""Small batches per recipe, for tiny_options."""
+"""Small batches, by option name: a recipe with any of these options gets it, for
+tiny_options."""
+
+TINY_EXCEPTIONS: dict[str, dict[str, Any]] = {"reinforce": {"num_envs": 2}}
+"""Where a recipe's tiny run wants another value: REINFORCE waits for whole episodes."""
 
 
 def tiny_settings(name: str, **overrides: Any) -> dict[str, Any]:
     """Keyword arguments of recipe ``name``'s options for a run of a few hundred frames: small
-    batches (``TINY``), small networks, few evaluation episodes, no progress bar."""
+    batches (``TINY_OPTIONS``), small networks, few evaluation episodes, no progress bar."""
+    fields = load_recipe(name).Options.__dataclass_fields__
     settings = {
         "total_frames": 256,
         "eval_every": 128,
@@ -66,9 +75,10 @@ def tiny_settings(name: str, **overrides: Any) -> dict[str, Any]:
         "final_eval_episodes": 4,
         "log_every": 64,
         "no_progress": True,
-        **TINY[name],
+        **{key: value for key, value in TINY_OPTIONS.items() if key in fields},
+        **TINY_EXCEPTIONS.get(name, {}),
     }
-    if "hidden" in load_recipe(name).Options.__dataclass_fields__:
+    if "hidden" in fields:
         settings["hidden"] = (16,)
     return {**settings, **overrides}
 
@@ -133,6 +143,8 @@ SLOW_TESTS = (
     "test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal",
     "test_collector_workers_receive_new_weights",
     "test_a_resume_on_another_env_of_the_same_shapes_is_refused_and_the_run_left_as_it_was",
+    "test_the_template_copied_out_of_the_repository_trains_resumes_plays_and_plots",
+    "test_a_recipe_whose_env_defaults_name_a_set_option_fails_in_one_line",
 )
 """Tests of the ``slow`` tier elsewhere: fault runs, Ctrl-C, whole benchmarks and recipes run
 as commands. ``python -m pytest -m "not slow"`` leaves them out (a contributor's loop); the

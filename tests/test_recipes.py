@@ -18,7 +18,7 @@ from rlpipe.options import OptionError
 from rlpipe.processes import group_members
 from rlpipe.runs import load_run
 from rlpipe.schedules import LearningRate
-from tests.conftest import TINY, load_recipe, logged, spawn, tiny_options
+from tests.conftest import RECIPES, load_recipe, logged, spawn, tiny_options
 
 CONTINUOUS = ("cartpole-swingup", {"discrete_actions": 0})
 POLICY_ENVS = [
@@ -27,11 +27,28 @@ POLICY_ENVS = [
     CONTINUOUS,
     ("maze", {}),
 ]
-CASES = [
+MATRIX = [
     *[(name, env, extra) for name in ("a2c", "ppo", "reinforce") for env, extra in POLICY_ENVS],
     *[(name, env, {}) for name in ("dqn",) for env in ("CartPole-v1", "cartpole-balance", "maze")],
     *[(name, "maze", {}) for name in ("q_learning", "sarsa", "td_evaluation")],
 ]
+"""The recipes run on each env they support."""
+TESTED_ELSEWHERE = {
+    "a3c": "tests/test_a3c.py",
+    "ga3c": "tests/test_a3c.py",
+    "value_iteration": "tests/test_value_iteration_recipe.py",
+}
+LEARNING = sorted(set(RECIPES) - {"value_iteration"})
+"""The trainer-driven recipes (value_iteration.py solves the maze's model exactly)."""
+CASES = [
+    *MATRIX,
+    *[
+        (name, load_recipe(name).Options().env, {})
+        for name in RECIPES
+        if name not in {case[0] for case in MATRIX} | set(TESTED_ELSEWHERE)
+    ],
+]
+"""Every recipe in recipes/: a new one runs on its default env with no list to edit."""
 SUMMARY_KEYS = {
     "algorithm",
     "env",
@@ -297,7 +314,7 @@ def test_ctrl_c_checkpoints_summarises_and_exits_cleanly(tmp_path, root):
     assert saved["frames"] == summary["frames"]
 
 
-@pytest.mark.parametrize("name", sorted(TINY))
+@pytest.mark.parametrize("name", LEARNING)
 def test_help_lists_the_options(name, root, monkeypatch, capsys):
     """``python recipes/NAME.py --help``, run in this process (``runpy``, as ``__main__``) to
     spare a fresh interpreter's imports."""
@@ -375,7 +392,7 @@ def test_ppo_schedules_its_learning_rate_by_env(tmp_path):
         ppo.main(ppo.Options(lr_cooldown=0.0))
 
 
-@pytest.mark.parametrize("name", ["a2c", "a3c", "dqn", "ppo", "reinforce"])
+@pytest.mark.parametrize("name", ["a2c", "a3c", "dqn", "ppo", "reinforce", "template"])
 def test_every_recipes_env_defaults_name_its_unset_options_and_resolve_on_every_env(name):
     recipe = load_recipe(name)
     for env_id in envs.ENV_IDS:
@@ -454,3 +471,42 @@ def test_ppo_collects_pipelined_by_default_where_that_was_counted():
     assert backend(env="cartpole-balance") == backend(env="CartPole-v1") == "pipelined"
     assert backend(env="cartpole-swingup") == backend(env="maze") == "process"
     assert backend(env="CartPole-v1", collector_backend="process") == "process"
+
+
+def _run_out_of_tree(command: list[str], cwd, timeout: float = 120) -> str:
+    """``command`` in ``cwd`` (outside the repository), through ``spawn``; its output."""
+    import subprocess
+
+    process = spawn(command, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out, _ = process.communicate(timeout=timeout)
+    assert process.returncode == 0, out
+    return out
+
+
+def test_the_template_copied_out_of_the_repository_trains_resumes_plays_and_plots(root, tmp_path):
+    """recipes/template.py, the README's template, copied to a directory of its own and run
+    unchanged: a fresh run, its --resume, and rlpipe's run tools on its run directory."""
+    import shutil
+
+    here = tmp_path / "my_project"
+    here.mkdir()
+    shutil.copy(root / "recipes" / "template.py", here / "one_step_ac.py")
+    run_dir = here / "run"
+    flags = ["--env", "CartPole-v1", "--eval-every", "512", "--no-progress", "--hidden", "16"]
+    first = [sys.executable, "one_step_ac.py", *flags, "--num-envs", "4"]
+    _run_out_of_tree([*first, "--total-frames", "1024", "--log-dir", str(run_dir)], here)
+    assert json.loads((run_dir / "summary.json").read_text())["frames"] == 1024
+    _run_out_of_tree([*first, "--total-frames", "2048", "--resume", str(run_dir)], here)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] == 2048 and summary["algorithm"] == "template"
+    assert "train/weight_entropy" in logged(run_dir)
+    played = _run_out_of_tree(
+        [sys.executable, "-m", "rlpipe.play", str(run_dir), "--out", "episode.png"], here
+    )
+    assert "template on CartPole-v1" in played and (here / "episode.png").stat().st_size > 0
+    _run_out_of_tree(
+        [sys.executable, "-m", "rlpipe.plot", str(run_dir), "--out", "curve.png"], here
+    )
+    assert (here / "curve.png").stat().st_size > 0
+    loaded = load_run(run_dir)
+    assert loaded.recipe == "template" and loaded.critic is not None and loaded.frames == 2048
