@@ -10,8 +10,9 @@ parameters (``logits``, or ``loc`` and ``scale``); critics ``state_value``; Q-ne
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable, Sequence
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -150,13 +151,13 @@ class PlainMLP:
     ``nn.Tanh`` layers (every ``make_policy`` and ``make_critic`` network): the same operations
     on the same parameters, without ``nn.Module.__call__`` around each layer, whose hooks and
     checks cost as much as the layer itself on A3C's small batches (``benchmarks/update.py``).
-    It holds ``net``'s parameter objects, which ``load_state_dict``, ``to`` and
-    ``share_memory`` update in place, so it follows them."""
+    It reads the parameters from ``net``'s layers at each call, so it follows
+    ``load_state_dict``, ``to``, ``share_memory`` and a parameter replaced."""
 
     def __init__(self, net: nn.Sequential) -> None:
-        self.net = net
-        self._layers = [
-            (layer.weight, layer.bias) if type(layer) is nn.Linear else None for layer in net
+        self.layers = tuple(net)
+        self._layers: list[dict[str, Any] | None] = [
+            layer._parameters if type(layer) is nn.Linear else None for layer in self.layers
         ]
 
     @staticmethod
@@ -167,7 +168,7 @@ class PlainMLP:
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         for linear in self._layers:
-            x = x.tanh() if linear is None else F.linear(x, *linear)
+            x = x.tanh() if linear is None else F.linear(x, linear["weight"], linear["bias"])
         return x
 
 
@@ -189,8 +190,16 @@ def tensor_network(module: TensorDictModuleBase) -> tuple[Network, str] | None:
         return None
     net = module.module
     if isinstance(net, nn.Sequential) and PlainMLP.applies(net):
-        return PlainMLP(net), key
+        cached = _PLAIN.get(net)
+        if cached is None or cached.layers != tuple(net):
+            cached = _PLAIN[net] = PlainMLP(net)
+        return cached, key
     return net, key
+
+
+_PLAIN: weakref.WeakKeyDictionary[nn.Module, PlainMLP] = weakref.WeakKeyDictionary()
+"""Each network's ``PlainMLP``, built once (the losses and estimators ask every update); a
+network whose layers were replaced gets a new one."""
 
 
 def categorical_network(actor: TensorDictModuleBase) -> tuple[Network, str] | None:

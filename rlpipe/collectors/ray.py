@@ -24,6 +24,7 @@ from rlpipe.run_envs import make_run_env
 if TYPE_CHECKING:
     from rlpipe.collectors import CollectorBackendOptions
 
+
 def ray_init_config(cfg: CollectorBackendOptions) -> dict[str, Any]:
     """``ray.init`` arguments: join ``--ray-address``, or start a local instance on every CPU."""
     config: dict[str, Any] = {

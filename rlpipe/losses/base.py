@@ -125,6 +125,8 @@ def regression(
     else:
         elementwise = F.mse_loss(prediction, target, reduction="none")
     weight = batch.get(SAMPLE_WEIGHT, None)
+    if weight is None and kind == "mse":
+        return F.mse_loss(prediction, target)
     if weight is not None:
         elementwise = elementwise * weight.detach().reshape(elementwise.shape)
     return 0.5 * elementwise.sum() if kind == "half_mse" else elementwise.mean()
@@ -176,8 +178,28 @@ def _current_distribution(
     network = categorical_network(actor)
     if network is not None:
         net, key = network
-        return torch.distributions.Categorical(logits=net(batch.get(key)), validate_args=False)
+        return _FiniteCategorical(logits=net(batch.get(key)), validate_args=False)
     return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
+
+
+class _FiniteCategorical(torch.distributions.Categorical):
+    """``Categorical`` for a network's logits, which are finite: normalised by one
+    ``log_softmax`` (``Categorical`` subtracts a ``logsumexp``, several operations each way),
+    ``log_prob`` gathers them without broadcasting against the actions, and ``entropy`` skips
+    the clamp that guards against infinite ones. The same values to float32's rounding, with a
+    fraction of the operations for autograd to record and run backwards
+    (``benchmarks/update.py``)."""
+
+    def __init__(self, logits: torch.Tensor, validate_args: bool = False) -> None:
+        self.logits = self._param = F.log_softmax(logits, -1)
+        self._num_events = logits.size(-1)
+        torch.distributions.Distribution.__init__(self, logits.shape[:-1], validate_args=False)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        return self.logits.gather(-1, value.long().unsqueeze(-1)).squeeze(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return -(self.logits * self.probs).sum(-1)
 
 
 def state_values(critic: TensorDictModuleBase, batch: TensorDictBase) -> torch.Tensor:
@@ -333,7 +355,8 @@ class LossSum(nn.Module):
                 out = term(batch, passes=passes) if shares else term(batch)
             for key, value in out.items():
                 name = str(key)
-                entries[name] = weight * value if name.startswith("loss_") else value
+                scaled = name.startswith("loss_") and weight != 1.0
+                entries[name] = weight * value if scaled else value
         return TensorDict(entries, batch_size=[])
 
     def __add__(self, other: LossTerm | LossSum) -> LossSum:

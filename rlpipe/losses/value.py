@@ -44,7 +44,7 @@ class ValueLoss(LossTerm):
     def forward(self, batch: TensorDictBase) -> TensorDict:
         value = state_values(self.critic, batch)
         target = batch.get(self.target_key).detach().reshape(value.shape)
-        return self.output(regression(value, target, self.loss, batch), value=value.mean())
+        return self.output(regression(value, target, self.loss, batch), value=value.detach().mean())
 
 
 class Distillation(LossTerm):
