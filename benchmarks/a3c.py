@@ -29,8 +29,8 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._processes import worker_pids  # noqa: E402
 from benchmarks._runs import with_code  # noqa: E402
-from rlpipe.processes import worker_pids  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -69,9 +69,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import _processes as processes  # noqa: E402
 from benchmarks._runs import machine, runs_folder, split_recipe_options, with_code  # noqa: E402
 from benchmarks._runs import parser as make_parser  # noqa: E402
-from rlpipe import processes  # noqa: E402
 from rlpipe.config import GOALS  # noqa: E402
 from rlpipe.trainer import raise_interrupt  # noqa: E402
 

@@ -21,11 +21,11 @@ import numpy as np
 from gymnasium.vector.utils import batch_space
 
 from envs.mujoco_cartpole import MujocoCartpoleEnv
+from envs.registry import CARTPOLE_CONTROL_HZ
 
 """The gymnasium id of each cart-pole task."""
 
-_CONTROL_HZ = 100
-"""dm-control's cart-pole control rate: 10 ms a control step."""
+_CONTROL_HZ = int(CARTPOLE_CONTROL_HZ)
 
 
 def _spaces(env: MujocoCartpoleEnv) -> tuple[gym.spaces.Box, gym.Space[Any]]:

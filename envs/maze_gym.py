@@ -13,6 +13,7 @@ import gymnasium as gym
 import torch
 
 from envs.maze import MazeDynamics, MazeModel
+from envs.registry import ENVS
 
 
 class MazeGymEnv(gym.Env[Any, Any]):
@@ -23,7 +24,7 @@ class MazeGymEnv(gym.Env[Any, Any]):
     Truncation comes from Gymnasium's ``max_episode_steps``.
     """
 
-    metadata = {"render_modes": ["ansi"], "render_fps": 4}  # noqa: RUF012 (gymnasium's API)
+    metadata = {"render_modes": ["ansi"], "render_fps": int(ENVS["maze"].control_hz)}  # noqa: RUF012
 
     def __init__(
         self,

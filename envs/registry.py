@@ -1,7 +1,8 @@
-"""One record per environment id: what the rest of the code asks about an env without building
-it (its family, the backends that step it, its default force levels, its episode limit, the
-return its runs aim for). Standard library only, so that a recipe checks its options against
-these records before torch is imported; ``envs.make_env`` builds the envs themselves."""
+"""One record per environment id: what the rest of the code asks about an env without building it
+(its family, the backends that step it, its default force levels, its episode limit, the return
+its runs aim for, its control rate and the backend it is drawn with). Standard library only, so
+that a recipe checks its options against these records before torch is imported;
+``envs.make_env`` builds the envs themselves."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ from dataclasses import dataclass
 
 CONTROL_STEPS = 1000
 """Control steps of a dm-control cart-pole episode: its 10 s time limit over the 10 ms step."""
+
+CARTPOLE_CONTROL_HZ = 100.0
+"""dm-control's cart-pole acts every 10 ms of simulated time."""
 
 DMC_TASKS: tuple[str, ...] = ("balance", "balance_sparse", "swingup", "swingup_sparse")
 """dm-control's cart-pole tasks, each the env id ``cartpole-<task>``."""
@@ -41,13 +45,18 @@ class EnvRecord:
     goal: float | None = None
     """The evaluation return a run counts as having reached its goal at (None: judged
     otherwise, the maze by its exact solution)."""
+    control_hz: float = 1.0
+    """Control steps per second of the simulated time (a video at this rate, one frame per
+    step, plays in real time; the maze's is a pace to watch, it has no clock)."""
+    render_backend: str | None = None
+    """The backend ``envs.render`` draws it with (None: the env draws itself)."""
 
 
 _MAZE_OPTIONS = ("layout", "slip", "step_reward", "goal_reward", "pit_reward", "start")
 _DMC_OPTIONS = ("backend", "threads", "discrete_actions", "action_repeat")
 
 ENVS: dict[str, EnvRecord] = {
-    "maze": EnvRecord("maze", "maze", (), _MAZE_OPTIONS, MAZE_MAX_STEPS),
+    "maze": EnvRecord("maze", "maze", (), _MAZE_OPTIONS, MAZE_MAX_STEPS, control_hz=4.0),
     **{
         f"cartpole-{task}": EnvRecord(
             f"cartpole-{task}",
@@ -57,11 +66,20 @@ ENVS: dict[str, EnvRecord] = {
             CONTROL_STEPS,
             discrete_actions=5 if "swingup" in task else 3,
             goal=850.0 if "swingup" in task else 950.0,
+            control_hz=CARTPOLE_CONTROL_HZ,
+            render_backend="mujoco",
         )
         for task in DMC_TASKS
     },
     "CartPole-v1": EnvRecord(
-        "CartPole-v1", "CartPole-v1", ("numpy", "gymnasium"), ("backend",), 500, goal=475.0
+        "CartPole-v1",
+        "CartPole-v1",
+        ("numpy", "gymnasium"),
+        ("backend",),
+        500,
+        goal=475.0,
+        control_hz=50.0,
+        render_backend="numpy",
     ),
 }
 """Every env id's record."""

@@ -20,9 +20,9 @@ import functools
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from rlpipe.config import ActorCriticOptions, CollectorOptions, EnvDefaults, EnvOptions
+from rlpipe.config import CollectorOptions, EnvDefaults, EnvOptions
 from rlpipe.harness import parse, run, setup
-from rlpipe.options import UNIT, check_positive
+from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, check_layers, check_positive
 
 ENV_DEFAULTS: EnvDefaults = {
     "cartpole": {"total_frames": 1_000_000, "action_repeat": 2},
@@ -37,35 +37,50 @@ for each value is in docs/experiments.md (A2C)."""
 
 
 @dataclass
-class Options(EnvOptions, CollectorOptions, ActorCriticOptions):
-    eval_every: int = 20_000
-    """Evaluate the deterministic policy every this many frames."""
+class Options(EnvOptions, CollectorOptions):
+    """A2C's hyperparameters; the env, budget, run directory and collector are the shared
+    groups'."""
+
     num_envs: int = 16
     """Environments stepped together; a batch is num_envs * t_max frames."""
     t_max: int = 8
     """Steps per env per update: the n of the n-step targets."""
     targets: Literal["nstep", "gae"] = "nstep"
     """nstep: A3C's n-step returns; gae: generalised advantage estimation (--lmbda)."""
+    gamma: Annotated[float, UNIT] = 0.99
+    """Discount factor in [0, 1]."""
     lmbda: Annotated[float, UNIT] = 0.95
     """GAE's lambda in [0, 1] (--targets gae only)."""
-    lr: float = 2e-3
+    lr: Annotated[float, POSITIVE] = 2e-3
     """Learning rate."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99, as a3c.py's) or adam."""
-    entropy_coef: float = 0.01
-    """Weight of the entropy bonus, as in a3c.py: it keeps the policy exploring until the
-    critic is useful."""
+    eps: Annotated[float | None, POSITIVE] = None
+    """The optimizer's epsilon (default: 1e-5 for rmsprop, as in A3C; 1e-8, torch's, for
+    adam)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the actor's and the critic's networks."""
     init: Literal["default", "orthogonal"] = "orthogonal"
     """How the actor's and critic's weights start: orthogonal (gain sqrt(2), the policy's last
     layer 0.01 so that it starts near uniform, the critic's 1; zero biases) or default
     (PyTorch's)."""
-    reward_scale: float = 0.1
+    value_coef: Annotated[float, NON_NEGATIVE] = 0.5
+    """Weight of the critic's squared error."""
+    entropy_coef: Annotated[float, NON_NEGATIVE] = 0.01
+    """Weight of the entropy bonus, as in a3c.py: it keeps the policy exploring until the
+    critic is useful."""
+    max_grad_norm: Annotated[float, POSITIVE] = 0.5
+    """Clip each update's gradient to this global norm."""
+    reward_scale: Annotated[float, POSITIVE] = 0.1
     """Multiply rewards by this before forming the targets, so the critic fits values of order
     10 rather than 100 (as a3c.py's); logged returns are unscaled."""
+    eval_every: int = 20_000
+    """Evaluate the deterministic policy every this many frames."""
 
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "t_max")
+        check_layers(self.hidden)
 
 
 if __name__ == "__main__":

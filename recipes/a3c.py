@@ -20,51 +20,71 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
+from envs.registry import GOALS
 from rlpipe.config import (
-    ActorCriticOptions,
     EnvDefaults,
     EnvOptions,
     ScheduleOptions,
     WorkerOptions,
     action_repeat,
 )
-from rlpipe.forkserver import start_worker_server
 from rlpipe.harness import parse, run, setup
-from rlpipe.options import OptionError, check_positive
+from rlpipe.options import (
+    NON_NEGATIVE,
+    POSITIVE,
+    UNIT,
+    OptionError,
+    check_layers,
+    check_positive,
+)
+from rlpipe.processes.forkserver import start_worker_server
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 400_000, "lr_schedule": "cooldown", "lr_at_goal": 0.3},
-    "cartpole": {"action_repeat": 2, "lr_drop_at": 950.0},
-    "cartpole-swingup": {"lr_drop_at": 850.0},
-    "cartpole-swingup_sparse": {"total_frames": 5_000_000, "action_repeat": 4, "lr_drop_at": 850.0},
-    "CartPole-v1": {"lr_drop_at": 475.0},
+    "cartpole": {"action_repeat": 2},
+    **{env_id: {"lr_drop_at": goal} for env_id, goal in GOALS.items()},
 }
-"""Budgets, action repeats and the returns at which the learning rate drops: the evidence is in
-docs/experiments.md (A3C)."""
+ENV_DEFAULTS["cartpole-swingup_sparse"].update(total_frames=5_000_000, action_repeat=4)
+"""Budgets and action repeats; the learning rate drops once an evaluation reaches the env's
+goal (its record's). The evidence is in docs/experiments.md (A3C)."""
 
 
 @dataclass
-class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
-    eval_every: int = 25_000
-    """Evaluate the global network's deterministic policy every this many frames."""
+class Options(ScheduleOptions, EnvOptions, WorkerOptions):
+    """A3C's hyperparameters; the env, budget, run directory, workers and the learning rate's
+    schedule are the shared groups'."""
+
     envs_per_worker: int = 16
     """Environments a worker steps together; an update sees envs_per_worker * t_max frames."""
     t_max: int = 8
     """Steps per worker batch: the n of the n-step returns."""
-    reward_scale: float = 0.1
-    """Rewards are multiplied by this before the returns are formed, so the critic fits small
-    values (logged returns are unscaled)."""
-    lr: float = 1.5e-3
-    """Learning rate (of the optimizer the workers share, in a3c.py)."""
+    gamma: Annotated[float, UNIT] = 0.99
+    """Discount factor in [0, 1]."""
+    lr: Annotated[float, POSITIVE] = 1.5e-3
+    """Learning rate of the optimizer the workers share."""
     optimizer: Literal["rmsprop", "adam"] = "rmsprop"
     """rmsprop (alpha 0.99, the paper's), or adam."""
+    eps: Annotated[float | None, POSITIVE] = None
+    """The optimizer's epsilon (default: 1e-5 for rmsprop, as in A3C; 1e-8, torch's, for
+    adam)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the actor's and the critic's networks."""
     init: Literal["default", "orthogonal"] = "orthogonal"
     """orthogonal: weights of gain sqrt(2), the policy's last layer 0.01 and the critic's 1,
     zero biases; default: PyTorch's."""
-    entropy_coef: float = 0.01
+    value_coef: Annotated[float, NON_NEGATIVE] = 0.5
+    """Weight of the critic's squared error."""
+    entropy_coef: Annotated[float, NON_NEGATIVE] = 0.01
     """Weight of the entropy bonus."""
+    max_grad_norm: Annotated[float, POSITIVE] = 0.5
+    """Clip each worker's gradient to this global norm."""
+    reward_scale: Annotated[float, POSITIVE] = 0.1
+    """Rewards are multiplied by this before the returns are formed, so the critic fits small
+    values (logged returns are unscaled)."""
+    eval_every: int = 25_000
+    """Evaluate the global network's deterministic policy every this many frames."""
 
     def check(self) -> None:
         if self.device.split(":")[0] == "cuda":
@@ -74,6 +94,7 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions, ActorCriticOptions):
             )
         super().check()
         check_positive(self, "envs_per_worker", "t_max")
+        check_layers(self.hidden)
 
 
 if __name__ == "__main__":
@@ -90,9 +111,9 @@ import torch
 from rlpipe import losses
 from rlpipe.collectors import local_collector
 from rlpipe.estimators import NStepEstimator, scale_rewards
-from rlpipe.hogwild import WorkerCounts, train_hogwild
 from rlpipe.models import ActorCritic, fast_policy
 from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
+from rlpipe.processes.hogwild import WorkerCounts, train_hogwild
 from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import sys
 
-from rlpipe.forkserver import start_worker_server
+from rlpipe.processes.forkserver import start_worker_server
 
 if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
     start_worker_server()
@@ -37,10 +37,10 @@ from rlpipe.estimators import NStepEstimator
 from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
 from rlpipe.optim import make_optimizer, set_lr
+from rlpipe.processes.workers import supervise
 from rlpipe.run_envs import make_eval_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
-from rlpipe.workers import supervise
 
 ENV_DEFAULTS = a3c.ENV_DEFAULTS
 

@@ -32,9 +32,9 @@ from rlpipe.config import (
     IntrinsicOptions,
     ScheduleOptions,
 )
-from rlpipe.forkserver import start_worker_server
 from rlpipe.harness import parse, run, setup
 from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, OptionError, Range, check_positive
+from rlpipe.processes.forkserver import start_worker_server
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 50_000, "lr_schedule": "constant", "collector_backend": "process"},

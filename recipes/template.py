@@ -28,7 +28,7 @@ from typing import Annotated, Any
 
 from rlpipe.config import CollectorOptions, EnvDefaults, EnvOptions
 from rlpipe.harness import parse, run, setup
-from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, check_positive
+from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, check_layers, check_positive
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 200_000},
@@ -62,6 +62,7 @@ class Options(EnvOptions, CollectorOptions):
     def check(self) -> None:
         super().check()
         check_positive(self, "num_envs", "steps_per_env", "entropy_frames")
+        check_layers(self.hidden)
 
 
 if __name__ == "__main__":

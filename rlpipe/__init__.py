@@ -1,7 +1,7 @@
 """rlpipe: a TorchRL-based pipeline of the chapter's reinforcement-learning algorithms.
 
 The tabular solvers are importable from here (``from rlpipe import value_iteration``); they are
-loaded on first use, so that importing ``rlpipe.forkserver`` does not import torch.
+loaded on first use, so that importing ``rlpipe.processes.forkserver`` does not import torch.
 """
 
 from __future__ import annotations

@@ -1,13 +1,15 @@
-"""Checkpoints and RNG state: atomic writes, loads that refuse another recipe's file or
-another network shape, and the Python, NumPy and torch RNG states in a ``weights_only`` form."""
+"""Checkpoints and RNG state: a run's checkpoint layout (``Checkpoints``: resume, payload,
+save), atomic writes, loads that refuse another recipe's file, another network shape or another
+env, and the Python, NumPy and torch RNG states in a ``weights_only`` form."""
 
 from __future__ import annotations
 
 import json
 import os
 import random
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -169,3 +171,58 @@ def env_description(env_id: str, env: Any) -> str:
 
 def parameter_shapes(module: torch.nn.Module) -> dict[str, list[int]]:
     return {name: list(p.shape) for name, p in module.state_dict().items()}
+
+
+class Stateful(Protocol):
+    def state_dict(self) -> Any: ...
+
+    def load_state_dict(self, state: Any, /) -> Any: ...
+
+
+class Checkpoints:
+    """A run's checkpoint layout: the ``state`` objects (``state_dict``/``load_state_dict``),
+    the network shapes and the env they were made for, and the RNG. ``resume(path)`` loads
+    a checkpoint into the objects (refused for another recipe, shape or env) and returns its
+    payload; ``payload(**progress)`` is what a save writes; ``save(path, payload)`` writes it
+    atomically, and a write that fails (a full disk) keeps the previous file, warns once and
+    lets the run go on."""
+
+    def __init__(
+        self, recipe: str, state: dict[str, Stateful], *, env: str, env_spec: dict[str, Any]
+    ) -> None:
+        self.recipe, self.state, self.env, self.env_spec = recipe, state, env, env_spec
+        modules = {k: v for k, v in state.items() if isinstance(v, torch.nn.Module)}
+        self.shapes = {k: parameter_shapes(v) for k, v in modules.items()}
+        self._warned = False
+
+    def resume(self, path: Path) -> dict[str, Any]:
+        payload = load_checkpoint(
+            path, recipe=self.recipe, shapes=self.shapes, env=self.env, env_spec=self.env_spec
+        )
+        for name, obj in self.state.items():
+            obj.load_state_dict(payload["state"][name])
+        set_rng_state(payload["rng"])
+        return payload
+
+    def payload(self, **progress: Any) -> dict[str, Any]:
+        """The state's objects, the RNG and the run's ``progress`` (frames, counters...)."""
+        return {
+            "recipe": self.recipe,
+            "shapes": self.shapes,
+            "env": self.env,
+            "env_spec": self.env_spec,
+            "state": {name: obj.state_dict() for name, obj in self.state.items()},
+            **progress,
+            "rng": rng_state(),
+        }
+
+    def save(self, path: Path, payload: dict[str, Any]) -> None:
+        try:
+            save_checkpoint(path, payload)
+        except OSError as error:
+            if not self._warned:
+                print(
+                    f"warning: could not write {path} ({error}); kept the previous one",
+                    file=sys.stderr,
+                )
+                self._warned = True

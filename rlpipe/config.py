@@ -31,6 +31,7 @@ from rlpipe.options import (
     UNIT,
     Checked,
     OptionError,
+    check_layers,
     check_positive,
     flag,
     literal_values,
@@ -274,8 +275,7 @@ class LearnerOptions(Checked):
     """Hidden layer sizes of the networks."""
 
     def check(self) -> None:
-        if not self.hidden or min(self.hidden) < 1:
-            raise OptionError(f"--hidden must be positive layer sizes, got {self.hidden}")
+        check_layers(self.hidden)
         super().check()
 
 

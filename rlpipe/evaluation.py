@@ -1,20 +1,38 @@
 """Evaluation of the deterministic policy: ``evaluate`` (its mean return on a batch of envs, in
-this process) and ``EvalWorker`` (the same in a worker process of its own, on the policy's
-latest weights, while the learner goes on)."""
+this process), ``EvalWorker`` (the same in a worker process of its own, on the policy's
+latest weights, while the learner goes on), ``Evaluations`` (a run's schedule of them: when,
+where, the best, the goal, the videos) and ``record_episode`` (one episode to a video)."""
 
 from __future__ import annotations
 
+import contextlib
+import copy
+import functools
+import math
 import multiprocessing.connection
 from collections.abc import Callable
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+import numpy as np
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
+import envs
+from envs.registry import GOALS, env_record
+from envs.render import frame
+from rlpipe.clock import since_start
 from rlpipe.collectors.rollout import RolloutCollector, tensor_env
-from rlpipe.workers import PolicyWorker
+from rlpipe.logs import Run, Timers, finite_or_none
+from rlpipe.processes.workers import PolicyWorker, WorkerDied
+from rlpipe.run_envs import env_seed, env_spec, episode_limit, make_eval_env
+from rlpipe.video import write_video
+
+if TYPE_CHECKING:
+    from rlpipe.config import CommonOptions
 
 
 def evaluate(
@@ -148,3 +166,220 @@ def _device_of(module: TensorDictModuleBase) -> torch.device:
     """Where ``module``'s parameters are (the CPU for a module without any)."""
     parameter = next(iter(module.parameters()), None)
     return torch.device("cpu") if parameter is None else parameter.device
+
+
+def real_time_fps(spec: dict[str, Any]) -> float:
+    """Frames per second at which a video of the env ``spec`` (``env.json``) plays in real time:
+    its record's control rate over the action repeat."""
+    return env_record(str(spec["env_id"])).control_hz / int(spec.get("action_repeat", 1))
+
+
+def render_spec(spec: dict[str, Any]) -> dict[str, Any]:
+    """``spec`` on the backend that ``envs.render`` draws (the env record's: the cart-pole
+    tasks on ``mujoco``, dm-control's physics to the bit; CartPole-v1 on ``numpy``,
+    gymnasium's equations)."""
+    backend = env_record(str(spec["env_id"])).render_backend
+    return dict(spec) if backend is None else {**spec, "backend": backend}
+
+
+def play_episode(
+    env: EnvBase,
+    policy: TensorDictModuleBase,
+    draw: Callable[[], np.ndarray] | None = None,
+) -> tuple[float, int, list[np.ndarray]]:
+    """One episode of ``policy`` on env 0 of ``env`` (a batch of one), acting deterministically;
+    ``draw()`` renders the state after the reset and after every step. Returns the episode's
+    return, its length and the frames."""
+    frames: list[np.ndarray] = []
+    total, steps = 0.0, 0
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td: TensorDictBase = env.reset()
+        if draw is not None:
+            frames.append(draw())
+        while True:
+            td = env.step(policy(td))
+            total += float(td.get(("next", "reward")).sum())
+            steps += 1
+            if draw is not None:
+                frames.append(draw())
+            if bool(td.get(("next", "done")).any()):
+                return total, steps, frames
+            td = step_mdp(td)
+
+
+def record_episode(cfg: CommonOptions, policy: TensorDictModuleBase, path: Path) -> float:
+    """One episode of ``policy`` on the env ``cfg`` describes, seeded for play (``env_seed``),
+    rendered to ``path`` in real time; its return."""
+    spec = env_spec(cfg)
+    env = envs.make_env(num_envs=1, seed=env_seed(cfg, "play"), **render_spec(spec))
+    try:
+        total, _, frames = play_episode(env, policy, lambda: frame(env))
+        write_video(frames, path, fps=real_time_fps(spec))
+    finally:
+        env.close()
+    return total
+
+
+def next_multiple(frames: int, every: int) -> int:
+    """The first multiple of ``every`` after ``frames``."""
+    return (frames // every + 1) * every
+
+
+class Evaluations:
+    """A run's evaluations of its deterministic policy: every ``--eval-every`` frames, on
+    ``env`` in this process (``evaluate``), or, with ``background``, in an ``EvalWorker``
+    while learning goes on (``step`` hands it the weights, and logs what came back); what
+    ``extra()`` reports too, under ``eval/``; the best return (``save_best(payload)`` writes
+    its state as ``best.pt``: the state the evaluation saw, or None for the current one); the
+    first evaluation to reach the env's goal (its frames, the run's seconds and the seconds
+    from the keypress); the videos of ``--video-every``. A resumed run's ``resumed`` payload
+    brings its best and its goal."""
+
+    def __init__(
+        self,
+        cfg: CommonOptions,
+        policy: TensorDictModuleBase,
+        env: EnvBase | None,
+        *,
+        run: Run,
+        timers: Timers,
+        save_best: Callable[[dict[str, Any] | None], None],
+        snapshot: Callable[[], dict[str, Any]],
+        extra: Callable[[], dict[str, float]] | None = None,
+        background: bool = False,
+        frames: int = 0,
+        resumed: dict[str, Any] | None = None,
+    ) -> None:
+        self.cfg, self.policy, self.env, self.extra = cfg, policy, env, extra
+        self.run, self.timers, self.save_best, self.snapshot = run, timers, save_best, snapshot
+        self.background = background and env is not None and extra is None
+        self.background = self.background and cfg.video_every is None
+        self.goal = GOALS.get(cfg.env)
+        self.last: tuple[float, float] = (math.nan, math.nan)
+        self.final: tuple[float, float] | None = None
+        self.best_return, self.best_frames = (resumed or {}).get("best", (-math.inf, -1))
+        self.goal_frames: int | None
+        self.time_to_goal: float | None
+        self.goal_frames, self.time_to_goal = (resumed or {}).get("goal_reached", (None, None))
+        """Frames and the run's seconds at the first evaluation that reached the goal."""
+        self.keypress_to_goal_s: float | None = None
+        """Seconds from this process's start to it (None until then, or where a resumed run
+        had reached it before)."""
+        self.frames = frames
+        self._next = next_multiple(frames, cfg.eval_every)
+        every = cfg.video_every
+        self._next_video = 0 if every is None else next_multiple(frames, every)
+        self._video_frames = -1
+        self.worker: EvalWorker | None = None
+
+    def step(self, frames: int) -> None:
+        """At ``frames``: log the background evaluations that finished, and evaluate (or
+        submit one) when one is due."""
+        self.frames = frames
+        if self.worker is not None:
+            self._record(self.worker.results())
+        if frames < self._next:
+            return
+        if self.background:
+            self._submit()
+        else:
+            self.evaluate()
+        self._next = next_multiple(frames, self.cfg.eval_every)
+
+    def evaluate(self, episodes: int | None = None, *, final: bool = False) -> tuple[float, float]:
+        """Mean and std of the deterministic policy's return over ``episodes`` (default
+        ``--eval-episodes``), in this process, logged; ``final``: the run's last (its
+        episodes on an env of that many, ``--final-eval-episodes``)."""
+        if final and episodes and self.env is not None and self.env.batch_size.numel() < episodes:
+            self.env = make_eval_env(self.cfg, episodes)
+        logged: dict[str, float] = {}
+        with self.timers.time("eval"):
+            if self.env is not None:
+                self.last = evaluate(
+                    self.policy, self.env, max_steps=episode_limit(self.cfg), episodes=episodes
+                )
+                logged = {"eval/return_mean": self.last[0], "eval/return_std": self.last[1]}
+            if self.extra is not None:
+                logged.update({f"eval/{k}": v for k, v in self.extra().items()})
+        self._logged(self.frames, logged)
+        if self._video_due(final):
+            self.record_video()
+        if final:
+            self.final = self.last
+        return self.last
+
+    def _logged(self, frames: int, logged: dict[str, float], payload: Any = None) -> None:
+        wall = self.run.elapsed()
+        if self.goal_frames is None and self.goal is not None and self.last[0] >= self.goal:
+            self.goal_frames, self.time_to_goal = frames, wall
+            self.keypress_to_goal_s = since_start()
+        self.run.log(frames, {**logged, "time/wall_s": wall})
+        if self.last[0] > self.best_return:
+            self.best_return, self.best_frames = self.last[0], frames
+            self.save_best(payload)
+
+    def _submit(self) -> None:
+        if self.worker is None:
+            assert self.env is not None
+            self.worker = EvalWorker(
+                functools.partial(make_eval_env, self.cfg, self.cfg.eval_episodes),
+                self.policy,
+                max_steps=episode_limit(self.cfg),
+                threads=self.cfg.threads,
+            )
+        self.worker.submit(self.frames, copy.deepcopy(self.snapshot()))
+
+    def _record(self, results: list[tuple[int, float, float, Any]]) -> None:
+        """Log the worker's finished evaluations as ``evaluate`` logs its own; their wall time
+        (and a goal's) is when the result came back."""
+        for frames, mean, std, payload in results:
+            self.last = (mean, std)
+            self._logged(frames, {"eval/return_mean": mean, "eval/return_std": std}, payload)
+
+    def close(self, *, wait: bool, stopped: bool) -> None:
+        """End the background worker; ``wait``: log its pending evaluation first (a stop
+        signal sent to the whole process group, ``stopped``, may have ended it too)."""
+        worker, self.worker = self.worker, None
+        if worker is not None:
+            with worker, contextlib.suppress(*((WorkerDied,) if stopped else ())):
+                if wait:
+                    self._record(worker.results(wait=True))
+
+    def _video_due(self, final: bool) -> bool:
+        if self.cfg.video_every is None or self._video_frames == self.frames:
+            return False
+        return self.frames >= self._next_video or final
+
+    def record_video(self) -> Path:
+        """One episode of the deterministic policy, rendered to ``videos/eval-<frames>.gif``;
+        its return is logged as ``eval/video_return``."""
+        path = self.run.dir / "videos" / f"eval-{self.frames}.gif"
+        with self.timers.time("video"):
+            total = record_episode(self.cfg, self.policy, path)
+        self._video_frames = self.frames
+        if self.cfg.video_every is not None:
+            self._next_video = next_multiple(self.frames, self.cfg.video_every)
+        self.run.log(self.frames, {"eval/video_return": total})
+        return path
+
+    def progress(self) -> dict[str, Any]:
+        """What a checkpoint keeps of them: the best, the goal and the last return."""
+        return {
+            "best": (self.best_return, self.best_frames),
+            "goal_reached": (self.goal_frames, self.time_to_goal),
+            "eval_return": self.last[0],
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """Their entries of ``summary.json``."""
+        return {
+            "eval_return_mean": finite_or_none(self.last[0]),
+            "eval_return_std": finite_or_none(self.last[1]),
+            "final_eval_return": finite_or_none(self.final[0] if self.final else math.nan),
+            "final_eval_episodes": self.cfg.final_eval_episodes if self.final else None,
+            "best_eval_return": finite_or_none(self.best_return),
+            "best_eval_frames": self.best_frames if self.best_frames >= 0 else None,
+            "goal": self.goal,
+            "time_to_goal_s": self.time_to_goal,
+            "frames_to_goal": self.goal_frames,
+        }

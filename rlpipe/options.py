@@ -177,6 +177,12 @@ def cli(main: Callable[[T], Any], options: type[T], description: str | None = No
     run(main, parse(options, description))
 
 
+def check_layers(hidden: tuple[int, ...]) -> None:
+    """Fail unless ``--hidden`` names at least one layer, each of size >= 1."""
+    if not hidden or min(hidden) < 1:
+        raise OptionError(f"--hidden must be positive layer sizes, got {hidden}")
+
+
 def check_positive(cfg: Any, *names: str) -> None:
     """Fail unless each named int option of ``cfg`` is >= 1."""
     for name in names:

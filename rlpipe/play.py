@@ -21,76 +21,27 @@ import argparse
 import functools
 import math
 import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict import TensorDict
 from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 import envs
 from envs.maze import MazeEnv
 from envs.render import HEIGHT, WIDTH, base_env, check_size, frame
-from rlpipe.run_envs import PLAY_SEED_OFFSET, env_seed, env_spec
+from rlpipe.evaluation import play_episode, real_time_fps, render_spec
+from rlpipe.run_envs import PLAY_SEED_OFFSET
 from rlpipe.runs import CHECKPOINTS, LoadedRun, load_run
 from rlpipe.video import check_video_path, write_video
-
-if TYPE_CHECKING:
-    from rlpipe.config import CommonOptions
-
-
-def real_time_fps(spec: dict[str, Any]) -> float:
-    """Frames per second at which a video of the env ``spec`` (``env.json``) plays in real time."""
-    env_id = str(spec["env_id"])
-    if env_id.startswith("cartpole-"):
-        return 100.0 / int(spec.get("action_repeat", 1))
-    return 50.0 if env_id == "CartPole-v1" else 4.0
-
-
-def render_spec(spec: dict[str, Any]) -> dict[str, Any]:
-    """``spec`` on the backend that ``envs.render`` draws: the cart-pole tasks on ``mujoco``
-    (dm-control's physics to the bit), CartPole-v1 on ``numpy`` (gymnasium's equations)."""
-    env_id = str(spec["env_id"])
-    if env_id.startswith("cartpole-"):
-        return {**spec, "backend": "mujoco"}
-    if env_id == "CartPole-v1":
-        return {**spec, "backend": "numpy"}
-    return dict(spec)
-
-
-def play_episode(
-    env: EnvBase,
-    policy: TensorDictModuleBase,
-    draw: Callable[[], np.ndarray] | None = None,
-) -> tuple[float, int, list[np.ndarray]]:
-    """One episode of ``policy`` on env 0 of ``env`` (a batch of one), acting deterministically;
-    ``draw()`` renders the state after the reset and after every step. Returns the episode's
-    return, its length and the frames."""
-    frames: list[np.ndarray] = []
-    total, steps = 0.0, 0
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        td: TensorDictBase = env.reset()
-        if draw is not None:
-            frames.append(draw())
-        while True:
-            td = env.step(policy(td))
-            total += float(td.get(("next", "reward")).sum())
-            steps += 1
-            if draw is not None:
-                frames.append(draw())
-            if bool(td.get(("next", "done")).any()):
-                return total, steps, frames
-            td = step_mdp(td)
 
 
 def maze_tables(run: LoadedRun, env: EnvBase) -> tuple[torch.Tensor, torch.Tensor] | None:
     """``(V, greedy actions)`` over the maze's cells from a Q-value policy, else None."""
     inner = base_env(env)
-    if not isinstance(inner, MazeEnv) or run.recipe not in ("q_learning", "sarsa", "dqn"):
+    if not isinstance(inner, MazeEnv) or "action_value" not in run.policy.out_keys:
         return None
     states = inner.model.num_states
     observation = torch.eye(states, dtype=torch.float32)
@@ -108,19 +59,6 @@ def _frame(env: EnvBase, tables: Any, height: int, width: int) -> np.ndarray:
             agent=inner.cell(0), values=values, policy=actions, height=height, width=width
         )
     return frame(env, 0, height=height, width=width)
-
-
-def record_episode(cfg: CommonOptions, policy: TensorDictModuleBase, path: Path) -> float:
-    """One episode of ``policy`` on the env ``cfg`` describes, seeded for play (``env_seed``),
-    rendered to ``path`` in real time; its return."""
-    spec = env_spec(cfg)
-    env = envs.make_env(num_envs=1, seed=env_seed(cfg, "play"), **render_spec(spec))
-    try:
-        total, _, frames = play_episode(env, policy, lambda: frame(env))
-        write_video(frames, path, fps=real_time_fps(spec))
-    finally:
-        env.close()
-    return total
 
 
 def play(

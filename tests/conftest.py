@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 import torch
 
-from rlpipe.processes import (
+from benchmarks._processes import (
     group_members,
     kill_group,
     start_group,
@@ -167,7 +167,7 @@ _GROUPS: list[int] = []
 
 
 def spawn(command: list[str], **kwargs: Any) -> subprocess.Popen:
-    """``rlpipe.processes.start_group(command)``, remembered: every test's teardown kills the
+    """``benchmarks._processes.start_group(command)``, remembered: every test's teardown kills the
     group, whatever the outcome."""
     process = start_group(command, **kwargs)
     _GROUPS.append(process.pid)

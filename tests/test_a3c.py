@@ -15,12 +15,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from rlpipe import collectors, config, losses, run_envs, workers
+from benchmarks._processes import alive, forkserver_pid, group_members, worker_pids
+from rlpipe import collectors, config, losses, run_envs
 from rlpipe.collectors import factory as _factory  # noqa: F401  (collectors.factory below)
 from rlpipe.models import VersionedPolicy
 from rlpipe.options import OptionError
 from rlpipe.plot import read_metrics
-from rlpipe.processes import alive, forkserver_pid, group_members, worker_pids
+from rlpipe.processes import workers
 from rlpipe.schedules import LearningRate
 from tests.conftest import (
     force_second_action,

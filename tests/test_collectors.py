@@ -23,9 +23,9 @@ from rlpipe.collectors import (
 )
 from rlpipe.collectors import factory as _factory  # noqa: F401  (collectors.factory below)
 from rlpipe.evaluation import evaluate
-from rlpipe.hogwild import WorkerCounts
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy, make_policy, make_q_table
-from rlpipe.workers import WorkerDied
+from rlpipe.processes.hogwild import WorkerCounts
+from rlpipe.processes.workers import WorkerDied
 
 CASES = {
     # (env id, make_env options, policy: fast (CategoricalSampler) or the actor as it is)

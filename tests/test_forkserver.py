@@ -1,4 +1,4 @@
-"""rlpipe.forkserver starts the workers' forkserver without importing torch."""
+"""rlpipe.processes.forkserver starts the workers' forkserver without importing torch."""
 
 import subprocess
 import sys
@@ -6,9 +6,9 @@ import sys
 CHECK = """
 import os, sys
 from pathlib import Path
-import rlpipe.forkserver as server
-from rlpipe.processes import child_pids
-assert "torch" not in sys.modules, "importing rlpipe.forkserver imported torch"
+import rlpipe.processes.forkserver as server
+from benchmarks._processes import child_pids
+assert "torch" not in sys.modules, "importing rlpipe.processes.forkserver imported torch"
 server.start_worker_server()
 assert "torch" not in sys.modules, "starting the server imported torch in this process"
 import time

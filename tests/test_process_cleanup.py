@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from rlpipe.processes import alive, child_pids
+from benchmarks._processes import alive, child_pids
 from tests.conftest import spawn
 
 STARTED: list[int] = []

@@ -12,10 +12,10 @@ import pytest
 import torch
 
 import envs
+from benchmarks._processes import group_members
 from rlpipe import config
 from rlpipe.config import with_env_defaults
 from rlpipe.options import OptionError
-from rlpipe.processes import group_members
 from rlpipe.runs import load_run
 from rlpipe.schedules import LearningRate
 from tests.conftest import RECIPES, load_recipe, logged, spawn, tiny_options

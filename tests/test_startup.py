@@ -124,7 +124,7 @@ def report(path):
         out.write(f"worker {{os.getpid()}}\\n")
 
 if __name__ == "__main__":
-    from rlpipe.forkserver import start_worker_server, worker_context
+    from rlpipe.processes.forkserver import start_worker_server, worker_context
 
     start_worker_server()
     worker = worker_context().Process(target=report, args=({log!r},))

@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 import envs
-from rlpipe import checkpoint, config, run_envs
+from rlpipe import checkpoint, config, evaluation, run_envs
 from rlpipe import trainer as training
 from rlpipe.models import fast_policy, make_policy
 from rlpipe.options import OptionError
@@ -33,7 +33,7 @@ def options(tmp_path, kind=config.CommonOptions, **changes):
 
 @pytest.fixture
 def scripted(monkeypatch):
-    """``rlpipe.trainer.evaluate`` replaced: it returns the next scripted mean and records the
+    """``rlpipe.evaluation.evaluate`` replaced: it returns the next scripted mean and records the
     number of episodes and envs it was asked for."""
     calls = []
 
@@ -44,7 +44,7 @@ def scripted(monkeypatch):
             calls.append((episodes, env.batch_size.numel()))
             return means.pop(0), 0.0
 
-        monkeypatch.setattr(training, "evaluate", fake)
+        monkeypatch.setattr(evaluation, "evaluate", fake)
         return calls
 
     return install
@@ -66,11 +66,11 @@ def test_evaluates_on_multiples_keeps_the_best_and_evaluates_the_final_policy(tm
     model = nn.Linear(2, 2)
     trainer = make_trainer(options(tmp_path), model)
     for _ in range(6):
-        trainer.step(None, {"loss/x": 1.0}, frames=6, updates=1)
+        trainer.step(training.Collected(6, []), {"loss/x": 1.0}, updates=1)
         if trainer.frames == 24:
             with torch.no_grad():
                 model.weight.add_(1.0)
-    trainer.step(None, {"loss/x": 1.0}, frames=4, updates=1)
+    trainer.step(training.Collected(4, []), {"loss/x": 1.0}, updates=1)
     summary = trainer.finish()
     evals = [(f, v) for f, _, v in read_metrics(tmp_path)["eval/return_mean"]]
     # frames 6, 12, ..., 36, 40: due at 10 (done at 12), then 20 (at 24), 30 (at 30), 40 (at
@@ -92,7 +92,7 @@ def test_an_interrupted_run_reports_no_final_evaluation(tmp_path, scripted):
     scripted([5.0])
     trainer = make_trainer(options(tmp_path))
     with trainer:
-        trainer.step(None, frames=12)
+        trainer.step(training.Collected(12, []))
         raise KeyboardInterrupt
     summary = trainer.finish()
     assert summary["interrupted"] is True
@@ -104,7 +104,7 @@ def test_a_failed_checkpoint_write_keeps_the_previous_file_and_warns_once(
 ):
     scripted([1.0, 2.0, 3.0])
     trainer = make_trainer(options(tmp_path, eval_every=1000))
-    trainer.step(None, frames=20)
+    trainer.step(training.Collected(20, []))
     before = (tmp_path / "checkpoint.pt").read_bytes()
 
     def full_disk(obj, handle, *args, **kwargs):
@@ -112,7 +112,7 @@ def test_a_failed_checkpoint_write_keeps_the_previous_file_and_warns_once(
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(torch, "save", full_disk)
-    trainer.step(None, frames=20)
+    trainer.step(training.Collected(20, []))
     trainer.save()
     assert (tmp_path / "checkpoint.pt").read_bytes() == before
     assert not list(tmp_path.glob("*.tmp"))
@@ -151,21 +151,24 @@ def test_resume_restores_counters_best_and_goal(tmp_path, scripted, monkeypatch)
     monkeypatch.setitem(config.GOALS, "maze", 7.0)
     scripted([5.0, 8.0, 8.0])
     first = make_trainer(options(tmp_path, total_frames=20))
-    first.step(None, frames=12)
-    assert first.goal_frames is None
-    first.step(None, frames=12)
-    assert first.goal_frames == 24 and first.time_to_goal is not None
+    first.step(training.Collected(12, []))
+    assert first.evaluations.goal_frames is None
+    first.step(training.Collected(12, []))
+    assert first.evaluations.goal_frames == 24 and first.evaluations.time_to_goal is not None
     first.save()
     path = tmp_path / "checkpoint.pt"
     resumed = make_trainer(options(tmp_path, resume=path))
-    assert (resumed.frames, resumed.best_return, resumed.best_frames) == (24, 8.0, 24)
-    assert (resumed.goal_frames, resumed.time_to_goal) == (24, first.time_to_goal)
+    assert (resumed.frames, resumed.best_return, resumed.evaluations.best_frames) == (24, 8.0, 24)
+    assert (resumed.evaluations.goal_frames, resumed.evaluations.time_to_goal) == (
+        24,
+        first.evaluations.time_to_goal,
+    )
 
 
 def test_evaluate_repeats_rollouts_until_it_has_the_episodes():
     env = envs.make_env("maze", num_envs=3, seed=0, max_steps=100, start=(1, 1))
     right_then_up = _Constant(3)
-    mean, std = training.evaluate(right_then_up, env, max_steps=100, episodes=7)
+    mean, std = evaluation.evaluate(right_then_up, env, max_steps=100, episodes=7)
     # from (1,1) "right" goes (2,1), (3,1), (4,1) and stays there: never a terminal cell,
     # so each of the 7 episodes runs the 100 steps at -1 each
     assert (mean, std) == (-100.0, 0.0)
@@ -201,12 +204,12 @@ def test_a_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, s
     scripted([1.0])
     model = nn.Linear(2, 2)
     trainer = make_trainer(options(tmp_path, eval_every=1000, checkpoint_every=10), model)
-    trainer.step(None, {"loss/value": 0.5}, frames=10)
+    trainer.step(training.Collected(10, []), {"loss/value": 0.5})
     good = (tmp_path / "checkpoint.pt").read_bytes()
     with torch.no_grad():
         model.weight.fill_(float("nan"))
     with pytest.raises(training.NonFiniteError, match="loss/value is nan at frame 20"), trainer:
-        trainer.step(None, {"loss/value": float("nan")}, frames=10)
+        trainer.step(training.Collected(10, []), {"loss/value": float("nan")})
     assert (tmp_path / "checkpoint.pt").read_bytes() == good
     with pytest.raises(training.NonFiniteError, match=r"parameter model\.weight is not finite"):
         trainer.save()
@@ -232,9 +235,9 @@ def _perturbed_run(directory, *, background):
     steps = torch.Generator().manual_seed(1)
     with trainer:
         for _ in range(8):
-            trainer.step(None, {"loss/x": 1.0}, frames=5, updates=1)
-            if trainer._evaluator is not None:
-                process = trainer._evaluator.process
+            trainer.step(training.Collected(5, []), {"loss/x": 1.0}, updates=1)
+            if trainer.evaluations.worker is not None:
+                process = trainer.evaluations.worker.process
             with torch.no_grad():
                 for parameter in actor.parameters():
                     parameter.add_(torch.randn(parameter.shape, generator=steps))

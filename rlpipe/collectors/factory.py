@@ -21,9 +21,9 @@ from rlpipe.collectors.pipelined import PipelinedCollector
 from rlpipe.collectors.ray import ray_collector, ray_worker_death, ray_worker_envs
 from rlpipe.collectors.rollout import RolloutCollector, local_collector
 from rlpipe.config import CollectorBackendOptions
-from rlpipe.forkserver import worker_context
+from rlpipe.processes.forkserver import worker_context
+from rlpipe.processes.workers import Watchdog, WorkerDied
 from rlpipe.run_envs import make_run_env
-from rlpipe.workers import Watchdog, WorkerDied
 
 ON_CPU: dict[str, str] = {"env_device": "cpu", "policy_device": "cpu", "storing_device": "cpu"}
 """A TorchRL collector's devices, all named: left unnamed, the collector casts each step's

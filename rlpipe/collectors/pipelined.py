@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from rlpipe.collectors.rollout import local_collector
-from rlpipe.workers import PolicyWorker
+from rlpipe.processes.workers import PolicyWorker
 
 
 def _collect_pipelined(

@@ -15,8 +15,8 @@ import torch
 from tensordict import TensorDictBase
 
 from rlpipe.collectors.rollout import finished_returns
-from rlpipe.trainer import Trainer
-from rlpipe.workers import START_FAILURES, WorkerPool
+from rlpipe.processes.workers import START_FAILURES, Restarts, WorkerPool
+from rlpipe.trainer import Collected, Trainer
 
 
 @dataclass
@@ -114,11 +114,12 @@ def train_hogwild(
             logged = {"train/updates": float(trainer.updates + updates)}
             if metrics is not None:
                 logged.update(metrics())
-        trainer.step(None, logged, frames=frames, updates=updates, returns=returns)
+        trainer.step(Collected(frames, returns), logged, updates=updates)
         counts.best_return.fill_(trainer.best_return)
 
     counts.best_return.fill_(trainer.best_return)
-    generation: int | None = int(trainer.counters.get("worker_restarts", 0))
+    restarts = Restarts(trainer, max_restarts)
+    generation: int | None = restarts.count
     pool = WorkerPool(worker, args, workers=workers, seed=seed)
     try:
         while trainer.remaining:
@@ -128,11 +129,11 @@ def train_hogwild(
                     generation = None
                 for rank, exit_code in pool.ended(timeout=POLL_S):
                     died = f"hogwild worker {rank} died (exit code {exit_code})"
-                    pool.start(rank, trainer.record_restart(died, max_restarts))
+                    pool.start(rank, restarts.record(died))
             except START_FAILURES as error:
                 pool.kill_all()
                 died = f"a hogwild worker could not be started ({type(error).__name__}: {error})"
-                generation = trainer.record_restart(died, max_restarts)
+                generation = restarts.record(died)
             count()
     finally:
         pool.close()

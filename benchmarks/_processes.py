@@ -68,7 +68,7 @@ def _cmdline(pid: int) -> str:
 
 
 def forkserver_pid(pid: int) -> int | None:
-    """The live forkserver process ``pid`` started (``rlpipe.forkserver``), or None."""
+    """The live forkserver process ``pid`` started (``rlpipe.processes.forkserver``), or None."""
     for child in child_pids(pid):
         if "multiprocessing.forkserver" in _cmdline(child) and alive(child):
             return child
@@ -77,7 +77,7 @@ def forkserver_pid(pid: int) -> int | None:
 
 def worker_pids(pid: int) -> list[int]:
     """The multiprocessing workers of process ``pid``: its spawned children, or the children of
-    its forkserver (``rlpipe.forkserver.worker_context``)."""
+    its forkserver (``rlpipe.processes.forkserver.worker_context``)."""
     found = []
     for child in child_pids(pid):
         cmdline = _cmdline(child)

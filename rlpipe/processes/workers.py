@@ -1,9 +1,9 @@
-"""Worker processes and their supervision: starting one with a pipe to the learner, receiving
-its messages, stopping it; a worker that acts with a copy of the learner's policy
+"""Worker processes and their supervision: starting one with a pipe to the learner, receiving its
+messages, stopping it; a worker that acts with a copy of the learner's policy
 (``PolicyWorker``); a pool of ranked workers that the learner replaces when one dies; a watchdog
 that turns a collector worker's death into ``WorkerDied``; ``supervise``, which restarts a
-collector whose workers died. Every worker starts from ``rlpipe.forkserver`` and ends with its
-learner."""
+collector whose workers died. Every worker starts from ``rlpipe.processes.forkserver`` and ends
+with its learner."""
 
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from rlpipe.checkpoint import seed_everything
-from rlpipe.forkserver import exit_with, worker_context
 from rlpipe.options import RunError
+from rlpipe.processes.forkserver import exit_with, worker_context
 
 
 class WorkerDied(RunError):
@@ -260,15 +260,41 @@ def stop_worker(
 
 
 class Supervised(Protocol):
-    """What ``supervise`` needs of the trainer: the frames still to collect, and a way to
-    count a restart (``Trainer.record_restart``)."""
+    """What a supervisor needs of the trainer: the frames still to collect, the counters a
+    checkpoint keeps, and its log."""
 
     @property
     def remaining(self) -> int: ...
 
     counters: dict[str, float]
 
-    def record_restart(self, died: str, max_restarts: int) -> int: ...
+    def log(self, metrics: dict[str, float]) -> None: ...
+
+
+class Restarts:
+    """The replacements of dead workers that a supervisor makes, counted against
+    ``max_restarts``: the count is the trainer's ``counters["worker_restarts"]`` (checkpointed
+    with the run, so a resumed run goes on counting), each logged as ``train/worker_restarts``
+    and printed. ``record(died)`` counts one and returns the new count (the replacement's
+    generation), or raises ``WorkerDied`` once ``max_restarts`` are used."""
+
+    def __init__(self, trainer: Supervised, max_restarts: int) -> None:
+        self.trainer, self.max_restarts = trainer, max_restarts
+
+    @property
+    def count(self) -> int:
+        return int(self.trainer.counters.get("worker_restarts", 0))
+
+    def record(self, died: str) -> int:
+        used = self.count
+        if used >= self.max_restarts:
+            raise WorkerDied(f"{died}; {used} of --max-restarts {self.max_restarts} used")
+        self.trainer.counters["worker_restarts"] = used + 1
+        self.trainer.log({"train/worker_restarts": used + 1})
+        print(
+            f"{died}; replacing it ({used + 1} of --max-restarts {self.max_restarts})", flush=True
+        )
+        return used + 1
 
 
 def supervise(
@@ -280,19 +306,17 @@ def supervise(
     """Train until the budget is spent: ``learn(collector)`` on ``start(generation)``'s
     collector, a context manager whose workers are replaced by a new one whenever one dies or
     the machinery under them fails (``WorkerDied`` or ``START_FAILURES``), counted against
-    ``max_restarts``. TorchRL's collectors cannot restart one worker, so the whole collector
-    starts again, from the learner's current weights."""
+    ``max_restarts`` (``Restarts``). TorchRL's collectors cannot restart one worker, so the
+    whole collector starts again, from the learner's current weights."""
+    restarts = Restarts(trainer, max_restarts)
     while trainer.remaining:
-        generation = int(trainer.counters.get("worker_restarts", 0))
         try:
-            with start(generation) as collector:
+            with start(restarts.count) as collector:
                 learn(collector)
         except WorkerDied as died:
-            trainer.record_restart(str(died), max_restarts)
+            restarts.record(str(died))
         except START_FAILURES as error:
-            trainer.record_restart(
-                f"the collector's workers failed ({type(error).__name__}: {error})", max_restarts
-            )
+            restarts.record(f"the collector's workers failed ({type(error).__name__}: {error})")
 
 
 def _policy_worker_main(

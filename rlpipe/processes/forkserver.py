@@ -36,14 +36,14 @@ WORKER_PRELOAD = (
     "envs._make",
     "rlpipe.losses",
     "rlpipe.models",
-    "rlpipe.worker_main",
+    "rlpipe.processes.worker_main",
 )
 """What the forkserver imports once, so that a worker it forks starts with them loaded; the
 last is the script ``start_worker_server`` was called from, with all that it imports."""
 
 MAIN_SCRIPT_VARIABLE = "RLPIPE_WORKER_MAIN"
 """The environment variable through which ``start_worker_server`` names the script that
-``rlpipe.worker_main`` runs in the forkserver."""
+``rlpipe.processes.worker_main`` runs in the forkserver."""
 
 LEARNER_GONE_EXIT_CODE = 75
 """A worker's exit status when it ended because its learner had ended."""
@@ -81,7 +81,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
 
 def start_worker_server(argv: list[str] | None = None) -> None:
     """Start ``worker_context``'s forkserver now rather than at the first worker, preloading
-    the script it is called from (``rlpipe.worker_main``). Called before a recipe imports
+    the script it is called from (``rlpipe.processes.worker_main``). Called before a recipe imports
     torch, the server's imports (seconds of CPU) overlap the recipe's, instead of delaying its
     first worker after the run's clock has started. Not started where the command line
     ``argv`` asks for ``--help``: nothing will run."""
@@ -92,7 +92,7 @@ def start_worker_server(argv: list[str] | None = None) -> None:
     # A worker looks its function up in the learner's main script, which it imports as
     # ``__mp_main__`` (and, with it, all that the script imports) unless the forkserver has.
     # Python 3.11's forkserver is meant to preload it (its "__main__" entry) but is never told
-    # where it is, so the script's path goes by the environment, to rlpipe.worker_main.
+    # where it is, so the script's path goes by the environment, to rlpipe.processes.worker_main.
     script = getattr(sys.modules["__main__"], "__file__", None)
     if script is not None:
         os.environ[MAIN_SCRIPT_VARIABLE] = os.path.abspath(script)
