@@ -3,7 +3,7 @@ frame (``MazeModel.render_text``, ``.plot`` and ``.frame`` call these)."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
@@ -12,7 +12,41 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-    from envs.maze import MazeModel
+
+class MazeModel(Protocol):
+    """What drawing reads of a maze (``envs.maze.MazeModel`` has it): its layout, its cells
+    and their kinds, and the helpers that lay per-cell values out on the grid."""
+
+    @property
+    def rows(self) -> tuple[str, ...]: ...
+
+    @property
+    def cells(self) -> tuple[tuple[int, int], ...]: ...
+
+    @property
+    def kinds(self) -> tuple[str, ...]: ...
+
+    @property
+    def terminal(self) -> torch.Tensor: ...
+
+    @property
+    def height(self) -> int: ...
+
+    @property
+    def width(self) -> int: ...
+
+    @property
+    def num_states(self) -> int: ...
+
+    def to_grid(self, values: torch.Tensor | list[Any]) -> list[list[Any]]: ...
+
+    def greedy(self, policy: torch.Tensor) -> list[int]: ...
+
+    def kind_grid(self) -> list[list[str]]: ...
+
+    def plot(
+        self, values: torch.Tensor, policy: torch.Tensor | None = None, **kwargs: Any
+    ) -> Axes: ...
 
 ARROWS: tuple[str, ...] = ("↑", "↓", "←", "→")
 """The arrow drawn for each action: up, down, left, right."""

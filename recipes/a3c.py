@@ -10,7 +10,9 @@ A_t = R_t - V(s_t), which it applies to the global network through an optimizer 
 statistics are shared too, without a lock. Rewards are scaled by ``--reward-scale`` before
 R_t is formed; on the cart-pole tasks each action holds for ``--action-repeat`` control steps.
 A worker that dies is replaced, up to ``--max-restarts`` times. recipes/ga3c.py makes the same
-update on one learner, fed by workers that only collect.
+update on one learner, fed by workers that only collect. The loop is each worker's
+(``hogwild_worker``), not a trainer's batches: the learner only counts what the workers report,
+evaluates and checkpoints (``train_hogwild``).
 
     python recipes/a3c.py
     python recipes/a3c.py --env CartPole-v1 --total-frames 300000
@@ -28,7 +30,6 @@ from rlpipe.config import (
     EnvOptions,
     ScheduleOptions,
     WorkerOptions,
-    action_repeat,
 )
 from rlpipe.harness import parse, run, setup
 from rlpipe.options import (
@@ -114,7 +115,7 @@ from rlpipe.estimators import NStepEstimator, scale_rewards
 from rlpipe.models import ActorCritic, fast_policy
 from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
 from rlpipe.processes.hogwild import WorkerCounts, train_hogwild
-from rlpipe.run_envs import env_seed, make_eval_env, make_run_env
+from rlpipe.run_envs import action_repeat, env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
 

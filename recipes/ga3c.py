@@ -9,7 +9,9 @@ Here the ``--workers`` processes (TorchRL's ``MultiAsyncCollector``, or Ray acto
 A3C's n-step actor-critic update on each batch as it arrives, first ready, first served. A batch
 may have been collected with weights some updates old and nothing corrects for it: the policy
 lag GA3C names (``train/staleness`` logs it). The options, per-env defaults, loss and gradient
-are A3C's; a dead worker is replaced as in A3C (``--max-restarts``).
+are A3C's; a dead worker is replaced as in A3C (``--max-restarts``). The learner's loop runs
+inside ``supervise``: TorchRL's collectors cannot restart one worker, so a collector whose
+worker died is started again and the loop goes on with it.
 
     python recipes/ga3c.py
     python recipes/ga3c.py --workers 2 --env CartPole-v1
@@ -32,7 +34,7 @@ from typing import Any
 from recipes import a3c
 from rlpipe import losses
 from rlpipe.collectors import CollectorBackendOptions, async_workers
-from rlpipe.config import whole_batches
+from rlpipe.collectors.rollout import whole_batches
 from rlpipe.estimators import NStepEstimator
 from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy

@@ -9,8 +9,9 @@ reward never credits actions taken after it),
 
 with ``--baseline none`` (b = 0), ``mean`` (the batch's mean return-to-go) or ``critic`` (a
 learned V(s), regressed on G_t by ``reinforce_with_critic``), and one gradient step on
-``PolicyGradient`` follows. REINFORCE is Monte Carlo: it needs whole episodes, so it uses
-rollouts rather than a fixed-size collector, whose batches cut episodes.
+``PolicyGradient`` follows. REINFORCE is Monte Carlo: it needs whole episodes, so its
+collector (``WholeEpisodes``) delivers rollouts rather than fixed-size batches, which cut
+episodes.
 
     python recipes/reinforce.py
     python recipes/reinforce.py --baseline mean --env maze
@@ -18,6 +19,8 @@ rollouts rather than a fixed-size collector, whose batches cut episodes.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -77,6 +80,38 @@ def first_episodes(rollout: TensorDictBase) -> torch.Tensor:
     return (done.long().cumsum(-2) - done.long()) == 0
 
 
+class WholeEpisodes:
+    """A collector of whole episodes: each batch a TorchRL rollout of every env until each has
+    finished its first episode (``episode_limit`` steps at most), its ``valid`` entry marking
+    the steps of those episodes; batches until ``total_frames`` valid steps are in."""
+
+    def __init__(self, env: Any, policy: Any, *, max_steps: int, total_frames: int) -> None:
+        self.env, self.policy, self.max_steps, self.total_frames = (
+            env,
+            policy,
+            max_steps,
+            total_frames,
+        )
+
+    def __iter__(self) -> Iterator[TensorDictBase]:
+        frames = 0
+        while frames < self.total_frames:
+            with torch.no_grad():
+                rollout = self.env.rollout(
+                    self.max_steps,
+                    self.policy,
+                    break_when_any_done=False,
+                    break_when_all_done=True,
+                    auto_cast_to_device=True,
+                )
+            rollout.set("valid", first_episodes(rollout))
+            frames += int(rollout.get("valid").sum())
+            yield rollout
+
+    def shutdown(self) -> None:
+        """Nothing to stop: the rollouts run in this process."""
+
+
 def main(cfg: Options) -> dict[str, Any]:
     """Train REINFORCE; return the summary (also written to summary.json in the run directory)."""
     cfg = setup(cfg, ENV_DEFAULTS)
@@ -97,18 +132,12 @@ def main(cfg: Options) -> dict[str, Any]:
     trainer = Trainer(
         "reinforce", cfg, state=state, eval_policy=fast_policy(actor), eval_env=eval_env
     )
+    episodes = functools.partial(
+        WholeEpisodes, env, fast_policy(actor), max_steps=episode_limit(cfg)
+    )
     with trainer:
-        while trainer.remaining:
-            with trainer.time("collect"), torch.no_grad():
-                rollout = env.rollout(
-                    episode_limit(cfg),
-                    fast_policy(actor),
-                    break_when_any_done=False,
-                    break_when_all_done=True,
-                    auto_cast_to_device=True,
-                )
+        for rollout in trainer.batches(episodes, frames_per_batch=1):
             with trainer.time("update"):
-                rollout.set("valid", first_episodes(rollout))
                 estimator(rollout)
                 batch = rollout[rollout.get("valid").squeeze(-1)].to(cfg.device)
                 if cfg.normalize_advantage:

@@ -5,7 +5,8 @@ Value iteration repeats the Bellman optimality backup until V stops changing:
     V(s) <- max_a [ R(s, a) + gamma * sum_s' P(s, a, s') V(s') ]
 
 (Bellman 1957; Sutton & Barto, ch. 4.4). Terminal cells exit with their reward and bootstrap
-nothing. Prints V* as a grid (top row first, walls blank) and the greedy policy as arrows.
+nothing. Prints V* as a grid (top row first, walls blank) and the greedy policy as arrows. It
+learns from the model, not from samples, so it has no collector and no trainer loop.
 
     python recipes/value_iteration.py
     python recipes/value_iteration.py --gamma 0.99 --slip 0.2 --json

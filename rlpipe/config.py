@@ -249,17 +249,6 @@ def env_family(env_id: str) -> str:
     return env_record(env_id).family if env_id in ENV_IDS else env_id
 
 
-def action_repeat(cfg: EnvOptions) -> int:
-    """Control steps per agent step: ``--action-repeat`` (or the recipe's per-env default,
-    ``with_env_defaults``), else 1."""
-    return 1 if cfg.action_repeat is None else cfg.action_repeat
-
-
-def whole_batches(frames: int, batch: int) -> int:
-    """``frames`` rounded up to whole batches (what a collector delivers)."""
-    return -(-frames // batch) * batch
-
-
 @dataclass
 class LearnerOptions(Checked):
     """The options of every recipe that trains a network: discount, learning rate, layers."""

@@ -172,11 +172,6 @@ def run(main: Callable[[T], Any], cfg: T) -> None:
         sys.exit(status)
 
 
-def cli(main: Callable[[T], Any], options: type[T], description: str | None = None) -> None:
-    """Parse the command line into ``options`` and run ``main`` on them (``parse``, ``run``)."""
-    run(main, parse(options, description))
-
-
 def check_layers(hidden: tuple[int, ...]) -> None:
     """Fail unless ``--hidden`` names at least one layer, each of size >= 1."""
     if not hidden or min(hidden) < 1:

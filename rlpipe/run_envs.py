@@ -15,9 +15,14 @@ from rlpipe.config import (
     CommonOptions,
     EnvOptions,
     MazeOptions,
-    action_repeat,
     env_family,
 )
+
+
+def action_repeat(cfg: EnvOptions) -> int:
+    """Control steps per agent step: ``--action-repeat`` (or the recipe's per-env default,
+    ``with_env_defaults``), else 1."""
+    return 1 if cfg.action_repeat is None else cfg.action_repeat
 
 
 def env_kwargs(cfg: EnvOptions) -> dict[str, Any]:

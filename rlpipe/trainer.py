@@ -22,8 +22,8 @@ from torchrl.envs import EnvBase
 
 from rlpipe.checkpoint import Checkpoints, Stateful, check_finite, env_description
 from rlpipe.clock import marks, since_start
-from rlpipe.collectors.rollout import finished_returns
-from rlpipe.config import CommonOptions, whole_batches
+from rlpipe.collectors.rollout import finished_returns, whole_batches
+from rlpipe.config import CommonOptions
 from rlpipe.evaluation import Evaluations, next_multiple
 from rlpipe.logs import Run, Timers, format_summary
 from rlpipe.options import NonFiniteError, RunError

@@ -49,7 +49,7 @@ def test_spawned_processes_get_sigint_at_its_default(tmp_path):
 CRASH_HOLDING_A_QUEUE = """
 import multiprocessing
 from dataclasses import dataclass
-from rlpipe.options import cli
+from rlpipe.options import parse, run
 
 class Holder:
     def __init__(self):
@@ -66,7 +66,7 @@ def main(cfg):
     holder = Holder()
     raise ValueError("boom")
 
-cli(main, Options)
+run(main, parse(Options))
 """
 
 

@@ -22,7 +22,7 @@ from rlpipe.options import OptionError
 from rlpipe.run_envs import make_run_env
 
 if TYPE_CHECKING:
-    from rlpipe.collectors import CollectorBackendOptions
+    from rlpipe.config import CollectorBackendOptions
 
 
 def ray_init_config(cfg: CollectorBackendOptions) -> dict[str, Any]:

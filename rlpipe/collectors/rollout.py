@@ -22,6 +22,11 @@ if TYPE_CHECKING:
     from torchrl.collectors import BaseCollector
 
 
+def whole_batches(frames: int, batch: int) -> int:
+    """``frames`` rounded up to whole batches (what a collector delivers)."""
+    return -(-frames // batch) * batch
+
+
 def finished_returns(batch: TensorDictBase) -> torch.Tensor:
     """The returns (``("next", "episode_reward")``) of the episodes that end in ``batch``."""
     done = batch.get(("next", "done")).squeeze(-1)
