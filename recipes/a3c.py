@@ -85,7 +85,15 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions):
     """Rewards are multiplied by this before the returns are formed, so the critic fits small
     values (logged returns are unscaled)."""
     eval_every: int = 25_000
-    """Evaluate the global network's deterministic policy every this many frames."""
+    """Evaluate the global network's deterministic policy every this many frames while the run
+    approaches its goal (see --eval-near)."""
+    eval_every_far: int | None = 100_000
+    """Evaluate only every this many frames while the run is far from its goal: before the
+    workers' episodes return --eval-near of it, and after an evaluation has reached it (the
+    final evaluation, on --final-eval-episodes, still judges the policy the run ends with)."""
+    eval_near: Annotated[float, UNIT] = 0.5
+    """The fraction of the env's goal the workers' episodes must return before evaluations run
+    every --eval-every frames."""
 
     def check(self) -> None:
         if self.device.split(":")[0] == "cuda":

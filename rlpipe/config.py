@@ -58,6 +58,13 @@ class CommonOptions(Checked):
     """Run directory (default: runs/<recipe>-<env>-<time>)."""
     eval_every: int = 50_000
     """Evaluate the deterministic policy every this many frames (and at the end)."""
+    eval_every_far: int | None = None
+    """Evaluate only every this many frames while the run is far from its env's goal: before
+    the training episodes return --eval-near of it, and after an evaluation has reached it
+    (default: --eval-every, always)."""
+    eval_near: Annotated[float, UNIT] = 0.0
+    """The fraction of the env's goal that the training episodes' mean return must reach
+    before evaluations run every --eval-every frames (0: from the start)."""
     eval_episodes: int = 5
     """Episodes per evaluation, run as one batch of envs separate from training."""
     final_eval_episodes: int = 20
@@ -103,6 +110,8 @@ class CommonOptions(Checked):
             "log_every",
             "threads",
         )
+        if self.eval_every_far is not None:
+            check_positive(self, "eval_every_far")
         if self.video_every is not None:
             check_positive(self, "video_every")
             try:

@@ -266,25 +266,35 @@ class Evaluations:
         """Seconds from this process's start to it (None until then, or where a resumed run
         had reached it before)."""
         self.frames = frames
-        self._next = next_multiple(frames, cfg.eval_every)
+        self._last = frames
         every = cfg.video_every
         self._next_video = 0 if every is None else next_multiple(frames, every)
         self._video_frames = -1
         self.worker: EvalWorker | None = None
 
-    def step(self, frames: int) -> None:
-        """At ``frames``: log the background evaluations that finished, and evaluate (or
-        submit one) when one is due."""
+    def every(self, train_return: float = math.nan) -> int:
+        """Frames between evaluations: ``--eval-every`` while the run approaches its goal
+        (its training episodes return ``--eval-near`` of it, and no evaluation has reached it
+        yet), else ``--eval-every-far``."""
+        far = self.cfg.eval_every_far or self.cfg.eval_every
+        if self.goal is None:
+            return self.cfg.eval_every
+        near = train_return >= self.cfg.eval_near * self.goal or self.cfg.eval_near == 0.0
+        return self.cfg.eval_every if near and self.goal_frames is None else far
+
+    def step(self, frames: int, train_return: float = math.nan) -> None:
+        """At ``frames`` (``train_return``: the training episodes' latest mean return): log
+        the background evaluations that finished, and evaluate (or submit one) when due."""
         self.frames = frames
         if self.worker is not None:
             self._record(self.worker.results())
-        if frames < self._next:
+        if frames < next_multiple(self._last, self.every(train_return)):
             return
+        self._last = frames
         if self.background:
             self._submit()
         else:
             self.evaluate()
-        self._next = next_multiple(frames, self.cfg.eval_every)
 
     def evaluate(self, episodes: int | None = None, *, final: bool = False) -> tuple[float, float]:
         """Mean and std of the deterministic policy's return over ``episodes`` (default

@@ -232,7 +232,7 @@ class Trainer:
             logged.update({f"time/{k}_s": v for k, v in self.timers.items()})
             logged["time/fps"] = self.frames / max(self.run.elapsed(), 1e-9)
             self.run.log(self.frames, logged)
-        self.evaluations.step(self.frames)
+        self.evaluations.step(self.frames, self.last_return)
         self.run.progress(self.frames, ret=self.last_return, eval=self.evaluations.last[0])
         if self.frames >= self._next_checkpoint:
             self.save()

@@ -215,6 +215,7 @@ def test_reaching_lr_drop_at_scales_the_learning_rate_by_lr_at_goal(name, tmp_pa
         "log_dir": tmp_path,
         "total_frames": 16384,
         "eval_every": 4096,
+        "eval_near": 0.0,  # evaluate from the start: tiny runs return far less than half the goal
         "lr_drop_at": -1e9,
     }
     recipe = RECIPES[name]

@@ -340,3 +340,25 @@ def test_an_unexpected_error_leaves_a_checkpoint_a_summary_and_one_line(
     monkeypatch.setattr(a2c.losses, "metrics", real)
     resumed = a2c.main(a2c.Options(**{**settings, "resume": tmp_path, "log_dir": None}))
     assert resumed["frames"] >= 2048 and "error" not in resumed
+
+
+def test_evaluations_are_sparse_far_from_the_goal_and_dense_near_it(
+    tmp_path, scripted, monkeypatch
+):
+    """--eval-every-far before the training return reaches --eval-near of the goal and after
+    an evaluation reached it; --eval-every in between."""
+    monkeypatch.setitem(config.GOALS, "maze", 10.0)
+    calls = scripted([1.0, 4.0, 12.0, 12.5, 13.0, 13.5])
+    cfg = options(tmp_path, total_frames=400, eval_every=10, eval_every_far=100, eval_near=0.5)
+    trainer = make_trainer(cfg)
+    assert trainer.evaluations.every() == 100, "no training return yet: far"
+    for frames in range(10, 401, 10):
+        trainer.last_return = 2.0 if frames < 150 else 6.0
+        trainer.step(training.Collected(10, []))
+    evals = [int(f) for f, _, _ in read_metrics(tmp_path)["eval/return_mean"]]
+    # far (every 100) while the training return is 2 < 5; near from 150 on: every 10 until an
+    # evaluation returns 12 >= 10 (at 160); far again after it
+    assert evals == [100, 150, 160, 200, 300, 400], evals
+    assert trainer.evaluations.goal_frames == 160
+    assert len(calls) == 6
+    assert trainer.evaluations.every(6.0) == 100
