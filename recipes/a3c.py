@@ -186,17 +186,6 @@ def hogwild_worker(
         counts.add(rank, batch, seconds=(collected - tick, time.perf_counter() - collected))
 
 
-def finish(trainer: Trainer, cfg: Options, **times: float) -> dict[str, Any]:
-    """The run's summary, with A3C's settings and the workers replaced (a3c.py's and ga3c.py's)."""
-    return trainer.finish(
-        lr_schedule=cfg.lr_schedule,
-        workers=cfg.workers,
-        action_repeat=action_repeat(cfg),
-        worker_restarts=int(trainer.counters["worker_restarts"]),
-        **times,
-    )
-
-
 def main(cfg: Options) -> dict[str, Any]:
     """Train A3C; return the summary (also written to summary.json in the run directory)."""
     cfg = setup(cfg, ENV_DEFAULTS)
@@ -226,7 +215,13 @@ def main(cfg: Options) -> dict[str, Any]:
                 version=model.version,
                 metrics=lambda: {"train/lr": lr(counts.frames(), trainer.best_return)},
             )
-    return finish(trainer, cfg, **counts.times())  # a worker's seconds collecting, updating
+    return trainer.finish(
+        lr_schedule=cfg.lr_schedule,
+        workers=cfg.workers,
+        action_repeat=action_repeat(cfg),
+        worker_restarts=int(trainer.counters["worker_restarts"]),
+        **counts.times(),  # a worker's seconds collecting, updating
+    )
 
 
 if __name__ == "__main__":

@@ -40,7 +40,7 @@ from rlpipe.harness import cli, setup
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
 from rlpipe.optim import make_optimizer, set_lr
 from rlpipe.processes.workers import supervise
-from rlpipe.run_envs import make_eval_env
+from rlpipe.run_envs import action_repeat, make_eval_env
 from rlpipe.schedules import LearningRate
 from rlpipe.trainer import Trainer
 
@@ -107,7 +107,12 @@ def main(cfg: Options) -> dict[str, Any]:
     if trainer.remaining:
         with trainer:
             supervise(trainer, cfg.max_restarts, start, learn)
-    return a3c.finish(trainer, cfg)
+    return trainer.finish(
+        lr_schedule=cfg.lr_schedule,
+        workers=cfg.workers,
+        action_repeat=action_repeat(cfg),
+        worker_restarts=int(trainer.counters["worker_restarts"]),
+    )
 
 
 if __name__ == "__main__":
