@@ -69,3 +69,25 @@ def mark(name: str) -> float:
 def marks() -> dict[str, float]:
     """Every ``mark`` noted in this process, in seconds since it started."""
     return dict(_MARKS)
+
+
+
+class Startup:
+    """A run's start-up, on this clock: made when the run's clock starts (``startup_s``: the
+    imports, the envs and the model built), told of its first frames (``first_frame``);
+    ``summary()`` holds both with the imports' mark."""
+
+    def __init__(self) -> None:
+        self.startup_s = since_start()
+        self.first_frame_s: float | None = None
+
+    def first_frame(self) -> None:
+        if self.first_frame_s is None:
+            self.first_frame_s = since_start()
+
+    def summary(self) -> dict[str, float | None]:
+        return {
+            "startup_imports_s": marks().get("imports"),
+            "startup_s": self.startup_s,
+            "first_frame_s": self.first_frame_s,
+        }

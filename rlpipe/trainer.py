@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
 
 from rlpipe.checkpoint import Checkpoints, Stateful, check_finite, env_description
-from rlpipe.clock import marks, since_start
+from rlpipe.clock import Startup
 from rlpipe.collectors.rollout import finished_returns, whole_batches
 from rlpipe.config import CommonOptions
 from rlpipe.evaluation import Evaluations, next_multiple
@@ -88,9 +88,7 @@ class Trainer:
         self.counters: dict[str, float] = dict(counters or {})
         description = "" if eval_env is None else env_description(cfg.env, eval_env)
         self.checkpoints = Checkpoints(recipe, state, env=description, env_spec=env_spec(cfg))
-        self.startup_s = since_start()
-        """Seconds from the process's start to the run's clock (imports, envs, model)."""
-        self.first_frame_s: float | None = None
+        self.startup = Startup()
         resumed = None if cfg.resume is None else self.checkpoints.resume(cfg.resume)
         progress = resumed or {"frames": 0, "updates": 0, "wall_time_s": 0.0, "counters": {}}
         self.frames, self.updates = progress["frames"], progress["updates"]
@@ -219,8 +217,8 @@ class Trainer:
         ``--log-every`` frames), evaluate and checkpoint."""
         if not isinstance(collected, Collected):
             collected = Collected.of(collected)
-        if self.first_frame_s is None and collected.frames:
-            self.first_frame_s = since_start()
+        if collected.frames:
+            self.startup.first_frame()
         self.frames += collected.frames
         self.updates += updates
         if collected.returns:
@@ -278,9 +276,7 @@ class Trainer:
             "fps": self.frames / max(wall, 1e-9),
             **self.evaluations.summary(),
             "interrupted": self.interrupted,
-            "startup_imports_s": marks().get("imports"),
-            "startup_s": self.startup_s,
-            "first_frame_s": self.first_frame_s,
+            **self.startup.summary(),
             "keypress_to_goal_s": self.evaluations.keypress_to_goal_s,
             **{f"time_{k}_s": v for k, v in self.timers.items()},
             **extra,
