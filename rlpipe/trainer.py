@@ -22,7 +22,7 @@ from torchrl.envs import EnvBase
 
 from rlpipe.checkpoint import Checkpoints, Stateful, check_finite, env_description
 from rlpipe.clock import Startup
-from rlpipe.collectors.rollout import finished_returns, whole_batches
+from rlpipe.collectors.rollout import Collection, finished_returns
 from rlpipe.config import CommonOptions
 from rlpipe.evaluation import Evaluations, next_multiple
 from rlpipe.logs import Run, Timers, format_summary
@@ -122,7 +122,7 @@ class Trainer:
         self._next_log = 0
         self._next_checkpoint = next_multiple(self.frames, cfg.checkpoint_every)
         self._previous_sigterm: Any = None
-        self.collector: Any = None
+        self.collection = Collection()
 
     @property
     def best_return(self) -> float:
@@ -153,7 +153,7 @@ class Trainer:
         trace: TracebackType | None,
     ) -> bool:
         signal.signal(signal.SIGTERM, self._previous_sigterm)
-        self._shutdown_collector()
+        self.collection.shutdown()
         self.interrupted = kind is not None and issubclass(kind, KeyboardInterrupt)
         self.evaluations.close(wait=kind is None or self.interrupted, stopped=self.interrupted)
         if self.interrupted:
@@ -185,25 +185,14 @@ class Trainer:
     def batches(
         self, make_collector: Callable[..., Any], frames_per_batch: int
     ) -> Iterator[TensorDictBase]:
-        """The batches, ``[envs, time]``, of ``make_collector(total_frames)``'s collector for
-        the frames still to collect (whole batches of ``frames_per_batch``), timed as
-        ``time/collect_s``; ``self.collector`` meanwhile, shut down however the loop ends."""
-        from rlpipe.collectors.factory import env_batches  # the multiprocess and Ray backends
+        """The batches of ``make_collector(total_frames)``'s collector for the frames still to
+        collect (``Collection``), timed as ``time/collect_s``."""
+        return self.collection.batches(make_collector, frames_per_batch, self.remaining, self.timed)
 
-        if not self.remaining:
-            return
-        self.collector = make_collector(
-            total_frames=whole_batches(self.remaining, frames_per_batch)
-        )
-        try:
-            yield from self.timed(env_batches(self.collector), "collect")
-        finally:
-            self._shutdown_collector()
-
-    def _shutdown_collector(self) -> None:
-        collector, self.collector = self.collector, None
-        if collector is not None:
-            collector.shutdown()
+    @property
+    def collector(self) -> Any:
+        """The collector whose batches are being read (None outside ``batches``)."""
+        return self.collection.collector
 
     def step(
         self,

@@ -5,7 +5,7 @@ the bit, without TorchRL's per-step layers (a TensorDict built, specs checked an
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -259,3 +259,36 @@ def local_collector(
         storing_device=device,
         auto_register_policy_transforms=False,
     )
+
+
+class Collection:
+    """A run's collector, alive while its batches are read: ``batches`` builds it with
+    ``make_collector(total_frames)`` for the frames still to collect (whole batches of
+    ``frames_per_batch``), yields its batches as ``[envs, time]`` through ``timed`` (the
+    trainer's timer) and shuts it down however the loop ends; ``collector`` meanwhile (for
+    ``update_policy_weights_``); ``shutdown()`` ends it early (a run's failure path)."""
+
+    def __init__(self) -> None:
+        self.collector: Any = None
+
+    def batches(
+        self,
+        make_collector: Callable[..., Any],
+        frames_per_batch: int,
+        remaining: int,
+        timed: Callable[[Iterable[TensorDictBase], str], Iterator[TensorDictBase]],
+    ) -> Iterator[TensorDictBase]:
+        from rlpipe.collectors.factory import env_batches  # the multiprocess and Ray backends
+
+        if not remaining:
+            return
+        self.collector = make_collector(total_frames=whole_batches(remaining, frames_per_batch))
+        try:
+            yield from timed(env_batches(self.collector), "collect")
+        finally:
+            self.shutdown()
+
+    def shutdown(self) -> None:
+        collector, self.collector = self.collector, None
+        if collector is not None:
+            collector.shutdown()
