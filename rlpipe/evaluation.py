@@ -252,8 +252,9 @@ class Evaluations:
     ) -> None:
         self.cfg, self.policy, self.env, self.extra = cfg, policy, env, extra
         self.run, self.timers, self.save_best, self.snapshot = run, timers, save_best, snapshot
-        self.background = background and env is not None and extra is None
-        self.background = self.background and cfg.video_every is None
+        self.background = (
+            background and env is not None and extra is None and cfg.video_every is None
+        )
         self.goal = GOALS.get(cfg.env)
         self.last: tuple[float, float] = (math.nan, math.nan)
         self.final: tuple[float, float] | None = None

@@ -84,7 +84,7 @@ class Trainer:
     ) -> None:
         if cfg.total_frames is None:
             raise ValueError("total_frames is None: resolve it first (rlpipe.harness.resolve)")
-        self.recipe, self.cfg, self.total_frames = recipe, cfg, cfg.total_frames
+        self.cfg, self.total_frames = cfg, cfg.total_frames
         self.counters: dict[str, float] = dict(counters or {})
         description = "" if eval_env is None else env_description(cfg.env, eval_env)
         self.checkpoints = Checkpoints(recipe, state, env=description, env_spec=env_spec(cfg))

@@ -178,7 +178,7 @@ def _current_distribution(
     network = categorical_network(actor)
     if network is not None:
         net, key = network
-        return _FiniteCategorical(logits=net(batch.get(key)), validate_args=False)
+        return _FiniteCategorical(net(batch.get(key)))
     return actor.get_dist(batch.select(*actor.in_keys, strict=False).copy())
 
 
@@ -190,7 +190,7 @@ class _FiniteCategorical(torch.distributions.Categorical):
     fraction of the operations for autograd to record and run backwards
     (``benchmarks/update.py``)."""
 
-    def __init__(self, logits: torch.Tensor, validate_args: bool = False) -> None:
+    def __init__(self, logits: torch.Tensor) -> None:
         self.logits = self._param = F.log_softmax(logits, -1)
         self._num_events = logits.size(-1)
         torch.distributions.Distribution.__init__(self, logits.shape[:-1], validate_args=False)
@@ -298,10 +298,6 @@ def _weight(weight: Weight) -> Weight:
     return float(weight)
 
 
-def _times(factor: float, weight: Weight) -> Weight:
-    return factor * weight
-
-
 class LossSum(nn.Module):
     """A weighted sum of terms, behaving like a TorchRL ``LossModule``.
 
@@ -367,7 +363,7 @@ class LossSum(nn.Module):
         return self + (-1.0) * other
 
     def __mul__(self, weight: float) -> LossSum:
-        return LossSum([(_times(float(weight), w), term) for w, term in self])
+        return LossSum([(float(weight) * w, term) for w, term in self])
 
     __rmul__ = __mul__
 
