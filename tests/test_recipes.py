@@ -126,6 +126,10 @@ def test_recipe_trains_on_a_tiny_budget(name, env, extra, tmp_path):
         ("ppo", {"init": "zeros"}, "--init must be one of default, orthogonal, got 'zeros'"),
         ("ppo", {"intrinsic": "icm"}, "--intrinsic must be one of none, rnd, got 'icm'"),
         ("ppo", {"intrinsic_gamma": 1.2}, r"--intrinsic-gamma must be in \[0, 1\], got 1.2"),
+        ("a2c", {"eval_every_far": 0}, r"--eval-every-far must be an int >= 1, got 0"),
+        ("a2c", {"eval_near": 1.5}, r"--eval-near must be in \[0, 1\], got 1.5"),
+        ("a2c", {"hidden": (0,)}, r"--hidden must be positive layer sizes, got \(0,\)"),
+        ("template", {"entropy_frames": 0}, r"--entropy-frames must be an int >= 1, got 0"),
     ],
 )
 def test_bad_options_fail_before_any_work_naming_the_option(name, overrides, message, tmp_path):
