@@ -283,13 +283,24 @@ class Evaluations:
         near = train_return >= self.cfg.eval_near * self.goal or self.cfg.eval_near == 0.0
         return self.cfg.eval_every if near and self.goal_frames is None else far
 
+    def due(self, frames: int, train_return: float = math.nan) -> bool:
+        """Whether a periodic evaluation is due at ``frames``: the first step past a multiple
+        of ``every(train_return)`` that lies at least half of it after the last evaluation (a
+        switch to the near cadence evaluates at once, and not again a few thousand frames
+        later), before ``--total-frames`` (there the final evaluation follows)."""
+        every, total = self.every(train_return), self.cfg.total_frames
+        if total is not None and frames >= total:
+            return False
+        first = -(-(self._last + every // 2) // every) * every
+        return frames > self._last and frames >= first
+
     def step(self, frames: int, train_return: float = math.nan) -> None:
         """At ``frames`` (``train_return``: the training episodes' latest mean return): log
         the background evaluations that finished, and evaluate (or submit one) when due."""
         self.frames = frames
         if self.worker is not None:
             self._record(self.worker.results())
-        if frames < next_multiple(self._last, self.every(train_return)):
+        if not self.due(frames, train_return):
             return
         self._last = frames
         if self.background:

@@ -4,8 +4,10 @@
 recorded at 41b05e6 (before run.py's split into config, trainer, checkpoint, logs...) and
 recorded again when the categorical sampler changed from ``torch.multinomial`` to the inverse
 CDF of one uniform draw (the same distribution, other draws), with a larger step, four epochs
-and an entropy bonus, so that the run clips and its entropy term counts. A change that alters
-PPO's numbers on purpose regenerates the file from this test's options and says why.
+and an entropy bonus, so that the run clips and its entropy term counts; its periodic
+evaluation at the budget's end was dropped when the final evaluation became the only one there.
+A change that alters PPO's numbers on purpose regenerates the file from this test's options and
+says why.
 
 The file was written on one CPU; another one sums float32 vectors in another order (its SIMD
 width and kernels differ), so each operation may differ in its last bit (float32's epsilon is

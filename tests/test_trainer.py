@@ -73,18 +73,18 @@ def test_evaluates_on_multiples_keeps_the_best_and_evaluates_the_final_policy(tm
     trainer.step(training.Collected(4, []), {"loss/x": 1.0}, updates=1)
     summary = trainer.finish()
     evals = [(f, v) for f, _, v in read_metrics(tmp_path)["eval/return_mean"]]
-    # frames 6, 12, ..., 36, 40: due at 10 (done at 12), then 20 (at 24), 30 (at 30), 40 (at
-    # 40), and the final evaluation at 40
-    assert evals == [(12, 5.0), (24, 9.0), (30, 7.0), (40, 3.0), (40, 4.0)]
-    assert calls[:4] == [(None, 5)] * 4
-    assert calls[4] == (12, 12), "the final evaluation runs 12 episodes on 12 envs at once"
+    # frames 6, 12, ..., 36, 40: due at 10 (done at 12), then 20 (at 24), 30 (at 30); at 40
+    # the budget is spent, and the final evaluation is the one there
+    assert evals == [(12, 5.0), (24, 9.0), (30, 7.0), (40, 3.0)]
+    assert calls[:3] == [(None, 5)] * 3
+    assert calls[3] == (12, 12), "the final evaluation runs 12 episodes on 12 envs at once"
     best = torch.load(tmp_path / "best.pt", weights_only=True)
     assert (best["frames"], best["eval_return"]) == (24, 9.0)
     last = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert not torch.equal(best["state"]["model"]["weight"], last["state"]["model"]["weight"])
     assert summary["best_eval_return"] == 9.0 and summary["best_eval_frames"] == 24
-    assert summary["final_eval_return"] == 4.0 and summary["final_eval_episodes"] == 12
-    assert summary["eval_return_mean"] == 4.0
+    assert summary["final_eval_return"] == 3.0 and summary["final_eval_episodes"] == 12
+    assert summary["eval_return_mean"] == 3.0
     assert json.loads((tmp_path / "summary.json").read_text()) == summary
 
 
@@ -150,7 +150,7 @@ def test_a_checkpoint_reaches_the_disk_before_its_rename_and_the_rename_after(
 def test_resume_restores_counters_best_and_goal(tmp_path, scripted, monkeypatch):
     monkeypatch.setitem(config.GOALS, "maze", 7.0)
     scripted([5.0, 8.0, 8.0])
-    first = make_trainer(options(tmp_path, total_frames=20))
+    first = make_trainer(options(tmp_path, total_frames=30))
     first.step(training.Collected(12, []))
     assert first.evaluations.goal_frames is None
     first.step(training.Collected(12, []))
@@ -253,7 +253,7 @@ def test_background_evaluations_log_what_evaluations_in_this_process_log(tmp_pat
     with block."""
     here, best_here, summary_here, _ = _perturbed_run(tmp_path / "here", background=False)
     there, best_there, summary_there, process = _perturbed_run(tmp_path / "bg", background=True)
-    assert [f for f, _ in here] == [10, 20, 30, 40, 40]
+    assert [f for f, _ in here] == [10, 20, 30, 40], "at 40, the final evaluation alone"
     assert len({v for _, v in here}) > 2, "the weights' moves never changed a return"
     assert there == here
     assert best_there["frames"] == best_here["frames"] == summary_here["best_eval_frames"]
@@ -346,19 +346,21 @@ def test_evaluations_are_sparse_far_from_the_goal_and_dense_near_it(
     tmp_path, scripted, monkeypatch
 ):
     """--eval-every-far before the training return reaches --eval-near of the goal and after
-    an evaluation reached it; --eval-every in between."""
+    an evaluation reached it; --eval-every in between, at least half of it after the last; none
+    periodic once the budget is spent."""
     monkeypatch.setitem(config.GOALS, "maze", 10.0)
     calls = scripted([1.0, 4.0, 12.0, 12.5, 13.0, 13.5])
-    cfg = options(tmp_path, total_frames=400, eval_every=10, eval_every_far=100, eval_near=0.5)
+    cfg = options(tmp_path, total_frames=400, eval_every=40, eval_every_far=100, eval_near=0.5)
     trainer = make_trainer(cfg)
     assert trainer.evaluations.every() == 100, "no training return yet: far"
     for frames in range(10, 401, 10):
         trainer.last_return = 2.0 if frames < 150 else 6.0
         trainer.step(training.Collected(10, []))
     evals = [int(f) for f, _, _ in read_metrics(tmp_path)["eval/return_mean"]]
-    # far (every 100) while the training return is 2 < 5; near from 150 on: every 10 until an
-    # evaluation returns 12 >= 10 (at 160); far again after it
-    assert evals == [100, 150, 160, 200, 300, 400], evals
-    assert trainer.evaluations.goal_frames == 160
-    assert len(calls) == 6
+    # far (every 100) while the training return is 2 < 5; near from 150 on, at once; not at
+    # 160 (10 frames after it), at 200; it returns 12 >= 10, far again: 300; at 400 the budget
+    # is spent (the final evaluation, which finish() runs, is the one there)
+    assert evals == [100, 150, 200, 300], evals
+    assert trainer.evaluations.goal_frames == 200
+    assert len(calls) == 4
     assert trainer.evaluations.every(6.0) == 100
