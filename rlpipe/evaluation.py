@@ -10,6 +10,7 @@ import copy
 import functools
 import math
 import multiprocessing.connection
+import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -220,6 +221,20 @@ def record_episode(cfg: CommonOptions, policy: TensorDictModuleBase, path: Path)
     return total
 
 
+ENVS_PER_THREAD = 8
+"""The final evaluation's envs per MuJoCo thread: with fewer, a thread's share of the physics
+is smaller than what synchronising it costs each step."""
+
+
+def final_threads(episodes: int) -> int:
+    """MuJoCo threads for the final evaluation's ``episodes`` envs: it runs once the run's
+    workers and collectors have stopped, so it may take the CPUs this process may use, one
+    per ``ENVS_PER_THREAD`` envs (the same returns, in less time: benchmarks/evaluation.py)."""
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux; elsewhere every CPU
+    cpus = len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+    return max(1, min(cpus, episodes // ENVS_PER_THREAD))
+
+
 def next_multiple(frames: int, every: int) -> int:
     """The first multiple of ``every`` after ``frames``."""
     return (frames // every + 1) * every
@@ -313,7 +328,7 @@ class Evaluations:
         ``--eval-episodes``), in this process, logged; ``final``: the run's last (its
         episodes on an env of that many, ``--final-eval-episodes``)."""
         if final and episodes and self.env is not None and self.env.batch_size.numel() < episodes:
-            self.env = make_eval_env(self.cfg, episodes)
+            self.env = make_eval_env(self.cfg, episodes, threads=final_threads(episodes))
         logged: dict[str, float] = {}
         with self.timers.time("eval"):
             if self.env is not None:

@@ -83,13 +83,19 @@ def make_run_env(
     rank: int = 0,
     generation: int = 0,
     max_steps: int | None = None,
+    threads: int = 1,
 ) -> EnvBase:
     """``num_envs`` envs of the kind the options describe (``env_spec``), seeded for their
     ``role`` (``env_seed``): the one factory of training, evaluation, worker and Ray envs.
-    ``max_steps`` replaces the maze's truncation."""
+    ``max_steps`` replaces the maze's truncation; ``threads`` > 1 steps a MuJoCo cart-pole
+    batch on that many threads (the same steps; other envs ignore it)."""
     spec = env_spec(cfg)
     if max_steps is not None:
         spec["max_steps"] = max_steps
+    record = env_record(cfg.env)
+    threaded = "threads" in record.make_options  # then backends[0], the default, exists
+    if threads > 1 and threaded and spec.get("backend", record.backends[0]) == "mujoco":
+        spec["threads"] = threads
     return envs.make_env(num_envs=num_envs, seed=env_seed(cfg, role, rank, generation), **spec)
 
 
@@ -113,6 +119,7 @@ def env_spec(cfg: CommonOptions) -> dict[str, Any]:
     return {"env_id": cfg.env, **options}
 
 
-def make_eval_env(cfg: CommonOptions, num_envs: int) -> EnvBase:
-    """``num_envs`` evaluation envs of the kind the options describe."""
-    return make_run_env(cfg, "eval", num_envs)
+def make_eval_env(cfg: CommonOptions, num_envs: int, *, threads: int = 1) -> EnvBase:
+    """``num_envs`` evaluation envs of the kind the options describe (``threads``: as
+    ``make_run_env``'s)."""
+    return make_run_env(cfg, "eval", num_envs, threads=threads)

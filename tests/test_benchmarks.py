@@ -93,6 +93,7 @@ def test_throughput_benchmark_measures_a_baseline_revision_and_the_step_layers(
 BENCHMARKS = [
     "a3c",
     "distributed",
+    "evaluation",
     "faults",
     "gym_learner",
     "reimplemented",
@@ -111,6 +112,21 @@ def test_the_reimplemented_benchmark_times_each_piece_against_upstream(tmp_path,
     assert "| A3C worker batch (128 frames) |" in (tmp_path / "reimplemented.md").read_text()
     with pytest.raises(SystemExit):
         module.main(["--repeats", "0", "--out-dir", str(tmp_path / "none")])
+    assert not (tmp_path / "none").exists()
+
+
+def test_the_evaluation_benchmark_times_the_final_evaluation_on_one_thread_and_on_more(
+    tmp_path, monkeypatch
+):
+    module = load_benchmark("evaluation", monkeypatch)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert module.main(["--repeats", "1", "--min-time", "0.01", "--out-dir", str(tmp_path)]) == 0
+    payload = json.loads((tmp_path / "evaluation.json").read_text())
+    assert [(r["episodes"], r["threads"]) for r in payload["rows"]] == [(5, 1), (20, 1), (20, 2)]
+    assert all(r["seconds"] > 0 for r in payload["rows"])
+    assert "| final (20 episodes, 2 threads) |" in (tmp_path / "evaluation.md").read_text()
+    with pytest.raises(SystemExit):
+        module.main(["--min-time", "0", "--out-dir", str(tmp_path / "none")])
     assert not (tmp_path / "none").exists()
 
 

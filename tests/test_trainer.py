@@ -364,3 +364,26 @@ def test_evaluations_are_sparse_far_from_the_goal_and_dense_near_it(
     assert trainer.evaluations.goal_frames == 200
     assert len(calls) == 4
     assert trainer.evaluations.every(6.0) == 100
+
+
+def test_the_final_evaluation_steps_its_cart_poles_on_the_cpus_with_the_same_returns(
+    tmp_path, monkeypatch
+):
+    """One MuJoCo thread per ``ENVS_PER_THREAD`` envs, up to the CPUs this process may use;
+    envs without a threads option (the maze) and the dm_control backend are built as before."""
+    monkeypatch.setattr(evaluation.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    assert [evaluation.final_threads(n) for n in (1, 8, 16, 20, 100)] == [1, 1, 2, 2, 3]
+    monkeypatch.setattr(evaluation.os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert evaluation.final_threads(100) == 1
+    cfg = config.EnvOptions(env="cartpole-balance", discrete_actions=3, action_repeat=2)
+    torch.manual_seed(0)
+    one = run_envs.make_eval_env(cfg, 16)
+    two = run_envs.make_eval_env(cfg, 16, threads=2)
+    assert (one.base_env._batch.nthread, two.base_env._batch.nthread) == (1, 2)
+    policy = fast_policy(make_policy(one, hidden=(8,)))
+    returns = [evaluation.evaluate(policy, env, max_steps=50) for env in (one, two)]
+    assert returns[0] == returns[1] and returns[0][1] > 0
+    maze = config.MazeOptions(env="maze")
+    assert run_envs.make_eval_env(maze, 3, threads=2).batch_size == (3,)
+    dm = config.EnvOptions(env="cartpole-balance", backend="dm_control")
+    assert run_envs.make_eval_env(dm, 2, threads=2).batch_size == (2,)
