@@ -32,6 +32,26 @@ def parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     )
 
 
+def timed_blocks(
+    prog: str, doc: str | None, argv: list[str] | None, *, min_time: float, out_dir: Path
+) -> argparse.Namespace:
+    """The options of a benchmark that times blocks of calls taking turns (``--repeats``,
+    ``--min-time``, ``--out-dir``), parsed from ``argv`` and checked."""
+    cli = parser(prog, doc)
+    cli.add_argument("--repeats", type=int, default=5, help="blocks of each (default 5)")
+    cli.add_argument(
+        "--min-time",
+        type=float,
+        default=min_time,
+        help=f"seconds of calls in a block (default {min_time:g})",
+    )
+    cli.add_argument("--out-dir", type=Path, default=out_dir, help="where results go")
+    args = cli.parse_args(argv)
+    if args.repeats < 1 or args.min_time <= 0:
+        cli.error(f"--repeats must be >= 1 and --min-time > 0, got {args.repeats}, {args.min_time}")
+    return args
+
+
 def machine() -> str:
     """The CPU model (from ``/proc/cpuinfo`` where there is one) and how many CPUs."""
     model = platform.processor() or platform.machine()

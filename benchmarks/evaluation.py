@@ -27,8 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._runs import machine  # noqa: E402
-from benchmarks._runs import parser as make_parser  # noqa: E402
+from benchmarks._runs import machine, timed_blocks  # noqa: E402
 from benchmarks.reimplemented import per_call  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -87,17 +86,7 @@ def markdown(rows: list[dict[str, object]], command: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = make_parser("evaluation", __doc__)
-    parser.add_argument("--repeats", type=int, default=5, help="blocks of each (default 5)")
-    parser.add_argument(
-        "--min-time", type=float, default=1.0, help="seconds of calls in a block (default 1)"
-    )
-    parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
-    args = parser.parse_args(argv)
-    if args.repeats < 1 or args.min_time <= 0:
-        parser.error(
-            f"--repeats must be >= 1 and --min-time > 0, got {args.repeats}, {args.min_time}"
-        )
+    args = timed_blocks("evaluation", __doc__, argv, min_time=1.0, out_dir=RESULTS)
     rows, threads = measure(args.repeats, args.min_time)
     given = sys.argv[1:] if argv is None else argv
     command = " ".join(["python benchmarks/evaluation.py", *given])

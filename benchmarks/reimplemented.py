@@ -35,8 +35,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._runs import machine  # noqa: E402
-from benchmarks._runs import parser as make_parser  # noqa: E402
+from benchmarks._runs import machine, timed_blocks  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -158,17 +157,7 @@ def markdown(rows: list[Row], command: str, versions: str) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = make_parser("reimplemented", __doc__)
-    parser.add_argument("--repeats", type=int, default=5, help="blocks of each side (default 5)")
-    parser.add_argument(
-        "--min-time", type=float, default=0.5, help="seconds of calls in a block (default 0.5)"
-    )
-    parser.add_argument("--out-dir", type=Path, default=RESULTS, help="where results go")
-    args = parser.parse_args(argv)
-    if args.repeats < 1 or args.min_time <= 0:
-        parser.error(
-            f"--repeats must be >= 1 and --min-time > 0, got {args.repeats}, {args.min_time}"
-        )
+    args = timed_blocks("reimplemented", __doc__, argv, min_time=0.5, out_dir=RESULTS)
     import tensordict
     import torch
     import torchrl
