@@ -3,6 +3,7 @@ batched CartPole-v1)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -102,6 +103,15 @@ class TensorStepEnv(EnvBase):
         compute just these (the same values, as new arrays)."""
         step = self.step_numpy(action)
         return step["observation"], step["episode_reward"].reshape(-1), step["done"].reshape(-1)
+
+    def returns_numpy(
+        self, act: Callable[[np.ndarray], np.ndarray], observation: np.ndarray, steps: int
+    ) -> np.ndarray | None:
+        """Each env's return after ``steps`` steps of ``act(observation)`` from the current
+        state (``[N]`` float64 of the float32 ``episode_reward``), where this env has a faster
+        way to it than ``steps`` calls of ``step_returns`` and no episode ends before the last
+        step; else None, and the caller steps it (the default)."""
+        return None
 
     def _tensors(self, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         return {key: torch.from_numpy(value).to(self.device) for key, value in arrays.items()}

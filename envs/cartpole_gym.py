@@ -171,4 +171,3 @@ class CartpoleVectorEnv(gym.vector.VectorEnv[np.ndarray, Any, Any]):
         from envs.render import frame
 
         return tuple(frame(self._env, i) for i in range(self.num_envs))
-

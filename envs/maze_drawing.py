@@ -48,6 +48,7 @@ class MazeModel(Protocol):
         self, values: torch.Tensor, policy: torch.Tensor | None = None, **kwargs: Any
     ) -> Axes: ...
 
+
 ARROWS: tuple[str, ...] = ("↑", "↓", "←", "→")
 """The arrow drawn for each action: up, down, left, right."""
 

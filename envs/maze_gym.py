@@ -65,4 +65,3 @@ class MazeGymEnv(gym.Env[Any, Any]):
         if self.render_mode == "ansi":
             return self.model.render_text(agent=self._cell)
         return None
-

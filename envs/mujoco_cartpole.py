@@ -33,6 +33,7 @@ for 1000 steps of every task.
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Callable
 from pathlib import Path
 
 import mujoco
@@ -207,11 +208,14 @@ class MujocoCartpoleEnv(TensorStepEnv):
         qvel = 0.01 * rng.standard_normal((count, nv))
         return qpos, qvel
 
-    def _reward(self, cart: np.ndarray, angle: np.ndarray, pole_velocity: np.ndarray) -> np.ndarray:
+    def _reward(
+        self, cart: np.ndarray, angle: np.ndarray, pole_velocity: np.ndarray, force: np.ndarray
+    ) -> np.ndarray:
         """``Balance._get_reward`` for every env and control step at once (``[K, N]`` float64
-        from ``[K, N]`` states): dm-control's ``rewards.tolerance`` calls written out for bounds
-        (0, 0), the same operations on the same values (bit-identical, tested), without its
-        per-call argument checks."""
+        from ``[K, N]`` states and the ``[N]`` forces applied; or ``[T, K, N]`` and ``[T, 1,
+        N]``): dm-control's ``rewards.tolerance`` calls written out for bounds (0, 0), the same
+        operations on the same values (bit-identical, tested), without its per-call argument
+        checks."""
         cosine = np.cos(angle)
         if self._sparse:
             cart_in_bounds = rewards.tolerance(cart, _CART_RANGE)
@@ -219,7 +223,7 @@ class MujocoCartpoleEnv(TensorStepEnv):
             return np.asarray(cart_in_bounds * angle_in_bounds)
         upright = (cosine + 1) / 2
         centered = (1 + _gaussian_tolerance(cart, margin=2)) / 2
-        force = np.abs(self._ctrl[:, 0])
+        force = np.abs(force)
         control = np.where(force < 1, 1 - force**2, 0.0)
         small_control = (4 + control) / 5
         small_velocity = (1 + _gaussian_tolerance(pole_velocity, margin=5)) / 2
@@ -256,9 +260,8 @@ class MujocoCartpoleEnv(TensorStepEnv):
         self._reset_physics(ids)
         return self._observation()
 
-    def _advance(self, action: np.ndarray) -> np.ndarray:
-        """Apply ``action`` (``[N, 1]``: forces, or level indices) for ``action_repeat`` control
-        steps; count the step and its reward. The step's reward, ``[N]`` float64."""
+    def _apply(self, action: np.ndarray) -> None:
+        """Set ``ctrl`` to ``action`` (``[N, 1]``: forces, or level indices)."""
         if self._levels is None:
             if not np.isfinite(action).all():
                 copy = int(np.flatnonzero(~np.isfinite(action).reshape(-1))[0])
@@ -270,12 +273,17 @@ class MujocoCartpoleEnv(TensorStepEnv):
             self._ctrl[:] = action
         else:
             self._ctrl[:] = self._levels[action]
+
+    def _advance(self, action: np.ndarray) -> np.ndarray:
+        """Apply ``action`` (``[N, 1]``: forces, or level indices) for ``action_repeat`` control
+        steps; count the step and its reward. The step's reward, ``[N]`` float64."""
+        self._apply(action)
         # The K control steps in one call into MuJoCo, recording the states the reward reads.
         substeps = self._batch.rollout(
             self.action_repeat, record=("qpos", "qvel"), out=self._substeps
         )
         qpos, qvel = substeps["qpos"], substeps["qvel"]
-        rewards = self._reward(qpos[..., 0].T, qpos[..., 1].T, qvel[..., 1].T)
+        rewards = self._reward(qpos[..., 0].T, qpos[..., 1].T, qvel[..., 1].T, self._ctrl[:, 0])
         # Summed as C-ordered [K, N] rows: in the order of the control steps, whatever K is.
         reward = np.ascontiguousarray(rewards).sum(0)
         # In place: ``self._steps += 1`` would go through nn.Module.__setattr__ on every step.
@@ -305,6 +313,36 @@ class MujocoCartpoleEnv(TensorStepEnv):
     def step_returns(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         observation, _, done = self.step_arrays(action)
         return observation, self._returns.astype(np.float32), done
+
+    def returns_numpy(
+        self, act: Callable[[np.ndarray], np.ndarray], observation: np.ndarray, steps: int
+    ) -> np.ndarray | None:
+        """``TensorStepEnv.returns_numpy``: each step records its control steps' states and
+        its forces, and every reward is computed in one call at the end, with the operations
+        and the float64 sums of ``steps`` calls of ``step_returns``, in their order (the same
+        returns, tested); None where an episode would end before the last step."""
+        if (self._steps + steps > self.time_limit_steps).any():
+            return None
+        n, k = self.batch_size[0], self.action_repeat
+        qpos = np.empty((steps, n, k, self.mj_model.nq))
+        qvel = np.empty((steps, n, k, self.mj_model.nv))
+        force = np.empty((steps, 1, n))
+        for t in range(steps):
+            self._apply(np.asarray(act(observation)).reshape(n, 1))
+            force[t, 0] = self._ctrl[:, 0]
+            self._batch.rollout(k, record=("qpos", "qvel"), out={"qpos": qpos[t], "qvel": qvel[t]})
+            observation = self._state().astype(np.float32)
+        rewards = self._reward(
+            qpos[..., 0].transpose(0, 2, 1),
+            qpos[..., 1].transpose(0, 2, 1),
+            qvel[..., 1].transpose(0, 2, 1),
+            force,
+        )
+        # As _advance sums and counts: each step's control steps in order, then the steps'.
+        per_step = np.ascontiguousarray(rewards).sum(1)
+        self._returns[:] = np.concatenate([self._returns[None], per_step]).cumsum(0)[-1]
+        np.add(self._steps, steps, out=self._steps)
+        return self._returns.astype(np.float32).astype(np.float64)
 
     def reset_arrays(self, ids: np.ndarray) -> np.ndarray:
         """Reset envs ``ids``; every env's float32 ``observation`` ``[N, 5]``, a new array."""

@@ -71,7 +71,6 @@ def marks() -> dict[str, float]:
     return dict(_MARKS)
 
 
-
 class Startup:
     """A run's start-up, on this clock: made when the run's clock starts (``startup_s``: the
     imports, the envs and the model built), told of its first frames (``first_frame``);

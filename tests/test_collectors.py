@@ -258,3 +258,44 @@ def test_a_failed_torchrl_start_gives_the_policy_back_the_tensors_its_optimizer_
     held = optimizer.param_groups[0]["params"]
     assert all(p is q for p, q in zip(model.parameters(), held, strict=True))
     assert policy.version is model.version
+
+
+@pytest.mark.parametrize(
+    ("task", "options"),
+    [
+        ("balance", {"discrete_actions": 3, "action_repeat": 2}),
+        ("balance_sparse", {"discrete_actions": 5, "action_repeat": 4}),
+        ("swingup", {}),
+    ],
+)
+def test_cart_pole_evaluations_that_compute_the_rewards_at_the_end_return_the_same(
+    task, options, monkeypatch
+):
+    """``MujocoCartpoleEnv.returns_numpy`` (every reward in one call after the steps) against
+    ``step_returns`` step by step: the same returns to the bit, on whole episodes and on
+    shorter ones; an evaluation longer than the episodes takes the stepping path."""
+    from envs._batched import TensorStepEnv
+    from envs.mujoco_cartpole import MujocoCartpoleEnv
+
+    taken = []
+    real = MujocoCartpoleEnv.returns_numpy
+
+    def spy(self, act, observation, steps):
+        out = real(self, act, observation, steps)
+        taken.append(out is not None)
+        return out
+
+    def evaluations(env_options):
+        torch.manual_seed(0)
+        env = envs.make_env(f"cartpole-{task}", num_envs=6, seed=3, **env_options)
+        actor = make_policy(env, hidden=(8,))
+        policy = fast_policy(actor) if "discrete_actions" in env_options else actor
+        limit = env.base_env.time_limit_steps
+        return [evaluate(policy, env, max_steps=n) for n in (limit, limit // 3, limit, limit + 3)]
+
+    monkeypatch.setattr(MujocoCartpoleEnv, "returns_numpy", spy)
+    at_the_end = evaluations(options)
+    assert taken == [True, True, True, False]
+    monkeypatch.setattr(MujocoCartpoleEnv, "returns_numpy", TensorStepEnv.returns_numpy)
+    assert at_the_end == evaluations(options)
+    assert len(set(at_the_end[:3])) == 3, "the evaluations did not differ: the test shows nothing"

@@ -22,7 +22,7 @@ def _suite_envs(task, n):
 
 def _current_reward(env):
     """The float64 reward of every env's current state (before the cast to float32)."""
-    return env._reward(env._qpos[:, 0], env._qpos[:, 1], env._qvel[:, 1])
+    return env._reward(env._qpos[:, 0], env._qpos[:, 1], env._qvel[:, 1], env._ctrl[:, 0])
 
 
 @pytest.mark.parametrize("task", envs.DMC_TASKS)

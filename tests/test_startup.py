@@ -21,7 +21,11 @@ def _without_torch(tmp_path, *args):
     (tmp_path / "torch" / "__init__.py").write_text(NO_TORCH)
     environment = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
     return subprocess.run(
-        [sys.executable, *args], capture_output=True, text=True, cwd=ROOT, env=environment,
+        [sys.executable, *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=environment,
         timeout=60,
     )
 
@@ -153,7 +157,6 @@ def test_the_forkserver_has_imported_the_script_it_was_started_from(tmp_path):
     assert exit_code == "0" and len(workers) == 1
     # Once in the learner, once in the forkserver; the worker forked from it had it loaded.
     assert len(importers) == 2 and int(learner) in importers and workers[0] not in importers
-
 
 
 def test_an_env_without_a_default_budget_is_named_not_reported_as_a_bad_value():

@@ -187,11 +187,20 @@ class RolloutCollector:
         none ends within the ``T`` steps, the return so far), ``[num_envs]`` float64: what
         ``rollout(last=True)`` shows, with the same steps, resets and RNG draws, and no step
         stored. A policy that reads only the observation acts on what ``env.step_returns``
-        gives (no other entry is built). The collector is spent."""
+        gives (no other entry is built), or through ``env.returns_numpy`` where the env has
+        it. The collector is spent."""
         root, env = self._root, self.env
         lean = list(self.policy.in_keys) == ["observation"]
         returns = np.full(len(self._traj_ids), np.nan)
         with torch.no_grad(), set_exploration_type(self.exploration_type):
+            if lean:
+
+                def act(observation: np.ndarray) -> np.ndarray:
+                    return self._action({"observation": observation})
+
+                fast = env.returns_numpy(act, root["observation"], self.steps)
+                if fast is not None:
+                    return torch.from_numpy(fast)
             for t in range(self.steps):
                 action = self._action(root)
                 if lean:
