@@ -1,5 +1,6 @@
 """What the benchmarks share: the command line (their own options, then ``--`` and the
-recipe's), the machine's description, the folder the runs go in (kept with ``--runs-dir``,
+recipe's; a block-timing benchmark's ``--repeats`` and ``--min-time``, and ``per_call``), the
+machine's description, the folder the runs go in (kept with ``--runs-dir``,
 else a temporary one), and the code of a ``--baseline`` revision in a git worktree that is
 removed afterwards."""
 
@@ -11,8 +12,10 @@ import os
 import platform
 import subprocess
 import tempfile
-from collections.abc import Iterator, Mapping
+import time
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 
 def split_recipe_options(argv: list[str]) -> tuple[list[str], list[str]]:
@@ -30,6 +33,18 @@ def parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
         description=doc,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+
+
+def per_call(fn: Callable[[], Any], min_time: float) -> float:
+    """Seconds per call of ``fn``, over at least ``min_time`` seconds of calls."""
+    fn()
+    calls, start = 0, time.perf_counter()
+    while True:
+        fn()
+        calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_time:
+            return elapsed / calls
 
 
 def timed_blocks(

@@ -27,8 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._runs import machine, timed_blocks  # noqa: E402
-from benchmarks.reimplemented import per_call  # noqa: E402
+from benchmarks._runs import machine, per_call, timed_blocks  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 

@@ -35,21 +35,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._runs import machine, timed_blocks  # noqa: E402
+from benchmarks._runs import machine, per_call, timed_blocks  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-
-
-def per_call(fn: Callable[[], Any], min_time: float) -> float:
-    """Seconds per call of ``fn``, over at least ``min_time`` seconds of calls."""
-    fn()
-    calls, start = 0, time.perf_counter()
-    while True:
-        fn()
-        calls += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= min_time:
-            return elapsed / calls
 
 
 def cases() -> dict[str, tuple[Callable[[], Any], Callable[[], Any]]]:
