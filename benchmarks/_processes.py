@@ -67,10 +67,20 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+def _is_forkserver(parent: int, child: int) -> bool:
+    """Whether ``child`` of process ``parent`` is its workers' forkserver: a fork of the parent
+    (``rlpipe.processes.forkserver.fork_worker_server``; it shows the parent's command line,
+    and the parent forks nothing else), or the one multiprocessing starts in place of a dead
+    one."""
+    cmdline = _cmdline(child)
+    forked = cmdline != "" and cmdline == _cmdline(parent)
+    return forked or "multiprocessing.forkserver" in cmdline
+
+
 def forkserver_pid(pid: int) -> int | None:
-    """The live forkserver process ``pid`` started (``rlpipe.processes.forkserver``), or None."""
+    """The live forkserver of process ``pid`` (``rlpipe.processes.forkserver``), or None."""
     for child in child_pids(pid):
-        if "multiprocessing.forkserver" in _cmdline(child) and alive(child):
+        if _is_forkserver(pid, child) and alive(child):
             return child
     return None
 
@@ -80,9 +90,8 @@ def worker_pids(pid: int) -> list[int]:
     its forkserver (``rlpipe.processes.forkserver.worker_context``)."""
     found = []
     for child in child_pids(pid):
-        cmdline = _cmdline(child)
-        if "multiprocessing.forkserver" in cmdline:
+        if _is_forkserver(pid, child):
             found.extend(child_pids(child))
-        elif "spawn_main" in cmdline:
+        elif "spawn_main" in _cmdline(child):
             found.append(child)
     return found

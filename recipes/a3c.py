@@ -20,7 +20,6 @@ evaluates and checkpoints (``train_hogwild``).
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -40,7 +39,6 @@ from rlpipe.options import (
     check_layers,
     check_positive,
 )
-from rlpipe.processes.forkserver import start_worker_server
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 400_000, "lr_schedule": "cooldown", "lr_at_goal": 0.3},
@@ -107,10 +105,7 @@ class Options(ScheduleOptions, EnvOptions, WorkerOptions):
 
 
 if __name__ == "__main__":
-    # The workers' forkserver first: its imports, on the other core, are what the first worker
-    # waits for. This process answers --help and a bad option before it imports torch.
-    start_worker_server(sys.argv[1:])
-    cfg = parse(Options, ENV_DEFAULTS, __doc__)
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
 
 import functools
 import time
@@ -122,6 +117,7 @@ from rlpipe.collectors import local_collector
 from rlpipe.estimators import NStepEstimator, scale_rewards
 from rlpipe.models import ActorCritic, fast_policy
 from rlpipe.optim import SharedOptimizerState, clip_grad_norm, make_optimizer, set_lr
+from rlpipe.processes.forkserver import fork_worker_server
 from rlpipe.processes.hogwild import WorkerCounts, train_hogwild
 from rlpipe.run_envs import action_repeat, env_seed, make_eval_env, make_run_env
 from rlpipe.schedules import LearningRate
@@ -225,4 +221,5 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
+    fork_worker_server()  # the workers start from a copy of this process, its imports done
     run(main, cfg)

@@ -20,13 +20,6 @@ worker died is started again and the loop goes on with it.
 
 from __future__ import annotations
 
-import sys
-
-from rlpipe.processes.forkserver import start_worker_server
-
-if __name__ == "__main__" and not {"-h", "--help"} & set(sys.argv[1:]):
-    start_worker_server()
-
 import functools
 from dataclasses import dataclass
 from typing import Any
@@ -36,9 +29,10 @@ from rlpipe import losses
 from rlpipe.collectors import CollectorBackendOptions, async_workers
 from rlpipe.collectors.rollout import whole_batches
 from rlpipe.estimators import NStepEstimator
-from rlpipe.harness import cli, setup
+from rlpipe.harness import parse, run, setup
 from rlpipe.models import ActorCritic, VersionedPolicy, fast_policy
 from rlpipe.optim import make_optimizer, set_lr
+from rlpipe.processes.forkserver import fork_worker_server
 from rlpipe.processes.workers import supervise
 from rlpipe.run_envs import action_repeat, make_eval_env
 from rlpipe.schedules import LearningRate
@@ -116,4 +110,7 @@ def main(cfg: Options) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    cli(main, Options, ENV_DEFAULTS, __doc__)
+    cfg = parse(Options, ENV_DEFAULTS, __doc__)
+    if cfg.collector_backend == "process":
+        fork_worker_server()  # TorchRL's workers start from a copy of this process
+    run(main, cfg)

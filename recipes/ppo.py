@@ -34,7 +34,7 @@ from rlpipe.config import (
 )
 from rlpipe.harness import parse, run, setup
 from rlpipe.options import NON_NEGATIVE, POSITIVE, UNIT, OptionError, Range, check_positive
-from rlpipe.processes.forkserver import start_worker_server
+from rlpipe.processes.forkserver import fork_worker_server
 
 ENV_DEFAULTS: EnvDefaults = {
     "*": {"total_frames": 50_000, "lr_schedule": "constant", "collector_backend": "process"},
@@ -116,8 +116,6 @@ class Options(
 
 if __name__ == "__main__":
     cfg = parse(Options, ENV_DEFAULTS, __doc__)  # --help and a bad option answer before torch
-    if cfg.collector_backend == "pipelined":
-        start_worker_server()  # the worker's imports run on another core while the learner's do
 
 import torch
 from torchrl.envs import EnvBase
@@ -262,4 +260,6 @@ def update(
 
 
 if __name__ == "__main__":
+    if cfg.collector_backend == "pipelined":
+        fork_worker_server()  # the collector's worker starts from a copy of this process
     run(main, cfg)

@@ -1,5 +1,5 @@
 """What runs before a recipe's first frame: options answered before torch is imported, the
-clock the start-up is timed by, and a forkserver that has loaded the learner's script."""
+clock the start-up is timed by, and a forkserver forked from the learner with its imports done."""
 
 import os
 import shlex
@@ -128,9 +128,9 @@ def report(path):
         out.write(f"worker {{os.getpid()}}\\n")
 
 if __name__ == "__main__":
-    from rlpipe.processes.forkserver import start_worker_server, worker_context
+    from rlpipe.processes.forkserver import fork_worker_server, worker_context
 
-    start_worker_server()
+    fork_worker_server()
     worker = worker_context().Process(target=report, args=({log!r},))
     worker.start()
     worker.join()
@@ -138,7 +138,7 @@ if __name__ == "__main__":
 """
 
 
-def test_the_forkserver_has_imported_the_script_it_was_started_from(tmp_path):
+def test_the_script_and_its_imports_are_loaded_once_in_the_learner_and_not_in_a_worker(tmp_path):
     log = tmp_path / "imports.log"
     data = tmp_path / "data"
     data.mkdir()
@@ -155,8 +155,8 @@ def test_the_forkserver_has_imported_the_script_it_was_started_from(tmp_path):
     importers = [int(pid) for kind, pid in rows if kind == "import"]
     workers = [int(pid) for kind, pid in rows if kind == "worker"]
     assert exit_code == "0" and len(workers) == 1
-    # Once in the learner, once in the forkserver; the worker forked from it had it loaded.
-    assert len(importers) == 2 and int(learner) in importers and workers[0] not in importers
+    # In the learner only: the forkserver is a fork of it, and the worker one of the server.
+    assert importers == [int(learner)] and workers[0] != int(learner)
 
 
 def test_an_env_without_a_default_budget_is_named_not_reported_as_a_bad_value():

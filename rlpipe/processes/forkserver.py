@@ -1,9 +1,10 @@
 """How worker processes start, and how they end with the learner that started them.
 
-Workers start from a forkserver that has imported torch and torchrl once. This module imports
-nothing but the standard library, so that a recipe can start the server before it imports torch
-itself: the server's imports then run on another core while the recipe's own run
-(``start_worker_server``).
+Workers start from a forkserver that is a fork of the learner, made once the learner has
+imported torch, torchrl and the recipe, and before it has run any of them
+(``fork_worker_server``): the imports are paid once, by the learner, and each worker starts with
+them loaded. This module imports nothing but the standard library, so that a recipe's command
+line can be read before torch is imported.
 
 A forkserver's children are not the learner's children, so neither a parent-death signal nor
 ``os.getppid()`` tells them that the learner has gone; and each child holds the forkserver's
@@ -17,7 +18,9 @@ leaves no process of its own behind.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import multiprocessing
+import multiprocessing.connection
 import multiprocessing.context
 import multiprocessing.forkserver
 import multiprocessing.resource_tracker
@@ -25,9 +28,12 @@ import multiprocessing.util
 import os
 import select
 import signal
+import socket
 import sys
 import threading
 import time
+import traceback
+from typing import Any, NoReturn
 
 WORKER_PRELOAD = (
     "torch",
@@ -36,14 +42,9 @@ WORKER_PRELOAD = (
     "envs._make",
     "rlpipe.losses",
     "rlpipe.models",
-    "rlpipe.processes.worker_main",
 )
-"""What the forkserver imports once, so that a worker it forks starts with them loaded; the
-last is the script ``start_worker_server`` was called from, with all that it imports."""
-
-MAIN_SCRIPT_VARIABLE = "RLPIPE_WORKER_MAIN"
-"""The environment variable through which ``start_worker_server`` names the script that
-``rlpipe.processes.worker_main`` runs in the forkserver."""
+"""What a worker needs loaded when it is forked: ``fork_worker_server`` imports it before it
+forks the server, and the forkserver multiprocessing starts in place of a dead one imports it."""
 
 LEARNER_GONE_EXIT_CODE = 75
 """A worker's exit status when it ended because its learner had ended."""
@@ -79,27 +80,69 @@ def worker_context() -> multiprocessing.context.BaseContext:
     return multiprocessing.get_context(chosen)
 
 
-def start_worker_server(argv: list[str] | None = None) -> None:
-    """Start ``worker_context``'s forkserver now rather than at the first worker, preloading
-    the script it is called from (``rlpipe.processes.worker_main``). Called before a recipe imports
-    torch, the server's imports (seconds of CPU) overlap the recipe's, instead of delaying its
-    first worker after the run's clock has started. Not started where the command line
-    ``argv`` asks for ``--help``: nothing will run."""
-    if argv is not None and {"-h", "--help"} & set(argv):
+def fork_worker_server() -> None:
+    """Start ``worker_context``'s forkserver now, as a fork of this process: call it where the
+    recipe's imports are done and before it runs torch code or starts a thread, so that every
+    worker the server forks starts with this process's modules loaded (and ``WORKER_PRELOAD``,
+    imported here first) and with none of its run's state. The forkserver that multiprocessing
+    starts on its own (at the first worker, or in place of one that died) is a new interpreter
+    that imports ``WORKER_PRELOAD`` again: seconds of CPU, which on a machine with one core free
+    delay the first frame by as much again. Where the start method is not the forkserver
+    (spawn, off Linux): nothing to do."""
+    context = worker_context()
+    if context.get_start_method() != "forkserver":
         return
-    if worker_context().get_start_method() != "forkserver":
-        return
-    # A worker looks its function up in the learner's main script, which it imports as
-    # ``__mp_main__`` (and, with it, all that the script imports) unless the forkserver has.
-    # Python 3.11's forkserver is meant to preload it (its "__main__" entry) but is never told
-    # where it is, so the script's path goes by the environment, to rlpipe.processes.worker_main.
-    script = getattr(sys.modules["__main__"], "__file__", None)
-    if script is not None:
-        os.environ[MAIN_SCRIPT_VARIABLE] = os.path.abspath(script)
+    if threading.active_count() > 1:
+        raise RuntimeError(
+            "fork_worker_server must run before this process starts a thread (it has "
+            f"{threading.active_count()}): a thread's locks would be copied held"
+        )
+    for module in WORKER_PRELOAD:
+        importlib.import_module(module)
+    server: Any = multiprocessing.forkserver._forkserver
+    with server._lock:
+        multiprocessing.resource_tracker.ensure_running()
+        if server._forkserver_pid is not None:
+            return
+        # multiprocessing.forkserver.ForkServer.ensure_running's protocol, forked rather than
+        # executed: a listening socket that clients connect to, and an "alive" pipe whose end of
+        # file (every client gone) ends the server.
+        with socket.socket(socket.AF_UNIX) as listener:
+            address = multiprocessing.connection.arbitrary_address("AF_UNIX")  # type: ignore[attr-defined]
+            listener.bind(address)
+            if not multiprocessing.util.is_abstract_socket_namespace(address):
+                os.chmod(address, 0o600)
+            listener.listen()
+            alive_r, alive_w = os.pipe()
+            sys.stdout.flush()
+            sys.stderr.flush()  # or a worker's exit would write this process's buffers again
+            pid = os.fork()
+            if pid == 0:
+                _serve(listener.fileno(), alive_r, alive_w)
+            os.close(alive_r)
+        server._forkserver_address = address
+        server._forkserver_alive_fd = alive_w
+        server._forkserver_pid = pid
+
+
+def _serve(listener_fd: int, alive_r: int, alive_w: int) -> NoReturn:
+    """The forked server's life: multiprocessing's forkserver loop, until every client has gone;
+    then out, without this process's exit handlers (they are the learner's)."""
+    code = 0
     try:
-        multiprocessing.forkserver.ensure_running()
+        os.close(alive_w)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        server: Any = multiprocessing.forkserver._forkserver
+        server._lock = threading.Lock()  # held by the parent at the fork
+        multiprocessing.forkserver.main(listener_fd, alive_r, [])
+    except SystemExit:
+        pass
+    except BaseException:
+        code = 1
+        traceback.print_exc()
+        sys.stderr.flush()
     finally:
-        os.environ.pop(MAIN_SCRIPT_VARIABLE, None)
+        os._exit(code)
 
 
 def _reap(pid: int, timeout: float) -> bool:
