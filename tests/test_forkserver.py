@@ -61,3 +61,19 @@ stop.set()
     result = _run(code)
     assert result.returncode == 0, result.stderr
     assert "must run before this process starts a thread (it has 2)" in result.stdout
+
+
+def test_the_forkserver_is_not_forked_from_a_process_that_has_used_cuda():
+    # No GPU here: CUDA's state is what torch reports, as it would be after a first CUDA call.
+    code = """
+import torch
+import rlpipe.processes.forkserver as server
+torch.cuda.is_initialized = lambda: True
+try:
+    server.fork_worker_server()
+except RuntimeError as error:
+    print(error)
+"""
+    result = _run(code)
+    assert result.returncode == 0, result.stderr
+    assert "must run before this process uses CUDA" in result.stdout

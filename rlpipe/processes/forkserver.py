@@ -82,13 +82,13 @@ def worker_context() -> multiprocessing.context.BaseContext:
 
 def fork_worker_server() -> None:
     """Start ``worker_context``'s forkserver now, as a fork of this process: call it where the
-    recipe's imports are done and before it runs torch code or starts a thread, so that every
-    worker the server forks starts with this process's modules loaded (and ``WORKER_PRELOAD``,
-    imported here first) and with none of its run's state. The forkserver that multiprocessing
-    starts on its own (at the first worker, or in place of one that died) is a new interpreter
-    that imports ``WORKER_PRELOAD`` again: seconds of CPU, which on a machine with one core free
-    delay the first frame by as much again. Where the start method is not the forkserver
-    (spawn, off Linux): nothing to do."""
+    recipe's imports are done and before it runs torch code, uses CUDA or starts a thread, so
+    that every worker the server forks starts with this process's modules loaded (and
+    ``WORKER_PRELOAD``, imported here first) and with none of its run's state. The forkserver
+    that multiprocessing starts on its own (at the first worker, or in place of one that died)
+    is a new interpreter that imports ``WORKER_PRELOAD`` again: seconds of CPU, which on a
+    machine with one core free delay the first frame by as much again. Where the start method
+    is not the forkserver (spawn, off Linux): nothing to do."""
     context = worker_context()
     if context.get_start_method() != "forkserver":
         return
@@ -99,6 +99,11 @@ def fork_worker_server() -> None:
         )
     for module in WORKER_PRELOAD:
         importlib.import_module(module)
+    if sys.modules["torch"].cuda.is_initialized():
+        raise RuntimeError(
+            "fork_worker_server must run before this process uses CUDA: a forked process "
+            "cannot use the CUDA context it copies"
+        )
     server: Any = multiprocessing.forkserver._forkserver
     with server._lock:
         multiprocessing.resource_tracker.ensure_running()
