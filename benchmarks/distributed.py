@@ -57,9 +57,10 @@ class Options:
 
 def transport(backend: str, batches: int) -> dict[str, float]:
     """Seconds per batch seen by a consumer that does nothing else, and per weight push."""
-    from torchrl.collectors import Collector, MultiAsyncCollector
+    from torchrl.collectors import Collector
 
     from recipes import a3c, ga3c
+    from rlpipe.collectors.factory import async_collector
     from rlpipe.collectors.ray import ray_collector
     from rlpipe.models import VersionedPolicy
 
@@ -81,13 +82,7 @@ def transport(backend: str, batches: int) -> dict[str, float]:
             update_after_each_batch=False,
         )
     elif backend == "process":
-        collector = MultiAsyncCollector(
-            env_fns,
-            policy,
-            frames_per_batch=frames,
-            total_frames=-1,
-            auto_register_policy_transforms=False,
-        )
+        collector = async_collector(env_fns, policy, frames_per_batch=frames, total_frames=-1)
     else:
         collector = Collector(
             env_fns[0](),

@@ -65,7 +65,14 @@ def cases() -> dict[str, tuple[Callable[[], Any], Callable[[], Any]]]:
     ours = iter(RolloutCollector(worker_env, policy, frames_per_batch=frames))
     other_env = make_run_env(cfg, "worker", cfg.envs_per_worker)
     theirs = iter(
-        Collector(other_env, policy, frames_per_batch=frames, total_frames=-1, env_device="cpu")
+        Collector(
+            other_env,
+            policy,
+            frames_per_batch=frames,
+            total_frames=-1,
+            env_device="cpu",
+            auto_register_policy_transforms=False,
+        )
     )
     eval_env = make_eval_env(cfg, cfg.eval_episodes)
     limit = episode_limit(cfg)

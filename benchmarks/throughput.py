@@ -229,7 +229,13 @@ def _rollout(env: TransformedEnv, steps: int) -> Callable[[], int]:
 
 def _collector(env: TransformedEnv, steps: int) -> Callable[[], int]:
     n = env.batch_size[0]
-    collector = Collector(env, _policy(), frames_per_batch=n * steps, total_frames=-1)
+    collector = Collector(
+        env,
+        _policy(),
+        frames_per_batch=n * steps,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
     batches = iter(collector)
 
     def run() -> int:

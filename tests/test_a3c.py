@@ -93,22 +93,23 @@ def test_collector_workers_receive_new_weights(tmp_path):
 
 
 @pytest.mark.parametrize("push", [True, False], ids=["pushed", "shared-memory"])
+@pytest.mark.filterwarnings("error::FutureWarning")
 def test_new_weights_reach_the_workers_sampler(push):
     """The learner's in-place change reaches the worker with or without update_policy_weights_()
-    (TorchRL's SharedMemWeightSyncScheme shares CPU parameters; ga3c.py relies on it).
-    """
+    (ga3c.py relies on it: ``async_collector`` asks TorchRL's SharedMemWeightSyncScheme for
+    weights read in place, and no FutureWarning says that a later TorchRL will read them
+    otherwise)."""
     import functools
 
-    from torchrl.collectors import MultiAsyncCollector
+    from rlpipe.collectors.factory import async_collector
 
     cfg = a3c.Options(**{**TINY, "env": "CartPole-v1"})
     model = a3c.ActorCritic(a3c.make_worker_env(cfg, 0), (16,))
-    collector = MultiAsyncCollector(
+    collector = async_collector(
         [functools.partial(a3c.make_worker_env, cfg, 0)],
         VersionedPolicy(model),
         frames_per_batch=32,
         total_frames=-1,
-        auto_register_policy_transforms=False,
     )
     try:
         batches = iter(collector)

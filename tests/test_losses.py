@@ -658,7 +658,9 @@ def test_the_key_table_is_what_the_estimators_and_collectors_write(root):
     }
     env = envs.make_env("CartPole-v1", num_envs=2, seed=0)
     actor, critic = make_policy(env, hidden=(8,)), make_critic(env, hidden=(8,))
-    collector = Collector(env, actor, frames_per_batch=16, total_frames=16)
+    collector = Collector(
+        env, actor, frames_per_batch=16, total_frames=16, auto_register_policy_transforms=False
+    )
     collected = next(iter(collector))
     collector.shutdown()
     collector_row = next(row for name, row in rows.items() if name.startswith("a collector"))

@@ -16,6 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 from torchrl.collectors import BaseCollector, MultiAsyncCollector
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from rlpipe.collectors.pipelined import PipelinedCollector
 from rlpipe.collectors.ray import ray_collector, ray_worker_death, ray_worker_envs
@@ -35,10 +36,13 @@ def async_collector(
 ) -> MultiAsyncCollector:
     """TorchRL's ``MultiAsyncCollector``, one worker process per env constructor, started the
     ``worker_context`` way, its devices ``ON_CPU``; a worker that dies before it reports ready
-    raises ``WorkerDied``. A start that fails leaves ``policy`` with its own parameters: TorchRL
-    0.14.1 swaps them for meta tensors while it starts the workers and, when starting one
-    fails, does not swap them back (``tests/test_a3c.py``, the forkserver killed while it
-    starts), which would leave the learner's networks without data."""
+    raises ``WorkerDied``. The workers act with ``policy``'s parameters in shared memory, read in
+    place (``atomic=False``), so an optimizer step reaches them without a push: TorchRL 0.15's
+    default, which 0.16 turns to private copies that only a push refreshes. A start that fails
+    leaves ``policy`` with its own parameters: TorchRL 0.14.1 swaps them for meta tensors while
+    it starts the workers and, when starting one fails, does not swap them back
+    (``tests/test_a3c.py``, the forkserver killed while it starts), which would leave the
+    learner's networks without data."""
     worker_context()
     own = _tensors_of(policy)
     try:
@@ -48,6 +52,7 @@ def async_collector(
             frames_per_batch=frames_per_batch,
             total_frames=total_frames,
             auto_register_policy_transforms=False,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=False)},
             **ON_CPU,
         )
     except BaseException as error:
