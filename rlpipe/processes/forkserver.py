@@ -92,13 +92,13 @@ def fork_worker_server() -> None:
     context = worker_context()
     if context.get_start_method() != "forkserver":
         return
+    for module in WORKER_PRELOAD:
+        importlib.import_module(module)
     if threading.active_count() > 1:
         raise RuntimeError(
             "fork_worker_server must run before this process starts a thread (it has "
             f"{threading.active_count()}): a thread's locks would be copied held"
         )
-    for module in WORKER_PRELOAD:
-        importlib.import_module(module)
     if sys.modules["torch"].cuda.is_initialized():
         raise RuntimeError(
             "fork_worker_server must run before this process uses CUDA: a forked process "
