@@ -8,13 +8,12 @@ import sys
 from tests.conftest import ROOT
 
 CHECK = """
-import importlib, multiprocessing.resource_tracker, os, sys
+import importlib, os, sys
 import rlpipe.processes.forkserver as server
 from benchmarks._processes import forkserver_pid
 assert "torch" not in sys.modules, "importing rlpipe.processes.forkserver imported torch"
 for module in server.WORKER_PRELOAD:  # a recipe's imports
     importlib.import_module(module)
-multiprocessing.resource_tracker.ensure_running()
 print("buffered before the fork", end=" ")  # stdout is a pipe: this stays in the buffer
 server.fork_worker_server()
 assert forkserver_pid(os.getpid()) is not None, "no forkserver among this process's children"
