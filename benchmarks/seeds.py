@@ -105,6 +105,8 @@ WAITS = {
     "startup_s": ("start-up s", ".1f"),
     "first_frame_s": ("first logged frame s", ".1f"),
     "keypress_to_goal_s": ("keypress to goal s", ".1f"),
+    "exit_s": ("summary to exit s", ".2f"),
+    "keypress_to_exit_s": ("keypress to exit s", ".1f"),
     "imports_s": ("imports s", ".1f"),
     "eval_share": ("evaluations' share", ".0%"),
     "collect_s": ("collect s", ".1f"),
@@ -119,6 +121,8 @@ class Run(NamedTuple):
     """The largest resident set of the run's process and the children it waited for."""
     spawned: float
     """When the run's process was spawned, in seconds since the epoch."""
+    ended: float
+    """When it had exited (``wait4`` returned), in seconds since the epoch."""
 
 
 def seed_record(
@@ -130,10 +134,12 @@ def seed_record(
     recipe: str | None = None,
     peak_rss_mb: float | None = None,
     spawned: float | None = None,
+    ended: float | None = None,
 ) -> dict[str, Any]:
     """What one seed's run directory says: time and frames to ``goal`` (None: no return goal),
     best and final eval, the summary's ``REPORTED`` entries and whether it meets the recipe's
-    ``CRITERIA``; with ``spawned`` (when its process started), the waits ``waits`` gives."""
+    ``CRITERIA``; with ``spawned`` and ``ended`` (when its process started and when it had
+    exited), the waits ``waits`` gives."""
     summary_path = run_dir / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     metrics = read_metrics(run_dir) if run_dir.is_dir() else {}
@@ -157,7 +163,14 @@ def seed_record(
         "peak_rss_mb": peak_rss_mb,
         "reported": reported,
         "meets_criteria": None if criteria is None or not summary else criteria[1](summary),
-        **waits(run_dir, summary, metrics, spawned, None if reached is None else reached[1]),
+        **waits(
+            run_dir,
+            summary,
+            metrics,
+            spawned,
+            None if reached is None else reached[1],
+            ended=ended,
+        ),
     }
 
 
@@ -167,10 +180,14 @@ def waits(
     metrics: dict[str, list[tuple[float, float, float]]],
     spawned: float | None,
     time_to_goal: float | None,
+    *,
+    ended: float | None = None,
 ) -> dict[str, float | None]:
     """What the user waited for, from the spawn of the run's process: ``startup_s`` to the
     run's clock (when its ``config.json`` was written), ``first_frame_s`` to the first logged
-    row past frame 0, ``keypress_to_goal_s`` to the first evaluation at the goal; and the run's
+    row past frame 0, ``keypress_to_goal_s`` to the first evaluation at the goal,
+    ``keypress_to_exit_s`` to the process's exit (the prompt back); ``exit_s``, from the
+    summary (``summary.json`` written, the last thing a run does) to that exit; and the run's
     own split where its summary has it: ``imports_s`` (to the recipe's set-up), ``eval_share``
     (evaluation seconds over the training wall time), ``collect_s`` and ``update_s``."""
     config = run_dir / "config.json"
@@ -182,6 +199,10 @@ def waits(
         default=None,
     )
     wall, evaluating = summary.get("wall_time_s"), summary.get("time_eval_s")
+    written = run_dir / "summary.json"
+    exit_s = None
+    if ended is not None and written.is_file():
+        exit_s = ended - written.stat().st_mtime
 
     def after_start(seconds: float | None) -> float | None:
         return None if startup is None or seconds is None else startup + seconds
@@ -190,6 +211,8 @@ def waits(
         "startup_s": startup,
         "first_frame_s": after_start(first),
         "keypress_to_goal_s": after_start(time_to_goal),
+        "exit_s": exit_s,
+        "keypress_to_exit_s": None if spawned is None or ended is None else ended - spawned,
         "imports_s": summary.get("startup_imports_s"),
         "eval_share": evaluating / wall if wall and evaluating is not None else None,
         "collect_s": summary.get("time_collect_s"),
@@ -292,8 +315,9 @@ def run_seed(
     )
     try:
         _, status, usage = os.wait4(process.pid, 0)
+        ended = time.time()
         process.returncode = os.waitstatus_to_exitcode(status)
-        return Run(process.returncode, usage.ru_maxrss / 1024, spawned)
+        return Run(process.returncode, usage.ru_maxrss / 1024, spawned, ended)
     finally:
         if process.poll() is None:
             os.killpg(process.pid, signal.SIGKILL)
@@ -420,7 +444,8 @@ def _ratios(records: list[dict[str, Any]], old: list[dict[str, Any]], baseline: 
         f"{_fmt(ratio('fps', True), '.2f')}, wall time {_fmt(ratio('wall_time_s', False), '.2f')}, "
         f"time to goal {_fmt(ratio('time_to_goal_s', False), '.2f')}, keypress to goal "
         f"{_fmt(ratio('keypress_to_goal_s', False), '.2f')}, keypress to the first logged frame "
-        f"{_fmt(ratio('first_frame_s', False), '.2f')}; the same frames to the goal "
+        f"{_fmt(ratio('first_frame_s', False), '.2f')}, keypress to exit "
+        f"{_fmt(ratio('keypress_to_exit_s', False), '.2f')}; the same frames to the goal "
         f"on {same} / {len(pairs)} seeds."
     )
 
@@ -429,7 +454,7 @@ def _seed_table(records: list[dict[str, Any]]) -> list[str]:
     reported = [key for key in REPORTED if any(key in r.get("reported", {}) for r in records)]
     columns = ["seed", "exit", "frames", "wall s", "frames/s", "time to goal s", "frames to goal"]
     columns += ["best eval", "at frames", "final eval", "peak RSS MB"]
-    columns += ["start-up s", "keypress to goal s"]
+    columns += ["start-up s", "keypress to goal s", "summary to exit s"]
     columns += [REPORTED[key][0] for key in reported]
     lines = ["| " + " | ".join(columns) + " |", "|" + " --- |" * len(columns)]
     for r in records:
@@ -447,6 +472,7 @@ def _seed_table(records: list[dict[str, Any]]) -> list[str]:
             _fmt(r.get("peak_rss_mb"), ".0f"),
             _fmt(r.get("startup_s")),
             _fmt(r.get("keypress_to_goal_s")),
+            _fmt(r.get("exit_s"), ".2f"),
         ]
         cells += [_fmt(r.get("reported", {}).get(key), REPORTED[key][1]) for key in reported]
         lines.append("| " + " | ".join(cells) + " |")
@@ -560,6 +586,7 @@ def main(argv: list[str] | None = None) -> int:
                             recipe=args.recipe,
                             peak_rss_mb=run.peak_rss_mb,
                             spawned=run.spawned,
+                            ended=run.ended,
                         )
                     )
                 record = records[-1]

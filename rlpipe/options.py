@@ -150,7 +150,16 @@ def parse(options: type[T], description: str | None = None, args: list[str] | No
 
 
 def run(main: Callable[[T], Any], cfg: T) -> None:
-    """Run ``main(cfg)``; exit 2 on a bad option (one line naming it), 1 on a failed run."""
+    """Run ``main(cfg)``; exit 2 on a bad option (one line naming it), 1 on a failed run.
+
+    Where ``main`` is the program's own (the script run as ``__main__``), what the imports
+    made is first frozen out of the garbage collector's reach (``gc.freeze``): the
+    interpreter's exit would otherwise collect over the whole import graph of torch,
+    tensordict and TorchRL, which keeps the prompt from returning for seconds after the
+    summary. What the run itself makes is collected as usual. A test or notebook that calls
+    ``run`` keeps its collector as it was."""
+    if getattr(main, "__module__", None) == "__main__":
+        gc.freeze()
     status = 0
     try:
         main(cfg)

@@ -1,6 +1,7 @@
 import contextlib
 import importlib.util
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -77,6 +78,21 @@ def test_seed_record_reads_the_first_eval_at_the_goal_and_the_best(seeds, tmp_pa
     assert r["final_eval_return"] == 705.0 and r["seed"] == 3
 
 
+def test_the_waits_run_from_the_spawn_to_the_exit_and_from_the_summary_to_the_exit(seeds, tmp_path):
+    rows = ["frames,wall_time_s,key,value", "0,0.1,train/updates,0", "128,0.5,train/updates,1"]
+    rows += ["1000,2.0,eval/return_mean,960.0"]
+    (tmp_path / "metrics.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / "summary.json").write_text(json.dumps({"frames": 1000, "wall_time_s": 3.0}))
+    os.utime(tmp_path / "config.json", (1004.0, 1004.0))
+    os.utime(tmp_path / "summary.json", (1008.0, 1008.0))
+    r = seeds.seed_record(0, tmp_path, 950.0, 0, spawned=1000.0, ended=1008.25)
+    assert r["startup_s"] == 4.0 and r["first_frame_s"] == 4.5
+    assert r["keypress_to_goal_s"] == 6.0
+    assert r["exit_s"] == 0.25 and r["keypress_to_exit_s"] == 8.25
+    assert seeds.seed_record(0, tmp_path, 950.0, 0, spawned=1000.0)["exit_s"] is None
+
+
 def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
     tiny = ["--total-frames", "512", "--eval-every", "256", "--eval-episodes", "2"]
     tiny += ["--final-eval-episodes", "2", "--num-envs", "4", "--steps-per-env", "64"]
@@ -92,6 +108,9 @@ def test_a_tiny_benchmark_writes_its_table_and_json(seeds, tmp_path):
     config = json.loads((tmp_path / "runs" / "seed3" / "config.json").read_text())
     assert (config["seed"], config["total_frames"], config["env"]) == (3, 512, "CartPole-v1")
     assert result["records"][0]["peak_rss_mb"] > 100, "a torch process's resident memory"
+    waited = result["records"][0]
+    assert 0 < waited["exit_s"] < waited["keypress_to_exit_s"]
+    assert waited["first_frame_s"] < waited["keypress_to_exit_s"]
     table = (tmp_path / "seeds-ppo-CartPole-v1-tiny.md").read_text()
     assert "| 3 | 0 | 512 |" in table and "final return IQM" in table and "peak RSS MB" in table
 

@@ -166,3 +166,85 @@ def test_an_env_without_a_default_budget_is_named_not_reported_as_a_bad_value():
 
     with pytest.raises(OptionError, match="ENV_DEFAULTS give no budget for --env CartPole-v1"):
         resolve(a2c.Options(env="CartPole-v1"), {})
+
+
+FROZEN_BY_RUN = """
+import gc, sys
+from dataclasses import dataclass
+from rlpipe.options import parse, run
+import tests.conftest  # a module imported before the run, as a recipe imports torch
+
+@dataclass
+class Options:
+    x: int = 0
+
+def main(cfg):
+    survivor = []
+    survivor.append(survivor)  # a cycle the run makes: the collector still frees it
+    del survivor
+    print(gc.get_freeze_count() > 0, gc.collect() >= 1)
+
+run(main, parse(Options))
+"""
+
+
+def test_a_programs_run_freezes_what_its_imports_made_and_collects_what_it_makes():
+    """``run`` of the script's own ``main`` moves the import graph out of the collector's reach,
+    so the interpreter's exit does not walk it (``benchmarks/seeds.py``'s "summary to exit")."""
+    result = subprocess.run(
+        [sys.executable, "-c", FROZEN_BY_RUN],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["True", "True"]
+
+
+def test_run_called_by_a_test_or_notebook_leaves_its_collector_as_it_was():
+    import gc
+
+    from rlpipe.options import run
+
+    frozen = gc.get_freeze_count()
+    seen = []
+    run(lambda cfg: seen.append(gc.get_freeze_count()), None)
+    assert seen == [frozen] and gc.get_freeze_count() == frozen
+
+
+WORKER_SEES_A_FROZEN_HEAP = """
+import gc
+from rlpipe.processes.forkserver import fork_worker_server, worker_context
+
+def report(queue):
+    queue.put(gc.get_freeze_count())
+
+if __name__ == "__main__":
+    before = gc.get_freeze_count()
+    fork_worker_server()
+    context = worker_context()
+    queue = context.SimpleQueue()
+    worker = context.Process(target=report, args=(queue,))
+    worker.start()
+    worker.join()
+    print(before, queue.get() > 0, worker.exitcode)
+"""
+
+
+def test_a_worker_starts_with_the_learners_imports_frozen(tmp_path):
+    """``fork_worker_server`` freezes the learner's imports before it forks: a collection in a
+    worker then writes to none of the pages it shares with the learner."""
+    script = tmp_path / "learner.py"
+    script.write_text(WORKER_SEES_A_FROZEN_HEAP)
+    environment = {**os.environ, "PYTHONPATH": str(ROOT)}
+    result = subprocess.run(
+        [sys.executable, str(script)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=environment,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["0", "True", "0"]

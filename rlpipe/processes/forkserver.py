@@ -18,6 +18,7 @@ leaves no process of its own behind.
 from __future__ import annotations
 
 import contextlib
+import gc
 import importlib
 import multiprocessing
 import multiprocessing.connection
@@ -121,6 +122,10 @@ def fork_worker_server() -> None:
             alive_r, alive_w = os.pipe()
             sys.stdout.flush()
             sys.stderr.flush()  # or a worker's exit would write this process's buffers again
+            # The imports' objects out of the collector's reach, in this process and in every
+            # worker: a collection would write to each one's header, copying the pages the
+            # fork shares.
+            gc.freeze()
             pid = os.fork()
             if pid == 0:
                 _serve(listener.fileno(), alive_r, alive_w)
