@@ -18,9 +18,11 @@ Two measurements, each printed as a table and written to ``results/distributed.m
 
 from __future__ import annotations
 
+import datetime
 import functools
 import json
 import os
+import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -33,6 +35,7 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks._runs import machine  # noqa: E402
 from benchmarks.a3c import run_one  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -139,16 +142,31 @@ def main(cfg: Options) -> dict[str, Any]:
     text = tables(results)
     cfg.out_dir.mkdir(parents=True, exist_ok=True)
     (cfg.out_dir / "distributed.json").write_text(json.dumps(results, indent=2))
-    (cfg.out_dir / "distributed.md").write_text(
-        "# GA3C: process vs Ray backend, this 2-core machine\n\n"
-        "`python benchmarks/distributed.py`: a local Ray instance (2 CPUs) started by each run; "
-        "wall time counts from the recipe's start (Ray's and the workers' start-up included). "
-        "Peak memory of Ray runs is the driver's only (Ray's actors are not its children).\n\n"
-        + text
-        + "\n"
-    )
+    (cfg.out_dir / "distributed.md").write_text(header(runs) + text + "\n")
     print(text)
     return results
+
+
+def header(runs: list[dict[str, Any]]) -> str:
+    """The page's title and its first paragraph: the command, the machine, the date and, with
+    both backends run, the medians of their frames/s and the ratio."""
+    medians = {
+        backend: statistics.median(r["fps"] for r in runs if r["backend"] == backend)
+        for backend in sorted({r["backend"] for r in runs})
+    }
+    ratio = ""
+    if {"ray", "process"} <= set(medians):
+        ratio = (
+            f"; medians: Ray {medians['ray']:,.0f} / process {medians['process']:,.0f} frames/s "
+            f"= {medians['ray'] / medians['process']:.2f}x"
+        )
+    return (
+        "# GA3C: process vs Ray backend, this 2-core machine\n\n"
+        f"`python benchmarks/distributed.py` on {machine()}, {datetime.date.today()}{ratio}: "
+        "a local Ray instance (2 CPUs) started by each run; "
+        "wall time counts from the recipe's start (Ray's and the workers' start-up included). "
+        "Peak memory of Ray runs is the driver's only (Ray's actors are not its children).\n\n"
+    )
 
 
 def tables(results: dict[str, Any]) -> str:

@@ -235,6 +235,16 @@ def test_the_distributed_benchmark_times_a_batch_and_a_push_and_tabulates_them(m
         bench.main(bench.Options(backends=["tcp"]))
 
 
+def test_the_distributed_page_names_its_machine_date_and_the_backends_median_ratio(monkeypatch):
+    bench = load_benchmark("distributed", monkeypatch)
+    runs = [{"backend": "process", "fps": fps} for fps in (9000.0, 12000.0, 10000.0)]
+    runs += [{"backend": "ray", "fps": fps} for fps in (5000.0, 4000.0, 6000.0)]
+    text = bench.header(runs)
+    assert f"on {bench.machine()}, {bench.datetime.date.today()}" in text
+    assert "medians: Ray 5,000 / process 10,000 frames/s = 0.50x" in text
+    assert "medians" not in bench.header(runs[:3]), "one backend: no ratio"
+
+
 def test_benchmark_runs_import_the_code_of_the_tree_they_run_from(tmp_path):
     """An editable install maps ``rlpipe`` to the checkout it was installed from; a run that a
     benchmark starts imports the code of the benchmark's own tree (or a baseline's) instead."""
