@@ -18,7 +18,6 @@ Two measurements, each printed as a table and written to ``results/distributed.m
 
 from __future__ import annotations
 
-import datetime
 import functools
 import json
 import os
@@ -162,7 +161,7 @@ def header(runs: list[dict[str, Any]]) -> str:
         )
     return (
         "# GA3C: process vs Ray backend, this 2-core machine\n\n"
-        f"`python benchmarks/distributed.py` on {machine()}, {datetime.date.today()}{ratio}: "
+        f"`python benchmarks/distributed.py` on {machine()}, {time.strftime('%Y-%m-%d')}{ratio}: "
         "a local Ray instance (2 CPUs) started by each run; "
         "wall time counts from the recipe's start (Ray's and the workers' start-up included). "
         "Peak memory of Ray runs is the driver's only (Ray's actors are not its children).\n\n"

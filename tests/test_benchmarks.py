@@ -240,7 +240,7 @@ def test_the_distributed_page_names_its_machine_date_and_the_backends_median_rat
     runs = [{"backend": "process", "fps": fps} for fps in (9000.0, 12000.0, 10000.0)]
     runs += [{"backend": "ray", "fps": fps} for fps in (5000.0, 4000.0, 6000.0)]
     text = bench.header(runs)
-    assert f"on {bench.machine()}, {bench.datetime.date.today()}" in text
+    assert f"on {bench.machine()}, {bench.time.strftime('%Y-%m-%d')}" in text
     assert "medians: Ray 5,000 / process 10,000 frames/s = 0.50x" in text
     assert "medians" not in bench.header(runs[:3]), "one backend: no ratio"
 
